@@ -1,0 +1,1 @@
+"""freepath: free-path detection from stereo disparity maps."""
