@@ -1,0 +1,446 @@
+"""Tests of the v-disparity detector on analytic scenes with exact ground truth."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import warnings
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
+from freepath.result import DetectionResult
+from freepath.roi import RegionOfInterest, first_roi_row
+from freepath.vdisparity import (
+    CertaintyShape,
+    GroundLine,
+    LineKind,
+    VDisparityParams,
+    VDisparityResult,
+    detect_vdisparity,
+)
+from tests.conftest import data_path
+
+
+def _scene(
+    n_rows,
+    n_cols,
+    *,
+    horizon,
+    slope,
+    boxes=(),
+    noise=0.15,
+    holes=0.02,
+    outliers=0.0,
+    sky=np.nan,
+    bend=None,
+    slope_above=None,
+    rng=0,
+):
+    """A road d(row) = slope * (row - horizon) with boxes standing on it.
+
+    Each box is (col0, col1, base_row, height_rows): a constant-disparity
+    rectangle over rows [base - height, base] with the road's disparity at
+    its base. With `bend`, the road above that row has `slope_above`
+    (continuous at the bend). Returns the disparity map, the exact free mask
+    (road pixels not covered by a box) and the (H,) true road profile.
+    """
+    rng = np.random.default_rng(rng)
+    rows = np.arange(n_rows, dtype=np.float64)
+    profile = slope * (rows - horizon)
+    if bend is not None:
+        profile = np.where(rows >= bend, profile, slope * (bend - horizon) + slope_above * (rows - bend))
+    road = profile > 0
+    disp = np.where(road[:, None], profile[:, None], sky) * np.ones((1, n_cols))
+    truth = np.repeat(road[:, None], n_cols, axis=1)
+    for col0, col1, base, height in boxes:
+        disp[base - height : base + 1, col0:col1] = profile[base]
+        truth[base - height : base + 1, col0:col1] = False
+    disp = disp + rng.normal(0.0, noise, disp.shape)
+    if outliers:
+        hit = rng.random(disp.shape) < outliers
+        disp[hit] = rng.uniform(0.0, 100.0, int(hit.sum()))
+    disp[rng.random(disp.shape) < holes] = np.nan
+    return disp.astype(np.float32), truth, profile
+
+
+def _iou(a, b):
+    return (a & b).sum() / (a | b).sum()
+
+
+# (n_rows, n_cols, horizon, slope, boxes): lopsided maps, KITTI-like slope
+SCENES = {
+    "240x400": (240, 400, 60, 0.3, [(50, 110, 200, 60), (250, 300, 150, 40)]),
+    "375x1242": (375, 1242, 180, 0.33, [(100, 300, 330, 90), (700, 800, 250, 50), (1000, 1100, 220, 30)]),
+}
+
+
+@pytest.fixture(scope="module", params=sorted(SCENES))
+def easy(request):
+    n_rows, n_cols, horizon, slope, boxes = SCENES[request.param]
+    disp, truth, profile = _scene(n_rows, n_cols, horizon=horizon, slope=slope, boxes=boxes)
+    return disp, truth, profile, (horizon, slope, boxes), detect_vdisparity(disp)
+
+
+def test_easy_scene_free_matches_truth(easy):
+    # measured: IoU 0.965 on both maps; the misses are the 2 % holes and the
+    # bottom rows of each box, which lie within the tolerance of the road
+    disp, truth, _, _, result = easy
+    assert _iou(result.free, truth) >= 0.9
+
+
+def test_easy_scene_ground_line(easy):
+    _, _, _, (horizon, slope, _), result = easy
+    assert isinstance(result.ground_line, GroundLine)
+    assert result.ground_line.slope_px_per_row == pytest.approx(slope, abs=0.005)
+    assert result.ground_line.horizon_row == pytest.approx(horizon, abs=1.0)
+    assert result.ground_line.intercept_px == pytest.approx(-slope * horizon, abs=0.5)
+    assert result.line_kinds.count(LineKind.GROUND) == 1
+
+
+def test_easy_scene_profile(easy):
+    _, _, profile, (horizon, _, _), result = easy
+    rows = np.arange(len(profile))
+    below = rows > horizon + 2
+    assert np.abs(result.ground_profile[below] - profile[below]).max() < 0.2
+    assert np.isnan(result.ground_profile[rows < horizon - 1]).all()
+
+
+def test_easy_scene_obstacle_lines_at_box_disparities(easy):
+    _, _, profile, (_, _, boxes), result = easy
+    obstacles = result.lines[[kind is LineKind.OBSTACLE for kind in result.line_kinds]]
+    for col0, col1, base, height in boxes:
+        box_d = profile[base]
+        mean_d = 0.5 * (obstacles[:, 1] + obstacles[:, 3])  # bins_per_px = 1
+        overlap = (obstacles[:, 0] <= base) & (obstacles[:, 2] >= base - height)
+        assert np.any((np.abs(mean_d - box_d) < 1.0) & overlap), f"no obstacle line near d = {box_d}"
+
+
+def test_easy_scene_box_pixels_not_free(easy):
+    disp, truth, profile, (_, _, boxes), result = easy
+    params = VDisparityParams()
+    for col0, col1, base, height in boxes:
+        rows = np.arange(base - height, base + 1)
+        # a box pixel is off the road profile by profile[base] - profile[row];
+        # above the tolerance (plus 4 sigma of noise) it must not be free
+        tol = params.tolerance_px + params.tolerance_rel * profile[rows]
+        far = (profile[base] - profile[rows]) > tol + 0.6
+        assert not result.free[rows[far], col0:col1].any()
+        assert result.free[rows, col0:col1].mean() < 0.3
+
+
+def test_result_fields(easy):
+    disp, _, _, _, result = easy
+    n_rows, n_cols = disp.shape
+    assert isinstance(result, VDisparityResult) and isinstance(result, DetectionResult)
+    assert result.method == "vdisparity"
+    assert result.vdisparity.shape == (n_rows, 128) and result.vdisparity.dtype == np.float32
+    assert result.binary.shape == (n_rows, 128) and result.binary.dtype == bool
+    assert result.lines.ndim == 2 and result.lines.shape[1] == 4 and result.lines.dtype == np.float32
+    assert len(result.line_kinds) == len(result.lines) == len(result.line_support)
+    assert np.all(result.lines[:, 0] <= result.lines[:, 2])
+    assert np.all(np.diff(result.line_support) <= 0)
+    assert result.ground_profile.shape == (n_rows,) and result.ground_profile.dtype == np.float32
+    assert result.roi.all()
+    # the histogram counts every valid (finite, non-negative) pixel below the last half bin
+    assert result.vdisparity.sum() == np.count_nonzero((disp >= 0) & (disp < 127.5))
+
+
+def test_certainty_is_the_documented_function_of_the_residual(easy):
+    disp, _, _, _, result = easy
+    g = result.ground_profile.astype(np.float64)[:, None]
+    tol = 1.0 + 0.05 * g
+    with np.errstate(invalid="ignore"):
+        residual = np.abs(np.where(disp >= 0, disp, np.nan) - g)  # negative = invalid
+        expected = np.nan_to_num(np.maximum(0.0, 1.0 - residual / (2.0 * tol)))
+        inside = residual <= tol
+    np.testing.assert_allclose(result.certainty, expected, atol=1e-5)
+    # free is the tolerance test itself (up to float32 rounding at the edge)
+    edge = np.abs(np.nan_to_num(residual) - tol) < 1e-4
+    assert np.array_equal(result.free[~edge], inside[~edge])
+
+
+def test_gaussian_certainty_shape():
+    disp, truth, _ = _scene(240, 400, horizon=60, slope=0.3)
+    tri = detect_vdisparity(disp)
+    gauss = detect_vdisparity(disp, params=VDisparityParams(certainty_shape=CertaintyShape.GAUSSIAN))
+    g = gauss.ground_profile.astype(np.float64)[:, None]
+    with np.errstate(invalid="ignore"):
+        ratio = np.abs(np.where(disp >= 0, disp, np.nan) - g) / (1.0 + 0.05 * g)
+    np.testing.assert_allclose(gauss.certainty, np.nan_to_num(2.0 ** -(ratio**2)), atol=1e-5)
+    edge = np.abs(np.nan_to_num(ratio) - 1.0) < 1e-4
+    assert np.array_equal(gauss.free[~edge], tri.free[~edge])
+
+
+@pytest.mark.parametrize(
+    ("n_rows", "n_cols", "bins_per_px", "max_px"), [(240, 400, 1, 128.0), (600, 90, 2, 64.0), (700, 50, 1, 128.0)]
+)
+def test_histogram_counts_each_row(n_rows, n_cols, bins_per_px, max_px):
+    # (600, 90) and (700, 50) exceed the uint16 codes and take the bincount path
+    disp, _, _ = _scene(n_rows, n_cols, horizon=n_rows // 3, slope=0.2, outliers=0.2)
+    disp[0, 0] = np.inf
+    params = VDisparityParams(max_disparity_px=max_px, bins_per_px=bins_per_px)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FreepathWarning)  # the histogram is defined either way
+        result = detect_vdisparity(disp, params=params)
+    n_bins = params.n_bins
+    expected = np.zeros((n_rows, n_bins))
+    for row in range(n_rows):  # reference, row by row
+        values = disp[row][np.isfinite(disp[row]) & (disp[row] >= 0)].astype(np.float64)
+        bins = np.floor(values * bins_per_px + 0.5).astype(int)
+        expected[row] = np.bincount(bins[bins < n_bins], minlength=n_bins)
+    np.testing.assert_array_equal(result.vdisparity, expected)
+
+
+@pytest.mark.parametrize("name", sorted(SCENES))
+def test_robust_to_outliers(name):
+    n_rows, n_cols, horizon, slope, boxes = SCENES[name]
+    disp, truth, _ = _scene(n_rows, n_cols, horizon=horizon, slope=slope, boxes=boxes, outliers=0.05)
+    result = detect_vdisparity(disp)
+    # measured IoU 0.919: the 5 % outliers on the road are (rightly) not free
+    assert _iou(result.free, truth) >= 0.88
+    assert result.ground_line.slope_px_per_row == pytest.approx(slope, abs=0.005)
+    assert result.ground_line.horizon_row == pytest.approx(horizon, abs=1.0)
+
+
+def test_bins_per_px_scales_columns_not_pixels():
+    disp, truth, _ = _scene(240, 400, horizon=60, slope=0.3, boxes=SCENES["240x400"][4])
+    fine = detect_vdisparity(disp, params=VDisparityParams(bins_per_px=2))
+    assert fine.vdisparity.shape == (240, 256)
+    # the ground line stays in px per row; the lines' columns are 2 per px
+    assert fine.ground_line.slope_px_per_row == pytest.approx(0.3, abs=0.005)
+    assert fine.ground_line.horizon_row == pytest.approx(60, abs=1.0)
+    ground = fine.lines[fine.line_kinds.index(LineKind.GROUND)]
+    np.testing.assert_allclose(ground[[1, 3]] / 2.0, fine.ground_line(ground[[0, 2]]), atol=1e-3)
+    assert _iou(fine.free, truth) >= 0.9
+
+
+def test_sky_at_zero_disparity_is_an_obstacle_line_not_ground():
+    disp, truth, _ = _scene(240, 400, horizon=60, slope=0.3, boxes=SCENES["240x400"][4], sky=0.0)
+    result = detect_vdisparity(disp)
+    assert _iou(result.free, truth) >= 0.9
+    assert result.ground_line.slope_px_per_row == pytest.approx(0.3, abs=0.005)
+
+
+@pytest.mark.parametrize("slope_above", [0.15, 0.5])
+def test_piecewise_profile_on_non_flat_road(slope_above):
+    # the road's slope in v-disparity changes at row 260 (a change of grade)
+    disp, truth, profile = _scene(
+        375, 1242, horizon=150, slope=0.33, boxes=[(100, 300, 330, 60)], bend=260, slope_above=slope_above
+    )
+    piecewise = detect_vdisparity(disp)
+    single = detect_vdisparity(disp, params=VDisparityParams(piecewise=False))
+    # measured: IoU 0.97 piecewise against 0.72 / 0.68 with a single line
+    assert _iou(piecewise.free, truth) >= 0.9
+    assert _iou(single.free, truth) < 0.85
+    assert piecewise.line_kinds.count(LineKind.GROUND) == 2
+    defined = profile > 1.0
+    error = np.abs(piecewise.ground_profile[defined] - profile[defined])
+    assert np.median(error) < 0.2 and error.max() < 1.5
+
+
+def test_integer_disparity_map():
+    disp, truth, _ = _scene(240, 400, horizon=60, slope=0.3, boxes=[(50, 110, 200, 60)], noise=0.0, holes=0.0, sky=0.0)
+    result = detect_vdisparity(np.rint(disp).astype(np.uint8))
+    assert result.ground_line.slope_px_per_row == pytest.approx(0.3, abs=0.005)
+    assert _iou(result.free, truth) >= 0.9
+
+
+def test_bottom_quarter_roi_classifies_only_its_rows():
+    disp, truth, _ = _scene(240, 400, horizon=60, slope=0.3, boxes=SCENES["240x400"][4])
+    whole = detect_vdisparity(disp)
+    quarter = detect_vdisparity(disp, params=VDisparityParams(roi=RegionOfInterest.BOTTOM_QUARTER))
+    top = first_roi_row(240, RegionOfInterest.BOTTOM_QUARTER)
+    assert not quarter.roi[:top].any() and quarter.roi[top:].all()
+    assert not quarter.certainty[:top].any() and not quarter.free[:top].any()
+    # the histogram and the lines come from the whole map, so the roi rows agree
+    np.testing.assert_array_equal(quarter.certainty[top:], whole.certainty[top:])
+    np.testing.assert_array_equal(quarter.vdisparity, whole.vdisparity)
+
+
+def test_input_is_not_modified_and_result_is_deterministic():
+    disp, _, _ = _scene(240, 400, horizon=60, slope=0.3, boxes=SCENES["240x400"][4])
+    copy = disp.copy()
+    first, second = detect_vdisparity(disp), detect_vdisparity(disp)
+    np.testing.assert_array_equal(disp, copy)
+    np.testing.assert_array_equal(first.certainty, second.certainty)
+    np.testing.assert_array_equal(first.lines, second.lines)
+
+
+def test_inf_is_invalid_like_nan():
+    disp, _, _ = _scene(240, 400, horizon=60, slope=0.3, holes=0.0)
+    with_inf, with_nan = disp.copy(), disp.copy()
+    with_inf[100:110, 20:60] = np.inf
+    with_inf[150, :30] = -np.inf
+    with_nan[100:110, 20:60] = np.nan
+    with_nan[150, :30] = np.nan
+    a, b = detect_vdisparity(with_inf), detect_vdisparity(with_nan)
+    np.testing.assert_array_equal(a.certainty, b.certainty)
+    assert not a.free[100:110, 20:60].any()
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.zeros((0, 0), np.float32),
+        np.zeros((0, 7), np.float32),
+        np.zeros(50, np.float32),
+        np.zeros((4, 5, 6), np.float32),
+        np.ones((20, 30), dtype=bool),
+        np.full((20, 30), "a"),
+        np.ones((20, 30), dtype=complex),
+    ],
+    ids=["0x0", "0x7", "1-D", "3-D", "bool", "str", "complex"],
+)
+def test_bad_input_raises_naming_disparity(bad):
+    with pytest.raises(InvalidInputError) as info:
+        detect_vdisparity(bad)
+    assert info.value.argument == "disparity"
+    assert "disparity" in str(info.value)
+
+
+@pytest.mark.parametrize(
+    "degenerate",
+    [
+        np.full((30, 50), np.nan, np.float32),
+        np.full((30, 50), np.inf),
+        np.full((30, 50), -1.0),
+        np.zeros((30, 50)),
+        np.full((30, 50), 17.0),
+        np.full((1, 1), 5.0),
+    ],
+    ids=["all-nan", "all-inf", "all-negative", "all-zero", "constant", "1x1"],
+)
+def test_degenerate_input_gives_zero_certainty_with_warning(degenerate):
+    with pytest.warns(FreepathWarning):
+        result = detect_vdisparity(degenerate)
+    assert result.certainty.shape == degenerate.shape and result.certainty.dtype == np.float32
+    assert not result.certainty.any() and not result.free.any()
+    assert result.ground_line is None and np.isnan(result.ground_profile).all()
+
+
+def test_all_nan_in_roi_warns_even_when_rows_above_are_valid():
+    disp, _, _ = _scene(240, 400, horizon=60, slope=0.3, holes=0.0)
+    disp[first_roi_row(240, RegionOfInterest.BOTTOM_QUARTER) :] = np.nan
+    with pytest.warns(FreepathWarning, match="region of interest"):
+        result = detect_vdisparity(disp, params=VDisparityParams(roi=RegionOfInterest.BOTTOM_QUARTER))
+    assert not result.free.any()
+
+
+def test_only_obstacles_gives_no_ground_line():
+    disp = np.full((120, 300), 20.0, np.float32)  # one fronto-parallel wall
+    disp[:, 150:] = 35.0
+    with pytest.warns(FreepathWarning, match="no ground line"):
+        result = detect_vdisparity(disp)
+    assert not result.free.any()
+    assert LineKind.OBSTACLE in result.line_kinds and LineKind.GROUND not in result.line_kinds
+
+
+@pytest.mark.parametrize(
+    ("name", "value"),
+    [
+        ("max_disparity_px", 0.0),
+        ("max_disparity_px", -5.0),
+        ("max_disparity_px", 1.0),  # a single bin
+        ("max_disparity_px", math.nan),
+        ("bins_per_px", 0),
+        ("bins_per_px", 1.5),
+        ("bins_per_px", True),
+        ("roi", "whole_image"),
+        ("min_count_frac", 1.5),
+        ("row_max_frac", -0.1),
+        ("canny_low", -1.0),
+        ("canny_high", 10.0),  # below canny_low
+        ("hough_rho_bins", 0.0),
+        ("hough_theta_deg", 0.0),
+        ("hough_votes_frac", 2.0),
+        ("min_line_length_frac", -0.5),
+        ("max_line_gap_frac", 1.5),
+        ("merge_angle_tol_deg", 95.0),
+        ("merge_distance_tol_bins", -1.0),
+        ("obstacle_max_angle_deg", 90.0),
+        ("ground_max_angle_deg", 2.0),  # below obstacle_max_angle_deg
+        ("join_tol_px", -1.0),
+        ("join_gap_frac", 1.5),
+        ("piecewise", 1),
+        ("tolerance_px", 0.0),
+        ("tolerance_rel", -0.01),
+        ("certainty_shape", "triangular"),
+        ("free_threshold", 0.0),
+        ("free_threshold", 1.5),
+    ],
+)
+def test_params_are_validated(name, value):
+    with pytest.raises(InvalidParameterError) as info:
+        VDisparityParams(**{name: value})
+    assert info.value.name == name
+
+
+def test_params_must_be_a_vdisparity_params():
+    with pytest.raises(InvalidParameterError) as info:
+        detect_vdisparity(np.ones((10, 20)), params={"tolerance_px": 2.0})
+    assert info.value.name == "params"
+
+
+def test_params_are_frozen():
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        VDisparityParams().tolerance_px = 3.0
+
+
+@st.composite
+def _small_maps(draw):
+    n_rows = draw(st.integers(4, 40))
+    n_cols = draw(st.integers(4, 60).filter(lambda c: c != n_rows))
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    kind = draw(st.sampled_from(["road", "noise"]))
+    if kind == "road":
+        slope = draw(st.floats(0.1, 1.5))
+        horizon = draw(st.integers(0, n_rows // 2))
+        disp = np.maximum(slope * (np.arange(n_rows) - horizon), 0.0)[:, None] * np.ones((1, n_cols))
+        disp = disp + rng.normal(0.0, 0.2, disp.shape)
+    else:
+        disp = rng.uniform(-5.0, 140.0, (n_rows, n_cols))
+    disp[rng.random(disp.shape) < draw(st.floats(0.0, 0.5))] = np.nan
+    roi = draw(st.sampled_from(list(RegionOfInterest)))
+    return disp.astype(np.float32), roi
+
+
+@settings(max_examples=60, deadline=None)
+@given(_small_maps())
+def test_properties_on_random_small_maps(case):
+    disp, roi = case
+    params = VDisparityParams(roi=roi)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FreepathWarning)  # degenerate maps may warn
+        result = detect_vdisparity(disp, params=params)
+        again = detect_vdisparity(disp, params=params)
+    assert result.certainty.dtype == np.float32 and result.certainty.shape == disp.shape
+    assert result.free.dtype == bool and result.free.shape == disp.shape
+    assert np.all((result.certainty >= 0.0) & (result.certainty <= 1.0))
+    assert not np.any(result.free & ~result.roi)
+    assert not np.any(result.free & np.isnan(disp))
+    assert np.array_equal(result.free, result.certainty >= params.free_threshold)
+    assert len(result.line_kinds) == len(result.lines)
+    assert np.array_equal(result.certainty, again.certainty) and np.array_equal(result.lines, again.lines)
+
+
+def test_kitti_frame_ground_is_found():
+    """On a real KITTI frame (SGBM disparity), the road is found free."""
+    root = data_path("kitti_road_train", "training")
+    left = cv2.imread(str(root / "image_2" / "um_000002.jpg"), cv2.IMREAD_GRAYSCALE)
+    right = cv2.imread(str(root / "image_3" / "um_000002.jpg"), cv2.IMREAD_GRAYSCALE)
+    gt = cv2.imread(str(root / "gt_image_2" / "um_road_000002.png"))
+    sgbm = cv2.StereoSGBM_create(0, 128, 5, P1=8 * 25, P2=32 * 25, mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY)
+    disp = sgbm.compute(left, right).astype(np.float32) / 16.0  # negative = invalid
+    result = detect_vdisparity(disp)
+    road = gt[..., 0] > 0
+    # measured: 94 % of the road pixels free; KITTI's ratio baseline / camera
+    # height is 0.54 / 1.65 = 0.33 px per row
+    assert (result.free & road).sum() / road.sum() >= 0.85
+    assert 0.25 <= result.ground_line.slope_px_per_row <= 0.4
+    assert 150 <= result.ground_line.horizon_row <= 200
