@@ -113,23 +113,23 @@ def remove_noise(disparity, *, params: DenoiseParams | None = None) -> np.ndarra
 
 def _short_jumpy_runs(disp: np.ndarray, valid: np.ndarray, params: DenoiseParams) -> np.ndarray:
     """True on pixels of short column runs bounded by abrupt changes."""
-    n_rows, n_cols = disp.shape
+    n_rows = disp.shape[0]
     threshold_px = params.units.grey_to_px(params.jump_grey)
     both = valid[1:] & valid[:-1]
     with np.errstate(invalid="ignore"):
         jump = both & (np.abs(disp[1:] - disp[:-1]) > threshold_px)
     cut = jump | ~both  # runs end at a jump or at an invalid pixel
-    run_in_column = np.zeros((n_rows, n_cols), dtype=np.int64)
-    np.cumsum(cut, axis=0, out=run_in_column[1:])
-    run = run_in_column + np.arange(n_cols, dtype=np.int64) * n_rows  # unique over the map
-    # A jump above a row can only be at the first row of its run, one below only at the last.
-    ends = np.zeros((n_rows, n_cols), dtype=np.float64)
-    ends[1:] += jump
-    ends[:-1] += jump
-    ids = run[valid]
-    n_runs = n_rows * n_cols
-    length = np.bincount(ids, minlength=n_runs)
-    end_jumps = np.bincount(ids, weights=ends[valid], minlength=n_runs)
-    min_rows = params.units.length_px(params.window_paper_rows, n_rows)
-    short_jumpy = (length < min_rows) & (end_jumps >= params.min_jumps)
-    return valid & short_jumpy[run]
+    # Each run's first row carries key 2*row + (jump above it), forwarded down the run by a
+    # running maximum; its last row carries 2*row + (jump below), sent up by a running minimum.
+    twice_row = 2 * np.arange(n_rows, dtype=np.int32)[:, None]
+    head = np.zeros(valid.shape, dtype=np.int32)
+    head[0] = 0
+    head[1:] = np.where(cut, twice_row[1:] + jump, 0)
+    tail = np.full(valid.shape, 2 * (n_rows - 1), dtype=np.int32)
+    tail[:-1] = np.where(cut, twice_row[:-1] + jump, 2 * (n_rows - 1))
+    np.maximum.accumulate(head, axis=0, out=head)
+    tail = np.minimum.accumulate(tail[::-1], axis=0)[::-1]
+    length = (tail >> 1) - (head >> 1) + 1
+    n_jumps = (head & 1) + (tail & 1)
+    short = length < params.units.length_px(params.window_paper_rows, n_rows)
+    return valid & short & (n_jumps >= params.min_jumps)

@@ -285,11 +285,9 @@ def _window_matrix(geometry: _BlockGeometry, start: int, n_windows: int, size: i
     ``k``, placed from pixel ``start + k * b - margin``; pixels outside the map
     are dropped, so they weigh nothing.
     """
-    b, m = geometry.block_px, geometry.margin_px
-    index = start - m + b * np.arange(n_windows)[:, None] + np.arange(b + 2 * m)[None, :]
-    inside = (index >= 0) & (index < size)
+    index, inside = _window_index(geometry, start, n_windows, size)
     prof = geometry.profiles()  # (3, L)
-    matrix = np.zeros((3, n_windows, size), dtype=np.float64)
+    matrix = np.zeros((3, n_windows, size), dtype=np.float32)
     window, offset = np.nonzero(inside)
     matrix[:, window, index[window, offset]] = prof[:, offset]
     matrix = matrix.reshape(3 * n_windows, size)
@@ -297,27 +295,43 @@ def _window_matrix(geometry: _BlockGeometry, start: int, n_windows: int, size: i
     return matrix
 
 
-def _window_moments(disp: np.ndarray, geometry: _BlockGeometry, top: int) -> np.ndarray:
+def _window_moments(disp: np.ndarray, geometry: _BlockGeometry, top: int, offset_px: float) -> np.ndarray:
     """Weighted moments per block: (3 data, 3 row powers, 3 column powers, n_br, n_bc).
 
-    Data are the validity mask, D*mask and D^2*mask; powers 0, 1, 2 of the
-    centred row and column coordinates. The weights are separable, so each
-    moment is ``R @ data @ C.T`` with banded matrices R (rows) and C (columns).
+    Data are the validity mask, D*mask and D^2*mask, with D measured from
+    `offset_px` so that float32 keeps the sums exact enough; powers 0, 1, 2 of the
+    centred row and column coordinates. The weights are separable: rows are
+    weighed by one product with a banded matrix, then each block's columns are
+    gathered and weighed by the column profiles.
     """
     n_sub_rows, n_cols = disp.shape  # disp holds the map's rows from `top` on
     valid = np.isfinite(disp)
-    d = np.where(valid, disp, 0.0).astype(np.float64)
     nbr, nbc = geometry.n_block_rows, geometry.n_block_cols
     row_w = _window_matrix(geometry, geometry.first_row - top, nbr, n_sub_rows)
-    col_w = _window_matrix(geometry, 0, nbc, n_cols)
-    out = np.empty((3, 3, 3, nbr, nbc))
-    for k, data in enumerate((valid.astype(np.float64), d, d * d)):
-        # cv2.gemm, not numpy's matmul: multi-threaded BLAS on small products
-        # is ~100x slower on a busy machine.
-        by_rows = cv2.gemm(row_w, data, 1.0, None, 0.0)  # (3 nbr, W)
-        both = cv2.gemm(by_rows, col_w, 1.0, None, 0.0, flags=cv2.GEMM_2_T)  # (3 nbr, 3 nbc)
-        out[k] = both.reshape(3, nbr, 3, nbc).transpose(0, 2, 1, 3)
-    return out
+    data = np.empty((n_sub_rows, 3 * n_cols), dtype=np.float32)  # [mask | D | D^2], float32 halves the traffic
+    mask, d, d2 = data[:, :n_cols], data[:, n_cols : 2 * n_cols], data[:, 2 * n_cols :]
+    np.copyto(mask, valid)
+    np.copyto(d, disp - offset_px)
+    d[~valid] = 0.0
+    np.multiply(d, d, out=d2)
+    # cv2.gemm, not numpy's matmul: multi-threaded BLAS on small products is
+    # ~100x slower on a busy machine.
+    by_rows = cv2.gemm(row_w, data, 1.0, None, 0.0)  # (3 powers x nbr, 3 data x W)
+    by_rows = by_rows.reshape(3, nbr, 3, n_cols).transpose(2, 0, 1, 3)  # (data, power, nbr, W)
+    index, inside = _window_index(geometry, 0, nbc, n_cols)
+    windows = by_rows[..., index] * inside  # (data, power, nbr, nbc, L); outside the map weighs 0
+    return np.einsum("dpkcl,ql->dpqkc", windows, geometry.profiles())
+
+
+@functools.lru_cache(maxsize=32)
+def _window_index(geometry: _BlockGeometry, start: int, n_windows: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n_windows, L) pixel index of each block's window along one axis, and whether it is inside."""
+    b, m = geometry.block_px, geometry.margin_px
+    index = start - m + b * np.arange(n_windows)[:, None] + np.arange(b + 2 * m)[None, :]
+    inside = (index >= 0) & (index < size)
+    index = np.clip(index, 0, size - 1)
+    index.flags.writeable = inside.flags.writeable = False  # cached and shared between calls
+    return index, inside
 
 
 def _fit_planes(disp: np.ndarray, geometry: _BlockGeometry, params: FuzzyParams, top: int) -> PlaneFits:
@@ -325,7 +339,9 @@ def _fit_planes(disp: np.ndarray, geometry: _BlockGeometry, params: FuzzyParams,
 
     `disp` holds the map's rows from `top` on.
     """
-    mom = _window_moments(disp, geometry, top)
+    finite = disp[np.isfinite(disp)]
+    offset_px = float(finite.mean()) if finite.size else 0.0
+    mom = _window_moments(disp, geometry, top, offset_px)
     m, dm, d2 = mom[0], mom[1], mom[2]
     normal = np.stack(
         [
@@ -340,13 +356,15 @@ def _fit_planes(disp: np.ndarray, geometry: _BlockGeometry, params: FuzzyParams,
     det = np.linalg.det(normal)
     ok = (m[0, 0] >= params.min_valid_weight * full_weight) & (np.abs(det) > 1e-9 * np.maximum(m[0, 0], 1.0) ** 3)
     normal[~ok] = np.eye(3)
-    beta = np.linalg.solve(normal, rhs[..., None])[..., 0]
+    beta = np.linalg.solve(normal, rhs[..., None])[..., 0]  # plane of D - offset_px
     with np.errstate(divide="ignore", invalid="ignore"):
         mean_term = dm[0, 0] ** 2 / m[0, 0]
         ss_tot = d2[0, 0] - mean_term
         ss_reg = np.einsum("...k,...k->...", beta, rhs) - mean_term
-        r2 = np.where(ss_tot > 1e-9 * np.maximum(d2[0, 0], 1e-12), ss_reg / ss_tot, 0.0)
+        # Below float32's resolution of the sums, the window has no variance.
+        r2 = np.where(ss_tot > 1e-6 * np.maximum(d2[0, 0], 1e-12), ss_reg / ss_tot, 0.0)
     r2 = np.clip(r2, 0.0, 1.0)
+    beta[..., 0] += offset_px
     return _paper_fits(beta, r2, ok, (disp.shape[0] + top, disp.shape[1]), geometry, params.units)
 
 

@@ -40,7 +40,7 @@ def test_plane_fits_recover_the_true_plane_in_paper_units():
     scale = units.grey_per_px * units.scale(375)
     np.testing.assert_allclose(result.fits.a1, -0.327 * scale, rtol=1e-4)  # row axis up
     np.testing.assert_allclose(result.fits.a2, 0.05 * scale, rtol=1e-4)
-    np.testing.assert_allclose(result.fits.r2, 1.0, atol=1e-6)
+    np.testing.assert_allclose(result.fits.r2, 1.0, atol=1e-4)  # sums are float32
     # a0 is the fitted disparity at each block's centre, in grey levels.
     row_c = (result.fits.row_edges[:-1] + result.fits.row_edges[1:] - 1) / 2
     col_c = np.arange(result.fits.a0.shape[1]) * 16 + 7.5
