@@ -1,1 +1,37 @@
-"""freepath: free-path detection from stereo disparity maps."""
+"""freepath: free-path detection from stereo disparity maps.
+
+Pure functions on NumPy arrays: rectification and disparity (:mod:`.stereo`),
+the fuzzy paper's denoising (:mod:`.denoise`), the detectors (:mod:`.fuzzy`,
+:mod:`.linear`, :mod:`.vdisparity`, found by name through :func:`detect`),
+evaluation (:mod:`.metrics`) and a synthetic stereo world
+(:mod:`.synthetic`). No file I/O happens here.
+"""
+
+from .denoise import DenoiseParams, denoise_mask, remove_noise
+from .errors import FreepathError, FreepathWarning, InvalidInputError, InvalidParameterError, UnknownMethodError
+from .registry import Method, detect, get_method, method_names, register
+from .result import DetectionResult
+from .roi import RegionOfInterest
+from .stereo import StereoParams, compute_disparity
+from .units import PaperUnits
+
+__all__ = [
+    "DenoiseParams",
+    "DetectionResult",
+    "FreepathError",
+    "FreepathWarning",
+    "InvalidInputError",
+    "InvalidParameterError",
+    "Method",
+    "PaperUnits",
+    "RegionOfInterest",
+    "StereoParams",
+    "UnknownMethodError",
+    "compute_disparity",
+    "denoise_mask",
+    "detect",
+    "get_method",
+    "method_names",
+    "register",
+    "remove_noise",
+]
