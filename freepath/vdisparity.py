@@ -230,6 +230,27 @@ class VDisparityParams:
         """Columns of the v-disparity image."""
         return int(round(self.max_disparity_px * self.bins_per_px))
 
+    @classmethod
+    def for_rig(cls, *, baseline_m: float, height_m: float, pitch_rad: float = 0.0, **overrides) -> VDisparityParams:
+        """Settings whose obstacle/ground split suits a rig's expected ground slope.
+
+        A flat ground seen by a camera at `height_m` with `baseline_m`, pitched
+        down by `pitch_rad`, has ``d = (B cos(pitch) / h)(row - horizon)``: a
+        slope of ``k = B cos(pitch) / h`` px per row in the v-disparity image.
+        Small rigs (a head-mounted pair with a 6 to 12 cm baseline) have
+        ``k`` of 0.04 to 0.08, below the default 5 degree obstacle angle, so
+        their ground would be taken for an obstacle. This sets
+        ``obstacle_max_angle_deg = atan(0.27 k)``: 0.27 reproduces the default
+        5 degrees on KITTI's rig (B = 0.54 m, h = 1.65 m), where it was tuned.
+        Any other field can be given in `overrides`.
+        """
+        check_range("baseline_m", baseline_m, 0.0, low_open=True)
+        check_range("height_m", height_m, 0.0, low_open=True)
+        check_range("pitch_rad", pitch_rad, -math.pi / 2, math.pi / 2, low_open=True, high_open=True)
+        slope = baseline_m * math.cos(pitch_rad) / height_m
+        overrides.setdefault("obstacle_max_angle_deg", math.degrees(math.atan(0.27 * slope)))
+        return cls(**overrides)
+
 
 _DEFAULT_PARAMS = VDisparityParams()  # frozen, so one shared instance is safe
 

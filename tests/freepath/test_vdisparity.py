@@ -444,3 +444,25 @@ def test_kitti_frame_ground_is_found():
     assert (result.free & road).sum() / road.sum() >= 0.85
     assert 0.25 <= result.ground_line.slope_px_per_row <= 0.4
     assert 150 <= result.ground_line.horizon_row <= 200
+
+
+def test_for_rig_finds_the_shallow_ground_of_a_small_rig():
+    # A head-mounted pair: B = 0.12 m, h = 1.5 m, pitch 0.2 rad gives 0.078 px per row,
+    # below the default 5 degree obstacle angle (0.087 px per row).
+    slope = 0.12 * np.cos(0.2) / 1.5
+    rows = np.arange(240, dtype=np.float64)[:, None]
+    disp = np.broadcast_to(slope * (rows - 40.0), (240, 360)).astype(np.float32).copy()
+    disp[disp <= 0] = np.nan
+    truth = np.isfinite(disp)
+    disp[150:240, 100:160] = slope * (239 - 40.0)
+    truth[150:240, 100:160] = False
+    with pytest.warns(FreepathWarning, match="no ground line"):
+        assert not detect_vdisparity(disp).free.any()
+    params = VDisparityParams.for_rig(baseline_m=0.12, height_m=1.5, pitch_rad=0.2)
+    assert params.obstacle_max_angle_deg == pytest.approx(np.degrees(np.arctan(0.27 * slope)))
+    result = detect_vdisparity(disp, params=params)
+    assert result.ground_line.slope_px_per_row == pytest.approx(slope, rel=0.02)
+    inter = (result.free & truth).sum()
+    assert inter / (result.free | truth).sum() >= 0.9
+    with pytest.raises(InvalidParameterError, match="height_m"):
+        VDisparityParams.for_rig(baseline_m=0.12, height_m=0.0)
