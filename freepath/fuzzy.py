@@ -301,8 +301,8 @@ def _window_moments(disp: np.ndarray, geometry: _BlockGeometry, top: int, offset
     Data are the validity mask, D*mask and D^2*mask, with D measured from
     `offset_px` so that float32 keeps the sums exact enough; powers 0, 1, 2 of the
     centred row and column coordinates. The weights are separable: rows are
-    weighed by one product with a banded matrix, then each block's columns are
-    gathered and weighed by the column profiles.
+    weighed by one product with a banded matrix, columns by
+    :func:`_column_moments`.
     """
     n_sub_rows, n_cols = disp.shape  # disp holds the map's rows from `top` on
     valid = np.isfinite(disp)
@@ -318,9 +318,41 @@ def _window_moments(disp: np.ndarray, geometry: _BlockGeometry, top: int, offset
     # ~100x slower on a busy machine.
     by_rows = cv2.gemm(row_w, data, 1.0, None, 0.0)  # (3 powers x nbr, 3 data x W)
     by_rows = by_rows.reshape(3, nbr, 3, n_cols).transpose(2, 0, 1, 3)  # (data, power, nbr, W)
-    index, inside = _window_index(geometry, 0, nbc, n_cols)
-    windows = by_rows[..., index] * inside  # (data, power, nbr, nbc, L); outside the map weighs 0
-    return np.einsum("dpkcl,ql->dpqkc", windows, geometry.profiles())
+    return _column_moments(by_rows, geometry)
+
+
+def _column_moments(by_rows: np.ndarray, geometry: _BlockGeometry) -> np.ndarray:
+    """Weigh each block's window of columns by the 3 column profiles: (..., W) -> (..., 3, nbr, nbc).
+
+    A window reaches ``n = ceil(margin / b)`` blocks either side, so with the
+    columns cut into blocks of ``b`` the profile falls into ``2n + 1``
+    segments, segment ``s`` weighing block ``k - n + s``. One product of all
+    blocks with all segments, then 2n + 1 shifted sums, gives every window
+    without copying a column twice.
+    """
+    lead = by_rows.shape[:-1]  # (data, row power, nbr)
+    n_cols = by_rows.shape[-1]
+    b, nbc = geometry.block_px, geometry.n_block_cols
+    n = -(-geometry.margin_px // b)
+    padded = np.zeros((*lead, (nbc + 2 * n) * b), dtype=np.float32)
+    padded[..., n * b : n * b + n_cols] = by_rows  # columns past the map weigh nothing
+    segments = _segment_matrix(geometry, n)  # (b, (2n + 1) * 3)
+    products = cv2.gemm(padded.reshape(-1, b), segments, 1.0, None, 0.0)
+    products = products.reshape(*lead, nbc + 2 * n, 2 * n + 1, 3)
+    out = sum(products[..., s : s + nbc, s, :] for s in range(2 * n + 1))  # 2n + 1 terms, not pixels
+    return np.moveaxis(out, -1, -3).astype(np.float64)  # (data, row power, column power, nbr, nbc)
+
+
+@functools.lru_cache(maxsize=32)
+def _segment_matrix(geometry: _BlockGeometry, n: int) -> np.ndarray:
+    """(b, (2n + 1) * 3) float32: the column profiles cut into 2n + 1 block-long segments."""
+    b, m = geometry.block_px, geometry.margin_px
+    extended = np.zeros((3, (2 * n + 1) * b))
+    extended[:, n * b - m : n * b + b + m] = geometry.profiles()
+    segments = extended.reshape(3, 2 * n + 1, b).transpose(2, 1, 0).reshape(b, -1)
+    matrix = np.ascontiguousarray(segments, dtype=np.float32)
+    matrix.flags.writeable = False  # cached and shared between calls
+    return matrix
 
 
 @functools.lru_cache(maxsize=32)
@@ -343,20 +375,11 @@ def _fit_planes(disp: np.ndarray, geometry: _BlockGeometry, params: FuzzyParams,
     offset_px = float(finite.mean()) if finite.size else 0.0
     mom = _window_moments(disp, geometry, top, offset_px)
     m, dm, d2 = mom[0], mom[1], mom[2]
-    normal = np.stack(
-        [
-            np.stack([m[0, 0], m[1, 0], m[0, 1]], -1),
-            np.stack([m[1, 0], m[2, 0], m[1, 1]], -1),
-            np.stack([m[0, 1], m[1, 1], m[0, 2]], -1),
-        ],
-        -2,
-    )  # (nbr, nbc, 3, 3)
-    rhs = np.stack([dm[0, 0], dm[1, 0], dm[0, 1]], -1)
     full_weight = geometry.profiles()[0].sum() ** 2
-    det = np.linalg.det(normal)
+    beta, det = _solve_symmetric3(m[0, 0], m[1, 0], m[0, 1], m[2, 0], m[1, 1], m[0, 2], dm[0, 0], dm[1, 0], dm[0, 1])
     ok = (m[0, 0] >= params.min_valid_weight * full_weight) & (np.abs(det) > 1e-9 * np.maximum(m[0, 0], 1.0) ** 3)
-    normal[~ok] = np.eye(3)
-    beta = np.linalg.solve(normal, rhs[..., None])[..., 0]  # plane of D - offset_px
+    beta[~ok] = 0.0
+    rhs = np.stack([dm[0, 0], dm[1, 0], dm[0, 1]], -1)
     with np.errstate(divide="ignore", invalid="ignore"):
         mean_term = dm[0, 0] ** 2 / m[0, 0]
         ss_tot = d2[0, 0] - mean_term
@@ -366,6 +389,21 @@ def _fit_planes(disp: np.ndarray, geometry: _BlockGeometry, params: FuzzyParams,
     r2 = np.clip(r2, 0.0, 1.0)
     beta[..., 0] += offset_px
     return _paper_fits(beta, r2, ok, (disp.shape[0] + top, disp.shape[1]), geometry, params.units)
+
+
+def _solve_symmetric3(a, b, c, d, e, f, r0, r1, r2):
+    """Solve [[a, b, c], [b, d, e], [c, e, f]] x = r for every block, by the adjugate.
+
+    Returns x (..., 3) and the determinant; x is inf or NaN where it is 0.
+    """
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.stack(
+            [c00 * r0 + c01 * r1 + c02 * r2, c01 * r0 + c11 * r1 + c12 * r2, c02 * r0 + c12 * r1 + c22 * r2], -1
+        ) / det[..., None]
+    return x, det
 
 
 def _paper_fits(beta, r2, ok, shape, geometry: _BlockGeometry, units: PaperUnits) -> PlaneFits:
