@@ -311,8 +311,8 @@ def _window_moments(disp: np.ndarray, geometry: _BlockGeometry, top: int, offset
     data = np.empty((n_sub_rows, 3 * n_cols), dtype=np.float32)  # [mask | D | D^2], float32 halves the traffic
     mask, d, d2 = data[:, :n_cols], data[:, n_cols : 2 * n_cols], data[:, 2 * n_cols :]
     np.copyto(mask, valid)
-    np.copyto(d, disp - offset_px)
-    d[~valid] = 0.0
+    np.subtract(disp, np.float32(offset_px), out=d)
+    np.copyto(d, 0.0, where=~valid)
     np.multiply(d, d, out=d2)
     # cv2.gemm, not numpy's matmul: multi-threaded BLAS on small products is
     # ~100x slower on a busy machine.
@@ -371,8 +371,8 @@ def _fit_planes(disp: np.ndarray, geometry: _BlockGeometry, params: FuzzyParams,
 
     `disp` holds the map's rows from `top` on.
     """
-    finite = disp[np.isfinite(disp)]
-    offset_px = float(finite.mean()) if finite.size else 0.0
+    n_valid = np.count_nonzero(np.isfinite(disp))
+    offset_px = float(np.nansum(disp, dtype=np.float64) / n_valid) if n_valid else 0.0
     mom = _window_moments(disp, geometry, top, offset_px)
     m, dm, d2 = mom[0], mom[1], mom[2]
     full_weight = geometry.profiles()[0].sum() ** 2
