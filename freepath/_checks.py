@@ -10,7 +10,8 @@ import numpy as np
 from .errors import FreepathWarning, InvalidInputError, InvalidParameterError
 
 
-def _describe(array: np.ndarray) -> str:
+def describe(array: np.ndarray) -> str:
+    """Shape and dtype of `array`, for error messages."""
     return f"shape {array.shape} and dtype {array.dtype}"
 
 
@@ -18,11 +19,11 @@ def check_disparity(disparity: object, *, name: str = "disparity", min_shape: tu
     """Check that `disparity` is a real (H, W) array of at least `min_shape`; return it uncopied."""
     array = np.asarray(disparity)
     if array.ndim != 2:
-        raise InvalidInputError(name, "a 2-D (H, W) array", _describe(array))
+        raise InvalidInputError(name, "a 2-D (H, W) array", describe(array))
     if array.dtype == bool or not (np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)):
-        raise InvalidInputError(name, "an integer or floating dtype", _describe(array))
+        raise InvalidInputError(name, "an integer or floating dtype", describe(array))
     if array.shape[0] < min_shape[0] or array.shape[1] < min_shape[1]:
-        raise InvalidInputError(name, f"at least {min_shape[0]}x{min_shape[1]} pixels (rows x columns)", _describe(array))
+        raise InvalidInputError(name, f"at least {min_shape[0]}x{min_shape[1]} pixels (rows x columns)", describe(array))
     return array
 
 
@@ -57,9 +58,9 @@ def as_image(image: object, *, name: str = "image") -> np.ndarray:
     if array.ndim == 3 and array.shape[2] == 1:
         array = array[:, :, 0]
     if array.ndim not in (2, 3) or (array.ndim == 3 and array.shape[2] != 3):
-        raise InvalidInputError(name, "a (H, W) grey or (H, W, 3) BGR image", _describe(array))
+        raise InvalidInputError(name, "a (H, W) grey or (H, W, 3) BGR image", describe(array))
     if array.size == 0:
-        raise InvalidInputError(name, "a non-empty image", _describe(array))
+        raise InvalidInputError(name, "a non-empty image", describe(array))
     if array.dtype == np.uint8:
         grey = array
     elif array.dtype == np.uint16:
@@ -69,7 +70,7 @@ def as_image(image: object, *, name: str = "image") -> np.ndarray:
             raise InvalidInputError(name, "finite pixel values", "NaN or inf values")
         grey = np.clip(np.rint(array * 255.0), 0, 255).astype(np.uint8)
     else:
-        raise InvalidInputError(name, "dtype uint8, uint16 or float in [0, 1]", _describe(array))
+        raise InvalidInputError(name, "dtype uint8, uint16 or float in [0, 1]", describe(array))
     if grey.ndim == 3:
         import cv2  # local: keeps this module importable without cv2 for pure checks
 
@@ -103,6 +104,12 @@ def check_range(
         left = "(" if low_open else "["
         right = ")" if high_open else "]"
         raise InvalidParameterError(name, f"a number in {left}{low}, {high}{right}", value)
+
+
+def check_bool(name: str, value: object) -> None:
+    """Raise InvalidParameterError unless `value` is True or False."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise InvalidParameterError(name, "True or False", value)
 
 
 def check_int(name: str, value: int, low: int = 1, high: int | None = None) -> None:

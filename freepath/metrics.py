@@ -28,7 +28,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from ._checks import check_int, check_range, check_same_shape
+from ._checks import check_int, check_range, check_same_shape, describe
 from .errors import FreepathWarning, InvalidInputError
 
 NOT_FREE: int = 0
@@ -55,17 +55,13 @@ _AP_RECALL_LEVELS = np.arange(0, 1.1, 0.1)
 # ---------------------------------------------------------------------------
 
 
-def _describe(array: np.ndarray) -> str:
-    return f"shape {array.shape} and dtype {array.dtype}"
-
-
 def _as_certainty(certainty: object, *, name: str = "certainty") -> np.ndarray:
     """(H, W) float64 copy of a floating certainty map with values in [0, 1]."""
     array = np.asarray(certainty)
     if array.ndim != 2 or array.size == 0:
-        raise InvalidInputError(name, "a non-empty 2-D (H, W) array", _describe(array))
+        raise InvalidInputError(name, "a non-empty 2-D (H, W) array", describe(array))
     if not np.issubdtype(array.dtype, np.floating):
-        raise InvalidInputError(name, "a floating dtype (certainty in [0, 1])", _describe(array))
+        raise InvalidInputError(name, "a floating dtype (certainty in [0, 1])", describe(array))
     # float64 so that comparisons with float64 thresholds are exact
     values = array.astype(np.float64)
     if np.isnan(values).any():
@@ -80,9 +76,9 @@ def _as_labels(ground_truth: object, *, name: str = "ground_truth") -> np.ndarra
     """The (H, W) uint8 label map, checked to hold only 0, 1 and 255."""
     array = np.asarray(ground_truth)
     if array.ndim != 2 or array.size == 0:
-        raise InvalidInputError(name, "a non-empty 2-D (H, W) array", _describe(array))
+        raise InvalidInputError(name, "a non-empty 2-D (H, W) array", describe(array))
     if array.dtype != np.uint8:
-        raise InvalidInputError(name, "dtype uint8 (0 = not free, 1 = free, 255 = ignore)", _describe(array))
+        raise InvalidInputError(name, "dtype uint8 (0 = not free, 1 = free, 255 = ignore)", describe(array))
     counts = np.bincount(array.ravel(), minlength=256)
     counts[[NOT_FREE, FREE, IGNORE]] = 0
     bad = np.flatnonzero(counts)
@@ -95,7 +91,7 @@ def _as_free(free: object, shape: tuple[int, int]) -> np.ndarray:
     """The (H, W) bool decision map."""
     array = np.asarray(free)
     if array.ndim != 2 or array.dtype != bool:
-        raise InvalidInputError("free", "a 2-D (H, W) bool array", _describe(array))
+        raise InvalidInputError("free", "a 2-D (H, W) bool array", describe(array))
     if array.shape != shape:
         raise InvalidInputError("free", f"the same (H, W) as certainty {shape}", f"{array.shape}")
     return array
@@ -564,7 +560,7 @@ def curve(
     """
     for name, frames in (("certainties", certainties), ("ground_truths", ground_truths)):
         if isinstance(frames, np.ndarray) and frames.ndim != 3:
-            raise InvalidInputError(name, "an iterable of (H, W) maps or a (N, H, W) array", _describe(frames))
+            raise InvalidInputError(name, "an iterable of (H, W) maps or a (N, H, W) array", describe(frames))
     accumulator = CurveAccumulator(n_thresholds=n_thresholds)
     for index, pair in enumerate(_zip_frames(certainties, ground_truths)):
         _add_frame(accumulator, index, *pair)

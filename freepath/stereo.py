@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ._checks import as_disparity, as_image, check_int, check_range, check_same_shape
+from ._checks import as_disparity, as_image, check_bool, check_int, check_range, check_same_shape, describe
 from .errors import FreepathWarning, InvalidInputError, InvalidParameterError
 
 __all__ = [
@@ -55,10 +55,6 @@ _DISTORTION_LENGTHS = (0, 4, 5, 8, 12, 14)
 _REMAP_DTYPES = (np.uint8, np.uint16, np.int16, np.float32, np.float64)
 
 
-def _describe(array: np.ndarray) -> str:
-    return f"shape {array.shape} and dtype {array.dtype}"
-
-
 # --------------------------------------------------------------------------
 # Rectification
 # --------------------------------------------------------------------------
@@ -68,9 +64,9 @@ def _real_matrix(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray
     """`value` as a read-only finite float64 array of exactly `shape`."""
     array = np.asarray(value)
     if array.dtype == bool or not (np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)):
-        raise InvalidInputError(name, f"a real {shape} array", _describe(array))
+        raise InvalidInputError(name, f"a real {shape} array", describe(array))
     if array.shape != shape:
-        raise InvalidInputError(name, f"an array of shape {shape}", _describe(array))
+        raise InvalidInputError(name, f"an array of shape {shape}", describe(array))
     if not np.all(np.isfinite(array)):
         raise InvalidInputError(name, "finite values", "NaN or inf values")
     out = array.astype(np.float64, copy=True)
@@ -91,7 +87,7 @@ def _distortion(name: str, value: object) -> np.ndarray:
     if array.ndim == 2 and 1 in array.shape:
         array = array.reshape(-1)  # OpenCV files store (1, n) or (n, 1)
     if array.ndim != 1 or array.size not in _DISTORTION_LENGTHS:
-        raise InvalidInputError(name, f"a (n,) distortion vector with n in {_DISTORTION_LENGTHS}", _describe(array))
+        raise InvalidInputError(name, f"a (n,) distortion vector with n in {_DISTORTION_LENGTHS}", describe(array))
     return _real_matrix(name, array, array.shape)
 
 
@@ -246,9 +242,9 @@ class RectificationMaps:
             map2 = np.asarray(getattr(self, f"{side}_map2"))
             if map1.dtype != np.int16 or map1.shape != (*shape, 2) or min(shape, default=0) < 1:
                 expected = f"a non-empty (H, W, 2) int16 map, (H, W) = {shape}"
-                raise InvalidInputError(f"{side}_map1", expected, _describe(map1))
+                raise InvalidInputError(f"{side}_map1", expected, describe(map1))
             if map2.dtype != np.uint16 or map2.shape != shape:
-                raise InvalidInputError(f"{side}_map2", f"a (H, W) uint16 map with (H, W) = {shape}", _describe(map2))
+                raise InvalidInputError(f"{side}_map2", f"a (H, W) uint16 map with (H, W) = {shape}", describe(map2))
 
     @property
     def image_shape(self) -> tuple[int, int]:
@@ -299,9 +295,9 @@ def rectification_maps(calibration: StereoCalibration, *, alpha: float = 0.0) ->
 def _check_remap_image(name: str, image: object, shape: tuple[int, int]) -> np.ndarray:
     array = np.asarray(image)
     if array.ndim not in (2, 3) or (array.ndim == 3 and array.shape[2] not in (1, 3, 4)):
-        raise InvalidInputError(name, "a (H, W) or (H, W, C) image with C in {1, 3, 4}", _describe(array))
+        raise InvalidInputError(name, "a (H, W) or (H, W, C) image with C in {1, 3, 4}", describe(array))
     if array.dtype.type not in _REMAP_DTYPES:
-        raise InvalidInputError(name, "dtype uint8, uint16, int16, float32 or float64", _describe(array))
+        raise InvalidInputError(name, "dtype uint8, uint16, int16, float32 or float64", describe(array))
     if array.shape[:2] != shape:
         raise InvalidInputError(name, f"the calibrated image size (rows, cols) = {shape}", f"{array.shape[:2]}")
     return np.ascontiguousarray(array)
@@ -356,11 +352,6 @@ class SgbmMode(enum.Enum):
     SGBM = cv2.STEREO_SGBM_MODE_SGBM  #: 5 paths, single pass
     HH = cv2.STEREO_SGBM_MODE_HH  #: full 8 paths (Hirschmueller), slow and memory hungry
     SGBM_3WAY = cv2.STEREO_SGBM_MODE_SGBM_3WAY  #: 3 paths, fastest
-
-
-def _check_bool(name: str, value: object) -> None:
-    if not isinstance(value, (bool, np.bool_)):
-        raise InvalidParameterError(name, "True or False", value)
 
 
 @dataclass(frozen=True)
@@ -472,7 +463,7 @@ class StereoParams:
         check_int("disp12_max_diff", self.disp12_max_diff, -1)
         check_int("pre_filter_cap", self.pre_filter_cap, 1, 63)
         for name in ("pad_border", "left_right_check", "fill_holes"):
-            _check_bool(name, getattr(self, name))
+            check_bool(name, getattr(self, name))
         check_range("lr_tolerance_px", self.lr_tolerance_px, 0.0)
         check_int("median_size", self.median_size, 1, 5)
         if self.median_size % 2 == 0:
