@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from . import __version__, demo
+from . import __version__, calibrate, demo, importing, info, recover
 from .errors import guard
 
 app = typer.Typer(
@@ -30,6 +30,13 @@ def _root(
 
 
 app.command("demo")(guard(demo.demo))
+app.command("calibrate")(guard(calibrate.calibrate))
+app.command("info")(guard(info.info))
+app.command("recover")(guard(recover.recover))
+
+import_app = typer.Typer(help="Import a data set as a session.", no_args_is_help=True)
+import_app.command("kitti")(guard(importing.kitti))
+app.add_typer(import_app, name="import")
 
 
 def main() -> None:

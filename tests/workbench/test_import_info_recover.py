@@ -1,0 +1,134 @@
+"""workbench import kitti, info and recover."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from tests.conftest import data_path
+from workbench.annotations import AnnotationStore, FrameStatus
+from workbench.cli import app
+from workbench.session import SessionReader
+
+from .kitti_layout import make_kitti
+
+runner = CliRunner()
+
+
+def _import(tmp_path, *extra):
+    return runner.invoke(
+        app,
+        ["import", "kitti", str(tmp_path / "kitti"), "-o", str(tmp_path / "k.mcap"), "--annotations", str(tmp_path / "ann"), *extra],
+    )
+
+
+def test_import_writes_the_session_and_its_ground_truth(tmp_path):
+    make_kitti(tmp_path / "kitti")
+    result = _import(tmp_path)
+    assert result.exit_code == 0, result.output
+    assert "3 frames of 100x48" in result.output and "3 ground-truth masks imported" in result.output
+    with SessionReader(tmp_path / "k.mcap") as reader:
+        assert reader.complete
+        frames = list(reader.frames())
+        assert [f.index for f in frames] == [0, 1, 2]
+        assert [f.source_name for f in frames] == ["um_000000", "um_000001", "umm_000000"]  # file-name order
+        assert frames[0].left.shape[:2] == (48, 100)
+        assert reader.calibration.focal_px == pytest.approx(721.5377)
+        assert reader.calibration.baseline_m == pytest.approx((44.85728 + 339.5242) / 721.5377, rel=1e-6)
+    store = AnnotationStore(tmp_path / "ann", "k")
+    records = store.frames()
+    assert [r.status for r in records] == [FrameStatus.IMPORTED] * 3
+    assert [r.source_name for r in records] == ["um_000000", "um_000001", "umm_000000"]
+    mask = store.read_mask(1)
+    assert mask.shape == (48, 100)
+    assert np.all(mask[30:] == 1) and np.all(mask[5:20, 10:] == 0) and np.all(mask[:4, :4] == 255)
+
+
+def test_import_keeps_the_files_bytes(tmp_path):
+    make_kitti(tmp_path / "kitti")
+    assert _import(tmp_path).exit_code == 0
+    with SessionReader(tmp_path / "k.mcap") as reader:
+        first = next(reader.frames(decode=False))
+    assert first.left.data == (tmp_path / "kitti/training/image_2/um_000000.jpg").read_bytes()
+    assert first.right.data == (tmp_path / "kitti/training/image_3/um_000000.jpg").read_bytes()
+
+
+def test_import_without_ground_truth_or_calibration(tmp_path):
+    make_kitti(tmp_path / "kitti", truth=False)
+    shutil.rmtree(tmp_path / "kitti/training/calib")
+    result = _import(tmp_path)
+    assert result.exit_code == 0, result.output
+    assert "no calibration" in result.output and "ground-truth" not in result.output
+    with SessionReader(tmp_path / "k.mcap") as reader:
+        assert reader.calibration is None
+
+
+def test_import_refuses_an_existing_output_and_a_wrong_layout(tmp_path):
+    make_kitti(tmp_path / "kitti")
+    assert _import(tmp_path).exit_code == 0
+    before = (tmp_path / "k.mcap").read_bytes()
+    again = _import(tmp_path)
+    assert again.exit_code != 0 and "--overwrite" in again.output and "Traceback" not in again.output
+    assert (tmp_path / "k.mcap").read_bytes() == before
+    assert _import(tmp_path, "--overwrite").exit_code == 0
+    wrong = runner.invoke(app, ["import", "kitti", str(tmp_path), "-o", str(tmp_path / "x.mcap")])
+    assert wrong.exit_code == 3 and "image_2" in wrong.output
+
+
+def test_import_refuses_a_mismatched_ground_truth(tmp_path):
+    make_kitti(tmp_path / "kitti")
+    import cv2
+
+    cv2.imwrite(str(tmp_path / "kitti/training/gt_image_2/um_road_000001.png"), np.zeros((10, 10, 3), np.uint8))
+    result = _import(tmp_path)
+    assert result.exit_code == 3 and "um_road_000001.png" in result.output
+    assert not (tmp_path / "k.mcap").exists()
+
+
+def test_info_reports_frames_calibration_and_completeness(tmp_path):
+    make_kitti(tmp_path / "kitti")
+    assert _import(tmp_path).exit_code == 0
+    result = runner.invoke(app, ["info", str(tmp_path / "k.mcap")])
+    assert result.exit_code == 0, result.output
+    for text in ("frames", "3", "100x48", "721.54", "baseline", "complete"):
+        assert text in result.output
+
+
+def test_info_and_recover_on_a_truncated_file(tmp_path):
+    make_kitti(tmp_path / "kitti", names=tuple(f"um_{i:06d}" for i in range(40)))
+    assert _import(tmp_path, "--fps", "10").exit_code == 0
+    data = (tmp_path / "k.mcap").read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.8)])
+    info = runner.invoke(app, ["info", str(cut)])
+    assert info.exit_code == 0 and "INCOMPLETE" in info.output
+    result = runner.invoke(app, ["recover", str(cut), "-o", str(tmp_path / "fixed.mcap")])
+    assert result.exit_code == 0, result.output
+    with SessionReader(tmp_path / "fixed.mcap") as reader:
+        assert reader.complete
+        n = sum(1 for _ in reader.frames(decode=False))
+    assert 0 < n < 40 and f"recovered {n} frames" in result.output
+
+
+def test_info_on_garbage_is_one_clear_message(tmp_path):
+    garbage = tmp_path / "g.mcap"
+    garbage.write_bytes(b"not an mcap file at all" * 10)
+    result = runner.invoke(app, ["info", str(garbage)])
+    assert result.exit_code != 0 and "not a workbench session" in result.output and "Traceback" not in result.output
+    missing = runner.invoke(app, ["info", str(tmp_path / "none.mcap")])
+    assert missing.exit_code != 0 and "none.mcap" in missing.output
+
+
+def test_import_the_real_kitti_training_frames(tmp_path):
+    root = data_path("kitti_road_train")
+    result = runner.invoke(app, ["import", "kitti", str(root), "-o", str(tmp_path / "kitti.mcap"), "--annotations", str(tmp_path / "ann")])
+    assert result.exit_code == 0, result.output
+    # um_000087 and um_000092 are 1226x370 from another rig: skipped, each with a message.
+    assert "28 frames of 1242x375" in result.output and "28 ground-truth masks imported" in result.output
+    assert "skipped um_000087" in result.output and "skipped um_000092" in result.output
+    store = AnnotationStore(tmp_path / "ann", "kitti")
+    road = np.mean([np.mean(store.read_mask(r.index) == 1) for r in store.frames()])
+    assert 0.1 < road < 0.5  # road covers a plausible part of the image
