@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from . import __version__, calibrate, demo, importing, info, recover
+from . import __version__, calibrate, demo, importing, info, record, recover
 from .errors import guard
 
 app = typer.Typer(
@@ -30,6 +30,7 @@ def _root(
 
 
 app.command("demo")(guard(demo.demo))
+app.command("record")(guard(record.record))
 app.command("calibrate")(guard(calibrate.calibrate))
 app.command("info")(guard(info.info))
 app.command("recover")(guard(recover.recover))
@@ -41,3 +42,7 @@ app.add_typer(import_app, name="import")
 
 def main() -> None:
     app()
+
+
+if __name__ == "__main__":  # `python -m workbench.cli ...`, as the signal tests run it
+    main()
