@@ -37,7 +37,7 @@ from freepath import synthetic
 from workbench import cli, record
 from workbench.errors import guard
 from workbench.session import SessionInfo, SessionReader, SessionWriter
-from workbench.sources import SyntheticSource
+from workbench.sources import open_source
 
 ROOT = Path(__file__).resolve().parents[1]
 KITTI = ROOT.parent / "shared" / "data" / "kitti_road_train" / "training" / "image_2"
@@ -107,15 +107,19 @@ def encoding_ratio(folder: Path, left: list[np.ndarray], right: list[np.ndarray]
     return (len(left) / FPS) / elapsed
 
 
-def synthetic_drops(shape: tuple[int, int], seconds: float) -> tuple[int, int]:
-    """(pairs delivered, slots missed) of the synthetic source paced at 30 fps for `seconds`."""
-    source = SyntheticSource(shape=shape, fps=FPS, realtime=True)
+def synthetic_drops(shape: tuple[int, int], seconds: float, *, prerender: bool) -> tuple[int, int]:
+    """(pairs delivered, slots missed) of the synthetic source paced at 30 fps for `seconds`.
+
+    With `prerender`, the source is opened as ``record --realtime --duration``
+    opens it: the frames it will deliver are rendered before its clock starts.
+    """
+    n = round(seconds * FPS)
+    source = open_source("synthetic", size=shape, fps=FPS, realtime=True, expected_frames=n if prerender else None)
     delivered = 0
     with source:
-        end = time.monotonic() + seconds
         for _ in source.pairs():
             delivered += 1
-            if time.monotonic() >= end:
+            if delivered >= n:
                 break
     return delivered, source.dropped
 
@@ -145,11 +149,12 @@ def main() -> None:
     print(f"  MJPEG passthrough (record video:, {packet_kb:.0f} kB/packet): {passthrough:6.1f} x real time {target}")
     print(f"  raw BGR frames, JPEG q95 by the writer:            {encoded:6.1f} x real time {target}")
     print(f"  raw grey frames, JPEG q95 by the writer:           {encoded_grey:6.1f} x real time")
-    for shape in (SHAPE, (96, 160)):
-        delivered, missed = synthetic_drops(shape, 3.0)
+    for shape, prerender in ((SHAPE, True), (SHAPE, False), ((96, 160), False)):
+        delivered, missed = synthetic_drops(shape, 3.0, prerender=prerender)
         share = 100 * missed / max(delivered + missed, 1)
+        how = "pre-rendered, as record --realtime --duration 3" if prerender else "rendered live"
         print(
-            f"  synthetic {shape[1]}x{shape[0]} paced at {FPS:g} fps for 3 s: {delivered} pairs delivered, "
+            f"  synthetic {shape[1]}x{shape[0]} paced at {FPS:g} fps for 3 s ({how}): {delivered} pairs delivered, "
             f"{missed} slots missed ({share:.0f} %)"
         )
 

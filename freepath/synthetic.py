@@ -717,6 +717,8 @@ def _texture(waves, coord_a: np.ndarray, coord_b: np.ndarray, metric) -> np.ndar
         atten += term
         np.multiply(m_bb, -kb * kb, out=term)
         atten += term
+        # -k'Mk <= 0 for the (positive semi-definite) metric; rounding at grazing rays can flip it.
+        np.minimum(atten, 0.0, out=atten)
         np.exp(atten, out=atten)
         np.multiply(warped_a, ka, out=phase)
         np.multiply(warped_b, kb, out=term)

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import enum
 import itertools
+import math
 import signal
 import tempfile
 import threading
@@ -36,7 +37,7 @@ from .calibration_file import read_calibration
 from .errors import UsageError, WorkbenchError
 from .options import parse_size
 from .session import PARTIAL_SUFFIX, ImageFormat, SessionExistsError, SessionInfo, SessionWriteError, SessionWriter
-from .sources import SourceError, StereoSource, open_source
+from .sources import DEFAULT_FPS, SourceError, StereoSource, open_source
 
 # Seconds between two updates of the live progress line.
 _REFRESH_S = 0.25
@@ -98,7 +99,8 @@ def record(
     shape = parse_size(size) if size is not None else None
     _check_output(output, overwrite=overwrite)
     calib = read_calibration(calibration) if calibration is not None else None
-    stream = open_source(source, size=shape, fps=fps, realtime=realtime)
+    expected = frames if frames is not None else (None if duration is None else math.ceil(duration * (fps or DEFAULT_FPS)))
+    stream = open_source(source, size=shape, fps=fps, realtime=realtime, expected_frames=expected)
     limits = _Limits(frames=frames, duration_ns=None if duration is None else round(duration * 1e9))
     with stream, _stop_on_signals() as stop, _closing(stream.pairs()) as pairs:
         if calib is not None and calib.calibration.image_shape != stream.image_shape:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import abc
 import glob
+import itertools
 import math
 import os
 import re
@@ -87,6 +88,7 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 # Length of the synthetic walk: endless for a recording (the walk renders lazily).
 _SYNTHETIC_FRAMES = 2**62
+SYNTHETIC_PRERENDER_MAX = 900  # 30 s at 30 fps; 640x480 grey pairs take 0.6 MB each
 
 
 class SourceError(WorkbenchError):
@@ -187,7 +189,12 @@ class StereoSource(abc.ABC):
 
 
 def open_source(
-    spec: str, *, size: tuple[int, int] | None = None, fps: float | None = None, realtime: bool = False
+    spec: str,
+    *,
+    size: tuple[int, int] | None = None,
+    fps: float | None = None,
+    realtime: bool = False,
+    expected_frames: int | None = None,
 ) -> StereoSource:
     """Build the source a ``--source`` text names (not yet opened).
 
@@ -204,6 +211,10 @@ def open_source(
     realtime : bool
         Deliver the frames of files, folders and the synthetic walk at `fps`
         (sleeping between them) instead of as fast as possible. Cameras always run in real time.
+    expected_frames : int or None
+        How many pairs the caller will take, when known. The paced synthetic
+        walk renders that many (up to :data:`SYNTHETIC_PRERENDER_MAX`) before
+        its clock starts, so that it drops none.
 
     Raises
     ------
@@ -219,7 +230,8 @@ def open_source(
     if scheme == "synthetic":
         if argument.strip():
             raise UsageError("--source", "synthetic, with nothing after it", spec)
-        return SyntheticSource(shape=size or DEFAULT_SHAPE, fps=fps or DEFAULT_FPS, realtime=realtime)
+        prerender = min(expected_frames or 0, SYNTHETIC_PRERENDER_MAX) if realtime else 0
+        return SyntheticSource(shape=size or DEFAULT_SHAPE, fps=fps or DEFAULT_FPS, realtime=realtime, prerender=prerender)
     paths = [part.strip() for part in argument.split(",")]
     expected = 1 if scheme == "sbs" else 2
     if len(paths) != expected or not all(paths):
@@ -696,13 +708,18 @@ class SyntheticSource(StereoSource):
     are counted in :attr:`dropped` (the walk itself goes on frame by frame,
     so it then moves slower than its stamps). Rendering is one ray per pixel
     (``supersample=1``), about 11 ms for 160x96 and 190 ms for 640x480 on
-    one core: only small images keep up with 30 fps.
+    one core: only small images keep up with 30 fps. With `prerender` frames
+    rendered in :meth:`open`, before the clock starts, those are released on
+    time and none is dropped; frames after them are rendered live.
     """
 
     rig = "synthetic"
 
-    def __init__(self, *, shape: tuple[int, int] = DEFAULT_SHAPE, fps: float = DEFAULT_FPS, realtime=False) -> None:
+    def __init__(
+        self, *, shape: tuple[int, int] = DEFAULT_SHAPE, fps: float = DEFAULT_FPS, realtime=False, prerender: int = 0
+    ) -> None:
         super().__init__()
+        self._prerender = int(prerender)
         self.image_shape = (int(shape[0]), int(shape[1]))
         self.fps = float(fps)
         self._realtime = realtime
@@ -712,7 +729,9 @@ class SyntheticSource(StereoSource):
 
     def open(self) -> None:
         rig = synthetic.Rig(shape=self.image_shape)  # FreepathError on a shape the rig refuses
-        self._frames = synthetic.walk(synthetic.default_world(), rig, _SYNTHETIC_FRAMES, fps=self.fps, supersample=1)
+        walk = synthetic.walk(synthetic.default_world(), rig, _SYNTHETIC_FRAMES, fps=self.fps, supersample=1)
+        ready = list(itertools.islice(walk, self._prerender))  # rendered before the clock starts
+        self._frames = itertools.chain(ready, walk)
         self.start_time_ns = time.time_ns()
 
     def close(self) -> None:
