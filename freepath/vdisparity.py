@@ -14,6 +14,7 @@ disparity lies within a tolerance of the ground profile at its row.
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import warnings
 from dataclasses import dataclass
@@ -22,7 +23,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from ._checks import as_disparity, check_int, check_range, warn_no_valid
+from ._checks import as_disparity, check_disparity, check_int, check_range, warn_no_valid
 from .errors import FreepathWarning, InvalidParameterError
 from .result import DetectionResult
 from .roi import RegionOfInterest, first_roi_row, roi_mask
@@ -352,19 +353,21 @@ def detect_vdisparity(disparity, *, params: VDisparityParams | None = None) -> V
     params = _DEFAULT_PARAMS if params is None else params
     if not isinstance(params, VDisparityParams):
         raise InvalidParameterError("params", "a VDisparityParams or None", params)
-    disp = as_disparity(disparity)
+    disp = check_disparity(disparity)  # not copied: only read
+    vdisp = _histogram(disp, params.n_bins, params.bins_per_px) if disp.dtype == np.float32 else None
+    if vdisp is None:  # another dtype, or negative values to be made invalid
+        disp = as_disparity(disp)
+        vdisp = _histogram(disp, params.n_bins, params.bins_per_px)
     n_rows, n_cols = disp.shape
     top = first_roi_row(n_rows, params.roi)
-    vdisp = _histogram(disp, params.n_bins, params.bins_per_px)
     binary = _binarise(vdisp, n_cols, params)
     lines, kinds, support = np.zeros((0, 4), np.float32), (), np.zeros(0, np.float32)
     profile = np.full(n_rows, np.nan, dtype=np.float32)
     ground: GroundLine | None = None
     if not vdisp[top:].any():
         warn_no_valid("vdisparity")
-        certainty = np.zeros(disp.shape, dtype=np.float32)
     else:
-        weights = np.where(binary, vdisp, np.float32(0))
+        weights = _Weights.build(vdisp, binary, params)
         lines, support = _find_lines(weights, binary, params)
         kinds, profile, ground = _ground_profile(lines, weights, params)
         if ground is None:
@@ -373,12 +376,10 @@ def detect_vdisparity(disparity, *, params: VDisparityParams | None = None) -> V
                 FreepathWarning,
                 stacklevel=2,
             )
-            certainty = np.zeros(disp.shape, dtype=np.float32)
-        else:
-            certainty = _certainty(disp, profile, top, params)
+    certainty, free = _certainty(disp, profile if ground is not None else None, top, params)
     return VDisparityResult(
         certainty=certainty,
-        free=certainty >= params.free_threshold,
+        free=free,
         roi=roi_mask(disp.shape, params.roi),
         vdisparity=vdisp,
         binary=binary,
@@ -390,43 +391,123 @@ def detect_vdisparity(disparity, *, params: VDisparityParams | None = None) -> V
     )
 
 
-def _histogram(disp: np.ndarray, n_bins: int, bins_per_px: int) -> np.ndarray:
-    """(H, n_bins) float32 v-disparity counts, one pass over the pixels, no loop.
+def _histogram(disp: np.ndarray, n_bins: int, bins_per_px: int) -> np.ndarray | None:
+    """(H, n_bins) float32 v-disparity counts, or None when `disp` holds a negative value.
 
-    Each pixel gets the code ``row * (n_bins + 1) + floor(bins_per_px * d +
-    0.5)``; the extra column of each row takes NaN (fmin ignores NaN) and
-    out-of-range disparities, and is dropped afterwards. The bin is taken
-    before the row offset is added, so the counts are exact. The codes are
-    counted by cv2.calcHist on uint16 when they fit, by np.bincount
-    otherwise. calcHist gets the codes transposed (column by column), so that
-    consecutive increments hit different rows' bins: in row order most
-    neighbours share a bin and each increment waits for the previous one
-    (two to three times slower).
+    `disp` is float32 with NaN or +inf = invalid: both fall in the overflow
+    column, exactly as NaN alone does after as_disparity (which turns +inf
+    into NaN). Negative values (-inf included) must be made NaN first; they
+    are found on the way (:func:`_bins`). Each pixel gets the code ``row *
+    (n_bins + 1) + floor(bins_per_px * d + 0.5)``, the extra column of each
+    row taking the invalid and out-of-range disparities, dropped afterwards.
+    The bin is taken before the row offset is added, so the counts are
+    exact. The codes are counted in blocks of rows, so that the temporaries
+    stay small (full-size ones cost fresh memory pages on every call), by
+    cv2.calcHist on uint16 (:func:`_count_rows`); by np.bincount over the
+    whole map when a single row's codes do not fit in uint16.
     """
-    n_rows = disp.shape[0]
+    n_rows, n_cols = disp.shape
     stride = n_bins + 1
-    size = n_rows * stride
-    code = np.multiply(disp, np.float32(bins_per_px)) if bins_per_px != 1 else disp
-    code = np.add(code, np.float32(0.5))
-    np.fmin(code, np.float32(n_bins), out=code)
-    small = size <= 65536
-    index = code.astype(np.uint16 if small else np.intp)  # truncation = floor, codes are >= 0
-    index += (np.arange(n_rows, dtype=index.dtype) * stride)[:, None]
-    if small:
-        counts = cv2.calcHist([cv2.transpose(index)], [0], None, [size], [0, size]).ravel()
+    if stride > _UINT16_CODES:
+        code = _bins(disp, n_bins, bins_per_px, np.empty(disp.shape, np.float32))
+        if code is None:
+            return None
+        index = code.astype(np.intp)  # truncation = floor, codes are >= 0
+        index += (np.arange(n_rows) * stride)[:, None]
+        counts = np.bincount(index.ravel(), minlength=n_rows * stride).astype(np.float32)
+        return np.ascontiguousarray(counts.reshape(n_rows, stride)[:, :n_bins])
+    counts = np.empty((n_rows, n_bins), np.float32)
+    block_rows = max(1, min(_BLOCK_PX // n_cols, _UINT16_CODES // stride))
+    code = np.empty((min(block_rows, n_rows), n_cols), np.float32)
+    index = np.empty(code.shape, np.uint16)
+    for top in range(0, n_rows, block_rows):
+        part = disp[top : top + block_rows]
+        block = _bins(part, n_bins, bins_per_px, code[: len(part)])
+        if block is None:
+            return None
+        counts[top : top + len(part)] = _count_rows(block, stride, index[: len(part)])[:, :n_bins]
+    return counts
+
+
+_UINT16_CODES = 65536
+_BLOCK_PX = 1 << 17  # pixels per block of _histogram: 0.5 MB of float32 codes
+
+
+def _bins(disp: np.ndarray, n_bins: int, bins_per_px: int, out: np.ndarray) -> np.ndarray | None:
+    """``min(bins_per_px d + 0.5, n_bins)`` in `out` (float32; NaN gives n_bins), or None if some d < 0.
+
+    ``fmin(b d, n_bins - 0.5) + 0.5`` is ``fmin(b d + 0.5, n_bins)`` in
+    float32, and fmin maps NaN to its bound, so that no NaN is left to hide
+    a negative value from the minimum.
+    """
+    if bins_per_px != 1:
+        np.multiply(disp, np.float32(bins_per_px), out=out)
+        np.fmin(out, np.float32(n_bins - 0.5), out=out)
     else:
-        counts = np.bincount(index.ravel(), minlength=size).astype(np.float32)
-    return np.ascontiguousarray(counts.reshape(n_rows, stride)[:, :n_bins])
+        np.fmin(disp, np.float32(n_bins - 0.5), out=out)
+    if out.min() < 0:
+        return None
+    out += np.float32(0.5)
+    return out
+
+
+def _count_rows(code: np.ndarray, stride: int, index: np.ndarray) -> np.ndarray:
+    """(h, stride) float32 counts, per row of the (h, W) `code`, of ``floor(code)``; `index` is scratch.
+
+    cv2.calcHist gets the codes transposed, so that consecutive increments
+    hit different rows' bins: in row order most neighbours share a bin and
+    each increment waits for the previous one (two to three times slower).
+    """
+    n_rows = len(code)
+    np.copyto(index, code, casting="unsafe")  # truncation = floor, codes are >= 0
+    index += _row_offsets(n_rows, stride)
+    size = n_rows * stride
+    return cv2.calcHist([cv2.transpose(index)], [0], None, [size], [0, size]).reshape(n_rows, stride)
+
+
+@functools.lru_cache(maxsize=32)
+def _row_offsets(n_rows: int, stride: int) -> np.ndarray:
+    """(n_rows, 1) uint16 code offsets ``row * stride``."""
+    offsets = (np.arange(n_rows) * stride).astype(np.uint16)[:, None]
+    offsets.flags.writeable = False  # cached and shared between calls
+    return offsets
 
 
 def _binarise(vdisp: np.ndarray, n_cols: int, params: VDisparityParams) -> np.ndarray:
     """Cells with enough pixels, absolutely and relative to their row's peak."""
     floor = max(1.0, params.min_count_frac * n_cols)
-    row_peak = vdisp.max(axis=1, keepdims=True)
-    return (vdisp >= floor) & (vdisp >= params.row_max_frac * row_peak)
+    row_peak = cv2.transpose(vdisp).max(axis=0)  # a column reduction, much faster than along the rows
+    return vdisp >= np.maximum(params.row_max_frac * row_peak, floor)[:, None]
 
 
-def _find_lines(weights: np.ndarray, binary: np.ndarray, params: VDisparityParams) -> tuple[np.ndarray, np.ndarray]:
+class _Weights(NamedTuple):
+    """The v-disparity image masked by the binary image, float64, in a frame of zeros.
+
+    ``framed[frame + row, frame + col]`` is the count of cell ``(row, col)``
+    when it is set in the binary image, 0 otherwise and on the `frame` cells
+    around the image, so that the band fits read cells beyond the image
+    as 0 instead of testing the bounds.
+    """
+
+    framed: np.ndarray
+    frame: int
+
+    @classmethod
+    def build(cls, vdisp: np.ndarray, binary: np.ndarray, params: VDisparityParams) -> _Weights:
+        # wide enough for every band of the fits (see _band_cells)
+        frame = 2 * _band_span(max(params.merge_distance_tol_bins, params.fit_band_bins)) + 1
+        n_rows, n_bins = vdisp.shape
+        framed = np.zeros((n_rows + 2 * frame, n_bins + 2 * frame))
+        np.copyto(framed[frame:-frame, frame:-frame], vdisp, where=binary)
+        return cls(framed, frame)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, n_bins) of the v-disparity image."""
+        return self.framed.shape[0] - 2 * self.frame, self.framed.shape[1] - 2 * self.frame
+
+
+def _find_lines(weights: _Weights, binary: np.ndarray, params: VDisparityParams) -> tuple[np.ndarray, np.ndarray]:
     """Canny + HoughLinesP on the binary image, then merge, refit, merge.
 
     The second merge joins lines the first left apart because Hough's
@@ -435,8 +516,8 @@ def _find_lines(weights: np.ndarray, binary: np.ndarray, params: VDisparityParam
     support and their (n,) float32 support. `weights` is the v-disparity
     image masked by `binary`.
     """
-    n_rows = weights.shape[0]
-    edges = cv2.Canny(binary.astype(np.uint8) * np.uint8(255), params.canny_low, params.canny_high)
+    n_rows = binary.shape[0]
+    edges = cv2.Canny(binary.view(np.uint8) * np.uint8(255), params.canny_low, params.canny_high)
     found = cv2.HoughLinesP(
         edges,
         rho=params.hough_rho_bins,
@@ -445,10 +526,9 @@ def _find_lines(weights: np.ndarray, binary: np.ndarray, params: VDisparityParam
         minLineLength=max(2.0, params.min_line_length_frac * n_rows),
         maxLineGap=params.max_line_gap_frac * n_rows,
     )
-    if found is None:
+    if found is None or found.size == 0:
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
-    col0, row0, col1, row1 = found.reshape(-1, 4).astype(np.float64).T
-    segments = np.stack([row0, col0, row1, col1], axis=1)
+    segments = found.reshape(-1, 4)[:, [1, 0, 3, 2]].astype(np.float64)  # (row0, col0, row1, col1)
     segments, _ = _merge(segments, params, np.hypot(segments[:, 2] - segments[:, 0], segments[:, 3] - segments[:, 1]))
     segments, support = _refit(segments, weights, params.merge_distance_tol_bins)
     segments, support = _refit(segments, weights, params.fit_band_bins)
@@ -462,12 +542,13 @@ def _find_lines(weights: np.ndarray, binary: np.ndarray, params: VDisparityParam
     return lines[order].astype(np.float32), merged_support[order].astype(np.float32)
 
 
+_SWAP = [1, 0, 3, 2]  # (row0, col0, row1, col1) <-> (col0, row0, col1, row1)
+
+
 def _orient(segments: np.ndarray) -> np.ndarray:
     """Segments with row0 <= row1 (and col0 <= col1 for horizontal ones)."""
     flip = (segments[:, 2] < segments[:, 0]) | ((segments[:, 2] == segments[:, 0]) & (segments[:, 3] < segments[:, 1]))
-    out = segments.copy()
-    out[flip] = segments[flip][:, [2, 3, 0, 1]]
-    return out
+    return np.where(flip[:, None], segments[:, [2, 3, 0, 1]], segments)
 
 
 def _merge(segments: np.ndarray, params: VDisparityParams, priority: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -476,37 +557,29 @@ def _merge(segments: np.ndarray, params: VDisparityParams, priority: np.ndarray)
     Segment j joins seed i when their directions differ by at most
     ``merge_angle_tol_deg`` and both ends of j lie within
     ``merge_distance_tol_bins`` of the line of i. The pairwise test is
-    vectorised; the loop runs once per seed. A merged line keeps its seed's
-    direction, passes through the length-weighted centre of its members'
-    ends and spans their projections. Returns the merged lines and the label
-    of each input segment.
+    vectorised (:func:`_close_pairs`), the greedy choice of seeds runs on bit
+    masks. A merged line keeps its seed's direction, passes through the
+    length-weighted centre of its members' ends and spans their projections.
+    Returns the merged lines and the label of each input segment.
     """
     seg = _orient(segments)
-    start, delta = seg[:, :2], seg[:, 2:] - seg[:, :2]
+    delta = seg[:, 2:] - seg[:, :2]
     length = np.hypot(delta[:, 0], delta[:, 1])
     unit = delta / np.maximum(length, 1e-9)[:, None]
-    angle = np.degrees(np.arctan2(delta[:, 1], delta[:, 0]))
-    diff = np.abs(angle[:, None] - angle[None, :]) % 180.0
-    parallel = np.minimum(diff, 180.0 - diff) <= params.merge_angle_tol_deg
-    normal = np.stack([-unit[:, 1], unit[:, 0]], axis=1)
-    dist0 = np.abs(((start[None, :, :] - start[:, None, :]) * normal[:, None, :]).sum(-1))
-    dist1 = np.abs(((seg[None, :, 2:] - start[:, None, :]) * normal[:, None, :]).sum(-1))
-    close = parallel & (np.maximum(dist0, dist1) <= params.merge_distance_tol_bins)
-    np.fill_diagonal(close, True)
-    labels = np.full(len(seg), -1)
-    seeds = []
-    for seed in np.argsort(-priority, kind="stable"):
-        if labels[seed] < 0:
-            labels[close[seed] & (labels < 0)] = len(seeds)
-            seeds.append(seed)
+    ends = np.concatenate([seg[:, :2], seg[:, 2:]])  # (2n, 2): the starts, then the ends
+    close = _close_pairs(ends, delta, unit, params)
+    seeds = _seeds(close, np.argsort(-priority, kind="stable"))
+    # a segment belongs to the first seed (in priority order) it is close to
+    labels = np.argmax(close[seeds], axis=0)
     n_groups = len(seeds)
-    ends = np.concatenate([start, seg[:, 2:]])
     label2 = np.concatenate([labels, labels])
     w2 = np.concatenate([length, length]) + 1e-9
     total = np.bincount(label2, w2, n_groups)
     centre = np.stack([np.bincount(label2, w2 * ends[:, k], n_groups) for k in (0, 1)], axis=1) / total[:, None]
     direction = unit[seeds]
-    t = ((ends - centre[label2]) * direction[label2]).sum(1)
+    rel = ends - centre[label2]
+    dir2 = direction[label2]
+    t = rel[:, 0] * dir2[:, 0] + rel[:, 1] * dir2[:, 1]
     t_min, t_max = np.full(n_groups, np.inf), np.full(n_groups, -np.inf)
     np.minimum.at(t_min, label2, t)
     np.maximum.at(t_max, label2, t)
@@ -514,7 +587,46 @@ def _merge(segments: np.ndarray, params: VDisparityParams, priority: np.ndarray)
     return _orient(merged), labels
 
 
-def _refit(segments: np.ndarray, weights: np.ndarray, band: float) -> tuple[np.ndarray, np.ndarray]:
+def _close_pairs(ends: np.ndarray, delta: np.ndarray, unit: np.ndarray, params: VDisparityParams) -> np.ndarray:
+    """(n, n) bool: segment j may join segment i (row i), the diagonal set.
+
+    `ends` (2n, 2) holds the segments' starts then their ends, `delta` and
+    `unit` (n, 2) their direction, unnormalised and normalised.
+    """
+    n = len(delta)
+    angle = np.degrees(np.arctan2(delta[:, 1], delta[:, 0]))
+    diff = np.abs(angle[:, None] - angle[None, :])  # in [0, 360]
+    # diff % 180, exactly (diff - 180 is exact there), without the slow fmod;
+    # 360 becomes 180 instead of 0, which the min below treats alike
+    diff = np.where(diff >= 180.0, diff - 180.0, diff)
+    parallel = np.minimum(diff, 180.0 - diff) <= params.merge_angle_tol_deg
+    # distance of both ends of j to the line of i: (end_j - start_i) . normal_i
+    normal_row, normal_col = -unit[:, 1:2], unit[:, 0:1]
+    start_row, start_col = ends[:n, 0:1], ends[:n, 1:2]
+    dist = np.abs((ends[:, 0] - start_row) * normal_row + (ends[:, 1] - start_col) * normal_col)
+    close = parallel & (np.maximum(dist[:, :n], dist[:, n:]) <= params.merge_distance_tol_bins)
+    np.fill_diagonal(close, True)
+    return close
+
+
+def _seeds(close: np.ndarray, order: np.ndarray) -> list[int]:
+    """Seeds of the greedy merge: in `order`, every segment not close to an earlier seed.
+
+    Each row of `close` becomes a Python int bit mask, so the loop over the
+    segments costs a few bit operations each.
+    """
+    packed = np.packbits(close, axis=1, bitorder="little")
+    row_bytes = packed.shape[1]
+    rows = packed.tobytes()
+    covered, seeds = 0, []
+    for seed in order.tolist():
+        if not (covered >> seed) & 1:
+            seeds.append(seed)
+            covered |= int.from_bytes(rows[seed * row_bytes : (seed + 1) * row_bytes], "little")
+    return seeds
+
+
+def _refit(segments: np.ndarray, weights: _Weights, band: float) -> tuple[np.ndarray, np.ndarray]:
     """Refit every line by weighted least squares to the counts in its band.
 
     Lines with at most three columns per row are fitted as ``col = a row + e``
@@ -523,37 +635,43 @@ def _refit(segments: np.ndarray, weights: np.ndarray, band: float) -> tuple[np.n
     rows (columns) with support, and the support (sum of counts in the band;
     0 when the band is empty, and the segment is then returned unchanged).
     """
-    out = segments.copy()
-    support = np.zeros(len(segments))
     steep = np.abs(segments[:, 3] - segments[:, 1]) <= 3.0 * np.abs(segments[:, 2] - segments[:, 0])
-    if steep.any():
-        out[steep], support[steep] = _band_fit(weights, segments[steep], band)
-    if (~steep).any():
-        swapped, support[~steep] = _band_fit(weights.T, _orient(segments[~steep][:, [1, 0, 3, 2]]), band)
-        out[~steep] = swapped[:, [1, 0, 3, 2]]
-    return _orient(out), support
+    if steep.all():  # the usual case: no segment to transpose
+        fitted, support = _band_fit(weights, segments, band, transposed=~steep)
+        return _orient(fitted), support
+    flat = ~steep[:, None]
+    local = np.where(flat, _orient(segments[:, _SWAP]), segments)
+    fitted, support = _band_fit(weights, local, band, transposed=~steep)
+    return _orient(np.where(flat, fitted[:, _SWAP], fitted)), support
 
 
-def _band_fit(weights: np.ndarray, segments: np.ndarray, band: float) -> tuple[np.ndarray, np.ndarray]:
+def _band_fit(
+    weights: _Weights, segments: np.ndarray, band: float, *, transposed: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Fit ``col = a row + e`` of each segment to ``weights`` within ``|col - a row - e| <= band``.
 
-    All segments at once (see :func:`_band_cells`). Weights are capped at
-    about the median positive count of their band (capped twice at the mean),
-    so that a crossing line (the road at an obstacle's foot, many pixels per
-    cell) cannot tilt the fit. Returns the refitted segments, trimmed to the
-    rows with support, and the uncapped support; a segment with an empty band
-    is returned unchanged with support 0.
+    All segments at once (see :func:`_band_cells`); a `transposed` segment
+    is given and fitted as ``(col0, row0, col1, row1)``, i.e. on the
+    transposed image. Weights are capped at about the median positive count
+    of their band (capped twice at the mean), so that a crossing line (the
+    road at an obstacle's foot, many pixels per cell) cannot tilt the fit.
+    Returns the refitted segments, trimmed to the rows with support, and the
+    uncapped support; a segment with an empty band is returned unchanged
+    with support 0.
     """
     n = len(segments)
-    line, first, rows, cols, w, slope, intercept = _band_cells(weights, segments, band)
-    support = np.bincount(line, w.sum(1), n)
-    positive = np.maximum(np.bincount(line, np.count_nonzero(w, axis=1), n), 1)
-    capped = w
-    for total in (support, None):
-        total = np.bincount(line, capped.sum(1), n) if total is None else total
-        capped = np.minimum(w, (total / positive)[line][:, None])
-    row_w = capped.sum(1)
-    wc = np.einsum("ij,ij->i", capped, cols)
+    if n == 0:
+        return segments.copy(), np.zeros(0)
+    line, first, rows, cols, w, slope, intercept = _band_cells(weights, segments, band, transposed)
+    support = np.bincount(line, _cell_sums(w), n)
+    # cells with a count per band row: bools summed as bytes, 3 times faster than count_nonzero
+    positive = (w > 0).view(np.uint8).sum(0, dtype=np.uint8 if len(w) < 256 else np.intp)
+    positive = np.maximum(np.bincount(line, positive, n), 1)
+    capped = np.minimum(w, (support / positive)[line])
+    capped = np.minimum(w, (np.bincount(line, _cell_sums(capped), n) / positive)[line], out=capped)
+    row_w = _cell_sums(capped)
+    # summed over (N, S) rows like the other sums (einsum's order depends on the layout)
+    wc = np.einsum("ij,ij->i", np.ascontiguousarray(capped.T), np.ascontiguousarray(cols.T))
     moments = (row_w, row_w * rows, wc, row_w * rows * rows, rows * wc)
     s_w, s_r, s_c, s_rr, s_rc = (np.bincount(line, v, n) for v in moments)
     ok = s_w > 0
@@ -563,42 +681,87 @@ def _band_fit(weights: np.ndarray, segments: np.ndarray, band: float) -> tuple[n
     slope = np.where(fitted, (s_rc - s_r * s_c / s_w) / np.where(fitted, var, 1.0), slope)
     intercept = np.where(ok, (s_c - slope * s_r) / s_w, intercept)
     # first and last supported row of each segment (rows are laid out per segment)
-    lo = np.minimum.reduceat(np.where(row_w > 0, rows, weights.shape[0]), first).astype(np.float64)
-    hi = np.maximum.reduceat(np.where(row_w > 0, rows, -1), first).astype(np.float64)
-    out = segments.copy()
-    out[ok] = np.stack([lo, slope * lo + intercept, hi, slope * hi + intercept], axis=1)[ok]
+    supported = row_w > 0
+    lo = np.minimum.reduceat(np.where(supported, rows, np.iinfo(np.intp).max), first)
+    hi = np.maximum.reduceat(np.where(supported, rows, -1), first)
+    ends = np.array([lo, hi], dtype=np.float64)
+    cols_at_ends = slope * ends + intercept
+    out = np.where(ok[:, None], np.stack([ends[0], cols_at_ends[0], ends[1], cols_at_ends[1]], axis=1), segments)
     return out, np.where(ok, support, 0.0)
 
 
-def _band_cells(weights: np.ndarray, segments: np.ndarray, band: float):
+def _cell_sums(cells: np.ndarray) -> np.ndarray:
+    """(N,) sums of the (S, N) cells of each band row, summed as the rows of an (N, S) array would be.
+
+    NumPy sums fewer than 8 numbers one after the other, which is what the
+    (much faster) sum over the first axis of the (S, N) layout does; from 8
+    on it sums pairwise, so wide bands are summed in the (N, S) layout. The
+    sums (hence the fits) do not depend on the layout to the last bit.
+    Segment sums use np.bincount, which adds in order too.
+    """
+    if len(cells) < 8:
+        return cells.sum(0)
+    return np.ascontiguousarray(cells.T).sum(1)
+
+
+def _band_cells(weights: _Weights, segments: np.ndarray, band: float, transposed: np.ndarray):
     """The cells of every segment's band, laid end to end.
 
     Returns ``line`` (N,) the segment of each band row, ``first`` (n,) where
-    each segment's rows start, ``rows`` (N,), ``cols`` (N, S) float and the
-    weights ``w`` (N, S) of the cells (0 outside the band or the image), plus
-    the segments' slope and intercept (col per row).
+    each segment's rows start, ``rows`` (N,), ``cols`` (S, N) float and the
+    weights ``w`` (S, N) of the cells (0 outside the band or the image), plus
+    the segments' slope and intercept (col per row). For a `transposed`
+    segment rows are image columns and columns image rows.
     """
     n_rows, n_bins = weights.shape
-    r0 = np.clip(np.floor(segments[:, 0]), 0, n_rows - 1).astype(np.intp)
-    r1 = np.clip(np.ceil(segments[:, 2]), 0, n_rows - 1).astype(np.intp)
+    frame, width = weights.frame, weights.framed.shape[1]
+    # rows and columns of a segment's image, steps along them in the flat framed image:
+    # the same for all segments unless some are transposed
+    geometry = np.array([[n_rows, n_bins, width, 1], [n_bins, n_rows, 1, width]])
+    mixed = transposed.any()
+    n_along, n_across, step_along, step_across = geometry[transposed.astype(np.intp)].T if mixed else geometry[0]
+    r0, r1 = np.minimum(np.maximum([np.floor(segments[:, 0]), np.ceil(segments[:, 2])], 0), n_along - 1).astype(np.intp)
     d_row = segments[:, 2] - segments[:, 0]
-    slope = np.where(d_row > 0, (segments[:, 3] - segments[:, 1]) / np.where(d_row > 0, d_row, 1.0), 0.0)
+    down = d_row > 0
+    slope = np.where(down, (segments[:, 3] - segments[:, 1]) / np.where(down, d_row, 1.0), 0.0)
     intercept = segments[:, 1] - slope * segments[:, 0]
     count = r1 - r0 + 1
     line = np.repeat(np.arange(len(segments)), count)
     first = np.cumsum(count) - count
     rows = np.arange(line.size) - (first - r0)[line]
     centre = slope[line] * rows + intercept[line]
-    span = int(math.ceil(band + 0.5))  # rint(centre) is within 0.5 of centre
-    cols = np.rint(centre)[:, None] + np.arange(-span, span + 1, dtype=np.float64)[None, :]
-    inside = (np.abs(cols - centre[:, None]) <= band) & (cols >= 0) & (cols < n_bins)
-    flat = np.ascontiguousarray(weights).ravel()
-    index = rows[:, None] * n_bins + np.clip(cols, 0, n_bins - 1).astype(np.intp)
-    w = np.where(inside, flat[index], np.float32(0)).astype(np.float64)
+    nearest = np.rint(centre)  # within 0.5 of centre
+    span = _band_span(band)
+    cols = nearest + _band_offsets(span, np.float64)
+    distance = np.subtract(cols, centre)
+    np.abs(distance, out=distance)  # in place: fewer fresh (S, N) temporaries
+    inside = distance <= band
+    # A band centred beyond the image by more than its span reads only the
+    # frame (2 span + 1 wide), wherever it lies: clip its centre to there.
+    if mixed:
+        n_across, step_along, step_across = n_across[line], step_along[line], step_across[line]
+    nearest = np.minimum(np.maximum(nearest, -span - 1), n_across + span).astype(np.intp)
+    centre_index = (rows + frame) * step_along + (nearest + frame) * step_across
+    index = centre_index + _band_offsets(span, np.intp) * step_across
+    w = np.take(weights.framed.ravel(), index)
+    np.multiply(w, inside, out=w)  # counts are >= 0: the same as np.where(inside, w, 0), twice as fast
     return line, first, rows, cols, w, slope, intercept
 
 
-def _ground_profile(lines: np.ndarray, weights: np.ndarray, params: VDisparityParams):
+def _band_span(band: float) -> int:
+    """Half-width ``s = ceil(band + 0.5)`` of the columns that may lie within `band` of a centre."""
+    return int(math.ceil(band + 0.5))
+
+
+@functools.lru_cache(maxsize=8)
+def _band_offsets(span: int, dtype: type) -> np.ndarray:
+    """(2 span + 1, 1) column offsets ``-span .. span`` around a band's centre."""
+    offsets = np.arange(-span, span + 1, dtype=dtype)[:, None]
+    offsets.flags.writeable = False  # cached and shared between calls
+    return offsets
+
+
+def _ground_profile(lines: np.ndarray, weights: _Weights, params: VDisparityParams):
     """Kinds of the lines, the (H,) ground profile in px and the main ground line.
 
     Candidates are oblique lines whose disparity grows downwards; the profile
@@ -637,7 +800,7 @@ def _ground_profile(lines: np.ndarray, weights: np.ndarray, params: VDisparityPa
     return tuple(kinds), profile, GroundLine(float(geometry[main, 2]), float(geometry[main, 3]))
 
 
-def _refit_pieces(pieces: np.ndarray, weights: np.ndarray, params: VDisparityParams) -> np.ndarray:
+def _refit_pieces(pieces: np.ndarray, weights: _Weights, params: VDisparityParams) -> np.ndarray:
     """Ground pieces (row0, row1, slope px/row, intercept px) refitted over their spans."""
     spans = _spans(pieces)
     bpp = params.bins_per_px
@@ -646,7 +809,7 @@ def _refit_pieces(pieces: np.ndarray, weights: np.ndarray, params: VDisparityPar
         return pieces
     cols = (pieces[:, 2:3] * spans + pieces[:, 3:4]) * bpp
     segments = np.stack([spans[:, 0], cols[:, 0], spans[:, 1], cols[:, 1]], axis=1)[ok]
-    fitted, support = _band_fit(weights, segments, params.fit_band_bins)
+    fitted, support = _band_fit(weights, segments, params.fit_band_bins, transposed=np.zeros(len(segments), bool))
     out = pieces.copy()
     good = (support > 0) & (fitted[:, 2] > fitted[:, 0])
     slope = (fitted[:, 3] - fitted[:, 1]) / np.where(good, fitted[:, 2] - fitted[:, 0], 1.0) / bpp
@@ -665,25 +828,27 @@ def _chain(geometry: np.ndarray, candidate: np.ndarray, main: int, n_rows: int, 
     """
     chain = [main]
     max_gap = params.join_gap_frac * n_rows
+    pieces = geometry.tolist()  # Python floats: the same arithmetic, without NumPy scalars
+    candidates = np.flatnonzero(candidate).tolist()  # by support, strongest first
     added = True
     while added:
         added = False
-        top = min(chain, key=lambda k: geometry[k, 0])
-        bottom = max(chain, key=lambda k: geometry[k, 1])
-        for k in np.flatnonzero(candidate):  # by support, strongest first
+        top = min(chain, key=lambda k: pieces[k][0])
+        bottom = max(chain, key=lambda k: pieces[k][1])
+        for k in candidates:
             if k in chain:
                 continue
-            r0, r1, a, e = geometry[k]
+            r0, r1, a, e = pieces[k]
             middle = 0.5 * (r0 + r1)
             for end, above in ((top, True), (bottom, False)):
-                er0, er1, ea, ee = geometry[end]
+                er0, er1, ea, ee = pieces[end]
                 if above and not (middle < er0 and er0 - r1 <= max_gap):
                     continue
                 if not above and not (middle > er1 and r0 - er1 <= max_gap):
                     continue
                 junction = 0.5 * (er0 + r1) if above else 0.5 * (er1 + r0)
                 if abs((a - ea) * junction + (e - ee)) <= params.join_tol_px:
-                    chain.append(int(k))
+                    chain.append(k)
                     added = True
                     break
             if added:
@@ -727,24 +892,34 @@ def _profile_from_pieces(pieces: np.ndarray, spans: np.ndarray, n_rows: int) -> 
     return profile
 
 
-def _certainty(disp: np.ndarray, profile: np.ndarray, top: int, params: VDisparityParams) -> np.ndarray:
-    """(H, W) float32 certainty; only the roi rows where the profile is defined are computed."""
-    certainty = np.zeros(disp.shape, dtype=np.float32)
-    defined = np.flatnonzero(np.isfinite(profile[top:]))
-    if defined.size == 0:
-        return certainty
+def _certainty(disp: np.ndarray, profile: np.ndarray | None, top: int, params: VDisparityParams):
+    """(H, W) float32 certainty and (H, W) bool free; only the roi rows where the profile is defined are computed.
+
+    With `profile` None (no ground line) both are 0 everywhere. The rows
+    computed are written in place, without temporaries. `disp` may hold
+    +inf as well as NaN (a float32 map is read uncopied): both give
+    certainty 0, as do the NaN of undefined profile rows.
+    """
+    defined = np.flatnonzero(np.isfinite(profile[top:])) if profile is not None else ()
+    if len(defined) == 0:
+        return np.zeros(disp.shape, dtype=np.float32), np.zeros(disp.shape, dtype=bool)
     start = top + int(defined[0])
-    g = profile[start:]
+    certainty, free = np.empty(disp.shape, dtype=np.float32), np.empty(disp.shape, dtype=bool)
+    certainty[:start], free[:start] = 0.0, False
+    g = profile[start:, None]
     twice_tol = np.float32(2.0 * params.tolerance_px) + np.float32(2.0 * params.tolerance_rel) * g
-    # NaN residuals (invalid pixels, undefined rows) become 0 through fmax
-    ratio = np.subtract(disp[start:], g[:, None])
-    np.abs(ratio, out=ratio)
-    ratio /= twice_tol[:, None]  # a division, so that r == tol gives exactly 0.5
+    # NaN residuals become 0 through fmax, infinite ones through 1 - inf (or 2 ** -inf)
     block = certainty[start:]
+    np.subtract(disp[start:], g, out=block)
+    np.abs(block, out=block)
+    block /= twice_tol  # a division, so that r == tol gives exactly 0.5
     if params.certainty_shape is CertaintyShape.TRIANGULAR:
-        np.subtract(np.float32(1.0), ratio, out=block)
+        np.subtract(np.float32(1.0), block, out=block)
     else:
-        np.square(ratio, out=ratio)
-        np.exp2(np.float32(-4.0) * ratio, out=block)  # 2 ** -(r / tol)^2
+        np.square(block, out=block)
+        block *= np.float32(-4.0)
+        np.exp2(block, out=block)  # 2 ** -(r / tol)^2
     np.fmax(block, np.float32(0.0), out=block)
-    return certainty
+    # rows above start have certainty 0, below any threshold in (0, 1]
+    np.greater_equal(block, np.float32(params.free_threshold), out=free[start:])
+    return certainty, free

@@ -283,6 +283,62 @@ def test_inf_is_invalid_like_nan():
     assert not a.free[100:110, 20:60].any()
 
 
+def _assert_same_result(a, b):
+    for field in ("certainty", "free", "vdisparity", "binary", "lines", "line_support", "ground_profile"):
+        np.testing.assert_array_equal(getattr(a, field), getattr(b, field), err_msg=field)
+    assert a.line_kinds == b.line_kinds and a.ground_line == b.ground_line
+
+
+def test_negative_disparity_is_invalid_like_nan():
+    # float32 maps without negative values are read in place; negative ones are converted first
+    disp, _, _ = _scene(240, 400, horizon=60, slope=0.3, boxes=SCENES["240x400"][4])
+    negative, nan = disp.copy(), disp.copy()
+    negative[100:140, 200:300] = -1.0  # SGBM's invalid value
+    negative[200, :50] = -0.25  # would round into bin 0
+    nan[100:140, 200:300] = np.nan
+    nan[200, :50] = np.nan
+    result = detect_vdisparity(negative)
+    _assert_same_result(result, detect_vdisparity(nan))
+    assert not result.free[100:140, 200:300].any() and not result.free[200, :50].any()
+
+
+def test_result_does_not_depend_on_dtype_or_memory_layout():
+    disp, _, _ = _scene(240, 400, horizon=60, slope=0.3, boxes=SCENES["240x400"][4])
+    wide = np.repeat(disp, 2, axis=1)
+    reference = detect_vdisparity(disp)
+    for same in (disp.astype(np.float64), np.asfortranarray(disp), wide[:, ::2]):
+        _assert_same_result(detect_vdisparity(same), reference)
+
+
+def test_wide_bands_still_find_the_ground():
+    # bands of 8 or more cells per row are summed another way (pairwise, as NumPy sums)
+    disp, truth, _ = _scene(240, 400, horizon=60, slope=0.3, boxes=SCENES["240x400"][4])
+    params = VDisparityParams(merge_distance_tol_bins=6.0, fit_band_bins=4.0)
+    result = detect_vdisparity(disp, params=params)
+    assert result.ground_line.slope_px_per_row == pytest.approx(0.3, abs=0.01)
+    assert _iou(result.free, truth) >= 0.85
+
+
+@pytest.mark.parametrize("max_px", [64.0, 1100.0])  # 1100 px at 64 bins per px: beyond uint16 codes
+def test_histogram_counts_and_rejects_negative_values(max_px):
+    from freepath.vdisparity import _histogram
+
+    rng = np.random.default_rng(3)
+    disp = rng.uniform(0.0, max_px + 5.0, (7, 11)).astype(np.float32)
+    disp[rng.random(disp.shape) < 0.2] = np.nan
+    disp[0, 0], disp[1, 1] = np.inf, max_px - 0.5 / 64  # the first value not counted
+    n_bins = int(max_px * 64)
+    counts = _histogram(disp, n_bins, 64)
+    expected = np.zeros((7, n_bins))
+    for row in range(7):
+        values = disp[row][np.isfinite(disp[row])].astype(np.float64)
+        bins = np.floor(values * 64 + 0.5).astype(int)
+        expected[row] = np.bincount(bins[bins < n_bins], minlength=n_bins)
+    np.testing.assert_array_equal(counts, expected)
+    disp[6, 10] = -0.001
+    assert _histogram(disp, n_bins, 64) is None  # negative values must be made NaN first
+
+
 @pytest.mark.parametrize(
     "bad",
     [
