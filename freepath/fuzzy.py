@@ -306,7 +306,7 @@ def _window_moments(disp: np.ndarray, geometry: _BlockGeometry, top: int, offset
     """
     n_sub_rows, n_cols = disp.shape  # disp holds the map's rows from `top` on
     valid = np.isfinite(disp)
-    nbr, nbc = geometry.n_block_rows, geometry.n_block_cols
+    nbr = geometry.n_block_rows
     row_w = _window_matrix(geometry, geometry.first_row - top, nbr, n_sub_rows)
     data = np.empty((n_sub_rows, 3 * n_cols), dtype=np.float32)  # [mask | D | D^2], float32 halves the traffic
     mask, d, d2 = data[:, :n_cols], data[:, n_cols : 2 * n_cols], data[:, 2 * n_cols :]

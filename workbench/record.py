@@ -20,7 +20,6 @@ import enum
 import itertools
 import math
 import signal
-import tempfile
 import threading
 import time
 from contextlib import contextmanager
@@ -36,7 +35,7 @@ from . import __version__
 from .calibration_file import read_calibration
 from .errors import UsageError, WorkbenchError
 from .options import parse_size
-from .session import PARTIAL_SUFFIX, ImageFormat, SessionExistsError, SessionInfo, SessionWriteError, SessionWriter
+from .session import PARTIAL_SUFFIX, ImageFormat, SessionInfo, SessionWriter, prepare_output
 from .sources import DEFAULT_FPS, SourceError, StereoSource, open_source
 
 # Seconds between two updates of the live progress line.
@@ -285,25 +284,10 @@ def _session_info(stream: StereoSource) -> SessionInfo:
 
 
 def _check_output(output: Path, *, overwrite: bool) -> None:
-    """Refuse an existing session (without --overwrite) and a folder that cannot be written, before any capture."""
+    """Refuse a name that is not .mcap, an existing session and a folder that cannot be written, before any capture."""
     if output.suffix.lower() != ".mcap":
         raise UsageError("-o/--output", "a session file name ending in .mcap, e.g. recordings/walk.mcap", str(output))
-    partial = Path(str(output) + PARTIAL_SUFFIX)
-    if output.exists() and not overwrite:
-        raise SessionExistsError(output)
-    if partial.exists() and not overwrite:
-        hint = "it may hold an unfinished recording: recover it with `workbench recover`, or pass --overwrite"
-        raise SessionExistsError(partial, hint=hint)
-    folder = output.parent
-    if not folder.is_dir():
-        problem = "does not exist" if not folder.exists() else "is not a folder"
-        raise SessionWriteError(f"cannot write {output}: {folder} {problem}")
-    try:  # a real write, not os.access: root passes access checks that the file system then refuses
-        with tempfile.NamedTemporaryFile(dir=folder, prefix=".record-probe-"):
-            pass
-    except OSError as error:
-        problem = f"the folder {folder} is not writable ({error.strerror})"
-        raise SessionWriteError(f"cannot write {output}: {problem}") from None
+    prepare_output(output, overwrite=overwrite)
 
 
 def _summary(output: Path, tally: _Tally, fps: float, ended) -> None:

@@ -497,14 +497,7 @@ class SessionWriter:
     # -- opening -----------------------------------------------------------
 
     def _open(self, overwrite: bool) -> io.BufferedWriter:
-        if self.path.exists() and not overwrite:
-            raise SessionExistsError(self.path)
-        if self.partial_path.exists() and not overwrite:
-            hint = "it may hold an unfinished recording: recover it with `workbench recover`, or pass --overwrite"
-            raise SessionExistsError(self.partial_path, hint=hint)
-        folder = self.partial_path.parent
-        if not folder.is_dir():
-            raise SessionWriteError(f"cannot write {self.path}: the folder {folder} does not exist")
+        prepare_output(self.path, overwrite=overwrite, partial=self.partial_path)
         try:
             return open(self.partial_path, "wb" if overwrite else "xb")
         except FileExistsError:
@@ -754,6 +747,30 @@ class SessionWriter:
         except Exception as close_error:  # noqa: BLE001 - reported on the original exception
             exc.add_note(f"the session could not be finished: {close_error}")
         return False
+
+
+def prepare_output(path: str | os.PathLike, *, overwrite: bool, partial: str | os.PathLike | None = None) -> None:
+    """Check that a session can be written at `path` before any work is done.
+
+    Refuses an existing session, or a ``.partial`` left by an unfinished
+    recording, unless `overwrite`; creates the folder (with its parents) when
+    it is missing; and proves it writable with a real temporary file, since
+    root passes ``os.access`` checks that the file system then refuses.
+    """
+    path = Path(path)
+    partial = Path(str(path) + PARTIAL_SUFFIX) if partial is None else Path(partial)
+    if path.exists() and not overwrite:
+        raise SessionExistsError(path)
+    if partial.exists() and not overwrite:
+        hint = "it may hold an unfinished recording: recover it with `workbench recover`, or pass --overwrite"
+        raise SessionExistsError(partial, hint=hint)
+    folder = path.parent
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=folder, prefix=".session-probe-"):
+            pass
+    except OSError as error:
+        raise SessionWriteError(f"cannot write {path}: the folder {folder} cannot be created or written ({error.strerror or error})") from None
 
 
 def _close_quietly(file) -> None:

@@ -211,19 +211,24 @@ def test_an_unfinished_recording_is_not_overwritten(tmp_path):
     assert partial.read_bytes() == b"frames of a crash"
 
 
-@pytest.mark.parametrize("where", ["missing folder", "file as folder", "read-only folder"])
+def test_a_missing_output_folder_is_created(tmp_path):
+    out = tmp_path / "new" / "deeper" / "x.mcap"
+    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--frames", "1")
+    assert result.exit_code == 0, result.output
+    assert out.is_file()
+
+
+@pytest.mark.parametrize("where", ["file as folder", "read-only folder"])
 def test_an_unwritable_destination_is_named(tmp_path, where):
-    if where == "missing folder":
-        out, words = tmp_path / "no" / "x.mcap", ("does not exist",)
-    elif where == "file as folder":
+    if where == "file as folder":
         (tmp_path / "file").write_text("")
-        out, words = tmp_path / "file" / "x.mcap", ("is not a folder",)
+        out = tmp_path / "file" / "x.mcap"
     else:
-        out, words = Path("/sys/workbench-test.mcap"), ("is not writable",)
+        out = Path("/sys/workbench-test.mcap")
         if not Path("/sys").is_dir():
             pytest.skip("needs /sys, a folder that refuses new files even to root")
     result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--frames", "1")
-    _clean_failure(result, 4, "cannot write", *words)
+    _clean_failure(result, 4, "cannot write", "cannot be created or written")
     assert not out.exists()
 
 

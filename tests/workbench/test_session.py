@@ -532,12 +532,13 @@ def test_a_stale_partial_file_is_not_overwritten(tmp_path):
     assert partial.read_bytes() == b"an unfinished walk"
 
 
-def test_a_folder_that_cannot_be_written(tmp_path):
-    with pytest.raises(SessionWriteError, match="cannot write .*walk.mcap: the folder .*absent does not exist"):
-        SessionWriter(tmp_path / "absent" / "walk.mcap", info=make_info())
+def test_a_missing_folder_is_created_and_one_that_cannot_be_is_named(tmp_path):
+    with SessionWriter(tmp_path / "absent" / "deeper" / "walk.mcap", info=make_info()) as writer:
+        pass
+    assert writer.close().is_file()
     not_a_folder = tmp_path / "file"
     not_a_folder.write_text("")
-    with pytest.raises(SessionWriteError, match="does not exist"):
+    with pytest.raises(SessionWriteError, match="cannot write .*walk.mcap: the folder .*file cannot be created or written"):
         SessionWriter(not_a_folder / "walk.mcap", info=make_info())
 
 
