@@ -119,7 +119,7 @@ def record(
         writer = SessionWriter(
             output,
             info=_session_info(stream),
-            calibration=calib.calibration if calib is not None else None,
+            calibration=calib.calibration if calib is not None else stream.calibration,
             calibration_rms_px=calib.rms_px if calib is not None else None,
             image_format=_IMAGE_FORMATS[OutputFormat(image_format)],
             jpeg_quality=jpeg_quality,

@@ -46,6 +46,7 @@ import cv2
 import numpy as np
 
 from freepath import synthetic
+from freepath.stereo import StereoCalibration
 
 from .errors import UsageError, WorkbenchError
 from .session import EncodedImage, ImageFormat
@@ -147,6 +148,9 @@ class StereoSource(abc.ABC):
     start_time_ns : int
         Time the source was opened, nanoseconds since the Unix epoch; file and
         synthetic time stamps count from it.
+    calibration : StereoCalibration or None
+        The rig's calibration when the source knows it exactly (the
+        synthetic walk); None for cameras and files.
     """
 
     image_shape: tuple[int, int]
@@ -155,6 +159,7 @@ class StereoSource(abc.ABC):
     devices: tuple[str, ...]
     rig: str = "unknown"
     live: bool = False
+    calibration: StereoCalibration | None = None
 
     def __init__(self) -> None:
         self.dropped = 0
@@ -698,6 +703,18 @@ class ImageFolderSource(StereoSource):
 # --------------------------------------------------------------------------- synthetic
 
 
+def rig_calibration(rig: synthetic.Rig) -> StereoCalibration:
+    """The exact calibration of a synthetic rig: ideal pinholes, the right one `baseline_m` along +x.
+
+    OpenCV's ``x_right = R x_left + T`` gives ``R = I`` and ``T = (-b, 0, 0)``.
+    """
+    camera = rig.camera_matrix()
+    return StereoCalibration(
+        K1=camera, D1=np.zeros(5), K2=camera, D2=np.zeros(5), R=np.eye(3),
+        T=np.array([-rig.baseline_m, 0.0, 0.0]), image_shape=rig.shape,
+    )
+
+
 class SyntheticSource(StereoSource):
     """freepath's synthetic walk (``walk(default_world(), Rig(shape=...))``), grey images.
 
@@ -729,6 +746,7 @@ class SyntheticSource(StereoSource):
 
     def open(self) -> None:
         rig = synthetic.Rig(shape=self.image_shape)  # FreepathError on a shape the rig refuses
+        self.calibration = rig_calibration(rig)
         walk = synthetic.walk(synthetic.default_world(), rig, _SYNTHETIC_FRAMES, fps=self.fps, supersample=1)
         ready = list(itertools.islice(walk, self._prerender))  # rendered before the clock starts
         self._frames = itertools.chain(ready, walk)

@@ -397,3 +397,18 @@ def test_a_full_disk_is_one_clear_message_and_keeps_the_frames_written(tmp_path)
     assert not out.exists()
     report = recover(Path(str(out) + PARTIAL_SUFFIX), tmp_path / "saved.mcap")
     assert report.frames > 0
+
+
+def test_a_synthetic_recording_carries_the_rigs_exact_calibration(tmp_path):
+    out = tmp_path / "walk.mcap"
+    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--frames", "2")
+    assert result.exit_code == 0, result.output
+    rig = synthetic.Rig(shape=(96, 160))
+    with SessionReader(out) as reader:
+        calib = reader.calibration
+    assert calib.image_shape == (96, 160)
+    assert calib.baseline_m == pytest.approx(rig.baseline_m)
+    assert calib.focal_px == pytest.approx(rig.focal_px)
+    # Rectifying an ideal rig changes nothing: its projection is the rig's own.
+    np.testing.assert_allclose(calib.P1[:, :3], rig.camera_matrix(), atol=1e-9)
+    assert calib.P2[0, 3] == pytest.approx(-rig.focal_px * rig.baseline_m)
