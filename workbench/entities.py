@@ -1,0 +1,71 @@
+"""Rerun entity paths and timelines of the workbench's recordings (.rrd), in one place.
+
+Other commands, the tests and ``docs/rerun.md`` rely on these names: extend
+the layout, never rename a path. ``workbench/rerun_log.py`` is the only
+module that logs to them.
+"""
+
+from __future__ import annotations
+
+#: Timeline of the frame index (a sequence: the session's MCAP ``sequence``).
+FRAME_TIMELINE = "frame"
+#: Timeline of the left camera's capture time (a timestamp, ns since the Unix epoch).
+CAPTURE_TIME_TIMELINE = "capture_time"
+
+# The rectified cameras: Pinhole (and, for the right one, the baseline as a
+# Transform3D) at the camera, the JPEG image beneath it.
+LEFT_CAMERA = "/stereo/left"
+RIGHT_CAMERA = "/stereo/right"
+LEFT_IMAGE = "/stereo/left/image"
+RIGHT_IMAGE = "/stereo/right/image"
+#: The fuzzy detector's block grid, under the left image so that it overlays it.
+FUZZY_GRID = "/stereo/left/image/fuzzy_grid"
+
+DISPARITY = "/disparity"
+DENOISE_KEPT = "/denoise/kept"
+
+METHODS = "/methods"
+TIMING = "/timing"
+
+# Stages timed under TIMING besides the methods (which are timed under their own name).
+STAGE_READ = "read"  # reading and decoding the pair from the session
+STAGE_RECTIFY = "rectify"  # rectification and grey conversion
+STAGE_DISPARITY = "disparity"
+STAGE_DENOISE = "denoise"
+STAGE_LOG = "log"  # encoding and logging the frame to Rerun
+STAGES = (STAGE_READ, STAGE_RECTIFY, STAGE_DISPARITY, STAGE_DENOISE, STAGE_LOG)
+
+
+def method_root(method: str) -> str:
+    """``/methods/<method>``: everything one detector logs."""
+    return f"{METHODS}/{method}"
+
+
+def certainty(method: str) -> str:
+    """``/methods/<method>/certainty``: certainty of free path, a uint8 DepthImage (255 = 1)."""
+    return f"{method_root(method)}/certainty"
+
+
+def free(method: str) -> str:
+    """``/methods/<method>/free``: SegmentationImage, 0 not free, 1 free, 2 outside the region of interest."""
+    return f"{method_root(method)}/free"
+
+
+def fits(method: str, name: str) -> str:
+    """``/methods/<method>/fits/<name>``: one of the method's intermediate fits."""
+    return f"{method_root(method)}/fits/{name}"
+
+
+#: Fields of the fuzzy detector's plane fits logged as one Tensor each (a value per block).
+FUZZY_FITS = ("a0", "a1", "a2", "r2")
+#: Fields of the linear detector's line fits logged as one BarChart each (a bar per column group).
+LINEAR_FITS = ("gradient", "r2")
+
+VDISPARITY_IMAGE = "/methods/vdisparity/vdisparity"
+VDISPARITY_LINES = "/methods/vdisparity/lines"
+VDISPARITY_GROUND_PROFILE = "/methods/vdisparity/ground_profile"
+
+
+def timing(stage: str) -> str:
+    """``/timing/<stage>``: milliseconds the stage took on each frame (Scalars)."""
+    return f"{TIMING}/{stage}"

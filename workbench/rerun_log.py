@@ -1,0 +1,517 @@
+"""All Rerun logging of the workbench: recording streams, the blueprint, and each pipeline stage.
+
+The entity paths are in :mod:`workbench.entities`; ``docs/rerun.md``
+describes the layout, archetypes, encodings and sizes. Everything goes
+through an explicit :class:`rerun.RecordingStream` saved to one .rrd file
+(never Rerun's global recording), and each frame is logged as soon as it is
+computed: nothing is held across frames, so memory does not grow with the
+length of a session.
+
+Encodings, chosen to keep files small and to display well:
+
+* camera images: JPEG (quality :data:`JPEG_QUALITY`) as ``EncodedImage``;
+* disparity: ``DepthImage`` of uint16 in 1/16 px (:data:`DISPARITY_SCALE`,
+  the matcher's own resolution), ``meter = 16`` so that the viewer's depth
+  read-out is the disparity in pixels; 0 = invalid;
+* certainty: ``DepthImage`` of uint8, 255 = certainty 1 (``meter = 255``, so
+  the read-out is the certainty in [0, 1]), Viridis colour map;
+* masks: ``SegmentationImage`` of uint8 class ids with a static
+  ``AnnotationContext`` naming and colouring the classes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import errno
+import os
+import uuid
+from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
+
+import cv2
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from freepath.fuzzy import FuzzyResult
+from freepath.linear import LinearResult
+from freepath.result import DetectionResult
+from freepath.stereo import StereoCalibration
+from freepath.vdisparity import LineKind, VDisparityParams, VDisparityResult
+
+from . import entities as ent
+from .errors import UsageError, WorkbenchError
+
+APPLICATION_ID = "workbench"
+#: JPEG quality of the logged camera images.
+JPEG_QUALITY = 85
+#: Units of the logged disparity per pixel of disparity (1/16 px, as OpenCV's matchers compute it).
+DISPARITY_SCALE = 16
+#: Logged certainty value of certainty 1.
+CERTAINTY_SCALE = 255
+
+# Value ranges the fit tensors are coloured over (values outside are clamped in the display only):
+# around the fuzzy memberships' supports (docs/methods/fuzzy.md), the paper's units.
+_FUZZY_FIT_RANGES = {"a0": (0.0, 255.0), "a1": (-6.0, 1.0), "a2": (-1.5, 1.5), "r2": (0.0, 1.0)}
+
+
+class FreeClass(enum.IntEnum):
+    """Class ids of ``/methods/<name>/free``."""
+
+    NOT_FREE = 0
+    FREE = 1
+    OUTSIDE_ROI = 2
+
+
+class KeptClass(enum.IntEnum):
+    """Class ids of ``/denoise/kept``."""
+
+    REMOVED = 0  # invalid, zero, or removed by the denoising
+    KEPT = 1
+
+
+class LineClass(enum.IntEnum):
+    """Class ids of the v-disparity lines and ground profile."""
+
+    GROUND = 1
+    OBSTACLE = 2
+    OTHER = 3
+    GROUND_PROFILE = 4
+
+
+_LINE_CLASSES = {
+    LineKind.GROUND: LineClass.GROUND,
+    LineKind.OBSTACLE: LineClass.OBSTACLE,
+    LineKind.OTHER: LineClass.OTHER,
+}
+
+# Colours are RGBA; the masks are half transparent so that they can lie over other images,
+# and what is outside a detector's region of interest is not drawn at all.
+_FREE_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=FreeClass.NOT_FREE, label="not free", color=(230, 60, 50, 150)),
+        rr.AnnotationInfo(id=FreeClass.FREE, label="free", color=(40, 200, 90, 150)),
+        rr.AnnotationInfo(id=FreeClass.OUTSIDE_ROI, label="outside roi", color=(0, 0, 0, 0)),
+    ]
+)
+_KEPT_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=KeptClass.REMOVED, label="removed", color=(230, 60, 50, 255)),
+        rr.AnnotationInfo(id=KeptClass.KEPT, label="kept", color=(60, 60, 60, 255)),
+    ]
+)
+_LINE_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=LineClass.GROUND, label="ground", color=(40, 200, 90, 255)),
+        rr.AnnotationInfo(id=LineClass.OBSTACLE, label="obstacle", color=(230, 60, 50, 255)),
+        rr.AnnotationInfo(id=LineClass.OTHER, label="other", color=(120, 140, 255, 255)),
+        rr.AnnotationInfo(id=LineClass.GROUND_PROFILE, label="ground profile", color=(255, 210, 0, 255)),
+    ]
+)
+
+
+# --------------------------------------------------------------------------
+# Recording streams and files
+# --------------------------------------------------------------------------
+
+
+class RecordingFileError(WorkbenchError):
+    """A recording (.rrd) that cannot be written as asked."""
+
+    exit_code = 4
+
+
+class RecordingExistsError(RecordingFileError):
+    """The recording to write exists, and overwriting was not asked for."""
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        super().__init__(f"{path} exists; pass --overwrite to replace it")
+
+
+class RecordingWriteError(RecordingFileError):
+    """The recording's folder does not exist or cannot be written."""
+
+
+def check_recording_path(path: str | os.PathLike, *, overwrite: bool, option: str = "-o/--output") -> Path:
+    """Refuse, before any work, a name without .rrd, an existing file (unless `overwrite`) and a missing folder.
+
+    Returns
+    -------
+    Path
+        `path` as a Path.
+    """
+    path = Path(path)
+    if path.suffix.lower() != ".rrd":
+        raise UsageError(option, "a Rerun recording file name ending in .rrd, e.g. recordings/walk.rrd", str(path))
+    if path.is_dir():
+        raise RecordingWriteError(f"cannot write {path}: it is a folder")
+    if path.exists() and not overwrite:
+        raise RecordingExistsError(path)
+    folder = path.parent
+    if not folder.is_dir():
+        problem = "does not exist" if not folder.exists() else "is not a folder"
+        raise RecordingWriteError(f"cannot write {path}: the folder {folder} {problem}")
+    return path
+
+
+@contextlib.contextmanager
+def recording_file(
+    path: str | os.PathLike, *, overwrite: bool = False, name: str | None = None
+) -> Iterator[rr.RecordingStream]:
+    """A recording stream written atomically to `path`.
+
+    The data goes to a temporary file in the same folder, which is renamed to
+    `path` when the block ends normally; if it ends with an exception (or
+    Ctrl-C) the temporary file is deleted and `path` is left as it was.
+
+    Parameters
+    ----------
+    path : path-like
+        The .rrd file to write.
+    overwrite : bool
+        Replace an existing `path`.
+    name : str, optional
+        The recording's name in the viewer.
+
+    Raises
+    ------
+    UsageError, RecordingExistsError, RecordingWriteError
+        See :func:`check_recording_path`; RecordingWriteError also when the
+        temporary file cannot be created (a read-only folder, a full disk).
+    """
+    path = check_recording_path(path, overwrite=overwrite)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial")
+    try:
+        temporary.open("xb").close()  # fails now, with a clear reason, where the folder is not writable
+    except OSError as error:
+        raise RecordingWriteError(f"cannot write {path}: {_write_problem(error, path.parent)}") from None
+    try:
+        rec = open_recording(temporary, name=name)
+    except BaseException:
+        temporary.unlink(missing_ok=True)
+        raise
+    try:
+        yield rec
+    except BaseException:
+        with contextlib.suppress(Exception):
+            close_recording(rec)
+        temporary.unlink(missing_ok=True)
+        raise
+    try:
+        close_recording(rec)
+        if path.exists() and not overwrite:  # created by someone else meanwhile
+            raise RecordingExistsError(path)
+        os.replace(temporary, path)
+    except OSError as error:
+        raise RecordingWriteError(f"cannot write {path}: {_write_problem(error, path.parent)}") from None
+    finally:
+        temporary.unlink(missing_ok=True)  # gone already once renamed
+
+
+def _write_problem(error: OSError, folder: Path) -> str:
+    if error.errno == errno.ENOSPC:
+        return "the disk is full"
+    if error.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return f"the folder {folder} cannot be written ({error.strerror})"
+    return error.strerror or str(error)
+
+
+def open_recording(
+    path: str | os.PathLike, *, recording_id: str | None = None, name: str | None = None
+) -> rr.RecordingStream:
+    """A recording stream of the workbench that writes to the .rrd file at `path`.
+
+    Parameters
+    ----------
+    path : path-like
+        The file written (created or truncated); call :func:`close_recording` to finish it.
+    recording_id : str, optional
+        Rerun's recording id; a fresh UUID when omitted (files opened
+        together stay apart).
+    name : str, optional
+        The recording's name shown by the viewer (e.g. the session's stem).
+
+    Notes
+    -----
+    Only the timelines the workbench sets are kept: Rerun's automatic
+    ``log_time`` is switched off.
+    """
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or uuid.uuid4().hex)
+    rec.set_log_time_enabled(False)
+    rec.save(Path(path))
+    if name is not None:
+        rec.send_recording_name(name)
+    return rec
+
+
+def close_recording(rec: rr.RecordingStream) -> None:
+    """Flush everything logged to the file (blocking) and close it, footer included."""
+    try:
+        rec.flush()
+    finally:
+        rec.disconnect()
+
+
+def set_frame(rec: rr.RecordingStream, index: int, *, capture_time_ns: int) -> None:
+    """Put what is logged next on frame `index` and at the left camera's capture time."""
+    rec.set_time(ent.FRAME_TIMELINE, sequence=int(index))
+    rec.set_time(ent.CAPTURE_TIME_TIMELINE, timestamp=np.datetime64(int(capture_time_ns), "ns"))
+
+
+# --------------------------------------------------------------------------
+# The blueprint
+# --------------------------------------------------------------------------
+
+
+def detect_blueprint(methods: Iterable[str]) -> rrb.Blueprint:
+    """The default layout of a ``workbench detect`` recording.
+
+    Left: the rectified cameras (tabs; the left one with the fuzzy block
+    grid), the disparity and the denoising mask. Middle: one row per method,
+    its certainty and its free-path mask over the disparity. Right: the
+    fits of each method, the v-disparity image with its lines, and the
+    per-stage timings.
+
+    Notes
+    -----
+    Rerun shows an image under a Pinhole only in views of that camera's 2D
+    space, so the masks (at ``/methods``) lie over the disparity, which is
+    in the same space, and beside the camera image, not over it.
+    """
+    methods = tuple(methods)
+    inputs = rrb.Vertical(
+        rrb.Tabs(
+            rrb.Spatial2DView(name="left (rectified)", origin=ent.LEFT_CAMERA),
+            rrb.Spatial2DView(name="right (rectified)", origin=ent.RIGHT_CAMERA),
+        ),
+        rrb.Spatial2DView(name="disparity (px)", origin=ent.DISPARITY),
+        rrb.Spatial2DView(name="denoising: kept", origin=ent.DENOISE_KEPT),
+        name="stereo",
+    )
+    per_method = rrb.Vertical(*(_method_views(name) for name in methods), name="methods")
+    details = [view for name in methods for view in _fit_views(name)]
+    details.append(rrb.TimeSeriesView(name="timing (ms)", origin=ent.TIMING))
+    return rrb.Blueprint(
+        rrb.Horizontal(inputs, per_method, rrb.Vertical(*details, name="fits and timing"), column_shares=[1, 2, 1.3]),
+        rrb.TimePanel(timeline=ent.FRAME_TIMELINE),
+        collapse_panels=False,
+    )
+
+
+def _method_views(method: str) -> rrb.Container:
+    return rrb.Horizontal(
+        rrb.Spatial2DView(name=f"{method}: certainty", origin=ent.certainty(method)),
+        rrb.Spatial2DView(
+            name=f"{method}: free over disparity", origin="/", contents=[ent.DISPARITY, ent.free(method)]
+        ),
+        name=method,
+    )
+
+
+def _fit_views(method: str) -> list[rrb.Container | rrb.View]:
+    if method == "fuzzy":
+        tabs = [rrb.TensorView(name=f"fuzzy fit {field}", origin=ent.fits("fuzzy", field)) for field in ent.FUZZY_FITS]
+        return [rrb.Tabs(*tabs, active_tab=1, name="fuzzy fits per block")]
+    if method == "linear":
+        bars = [
+            rrb.BarChartView(name=f"linear {field} per column group", origin=ent.fits("linear", field))
+            for field in ent.LINEAR_FITS
+        ]
+        return [rrb.Tabs(*bars, name="linear fits")]
+    if method == "vdisparity":
+        contents = [ent.VDISPARITY_IMAGE, ent.VDISPARITY_LINES, ent.VDISPARITY_GROUND_PROFILE]
+        origin = ent.method_root("vdisparity")
+        return [rrb.Spatial2DView(name="v-disparity (row x disparity bin)", origin=origin, contents=contents)]
+    return []
+
+
+# --------------------------------------------------------------------------
+# Stages
+# --------------------------------------------------------------------------
+
+
+class DetectLog:
+    """The logging of ``workbench detect``: static rig and legends once, then each frame's stages.
+
+    Parameters
+    ----------
+    rec : rerun.RecordingStream
+        From :func:`open_recording`.
+    methods : sequence of str
+        The detectors that will be logged (for the blueprint and legends).
+    calibration : StereoCalibration
+        The rig; its rectified cameras are logged as Pinholes.
+    num_disparities : int
+        The matcher's disparity range, px: the colour range of the disparity.
+    """
+
+    def __init__(
+        self, rec: rr.RecordingStream, *, methods: Iterable[str], calibration: StereoCalibration, num_disparities: int
+    ) -> None:
+        self.rec = rec
+        self.methods = tuple(methods)
+        self._disparity_range = (0.0, float(num_disparities * DISPARITY_SCALE))
+        self._grid: tuple[bytes, bytes] | None = None
+        rec.send_blueprint(detect_blueprint(self.methods))
+        self._log_static(calibration)
+
+    def _log_static(self, calibration: StereoCalibration) -> None:
+        rec = self.rec
+        rows, cols = calibration.image_shape
+        left = rr.Pinhole(image_from_camera=calibration.P1[:, :3], resolution=[cols, rows])
+        rec.log(ent.LEFT_CAMERA, left, static=True)
+        # The rectified right camera sits at -P2[0, 3] / fx along the left one's x axis.
+        baseline = -float(calibration.P2[0, 3]) / float(calibration.P2[0, 0])
+        rec.log(
+            ent.RIGHT_CAMERA,
+            rr.Pinhole(image_from_camera=calibration.P2[:, :3], resolution=[cols, rows]),
+            rr.Transform3D(translation=[baseline, 0.0, 0.0]),
+            static=True,
+        )
+        rec.log(ent.DENOISE_KEPT, _KEPT_CONTEXT, static=True)
+        for method in self.methods:
+            rec.log(ent.free(method), _FREE_CONTEXT, static=True)
+        if "vdisparity" in self.methods:
+            rec.log(ent.method_root("vdisparity"), _LINE_CONTEXT, static=True)
+        for stage in (*ent.STAGES, *self.methods):
+            rec.log(ent.timing(stage), rr.SeriesLines(names=[stage]), static=True)
+
+    # -- per frame ---------------------------------------------------------------
+
+    def set_frame(self, index: int, *, capture_time_ns: int) -> None:
+        """Put what follows on frame `index` at `capture_time_ns` (see :func:`set_frame`)."""
+        set_frame(self.rec, index, capture_time_ns=capture_time_ns)
+
+    def log_stereo(self, left: np.ndarray, right: np.ndarray) -> None:
+        """The rectified pair, uint8 (H, W) grey or (H, W, 3) BGR, as JPEG."""
+        self.rec.log(ent.LEFT_IMAGE, _jpeg(left))
+        self.rec.log(ent.RIGHT_IMAGE, _jpeg(right))
+
+    def log_disparity(self, disparity: np.ndarray) -> None:
+        """(H, W) float32 disparity, px, NaN = invalid: uint16 in 1/16 px, 0 = invalid."""
+        scaled = np.multiply(disparity, np.float32(DISPARITY_SCALE), dtype=np.float32)
+        cv2.patchNaNs(scaled, 0.0)
+        np.clip(np.rint(scaled, out=scaled), 0, np.iinfo(np.uint16).max, out=scaled)
+        fixed = scaled.astype(np.uint16)
+        self.rec.log(
+            ent.DISPARITY,
+            rr.DepthImage(
+                fixed, meter=float(DISPARITY_SCALE), colormap=rr.components.Colormap.Turbo,
+                depth_range=self._disparity_range,
+            ),
+        )
+
+    def log_denoise(self, kept: np.ndarray) -> None:
+        """(H, W) bool mask of the pixels the denoising keeps."""
+        self.rec.log(ent.DENOISE_KEPT, rr.SegmentationImage(kept.view(np.uint8)))
+
+    def log_detection(self, result: DetectionResult, *, params: object = None) -> None:
+        """Certainty and free mask of any detector, and the fits of the built-in ones.
+
+        Parameters
+        ----------
+        result : DetectionResult
+            What the detector returned.
+        params : optional
+            The settings it ran with (None = its defaults); the v-disparity
+            lines are placed with its ``bins_per_px``.
+        """
+        method = result.method
+        certainty = cv2.convertScaleAbs(result.certainty, alpha=CERTAINTY_SCALE)  # rounded, saturated uint8
+        self.rec.log(
+            ent.certainty(method),
+            rr.DepthImage(
+                certainty, meter=float(CERTAINTY_SCALE), colormap=rr.components.Colormap.Viridis,
+                depth_range=(0.0, float(CERTAINTY_SCALE)),
+            ),
+        )
+        classes = np.where(result.roi, result.free.view(np.uint8), np.uint8(FreeClass.OUTSIDE_ROI))
+        self.rec.log(ent.free(method), rr.SegmentationImage(classes))
+        if isinstance(result, FuzzyResult):
+            self._log_fuzzy(result)
+        elif isinstance(result, LinearResult):
+            self._log_linear(result)
+        elif isinstance(result, VDisparityResult):
+            settings = params if isinstance(params, VDisparityParams) else VDisparityParams()
+            self._log_vdisparity(result, settings.bins_per_px)
+
+    def log_timings(self, timings_ms: Mapping[str, float]) -> None:
+        """Milliseconds per stage of the current frame."""
+        for stage, ms in timings_ms.items():
+            self.rec.log(ent.timing(stage), rr.Scalars(float(ms)))
+
+    # -- the detectors' intermediate products ---------------------------------------
+
+    def _log_fuzzy(self, result: FuzzyResult) -> None:
+        fits = result.fits
+        for field in ent.FUZZY_FITS:
+            self.rec.log(
+                ent.fits("fuzzy", field),
+                rr.Tensor(
+                    getattr(fits, field), dim_names=("block_row", "block_col"), value_range=_FUZZY_FIT_RANGES[field]
+                ),
+            )
+        grid = (np.asarray(fits.row_edges).tobytes(), np.asarray(fits.col_edges).tobytes())
+        if grid != self._grid:  # fixed by the image size and settings: static, logged once
+            self.rec.log(ent.FUZZY_GRID, _grid_strips(fits.row_edges, fits.col_edges), static=True)
+            self._grid = grid
+
+    def _log_linear(self, result: LinearResult) -> None:
+        edges = np.asarray(result.fits.col_edges, dtype=np.float64)
+        centres, widths = (edges[:-1] + edges[1:]) / 2, np.diff(edges)
+        for field in ent.LINEAR_FITS:
+            values = np.asarray(getattr(result.fits, field), dtype=np.float32)
+            self.rec.log(ent.fits("linear", field), rr.BarChart(values, abscissa=centres, widths=widths))
+
+    def _log_vdisparity(self, result: VDisparityResult, bins_per_px: int) -> None:
+        self.rec.log(ent.VDISPARITY_IMAGE, rr.Image(_log_counts(result.vdisparity)))
+        # (row0, col0, row1, col1) -> strips of (x, y) points, at the centres of the cells.
+        strips = np.asarray(result.lines, dtype=np.float32).reshape(-1, 2, 2)[:, :, ::-1] + np.float32(0.5)
+        class_ids = np.array([_LINE_CLASSES[kind] for kind in result.line_kinds], dtype=np.uint16)
+        self.rec.log(ent.VDISPARITY_LINES, rr.LineStrips2D(strips, class_ids=class_ids))
+        pieces = _profile_pieces(result.ground_profile, bins_per_px)
+        self.rec.log(
+            ent.VDISPARITY_GROUND_PROFILE,
+            rr.LineStrips2D(pieces, class_ids=np.full(len(pieces), LineClass.GROUND_PROFILE, dtype=np.uint16)),
+        )
+
+
+# --------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------
+
+
+def _jpeg(image: np.ndarray) -> rr.EncodedImage:
+    done, buffer = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not done:
+        raise ValueError(f"OpenCV could not JPEG-encode a {image.dtype} image of shape {image.shape}")
+    return rr.EncodedImage(contents=buffer.tobytes(), media_type="image/jpeg")
+
+
+def _grid_strips(row_edges: np.ndarray, col_edges: np.ndarray) -> rr.LineStrips2D:
+    """The block boundaries as lines in Rerun's image coordinates (x = column, y = row, at pixel edges)."""
+    rows = np.asarray(row_edges, dtype=np.float32)
+    cols = np.asarray(col_edges, dtype=np.float32)
+    # one two-point strip per boundary: (x0, y0) -> (x1, y1)
+    horizontal = np.stack([np.full_like(rows, cols[0]), rows, np.full_like(rows, cols[-1]), rows], axis=1)
+    vertical = np.stack([cols, np.full_like(cols, rows[0]), cols, np.full_like(cols, rows[-1])], axis=1)
+    strips = np.concatenate([horizontal, vertical]).reshape(-1, 2, 2)
+    return rr.LineStrips2D(strips, colors=(255, 210, 0, 160), radii=rr.Radius.ui_points(1.0))
+
+
+def _log_counts(counts: np.ndarray) -> np.ndarray:
+    """v-disparity counts as uint8, log-scaled to the frame's largest count (255)."""
+    top = float(counts.max(initial=0.0))
+    if top <= 0:
+        return np.zeros(counts.shape, np.uint8)
+    return np.rint(np.log1p(counts) * np.float32(255.0 / np.log1p(top))).astype(np.uint8)
+
+
+def _profile_pieces(profile: np.ndarray, bins_per_px: float) -> list[np.ndarray]:
+    """The ground profile as polylines (x = bin column, y = row, at cell centres), split where it is NaN."""
+    rows = np.flatnonzero(np.isfinite(profile))
+    points = np.stack([profile[rows] * np.float32(bins_per_px) + 0.5, rows + 0.5], axis=1).astype(np.float32)
+    pieces = np.split(points, np.flatnonzero(np.diff(rows) > 1) + 1)
+    return [piece for piece in pieces if len(piece) > 1]  # a strip needs two points
