@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from . import __version__, calibrate, demo, importing, info, record, recover
+from . import __version__, calibrate, demo, detect, importing, info, record, recover
 from .errors import guard
 
 app = typer.Typer(
@@ -32,6 +32,7 @@ def _root(
 app.command("demo")(guard(demo.demo))
 app.command("record")(guard(record.record))
 app.command("calibrate")(guard(calibrate.calibrate))
+app.command("detect")(guard(detect.detect))
 app.command("info")(guard(info.info))
 app.command("recover")(guard(recover.recover))
 

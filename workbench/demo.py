@@ -11,12 +11,10 @@ from rich.table import Table
 
 import freepath
 from freepath import metrics, synthetic
-from freepath.fuzzy import FuzzyParams
-from freepath.linear import LinearParams
 from freepath.roi import roi_mask
 from freepath.stereo import bad_pixel_fraction
-from freepath.vdisparity import VDisparityParams
 
+from .detect import rig_params
 from .options import parse_methods, parse_size
 
 METRICS = ("mse", "precision", "accuracy", "pacc", "fpr", "fnr", "iou", "f1")
@@ -45,7 +43,9 @@ def demo(
     console = Console()
     rig = synthetic.Rig(shape=shape)
     stereo = freepath.StereoParams(num_disparities=num_disparities)
-    params = _rig_params(rig, num_disparities)
+    params = rig_params(
+        baseline_m=rig.baseline_m, height_m=rig.height_m, pitch_rad=rig.pitch_rad, num_disparities=num_disparities
+    )
     region = roi_mask(shape, freepath.RegionOfInterest.BOTTOM_QUARTER)
     per_method: dict[str, list[metrics.FrameMetrics]] = {name: [] for name in names}
     bad_px = []
@@ -56,11 +56,11 @@ def demo(
             disparity = freepath.compute_disparity(frame.left, frame.right, params=stereo)
             bad_px.append(bad_pixel_fraction(disparity, np.where(frame.disparity > 0, frame.disparity, np.nan)))
             if denoise:
-                disparity = freepath.remove_noise(disparity, params=freepath.DenoiseParams(units=params["units"]))
+                disparity = freepath.remove_noise(disparity, params=params.denoise)
             for name in names:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", freepath.FreepathWarning)
-                    result = freepath.detect(name, disparity, params=params.get(name), image=frame.left)
+                    result = freepath.detect(name, disparity, params=params.for_method(name), image=frame.left)
                 labels = np.where(region, frame.labels, 255).astype(np.uint8)
                 per_method[name].append(metrics.frame_metrics(result.certainty, labels, free=result.free))
     console.print(_table(names, per_method, frames, shape, denoise))
@@ -68,22 +68,6 @@ def demo(
         f"disparity stage: {100 * float(np.mean(bad_px)):.1f} % of pixels off by more than 2 px "
         "(invalid counted as wrong), mean over frames"
     )
-
-
-def _rig_params(rig: synthetic.Rig, num_disparities: int) -> dict:
-    """Each detector's settings for the synthetic rig: paper units on the matcher's range."""
-    units = freepath.PaperUnits(max_disparity_px=float(num_disparities))
-    return {
-        "units": units,
-        "fuzzy": FuzzyParams(units=units),
-        "linear": LinearParams(units=units),
-        "vdisparity": VDisparityParams.for_rig(
-            baseline_m=rig.baseline_m,
-            height_m=rig.height_m,
-            pitch_rad=rig.pitch_rad,
-            max_disparity_px=float(num_disparities),
-        ),
-    }
 
 
 def _table(names, per_method, n_frames: int, shape: tuple[int, int], denoise: bool) -> Table:
