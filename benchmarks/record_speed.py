@@ -30,12 +30,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import typer
 from typer.testing import CliRunner
 
 from freepath import synthetic
-from workbench import cli, record
-from workbench.errors import guard
+from workbench import cli
 from workbench.session import SessionInfo, SessionReader, SessionWriter
 from workbench.sources import open_source
 
@@ -74,20 +72,11 @@ def write_avi(path: Path, frames: list[np.ndarray]) -> None:
     writer.release()
 
 
-def _app() -> typer.Typer:
-    if "record" in {command.name for command in cli.app.registered_commands}:
-        return cli.app
-    app = typer.Typer()
-    app.callback()(lambda: None)
-    app.command("record")(guard(record.record))
-    return app
-
-
 def passthrough_ratio(folder: Path, n: int) -> float:
     out = folder / "passthrough.mcap"
     args = ["record", "-o", str(out), "--source", f"video:{folder / 'left.avi'},{folder / 'right.avi'}", "--overwrite"]
     start = time.perf_counter()
-    result = CliRunner().invoke(_app(), args)
+    result = CliRunner().invoke(cli.app, args)
     elapsed = time.perf_counter() - start
     if result.exit_code != 0:
         sys.exit(f"record failed: {result.output}")

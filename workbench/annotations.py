@@ -36,7 +36,6 @@ import fcntl
 import io
 import json
 import os
-import tempfile
 import time
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
@@ -51,6 +50,7 @@ from PIL import Image, UnidentifiedImageError  # a requirement of scikit-image (
 
 from freepath.metrics import FREE, IGNORE, NOT_FREE
 
+from ._files import write_atomic
 from .errors import WorkbenchError
 
 __all__ = [
@@ -425,10 +425,10 @@ class AnnotationStore:
             record = FrameRecord(index=index, history=history, **fields)
             # The mask first: a crash in between leaves the old record with a
             # newer mask, never a record without its mask.
-            _atomic_write(self.mask_path(index), _encode_mask_png(mask))
+            write_atomic(self.mask_path(index), _encode_mask_png(mask))
             frames = {**manifest.frames, index: record}
             session_path = self._session_path if self._session_path is not None else manifest.session_path
-            _atomic_write(self.manifest_path, _Manifest(self._stem, session_path, frames).to_json().encode("utf-8"))
+            write_atomic(self.manifest_path, _Manifest(self._stem, session_path, frames).to_json().encode("utf-8"))
         return record
 
 
@@ -532,20 +532,6 @@ def _locked(folder: Path) -> Iterator[None]:
         yield
     finally:
         os.close(fd)  # closing releases the lock
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write `data` to a temporary file beside `path`, then rename it over `path`."""
-    fd, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as file:
-            file.write(data)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temp, path)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
 
 
 def _encode_mask_png(mask: np.ndarray) -> bytes:

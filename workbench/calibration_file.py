@@ -25,7 +25,6 @@ are computed from the rest (``cv2.stereoRectify``, see
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +34,7 @@ import numpy as np
 from freepath.errors import FreepathError, InvalidInputError
 from freepath.stereo import StereoCalibration
 
+from ._files import write_atomic
 from .errors import WorkbenchError
 
 __all__ = [
@@ -265,16 +265,7 @@ def write_calibration(
     if path.exists() and not overwrite:
         raise CalibrationFileExistsError(path)
     text = calibration_to_yaml(calibration, rms_px=rms_px)
-    descriptor, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
-    try:
-        with os.fdopen(descriptor, "w", encoding="utf-8") as file:
-            file.write(text)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    write_atomic(path, text.encode("utf-8"))
     return path
 
 

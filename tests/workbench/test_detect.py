@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import typer
 from typer.testing import CliRunner
 
 import freepath
@@ -25,7 +24,7 @@ from freepath.vdisparity import VDisparityParams
 from tests.conftest import data_path
 from workbench import cli, detect as detect_module, entities as ent
 from workbench.calibration_file import write_calibration
-from workbench.errors import UsageError, guard
+from workbench.errors import UsageError
 from workbench.rerun_log import CERTAINTY_SCALE, DISPARITY_SCALE, FreeClass, KeptClass, LineClass
 from workbench.session import SessionInfo, SessionReader, SessionWriter
 
@@ -37,18 +36,8 @@ METHODS = ("fuzzy", "linear", "vdisparity")
 runner = CliRunner()
 
 
-def _app() -> typer.Typer:
-    """The real CLI once it registers ``detect``; until then the same command in an app of its own."""
-    if "detect" in {command.name for command in cli.app.registered_commands}:
-        return cli.app
-    app = typer.Typer()
-    app.callback()(lambda: None)
-    app.command("detect")(guard(detect_module.detect))
-    return app
-
-
 def run(*args: object):
-    return runner.invoke(_app(), ["detect", *map(str, args)])
+    return runner.invoke(cli.app, ["detect", *map(str, args)])
 
 
 # -- sessions ------------------------------------------------------------------------------------
@@ -444,7 +433,7 @@ def test_a_missing_session_is_refused(tmp_path):
 
 
 def test_help_lists_the_options():
-    result = runner.invoke(_app(), ["detect", "--help"], env={"COLUMNS": "200"})  # no option name cut short
+    result = runner.invoke(cli.app, ["detect", "--help"], env={"COLUMNS": "200"})  # no option name cut short
     assert result.exit_code == 0, result.output
     options = ("--methods", "--frames", "--denoise", "--matcher", "--calibration", "--num-disparities", "--overwrite")
     for option in options:

@@ -12,7 +12,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import typer
 from typer.testing import CliRunner
 
 from freepath import synthetic
@@ -20,44 +19,23 @@ from freepath.stereo import StereoCalibration
 from tests.workbench.test_sources import SHAPE, avi_packets, jpeg_folders, mjpg_pair, textures, write_mjpg
 from workbench import cli, record as record_module
 from workbench.calibration_file import write_calibration
-from workbench.errors import guard
 from workbench.session import PARTIAL_SUFFIX, SessionReader, recover
 from workbench.sources import SourcePair, StereoSource
 
 REPO = Path(__file__).resolve().parents[2]
 
 
-def _app() -> typer.Typer:
-    """The real CLI once it registers ``record``; until then the same command in an app of its own."""
-    if "record" in {command.name for command in cli.app.registered_commands}:
-        return cli.app
-    app = typer.Typer()
-    app.callback()(lambda: None)
-    app.command("record")(guard(record_module.record))
-    return app
-
-
-# The same choice in a child process, which then runs the command line it is given.
+# A child process that runs the command line it is given.
 _CHILD = """
-import sys
 from workbench import cli
-if "record" in {command.name for command in cli.app.registered_commands}:
-    cli.app()
-else:
-    import typer
-    from workbench.errors import guard
-    from workbench.record import record
-    app = typer.Typer()
-    app.callback()(lambda: None)
-    app.command("record")(guard(record))
-    app()
+cli.app()
 """
 
 runner = CliRunner()
 
 
 def run(*args: str):
-    return runner.invoke(_app(), ["record", *map(str, args)])
+    return runner.invoke(cli.app, ["record", *map(str, args)])
 
 
 def frames_of(path: Path, *, decode: bool = False) -> list:
