@@ -79,6 +79,12 @@ class CalibrationFileExistsError(CalibrationFileError):
         super().__init__(path, "exists; pass --overwrite to replace it")
 
 
+class CalibrationMismatchError(WorkbenchError):
+    """A calibration is for another image size than the images it is used with."""
+
+    exit_code = 3
+
+
 @dataclass(frozen=True)
 class CalibrationFile:
     """A stereo calibration read from a file.

@@ -33,7 +33,7 @@ from freepath.units import PaperUnits
 from freepath.vdisparity import VDisparityParams
 
 from . import entities as ent
-from .calibration_file import read_calibration
+from .calibration_file import CalibrationMismatchError, read_calibration
 from .errors import UsageError, WorkbenchError
 from .options import parse_methods
 from .rerun_log import DetectLog, check_recording_path, recording_file
@@ -44,12 +44,6 @@ DEFAULT_METHODS = "fuzzy,linear,vdisparity"
 
 class NoCalibrationError(WorkbenchError):
     """The session has no calibration and none was given."""
-
-    exit_code = 3
-
-
-class CalibrationMismatchError(WorkbenchError):
-    """The calibration is for another image size than the session's."""
 
     exit_code = 3
 

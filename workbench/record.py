@@ -32,8 +32,8 @@ from rich.live import Live
 from rich.text import Text
 
 from . import __version__
-from .calibration_file import read_calibration
-from .errors import UsageError, WorkbenchError
+from .calibration_file import CalibrationMismatchError, read_calibration
+from .errors import UsageError
 from .options import parse_size
 from .session import PARTIAL_SUFFIX, ImageFormat, SessionInfo, SessionWriter, prepare_output
 from .sources import DEFAULT_FPS, SourceError, StereoSource, open_source
@@ -50,12 +50,6 @@ class OutputFormat(str, enum.Enum):
 
 
 _IMAGE_FORMATS = {OutputFormat.JPEG: ImageFormat.JPEG, OutputFormat.PNG: ImageFormat.PNG}
-
-
-class CalibrationMismatchError(WorkbenchError):
-    """The calibration is for another image size than the source delivers."""
-
-    exit_code = 3
 
 
 def record(
