@@ -15,6 +15,7 @@ def write_atomic(path: Path, data: bytes) -> None:
     """
     fd, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # mkstemp makes 0600; a new file should get the usual mode
         with os.fdopen(fd, "wb") as file:
             file.write(data)
             file.flush()
@@ -23,3 +24,9 @@ def write_atomic(path: Path, data: bytes) -> None:
     except BaseException:
         Path(temp).unlink(missing_ok=True)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
