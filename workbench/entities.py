@@ -69,3 +69,54 @@ VDISPARITY_GROUND_PROFILE = "/methods/vdisparity/ground_profile"
 def timing(stage: str) -> str:
     """``/timing/<stage>``: milliseconds the stage took on each frame (Scalars)."""
     return f"{TIMING}/{stage}"
+
+
+# --------------------------------------------------------------------------
+# ``workbench compare`` reports
+# --------------------------------------------------------------------------
+
+#: Timeline of a compare report: the frame's index within its own session
+#: (the ``frame`` timeline of a report is a running index over all sessions' frames).
+SESSION_FRAME_TIMELINE = "session_frame"
+
+COMPARE = "/compare"
+#: The left image of the compared frame (JPEG, as stored in the session, rectified).
+COMPARE_LEFT_IMAGE = "/compare/left"
+#: The ground truth: SegmentationImage, 0 not free, 1 free, 255 ignore.
+COMPARE_GROUND_TRUTH = "/compare/ground_truth"
+#: TextDocument naming the session stem and frame index of the current frame.
+COMPARE_FRAME_INFO = "/compare/frame_info"
+#: Static markdown TextDocument: the result tables and every parameter used.
+COMPARE_REPORT = "/compare/report"
+COMPARE_SUMMARY = "/compare/summary"
+METRICS = "/metrics"
+
+
+def entity_name(method: str) -> str:
+    """A method label as one entity path part: ``fuzzy:denoise`` -> ``fuzzy-denoise``."""
+    return method.replace(":", "-")
+
+
+def compare_method_root(method: str) -> str:
+    """``/compare/methods/<method>``: one compared method's masks."""
+    return f"{COMPARE}/methods/{entity_name(method)}"
+
+
+def compare_free(method: str) -> str:
+    """``/compare/methods/<method>/free``: SegmentationImage, 0 not free, 1 free, 2 outside roi."""
+    return f"{compare_method_root(method)}/free"
+
+
+def compare_errors(method: str) -> str:
+    """``/compare/methods/<method>/errors``: SegmentationImage of ignore/TP/FP/FN/TN classes."""
+    return f"{compare_method_root(method)}/errors"
+
+
+def compare_summary(metric: str) -> str:
+    """``/compare/summary/<metric>``: static BarChart, one bar per method (the mean over frames)."""
+    return f"{COMPARE_SUMMARY}/{metric}"
+
+
+def metric_series(metric: str, method: str) -> str:
+    """``/metrics/<metric>/<method>``: the per-frame value of one metric for one method (Scalars)."""
+    return f"{METRICS}/{metric}/{entity_name(method)}"

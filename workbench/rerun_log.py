@@ -515,3 +515,174 @@ def _profile_pieces(profile: np.ndarray, bins_per_px: float) -> list[np.ndarray]
     points = np.stack([profile[rows] * np.float32(bins_per_px) + 0.5, rows + 0.5], axis=1).astype(np.float32)
     pieces = np.split(points, np.flatnonzero(np.diff(rows) > 1) + 1)
     return [piece for piece in pieces if len(piece) > 1]  # a strip needs two points
+
+
+# --------------------------------------------------------------------------
+# ``workbench compare`` reports
+# --------------------------------------------------------------------------
+
+
+class ErrorClass(enum.IntEnum):
+    """Class ids of ``/compare/methods/<name>/errors`` (positive = free)."""
+
+    IGNORE = 0  # labelled 255: scored by no measure
+    TP = 1  # detected free, labelled free
+    FP = 2  # detected free, labelled not free
+    FN = 3  # not detected free, labelled free
+    TN = 4  # not detected free, labelled not free
+
+
+_ERROR_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=ErrorClass.IGNORE, label="ignore", color=(0, 0, 0, 0)),
+        rr.AnnotationInfo(id=ErrorClass.TP, label="TP", color=(40, 200, 90, 170)),
+        rr.AnnotationInfo(id=ErrorClass.FP, label="FP", color=(230, 60, 50, 200)),
+        rr.AnnotationInfo(id=ErrorClass.FN, label="FN", color=(255, 170, 0, 200)),
+        rr.AnnotationInfo(id=ErrorClass.TN, label="TN", color=(70, 70, 160, 120)),
+    ]
+)
+_TRUTH_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=0, label="not free", color=(230, 60, 50, 150)),
+        rr.AnnotationInfo(id=1, label="free", color=(40, 200, 90, 150)),
+        rr.AnnotationInfo(id=255, label="ignore", color=(0, 0, 0, 0)),
+    ]
+)
+
+
+def error_classes(free: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 :class:`ErrorClass` ids of a decision against labels.
+
+    Parameters
+    ----------
+    free : (H, W) bool ndarray
+        The detector's decision (True = free).
+    labels : (H, W) uint8 ndarray
+        0 = not free, 1 = free, 255 = ignore.
+    """
+    # TP 1, FN 3 for free labels; FP 2, TN 4 for not free: 1 + 2 * (not detected) + (label is not free)
+    classes = (1 + 2 * (~free).view(np.uint8) + (labels == 0).view(np.uint8)).astype(np.uint8)
+    classes[labels == 255] = ErrorClass.IGNORE
+    return classes
+
+
+def compare_blueprint(methods: Iterable[str], metrics: Iterable[str]) -> rrb.Blueprint:
+    """The default layout of a ``workbench compare`` report.
+
+    Left: the left image and the ground truth over it. Middle: one row per
+    method, its free mask and its error map, each over the left image.
+    Right: tabs of the per-frame metric series, of the summary bar charts,
+    and the markdown report.
+    """
+    methods, metrics = tuple(methods), tuple(metrics)
+    inputs = rrb.Vertical(
+        rrb.Spatial2DView(name="left", origin=ent.COMPARE_LEFT_IMAGE),
+        rrb.Spatial2DView(
+            name="ground truth", origin="/", contents=[ent.COMPARE_LEFT_IMAGE, ent.COMPARE_GROUND_TRUTH]
+        ),
+        rrb.TextDocumentView(name="frame", origin=ent.COMPARE_FRAME_INFO),
+        row_shares=[2, 2, 1],
+        name="frame",
+    )
+    rows = [
+        rrb.Horizontal(
+            rrb.Spatial2DView(name=f"{m}: free", origin="/", contents=[ent.COMPARE_LEFT_IMAGE, ent.compare_free(m)]),
+            rrb.Spatial2DView(
+                name=f"{m}: TP/FP/FN/TN", origin="/", contents=[ent.COMPARE_LEFT_IMAGE, ent.compare_errors(m)]
+            ),
+            name=m,
+        )
+        for m in methods
+    ]
+    series = rrb.Tabs(*(rrb.TimeSeriesView(name=k, origin=f"{ent.METRICS}/{k}") for k in metrics), name="per frame")
+    bars = rrb.Tabs(*(rrb.BarChartView(name=f"mean {k}", origin=ent.compare_summary(k)) for k in metrics), name="means")
+    right = rrb.Vertical(series, bars, rrb.TextDocumentView(name="report", origin=ent.COMPARE_REPORT), name="results")
+    return rrb.Blueprint(
+        rrb.Horizontal(inputs, rrb.Vertical(*rows, name="methods"), right, column_shares=[1, 2, 1.5]),
+        rrb.TimePanel(timeline=ent.FRAME_TIMELINE),
+        collapse_panels=False,
+    )
+
+
+class CompareLog:
+    """The logging of ``workbench compare``: legends once, each scored frame, then the summary.
+
+    Parameters
+    ----------
+    rec : rerun.RecordingStream
+        From :func:`recording_file`.
+    methods : sequence of str
+        Method labels as compared (``fuzzy``, ``fuzzy:denoise``...).
+    metrics : sequence of str
+        The per-frame measures logged as series and bar charts.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, *, methods: Iterable[str], metrics: Iterable[str]) -> None:
+        self.rec = rec
+        self.methods = tuple(methods)
+        self.metrics = tuple(metrics)
+        rec.send_blueprint(compare_blueprint(self.methods, self.metrics))
+        rec.log(ent.COMPARE_GROUND_TRUTH, _TRUTH_CONTEXT, static=True)
+        for method in self.methods:
+            rec.log(ent.compare_free(method), _FREE_CONTEXT, static=True)
+            rec.log(ent.compare_errors(method), _ERROR_CONTEXT, static=True)
+            for key in self.metrics:
+                rec.log(ent.metric_series(key, method), rr.SeriesLines(names=[method]), static=True)
+
+    def log_frame(
+        self,
+        position: int,
+        *,
+        session: str,
+        frame: int,
+        left_jpeg: bytes,
+        labels: np.ndarray,
+        free_classes: Mapping[str, np.ndarray],
+        values: Mapping[str, Mapping[str, float]],
+    ) -> None:
+        """One scored frame.
+
+        Parameters
+        ----------
+        position : int
+            Running index over all compared frames (the ``frame`` timeline).
+        session : str
+            The session's stem; `frame` is the index in it (``session_frame``).
+        left_jpeg : bytes
+            The rectified left image, JPEG.
+        labels : (H, W) uint8 ndarray
+            Ground truth, 0 / 1 / 255.
+        free_classes : mapping of method to (H, W) uint8 ndarray
+            :class:`FreeClass` ids of each method's decision.
+        values : mapping of method to mapping of metric to float
+            The frame's measures; NaN ones are not logged (a gap in the series).
+        """
+        rec = self.rec
+        rec.set_time(ent.FRAME_TIMELINE, sequence=int(position))
+        rec.set_time(ent.SESSION_FRAME_TIMELINE, sequence=int(frame))
+        rec.log(ent.COMPARE_FRAME_INFO, rr.TextDocument(f"session **{session}**, frame {frame}", media_type="text/markdown"))
+        rec.log(ent.COMPARE_LEFT_IMAGE, rr.EncodedImage(contents=left_jpeg, media_type="image/jpeg"))
+        rec.log(ent.COMPARE_GROUND_TRUTH, rr.SegmentationImage(labels))
+        for method in self.methods:
+            classes = free_classes[method]
+            rec.log(ent.compare_free(method), rr.SegmentationImage(classes))
+            rec.log(ent.compare_errors(method), rr.SegmentationImage(error_classes(classes == FreeClass.FREE, labels)))
+            for key in self.metrics:
+                value = float(values[method][key])
+                if np.isfinite(value):
+                    rec.log(ent.metric_series(key, method), rr.Scalars(value))
+
+    def log_summary(self, means: Mapping[str, Mapping[str, float]], *, report_markdown: str) -> None:
+        """Static bar charts (one bar per method, in order; NaN as 0) and the markdown report."""
+        for key in self.metrics:
+            bars = np.array([means[m][key] for m in self.methods], dtype=np.float64)
+            self.rec.log(ent.compare_summary(key), rr.BarChart(np.nan_to_num(bars, nan=0.0)), static=True)
+        self.rec.log(ent.COMPARE_REPORT, rr.TextDocument(report_markdown, media_type="text/markdown"), static=True)
+
+
+def jpeg_bytes(image: np.ndarray) -> bytes:
+    """uint8 (H, W) grey or (H, W, 3) BGR image as JPEG bytes (quality :data:`JPEG_QUALITY`)."""
+    done, buffer = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not done:
+        raise ValueError(f"OpenCV could not JPEG-encode a {image.dtype} image of shape {image.shape}")
+    return buffer.tobytes()
