@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from . import __version__, calibrate, demo, detect, importing, info, record, recover
+from . import __version__, calibrate, compare, demo, detect, importing, info, record, recover
 from .errors import guard
 
 app = typer.Typer(
@@ -33,6 +33,7 @@ app.command("demo")(guard(demo.demo))
 app.command("record")(guard(record.record))
 app.command("calibrate")(guard(calibrate.calibrate))
 app.command("detect")(guard(detect.detect))
+app.command("compare")(guard(compare.compare))
 app.command("info")(guard(info.info))
 app.command("recover")(guard(recover.recover))
 

@@ -1,0 +1,300 @@
+"""``workbench compare``: metrics against a hand count, parallel = serial, outputs, the report, bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import subprocess
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+import freepath
+from freepath import metrics, synthetic
+from freepath.stereo import StereoParams, rectification_maps, rectify
+from tests.conftest import data_path
+from tests.workbench.test_detect import rig_calibration
+from workbench import cli, entities as ent
+from workbench.annotations import AnnotationStore, FrameStatus
+from workbench.compare import CSV_FIELDS, _Task, _chunks
+from workbench.detect import rig_params
+from workbench.rerun_log import ErrorClass
+from workbench.session import SessionInfo, SessionReader, SessionWriter
+
+SHAPE = (240, 320)
+N_FRAMES = 3
+START_NS = 1_700_000_000_000_000_000
+NUM_DISPARITIES = 64
+HEIGHT_M = synthetic.Rig(shape=SHAPE).height_m
+COMMON = ("--num-disparities", NUM_DISPARITIES, "--camera-height-m", HEIGHT_M)
+
+runner = CliRunner()
+
+
+def run(*args: object):
+    return runner.invoke(cli.app, ["compare", *map(str, args)])
+
+
+def write_session(path: Path, root: Path, *, n_frames: int = N_FRAMES, rng: int = 0, calibration: bool = True,
+                  status: FrameStatus = FrameStatus.IMPORTED) -> list[np.ndarray]:
+    """A synthetic walk as a session, its exact labels in the store; returns the labels."""
+    rig = synthetic.Rig(shape=SHAPE)
+    info = SessionInfo(rig="synthetic", image_shape=SHAPE, fps=30.0, start_time_ns=START_NS)
+    walk = list(synthetic.walk(synthetic.default_world(), rig, n_frames, supersample=1, noise_grey=1.0, rng=rng))
+    with SessionWriter(path, info=info, calibration=rig_calibration(rig) if calibration else None) as writer:
+        for frame in walk:
+            time_ns = START_NS + frame.time_ns
+            writer.write_frame(frame.index, frame.left, frame.right, left_time_ns=time_ns, right_time_ns=time_ns + 1000)
+    store = AnnotationStore.for_session(root, path)
+    for frame in walk:
+        store.write(frame.index, frame.labels, status=status, capture_time_ns=START_NS + frame.time_ns)
+    return [frame.labels for frame in walk]
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("compare")
+    labels = write_session(folder / "walk.mcap", folder / "ann")
+    return folder, labels
+
+
+@pytest.fixture(scope="module")
+def serial(world):
+    """A serial and a two-worker run of four methods, shared by the tests that read them."""
+    folder, _ = world
+    out = {}
+    for workers in (1, 2):
+        result = run(folder / "walk.mcap", "--annotations", folder / "ann", "--methods", "fuzzy,linear,vdisparity,fuzzy:denoise",
+                     "-o", folder / f"w{workers}.rrd", "--json", folder / f"w{workers}.json", "--csv", folder / f"w{workers}.csv",
+                     "--workers", workers, *COMMON)
+        assert result.exit_code == 0, result.output
+        out[workers] = result
+    return folder
+
+
+def expected_counts(session: Path, labels: list[np.ndarray]):
+    """TP, FP, FN, TN per frame of each method, by freepath on the same disparity, counted with numpy;
+    and each method's KITTI curve over the frames' float certainties (freepath.metrics.curve)."""
+    reader = SessionReader(session)
+    params = rig_params(baseline_m=reader.calibration.baseline_m, height_m=HEIGHT_M, num_disparities=NUM_DISPARITIES)
+    maps = rectification_maps(reader.calibration)
+    counts = {"fuzzy": [], "linear": [], "vdisparity": [], "fuzzy:denoise": []}
+    certainties = {label: [] for label in counts}
+    for frame, truth in zip(reader.frames(), labels):
+        left, right = rectify(maps, frame.left, frame.right)
+        disparity = freepath.compute_disparity(left, right, params=StereoParams(num_disparities=NUM_DISPARITIES))
+        denoised = freepath.remove_noise(disparity, params=params.denoise)
+        for label, name, disp in (("fuzzy", "fuzzy", disparity), ("linear", "linear", disparity),
+                                  ("vdisparity", "vdisparity", disparity), ("fuzzy:denoise", "fuzzy", denoised)):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", freepath.FreepathWarning)
+                result = freepath.detect(name, disp, params=params.for_method(name), image=left)
+            free = result.free & result.roi
+            certainties[label].append(result.certainty)
+            counts[label].append((
+                int(np.sum(free & (truth == 1))), int(np.sum(free & (truth == 0))),
+                int(np.sum(~free & (truth == 1))), int(np.sum(~free & (truth == 0))),
+            ))
+    curves = {label: metrics.curve(maps_, labels) for label, maps_ in certainties.items()}
+    return counts, curves
+
+
+# -- metrics -------------------------------------------------------------------------------------
+
+
+def test_metrics_equal_a_direct_count_on_the_same_disparity(world, serial):
+    folder, labels = world
+    document = json.loads((folder / "w1.json").read_text())
+    assert document["sessions"] == ["walk"] and document["frames"] == N_FRAMES
+    counts, curves = expected_counts(folder / "walk.mcap", labels)
+    for label, frames in counts.items():
+        per_frame = document["methods"][label]["per_frame"]
+        assert [(f["session"], f["frame"]) for f in per_frame] == [("walk", i) for i in range(N_FRAMES)]
+        assert [(f["tp"], f["fp"], f["fn"], f["tn"]) for f in per_frame] == frames
+        for f, (tp, fp, fn, tn) in zip(per_frame, frames):
+            assert f["accuracy"] == pytest.approx((tp + tn) / (tp + fp + fn + tn))
+            assert f["iou"] == pytest.approx(tp / (tp + fp + fn))
+        ious = [f["iou"] for f in per_frame]
+        block = document["methods"][label]
+        assert block["mean"]["iou"] == pytest.approx(np.mean(ious))
+        assert block["min"]["iou"] == min(ious) and block["max"]["iou"] == max(ious)
+        assert block["maxf"] == curves[label].max_f and block["ap"] == curves[label].average_precision
+
+
+def test_two_workers_give_the_same_json_as_one(serial):
+    assert (serial / "w1.json").read_text() == (serial / "w2.json").read_text()
+    assert (serial / "w1.csv").read_text() == (serial / "w2.csv").read_text()
+
+
+def test_frames_are_cut_in_ordered_chunks_for_the_workers():
+    sessions = [_Task("a.mcap", 0, (0, 1, 2)), _Task("b.mcap", 1, tuple(range(20)))]
+    chunks = _chunks(sessions, workers=2)
+    assert all(len(c.frames) <= 4 for c in chunks) and len(chunks) >= 4
+    assert [(c.session_position, f) for c in chunks for f in c.frames] == [(0, 0), (0, 1), (0, 2)] + [(1, i) for i in range(20)]
+    assert len(_chunks(sessions[:1], workers=2)) == 3  # the three frames of the serial/parallel test: one per chunk
+
+
+def test_csv_has_a_row_per_frame_and_method(serial):
+    with open(serial / "w1.csv", newline="") as file:
+        rows = list(csv.DictReader(file))
+    assert tuple(rows[0]) == CSV_FIELDS
+    assert len(rows) == N_FRAMES * 4
+    assert {(r["frame"], r["method"]) for r in rows} == {
+        (str(i), m) for i in range(N_FRAMES) for m in ("fuzzy", "linear", "vdisparity", "fuzzy:denoise")
+    }
+
+
+def test_the_terminal_table_has_the_papers_rows(world):
+    folder, _ = world
+    result = run(folder / "walk.mcap", "--annotations", folder / "ann", "--methods", "linear,vdisparity",
+                 "-o", folder / "table.rrd", *COMMON)
+    assert result.exit_code == 0, result.output
+    for word in ("iou", "mean", "min", "max", "maxf", "ap", "linear", "vdisparity"):
+        assert word in result.output
+
+
+def test_several_sessions_aggregate_per_session_and_overall(tmp_path):
+    root = tmp_path / "ann"
+    write_session(tmp_path / "a.mcap", root, n_frames=2, rng=1)
+    write_session(tmp_path / "b.mcap", root, n_frames=3, rng=2)
+    result = run(tmp_path / "a.mcap", tmp_path / "b.mcap", "--annotations", root, "--methods", "linear",
+                 "-o", tmp_path / "r.rrd", "--json", tmp_path / "m.json", *COMMON)
+    assert result.exit_code == 0, result.output
+    document = json.loads((tmp_path / "m.json").read_text())
+    assert document["sessions"] == ["a", "b"] and document["frames"] == 5
+    per_frame = document["methods"]["linear"]["per_frame"]
+    assert [(f["session"], f["frame"]) for f in per_frame] == [("a", 0), ("a", 1), ("b", 0), ("b", 1), ("b", 2)]
+    for stem in ("a", "b"):
+        values = [f["accuracy"] for f in per_frame if f["session"] == stem]
+        block = document["per_session"][stem]["linear"]
+        assert block["frames"] == len(values) and block["mean"]["accuracy"] == pytest.approx(np.mean(values))
+        assert block["max"]["accuracy"] == max(values)
+    every = [f["accuracy"] for f in per_frame]
+    assert document["methods"]["linear"]["mean"]["accuracy"] == pytest.approx(np.mean(every))
+
+
+def test_proposals_count_only_when_asked(tmp_path):
+    write_session(tmp_path / "p.mcap", tmp_path / "ann", n_frames=2, status=FrameStatus.PROPOSED)
+    refused = run(tmp_path / "p.mcap", "--annotations", tmp_path / "ann", "-o", tmp_path / "r.rrd", *COMMON)
+    assert refused.exit_code != 0 and "no ground truth" in refused.output and "workbench import kitti" in refused.output
+    taken = run(tmp_path / "p.mcap", "--annotations", tmp_path / "ann", "-o", tmp_path / "r.rrd", "--methods", "linear",
+                "--include-proposals", "--json", tmp_path / "m.json", *COMMON)
+    assert taken.exit_code == 0, taken.output
+    assert json.loads((tmp_path / "m.json").read_text())["frames"] == 2
+
+
+# -- the report ----------------------------------------------------------------------------------
+
+
+def test_the_report_verifies_and_holds_every_part(world, serial):
+    folder, labels = world
+    rerun = shutil.which("rerun")
+    if rerun is not None:
+        verified = subprocess.run([rerun, "rrd", "verify", str(serial / "w1.rrd")], capture_output=True, text=True)
+        assert verified.returncode == 0, verified.stderr
+    from rerun.chunk import RrdReader
+
+    temporal, static, errors = set(), set(), {}
+    reader = RrdReader(serial / "w1.rrd")
+    assert len(reader.blueprints()) == 1
+    for chunk in reader.stream():
+        (static if chunk.is_static else temporal).add(chunk.entity_path)
+        batch = chunk.to_record_batch()
+        if chunk.entity_path == ent.compare_errors("linear") and not chunk.is_static:
+            frames = batch.column(ent.FRAME_TIMELINE).to_pylist()
+            for frame, cell in zip(frames, batch.column("SegmentationImage:buffer").to_pylist()):
+                errors[frame] = np.frombuffer(bytes(cell[0]), np.uint8).reshape(SHAPE)
+    for method in ("fuzzy", "linear", "vdisparity", "fuzzy:denoise"):
+        assert {ent.compare_free(method), ent.compare_errors(method)} <= temporal
+        assert ent.metric_series("iou", method) in temporal
+    assert {ent.COMPARE_LEFT_IMAGE, ent.COMPARE_GROUND_TRUTH} <= temporal
+    assert ent.COMPARE_REPORT in static and {ent.compare_summary(k) for k in metrics.METRIC_KEYS} <= static
+    assert "/compare/methods/fuzzy-denoise/errors" in temporal
+    # the logged error maps hold the JSON's counts, and ignore exactly where the labels do
+    document = json.loads((serial / "w1.json").read_text())
+    assert sorted(errors) == list(range(N_FRAMES))
+    for entry, truth in zip(document["methods"]["linear"]["per_frame"], labels):
+        classes = errors[entry["frame"]]
+        assert np.array_equal(classes == ErrorClass.IGNORE, truth == 255)
+        assert [int(np.sum(classes == c)) for c in (ErrorClass.TP, ErrorClass.FP, ErrorClass.FN, ErrorClass.TN)] == [
+            entry["tp"], entry["fp"], entry["fn"], entry["tn"]
+        ]
+
+
+# -- bad input -----------------------------------------------------------------------------------
+
+
+def assert_refused(result, *words):
+    assert result.exit_code != 0, result.output
+    assert "Traceback" not in result.output and result.exception is None or isinstance(result.exception, SystemExit)
+    for word in words:
+        assert word in result.output, result.output
+
+
+def test_no_annotations_says_where_it_looked_and_how_to_make_them(world, tmp_path):
+    folder, _ = world
+    result = run(folder / "walk.mcap", "--annotations", tmp_path / "empty", "-o", tmp_path / "r.rrd", *COMMON)
+    assert_refused(result, "no ground truth", str(tmp_path / "empty" / "walk"), "workbench import kitti", "workbench annotate")
+    assert not (tmp_path / "r.rrd").exists()
+
+
+def test_unknown_method_lists_the_known(world, tmp_path):
+    folder, _ = world
+    result = run(folder / "walk.mcap", "--annotations", folder / "ann", "--methods", "fuzzy,nope", "-o", tmp_path / "r.rrd")
+    assert_refused(result, "nope", "fuzzy", "linear", "vdisparity")
+    bad_variant = run(folder / "walk.mcap", "--annotations", folder / "ann", "--methods", "fuzzy:blur", "-o", tmp_path / "r.rrd")
+    assert_refused(bad_variant, "fuzzy:blur", "denoise")
+
+
+def test_ground_truth_of_another_size_is_refused(tmp_path):
+    write_session(tmp_path / "s.mcap", tmp_path / "ann", n_frames=1)
+    AnnotationStore(tmp_path / "ann", "s").write(0, np.zeros((10, 12), np.uint8), status="edited", capture_time_ns=0)
+    result = run(tmp_path / "s.mcap", "--annotations", tmp_path / "ann", "-o", tmp_path / "r.rrd", *COMMON)
+    assert_refused(result, "000000.png", "12x10", "320x240")
+
+
+def test_a_session_without_calibration_points_to_the_option(tmp_path):
+    write_session(tmp_path / "bare.mcap", tmp_path / "ann", n_frames=1, calibration=False)
+    result = run(tmp_path / "bare.mcap", "--annotations", tmp_path / "ann", "-o", tmp_path / "r.rrd", *COMMON)
+    assert_refused(result, "no stereo calibration", "--calibration")
+
+
+def test_an_empty_session_is_refused(tmp_path):
+    info = SessionInfo(rig="synthetic", image_shape=SHAPE, fps=30.0, start_time_ns=START_NS)
+    with SessionWriter(tmp_path / "empty.mcap", info=info, calibration=rig_calibration(synthetic.Rig(shape=SHAPE))):
+        pass
+    result = run(tmp_path / "empty.mcap", "--annotations", tmp_path / "ann", "-o", tmp_path / "r.rrd", *COMMON)
+    assert_refused(result, "no frames")
+
+
+def test_existing_outputs_are_kept_without_overwrite(world, serial, tmp_path):
+    folder, _ = world
+    (tmp_path / "m.json").write_text("keep")
+    result = run(folder / "walk.mcap", "--annotations", folder / "ann", "-o", tmp_path / "r.rrd",
+                 "--json", tmp_path / "m.json", *COMMON)
+    assert_refused(result, "m.json", "--overwrite")
+    assert (tmp_path / "m.json").read_text() == "keep" and not (tmp_path / "r.rrd").exists()
+    again = run(folder / "walk.mcap", "--annotations", folder / "ann", "-o", serial / "w1.rrd", *COMMON)
+    assert_refused(again, "w1.rrd", "--overwrite")
+
+
+# -- real data -----------------------------------------------------------------------------------
+
+
+def test_kitti_training_frames_give_plausible_metrics(tmp_path):
+    root = data_path("kitti_road_train")
+    imported = runner.invoke(cli.app, ["import", "kitti", str(root), "-o", str(tmp_path / "kitti.mcap"),
+                                       "--annotations", str(tmp_path / "ann")])
+    assert imported.exit_code == 0, imported.output
+    result = run(tmp_path / "kitti.mcap", "--annotations", tmp_path / "ann", "-o", tmp_path / "k.rrd",
+                 "--json", tmp_path / "k.json", "--camera-height-m", 1.65, "--workers", 2)
+    assert result.exit_code == 0, result.output
+    document = json.loads((tmp_path / "k.json").read_text())
+    assert document["frames"] == 28
+    for name, block in document["methods"].items():
+        assert 0 < block["mean"]["iou"] < 1 and block["mean"]["accuracy"] > 0.5, (name, block["mean"])
+        assert 0 < block["maxf"] < 1 and 0 < block["ap"] < 1, name

@@ -1,0 +1,600 @@
+"""``workbench compare``: score detectors against the ground truth of one or more sessions.
+
+Every frame with ground truth in ``ROOT/<session stem>/`` is run through the
+pipeline of ``workbench detect`` (rectification, disparity, denoising mask)
+and each method; its decision is scored with :mod:`freepath.metrics` over the
+frame's labelled pixels (label 255 ignored). The frames may run in parallel
+processes (``--workers``); the results are put back in (session, frame)
+order, so a parallel run gives the same numbers as a serial one. Only small
+data comes back from a worker (metrics, the labels, each method's free mask
+and certainty as uint8, the left image as JPEG) and the report (.rrd) is
+written by the parent alone. See docs/compare.md.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import contextlib
+import csv
+import io
+import json
+import math
+import multiprocessing
+import time
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+import freepath
+from freepath import metrics
+from freepath.errors import FreepathWarning
+from freepath.stereo import Matcher, StereoParams, rectification_maps
+
+from . import detect as detect_module
+from ._files import write_atomic
+from .annotations import AnnotationStore, FrameStatus
+from .detect import EmptySessionError, Pipeline, rig_params
+from .errors import UsageError, WorkbenchError
+from .rerun_log import CompareLog, FreeClass, check_recording_path, jpeg_bytes, recording_file
+from .session import SessionReader
+
+DEFAULT_METHODS = "fuzzy,linear,vdisparity"
+DENOISE_SUFFIX = "denoise"
+METRIC_KEYS = metrics.METRIC_KEYS
+LOWER_IS_BETTER = frozenset({"mse", "fpr", "fnr"})
+#: Annotation statuses that count as ground truth (``proposed`` only with --include-proposals).
+TRUTH_STATUSES = (FrameStatus.IMPORTED, FrameStatus.REVIEWED, FrameStatus.EDITED)
+#: Frames per task sent to a worker process.
+CHUNK_FRAMES = 4
+
+
+class NoAnnotationsError(WorkbenchError):
+    """A session has no frame with ground truth in the annotation store."""
+
+    exit_code = 3
+
+
+class GroundTruthShapeError(WorkbenchError):
+    """A ground-truth mask is not the size of the session's frames."""
+
+    exit_code = 3
+
+
+class MissingFrameError(WorkbenchError):
+    """The ground truth names a frame the session does not have."""
+
+    exit_code = 3
+
+
+class OutputExistsError(WorkbenchError):
+    """An output file exists and --overwrite was not given."""
+
+    exit_code = 4
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(f"{path} exists; pass --overwrite to replace it")
+
+
+# --------------------------------------------------------------------------
+# What is compared
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One compared method: a registered detector, on the raw or the denoised disparity.
+
+    Attributes
+    ----------
+    label : str
+        As given and reported: ``fuzzy`` or ``fuzzy:denoise``.
+    base : str
+        The registered detector name.
+    denoise : bool
+        Run it on the denoised disparity (the fuzzy paper's Table 1).
+    """
+
+    label: str
+    base: str
+    denoise: bool
+
+
+def parse_method_specs(text: str, *, option: str = "--methods") -> tuple[MethodSpec, ...]:
+    """``"fuzzy,fuzzy:denoise"`` to method specs; unknown detectors list the known ones."""
+    specs = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        base, _, variant = part.partition(":")
+        if variant not in ("", DENOISE_SUFFIX):
+            raise UsageError(option, f"NAME or NAME:{DENOISE_SUFFIX} for each method", part)
+        freepath.get_method(base.strip())  # raises UnknownMethodError naming the known detectors
+        specs.append(MethodSpec(label=part if variant else base.strip(), base=base.strip(), denoise=bool(variant)))
+    if not specs:
+        raise UsageError(option, f"a comma-separated list of {', '.join(freepath.method_names())}", text)
+    if len({s.label for s in specs}) != len(specs):
+        raise UsageError(option, "each method once", text)
+    return tuple(specs)
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything a worker needs to process frames the same way as the parent would."""
+
+    specs: tuple[MethodSpec, ...]
+    matcher: Matcher
+    num_disparities: int
+    camera_height_m: float
+    calibration_path: str | None
+    annotations_root: str
+
+
+@dataclass(frozen=True)
+class _Task:
+    """A chunk of frames of one session, processed by one worker call."""
+
+    session_path: str
+    session_position: int
+    frames: tuple[int, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class FrameOutcome:
+    """What a worker returns for one frame (small: uint8 masks and numbers).
+
+    Attributes
+    ----------
+    session_position : int
+        Position of the session on the command line.
+    frame : int
+        Frame index in the session.
+    labels : (H, W) uint8 ndarray
+        The ground truth.
+    left_jpeg : bytes
+        The rectified left image.
+    free_classes : dict of str to (H, W) uint8 ndarray
+        Per method label, :class:`~workbench.rerun_log.FreeClass` ids.
+    histograms : dict of str to (2, 256) int64 ndarray
+        Per method label, the frame's pixels labelled free (row 0) and not
+        free (row 1) in each certainty bin of the KITTI curve; summed over
+        frames they give the pooled curve exactly.
+    metrics : dict of str to FrameMetrics
+    """
+
+    session_position: int
+    frame: int
+    labels: np.ndarray
+    left_jpeg: bytes
+    free_classes: dict[str, np.ndarray]
+    histograms: dict[str, np.ndarray]
+    metrics: dict[str, metrics.FrameMetrics]
+
+
+# --------------------------------------------------------------------------
+# The command
+# --------------------------------------------------------------------------
+
+
+def compare(
+    sessions: list[Path] = typer.Argument(..., help="Sessions to score (.mcap), e.g. recordings/kitti.mcap."),
+    output: Path = typer.Option(..., "-o", "--output", help="Rerun report to write, e.g. reports/kitti.rrd."),
+    methods: str = typer.Option(
+        DEFAULT_METHODS, "--methods", help="Methods, comma-separated; NAME:denoise runs NAME on the denoised disparity."
+    ),
+    annotations: Path = typer.Option(Path("annotations"), "--annotations", help="Root of the annotation store."),
+    json_path: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON (docs/compare.md)."),
+    csv_path: Path | None = typer.Option(None, "--csv", help="Write one row per frame and method as CSV."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Processes that score frames in parallel."),
+    include_proposals: bool = typer.Option(
+        False, "--include-proposals", help="Also score frames whose mask is only a detector's proposal."
+    ),
+    matcher: Matcher = typer.Option(Matcher.SGBM, "--matcher", case_sensitive=False, help="Disparity matcher."),
+    calibration: Path | None = typer.Option(
+        None, "--calibration", help="Stereo calibration file (OpenCV YAML) for every session; default: each session's own."
+    ),
+    num_disparities: int = typer.Option(
+        128, "--num-disparities", min=16, help="Disparity range of the matcher, px, a multiple of 16."
+    ),
+    camera_height_m: float = typer.Option(
+        1.5, "--camera-height-m", help="Height of the cameras above the ground, m (the v-disparity ground slope)."
+    ),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the output files if they exist."),
+) -> None:
+    """Score detectors against the ground truth of sessions: tables, a Rerun report, JSON and CSV.
+
+    Every frame with ground truth (imported, reviewed or edited) in
+    ANNOTATIONS/<session stem>/ is scored over its labelled pixels. Open the
+    report with `rerun OUTPUT.rrd`. See docs/compare.md.
+    """
+    specs = parse_method_specs(methods)
+    if not (np.isfinite(camera_height_m) and camera_height_m > 0):
+        raise UsageError("--camera-height-m", "a height in metres > 0", camera_height_m)
+    output = check_recording_path(output, overwrite=overwrite)
+    for path in (json_path, csv_path):
+        if path is not None and path.exists() and not overwrite:
+            raise OutputExistsError(path)
+    settings = Settings(
+        specs=specs, matcher=matcher, num_disparities=num_disparities, camera_height_m=camera_height_m,
+        calibration_path=None if calibration is None else str(calibration), annotations_root=str(annotations),
+    )
+    statuses = TRUTH_STATUSES + ((FrameStatus.PROPOSED,) if include_proposals else ())
+    planned, stems = _plan(sessions, settings, statuses)
+    tasks = _chunks(planned, workers=workers)
+    total = sum(len(task.frames) for task in tasks)
+    began = time.perf_counter()
+    with recording_file(output, overwrite=overwrite, name="compare") as rec:
+        log = CompareLog(rec, methods=[s.label for s in specs], metrics=METRIC_KEYS)
+        results = _collect(_outcomes(tasks, settings, workers=workers), stems, specs, log, total=total)
+        log.log_summary(results.means(), report_markdown=report_markdown(results, settings, sessions))
+    document = results.to_json()
+    if json_path is not None:
+        write_atomic(json_path, (json.dumps(document, indent=1, allow_nan=False) + "\n").encode("utf-8"))
+    if csv_path is not None:
+        write_atomic(csv_path, _csv_text(document).encode("utf-8"))
+    _print_tables(results)
+    seconds = time.perf_counter() - began
+    typer.echo(
+        f"wrote {output}: {total} frame(s) of {len(stems)} session(s), {len(specs)} method(s), {seconds:.1f} s"
+        + "".join(f"; {p}" for p in (json_path, csv_path) if p is not None)
+    )
+
+
+# --------------------------------------------------------------------------
+# Planning: sessions, calibrations and ground truth checked before any work
+# --------------------------------------------------------------------------
+
+
+def _plan(
+    sessions: Sequence[Path], settings: Settings, statuses: tuple[FrameStatus, ...]
+) -> tuple[list[_Task], list[str]]:
+    """Every session's frames to score (one task per session, in order), and each session's stem."""
+    tasks, stems = [], []
+    calibration = None if settings.calibration_path is None else Path(settings.calibration_path)
+    for position, path in enumerate(sessions):
+        reader = SessionReader(path)
+        calib = detect_module._calibration(reader, calibration)
+        indices = {frame.index for frame in reader.frames(decode=False)}
+        if not indices:
+            raise EmptySessionError(f"{reader.path} has no frames")
+        store = AnnotationStore.for_session(settings.annotations_root, path)
+        frames = [r.index for r in store.frames() if r.status in statuses]
+        if not frames:
+            wanted = ", ".join(s.value for s in statuses)
+            raise NoAnnotationsError(
+                f"no ground truth for {path} in {store.folder} (frames with status {wanted}); make it with "
+                f"`workbench import kitti DATASET -o {path} --annotations {settings.annotations_root}` "
+                f"or `workbench annotate {path}`"
+            )
+        missing = sorted(set(frames) - indices)
+        if missing:
+            raise MissingFrameError(f"{store.folder} has ground truth of frame {missing[0]}, which {path} does not have")
+        for index in frames:
+            shape = store.read_mask(index).shape
+            if shape != calib.image_shape:
+                raise GroundTruthShapeError(
+                    f"{store.mask_path(index)} is {shape[1]}x{shape[0]}; the frames of {path} are "
+                    f"{calib.image_shape[1]}x{calib.image_shape[0]}"
+                )
+        stems.append(store.session_stem)
+        tasks.append(_Task(str(path), position, tuple(frames)))
+    if len(set(stems)) != len(stems):
+        raise UsageError("SESSIONS", "sessions with different stems (their annotation folders)", ", ".join(stems))
+    return tasks, stems
+
+
+def _chunks(sessions: list[_Task], *, workers: int) -> list[_Task]:
+    """Each session's frames cut in chunks of at most CHUNK_FRAMES, smaller when there are few frames
+    so that every worker gets some (two chunks per worker at least)."""
+    total = sum(len(task.frames) for task in sessions)
+    size = max(1, min(CHUNK_FRAMES, total // (2 * workers)))
+    return [
+        _Task(task.session_path, task.session_position, task.frames[i : i + size])
+        for task in sessions
+        for i in range(0, len(task.frames), size)
+    ]
+
+
+# --------------------------------------------------------------------------
+# Scoring frames (in the worker processes, or in this one)
+# --------------------------------------------------------------------------
+
+
+def _score_chunk(task: _Task, settings: Settings) -> list[FrameOutcome]:
+    """Score a chunk of frames of one session; runs in a worker process."""
+    reader = SessionReader(task.session_path)
+    calibration = None if settings.calibration_path is None else Path(settings.calibration_path)
+    calib = detect_module._calibration(reader, calibration)
+    params = rig_params(
+        baseline_m=calib.baseline_m, height_m=settings.camera_height_m, num_disparities=settings.num_disparities
+    )
+    stereo = StereoParams(matcher=settings.matcher, num_disparities=settings.num_disparities)
+    pipeline = Pipeline(maps=rectification_maps(calib), stereo=stereo, methods=(), params=params, apply_denoise=False)
+    store = AnnotationStore.for_session(settings.annotations_root, task.session_path)
+    wanted = set(task.frames)
+    outcomes = []
+    for frame in reader.frames(start=min(task.frames), stop=max(task.frames) + 1):
+        if frame.index in wanted:
+            outcomes.append(_score_frame(pipeline, frame, store.read_mask(frame.index), task, settings))
+    return outcomes
+
+
+def _score_frame(pipeline: Pipeline, frame, labels: np.ndarray, task: _Task, settings: Settings) -> FrameOutcome:
+    with warnings.catch_warnings():
+        # a detector that finds nothing, a frame without labelled pixels: their NaNs are the answer
+        warnings.simplefilter("ignore", FreepathWarning)
+        products = pipeline.process(frame)
+        denoised = np.where(products.kept, products.disparity, np.float32(np.nan))
+        grey = detect_module._grey(products.left)
+        free_classes, histograms, scores = {}, {}, {}
+        for spec in settings.specs:
+            disparity = denoised if spec.denoise else products.disparity
+            result = freepath.detect(spec.base, disparity, params=pipeline.params.for_method(spec.base), image=grey)
+            free = result.free & result.roi  # outside its roi a method says nothing is free
+            scores[spec.label] = metrics.frame_metrics(result.certainty, labels, free=free)
+            free_classes[spec.label] = np.where(result.roi, free.view(np.uint8), np.uint8(FreeClass.OUTSIDE_ROI))
+            histograms[spec.label] = frame_histograms(result.certainty, labels)
+    return FrameOutcome(
+        session_position=task.session_position, frame=frame.index, labels=labels,
+        left_jpeg=jpeg_bytes(products.left), free_classes=free_classes, histograms=histograms, metrics=scores,
+    )
+
+
+def frame_histograms(certainty: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(2, 256) int64: pixels labelled free / not free whose certainty falls in each KITTI threshold bin.
+
+    Computed with :class:`freepath.metrics.CurveAccumulator` on the frame
+    alone, whose curve gives, exactly, TP_k = recall_k * P and
+    FP_k = fpr_k * N (pixels with certainty >= t_k); the bins are their
+    differences.
+    """
+    accumulator = metrics.CurveAccumulator()
+    accumulator.add(certainty, labels)
+    curve = accumulator.result()  # a frame without free pixels warns (silenced by the caller)
+    counts = np.zeros((2, metrics.KITTI_N_THRESHOLDS + 1), dtype=np.int64)
+    for row, (rates, total) in enumerate(((curve.recall, curve.n_positive), (curve.fpr, curve.n_negative))):
+        if total:
+            counts[row, :-1] = np.rint(rates * total).astype(np.int64)  # >= t_k, exact integers
+    return counts[:, :-1] - counts[:, 1:]
+
+
+def pooled_curve(histograms: np.ndarray) -> metrics.CurveResult:
+    """The KITTI curve, MaxF and AP of all frames from their summed (2, 256) histograms.
+
+    Notes
+    -----
+    freepath.metrics has no public constructor of a curve from histograms
+    (CurveAccumulator keeps them private), so this calls its
+    ``_curve_result``, the function ``CurveAccumulator.result`` returns.
+    """
+    thresholds = np.arange(metrics.KITTI_N_THRESHOLDS, dtype=np.float64) / (metrics.KITTI_N_THRESHOLDS - 1)
+    return metrics._curve_result(thresholds, histograms[0], histograms[1])
+
+
+def _start_worker() -> None:
+    # one OpenCV thread per worker process: the processes are the parallelism
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+def _outcomes(tasks: list[_Task], settings: Settings, *, workers: int) -> Iterator[FrameOutcome]:
+    """Every frame's outcome, in task order, from this process or from `workers` processes."""
+    if workers == 1 or len(tasks) <= 1:
+        for task in tasks:
+            yield from _score_chunk(task, settings)
+        return
+    # spawn, not fork: forking a process whose Rerun (and rich) threads run can deadlock the child.
+    # A bounded window of tasks in flight keeps the memory of finished-but-unread chunks small.
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(
+        max_workers=workers, mp_context=context, initializer=_start_worker
+    ) as pool:
+        pending: collections.deque = collections.deque()
+        queue = iter(tasks)
+        for task in queue:
+            pending.append(pool.submit(_score_chunk, task, settings))
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            outcomes = pending.popleft().result()
+            task = next(queue, None)
+            if task is not None:
+                pending.append(pool.submit(_score_chunk, task, settings))
+            yield from outcomes
+
+
+# --------------------------------------------------------------------------
+# Collecting results
+# --------------------------------------------------------------------------
+
+
+@dataclass
+class Results:
+    """The per-frame scores of every method, and the pooled curves (see :meth:`to_json`)."""
+
+    stems: list[str]
+    labels: list[str]
+    rows: list[tuple[str, int, dict[str, metrics.FrameMetrics]]]
+    curves: dict[str, metrics.CurveResult]
+
+    def per_method(self, stem: str | None = None) -> dict[str, metrics.MetricSummary]:
+        """Mean/min/max per method over every frame, or over one session's."""
+        chosen = [scores for s, _, scores in self.rows if stem is None or s == stem]
+        return {label: metrics.summarize([scores[label] for scores in chosen]) for label in self.labels}
+
+    def means(self) -> dict[str, dict[str, float]]:
+        return {label: summary.mean for label, summary in self.per_method().items()}
+
+    def to_json(self) -> dict:
+        """The JSON document of docs/compare.md (NaN as null)."""
+        overall = self.per_method()
+        methods = {}
+        for label in self.labels:
+            summary, curve = overall[label], self.curves[label]
+            methods[label] = {
+                "mean": summary.mean, "min": summary.min, "max": summary.max,
+                "maxf": curve.max_f, "ap": curve.average_precision,
+                "per_frame": [
+                    {"session": stem, "frame": frame, **_frame_dict(scores[label])} for stem, frame, scores in self.rows
+                ],
+            }
+        per_session = {
+            stem: {
+                label: {"frames": s.n_frames, "mean": s.mean, "min": s.min, "max": s.max}
+                for label, s in self.per_method(stem).items()
+            }
+            for stem in self.stems
+        }
+        return _nulls({"sessions": self.stems, "frames": len(self.rows), "methods": methods, "per_session": per_session})
+
+
+def _frame_dict(scores: metrics.FrameMetrics) -> dict:
+    """A frame's counts (int) and measures (float)."""
+    counts = {key: int(getattr(scores, key)) for key in ("tp", "tn", "fp", "fn", "n_labelled")}
+    return {**counts, **{key: float(getattr(scores, key)) for key in METRIC_KEYS}}
+
+
+def _nulls(value):
+    """`value` with every NaN float replaced by None (JSON null), counts as ints."""
+    if isinstance(value, dict):
+        return {key: _nulls(item) for key, item in value.items()}
+    if isinstance(value, list):
+        return [_nulls(item) for item in value]
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    return value
+
+
+def _collect(
+    outcomes: Iterator[FrameOutcome], stems: list[str], specs: tuple[MethodSpec, ...], log: CompareLog, *, total: int
+) -> Results:
+    """Log each outcome as it arrives and keep only its numbers (and the curves' histograms)."""
+    labels = [s.label for s in specs]
+    histograms = {label: np.zeros((2, metrics.KITTI_N_THRESHOLDS), dtype=np.int64) for label in labels}
+    rows = []
+    with _progress(total) as advance:
+        for position, outcome in enumerate(outcomes):
+            stem = stems[outcome.session_position]
+            for label in labels:
+                histograms[label] += outcome.histograms[label]
+            log.log_frame(
+                position, session=stem, frame=outcome.frame, left_jpeg=outcome.left_jpeg, labels=outcome.labels,
+                free_classes=outcome.free_classes,
+                values={label: outcome.metrics[label].as_dict() for label in labels},
+            )
+            rows.append((stem, outcome.frame, outcome.metrics))
+            advance()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FreepathWarning)  # no free pixel at all: MaxF and AP are NaN, shown as such
+        curves = {label: pooled_curve(counts) for label, counts in histograms.items()}
+    return Results(stems=list(stems), labels=labels, rows=rows, curves=curves)
+
+
+@contextlib.contextmanager
+def _progress(total: int) -> Iterator:
+    """A rich progress bar on stderr, silent when stderr is not a terminal; yields `advance()`."""
+    console = Console(stderr=True)
+    columns = (TextColumn("comparing"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=console, disable=not console.is_terminal, transient=True) as progress:
+        task = progress.add_task("frames", total=total)
+        yield lambda: progress.advance(task)
+
+
+# --------------------------------------------------------------------------
+# Tables, report, CSV
+# --------------------------------------------------------------------------
+
+
+def _rows(summaries: dict[str, metrics.MetricSummary], curves: dict[str, metrics.CurveResult] | None):
+    """(metric, statistic, values, lower is better) rows of the papers' tables, MaxF and AP last."""
+    labels = list(summaries)
+    for key in METRIC_KEYS:
+        for stat in ("mean", "min", "max"):
+            yield key, stat, [getattr(summaries[m], stat)[key] for m in labels], key in LOWER_IS_BETTER
+    if curves is not None:
+        yield "maxf", "all", [curves[m].max_f for m in labels], False
+        yield "ap", "all", [curves[m].average_precision for m in labels], False
+
+
+def _formatted(values: list[float], lower_is_better: bool, mark: tuple[str, str]) -> list[str]:
+    """Values to 4 decimals, the best of the row wrapped in `mark`; n/a for NaN."""
+    finite = [v for v in values if np.isfinite(v)]
+    best = (min if lower_is_better else max)(finite) if finite else None
+    return [
+        "n/a" if not np.isfinite(v) else (f"{mark[0]}{v:.4f}{mark[1]}" if v == best and len(values) > 1 else f"{v:.4f}")
+        for v in values
+    ]
+
+
+def _print_tables(results: Results) -> None:
+    console = Console()
+    blocks = [(f"all {len(results.rows)} frame(s)", results.per_method(), results.curves)]
+    if len(results.stems) > 1:
+        blocks += [(f"session {stem}", results.per_method(stem), None) for stem in results.stems]
+    for title, summaries, curves in blocks:
+        table = Table(title=f"{title}: metrics over the labelled pixels (best of each row in bold)")
+        table.add_column("metric")
+        table.add_column("")
+        for label in results.labels:
+            table.add_column(label, justify="right")
+        previous = None
+        for key, stat, values, lower in _rows(summaries, curves):
+            if previous is not None and key != previous:
+                table.add_section()
+            table.add_row(key if stat in ("mean", "all") else "", stat, *_formatted(values, lower, ("[bold]", "[/bold]")))
+            previous = key
+        console.print(table)
+
+
+def report_markdown(results: Results, settings: Settings, sessions: Sequence[Path]) -> str:
+    """The report's TextDocument: the tables (best of each row in bold) and every parameter used."""
+    lines = ["# workbench compare", ""]
+    blocks = [(f"All {len(results.rows)} frames", results.per_method(), results.curves)]
+    blocks += [(f"Session `{stem}`", results.per_method(stem), None) for stem in results.stems] if len(results.stems) > 1 else []
+    for title, summaries, curves in blocks:
+        lines += [f"## {title}", "", "| metric | | " + " | ".join(results.labels) + " |",
+                  "|---|---|" + "---:|" * len(results.labels)]
+        for key, stat, values, lower in _rows(summaries, curves):
+            lines.append(f"| {key} | {stat} | " + " | ".join(_formatted(values, lower, ("**", "**"))) + " |")
+        lines.append("")
+    specs = ", ".join(f"`{s.label}`" + (" (denoised disparity)" if s.denoise else "") for s in settings.specs)
+    lines += [
+        "## Parameters", "",
+        "- sessions: " + ", ".join(f"`{p}`" for p in sessions),
+        f"- annotations: `{settings.annotations_root}`", f"- methods: {specs}",
+        f"- matcher: {settings.matcher.value}, {settings.num_disparities} disparities",
+        f"- camera height: {settings.camera_height_m} m",
+        f"- calibration: {settings.calibration_path or 'each session' + chr(39) + 's own'}",
+        "- scored region: every labelled pixel of the frame (label 255 ignored); outside a method's roi "
+        "a pixel counts as not free",
+        "- decision: the method's free mask; MaxF and AP pooled over all frames, 256 thresholds (KITTI devkit)",
+        "- detector settings: `rig_params` of workbench detect (paper units on the matcher's range)",
+    ]
+    return "\n".join(lines) + "\n"
+
+
+CSV_FIELDS = ("session", "frame", "method", "tp", "tn", "fp", "fn", "n_labelled", *METRIC_KEYS)
+
+
+def _csv_text(document: dict) -> str:
+    """One row per frame and method, frames in (session, frame) order; empty cells for null."""
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=CSV_FIELDS, lineterminator="\n")
+    writer.writeheader()
+    rows = []
+    for label, block in document["methods"].items():
+        rows += [{"method": label, **entry} for entry in block["per_frame"]]
+    order = {stem: i for i, stem in enumerate(document["sessions"])}
+    methods = list(document["methods"])
+    rows.sort(key=lambda r: (order[r["session"]], r["frame"], methods.index(r["method"])))
+    for row in rows:
+        writer.writerow({key: ("" if row[key] is None else row[key]) for key in CSV_FIELDS})
+    return buffer.getvalue()
