@@ -472,6 +472,32 @@ class CurveAccumulator:
         self._negative += np.bincount(bins[labels == NOT_FREE], minlength=size)
         self._n_frames += 1
 
+    def counts(self) -> tuple[np.ndarray, np.ndarray]:
+        """Copies of the (n_thresholds,) int64 histograms of labelled-free and labelled-not-free pixels.
+
+        Bin ``k`` counts the pixels whose certainty lies in ``[t_k, t_k+1)``
+        (the last bin: ``>= t_last``).
+        """
+        return self._positive.copy(), self._negative.copy()
+
+    def add_counts(self, positive: np.ndarray, negative: np.ndarray, *, n_frames: int = 1) -> None:
+        """Add histograms made by another accumulator (e.g. in a worker process) of the same thresholds.
+
+        Raises
+        ------
+        InvalidInputError
+            Naming `positive` or `negative` when they are not non-negative
+            integer arrays of shape (n_thresholds,).
+        """
+        check_int("n_frames", n_frames, 0)
+        for name, value in (("positive", positive), ("negative", negative)):
+            array = np.asarray(value)
+            if array.shape != self._thresholds.shape or not np.issubdtype(array.dtype, np.integer) or (array < 0).any():
+                raise InvalidInputError(name, f"non-negative integer counts of shape {self._thresholds.shape}", describe(array))
+        self._positive += np.asarray(positive, dtype=np.int64)
+        self._negative += np.asarray(negative, dtype=np.int64)
+        self._n_frames += n_frames
+
     def result(self) -> CurveResult:
         """The curve, MaxF and average precision of the frames added so far.
 

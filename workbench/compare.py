@@ -260,7 +260,7 @@ def _plan(
     calibration = None if settings.calibration_path is None else Path(settings.calibration_path)
     for position, path in enumerate(sessions):
         reader = SessionReader(path)
-        calib = detect_module._calibration(reader, calibration)
+        calib = detect_module.session_calibration(reader, calibration)
         indices = {frame.index for frame in reader.frames(decode=False)}
         if not indices:
             raise EmptySessionError(f"{reader.path} has no frames")
@@ -311,7 +311,7 @@ def _score_chunk(task: _Task, settings: Settings) -> list[FrameOutcome]:
     """Score a chunk of frames of one session; runs in a worker process."""
     reader = SessionReader(task.session_path)
     calibration = None if settings.calibration_path is None else Path(settings.calibration_path)
-    calib = detect_module._calibration(reader, calibration)
+    calib = detect_module.session_calibration(reader, calibration)
     params = rig_params(
         baseline_m=calib.baseline_m, height_m=settings.camera_height_m, num_disparities=settings.num_disparities
     )
@@ -332,7 +332,7 @@ def _score_frame(pipeline: Pipeline, frame, labels: np.ndarray, task: _Task, set
         warnings.simplefilter("ignore", FreepathWarning)
         products = pipeline.process(frame)
         denoised = np.where(products.kept, products.disparity, np.float32(np.nan))
-        grey = detect_module._grey(products.left)
+        grey = detect_module.grey_image(products.left)
         free_classes, histograms, scores = {}, {}, {}
         for spec in settings.specs:
             disparity = denoised if spec.denoise else products.disparity
@@ -350,32 +350,20 @@ def _score_frame(pipeline: Pipeline, frame, labels: np.ndarray, task: _Task, set
 def frame_histograms(certainty: np.ndarray, labels: np.ndarray) -> np.ndarray:
     """(2, 256) int64: pixels labelled free / not free whose certainty falls in each KITTI threshold bin.
 
-    Computed with :class:`freepath.metrics.CurveAccumulator` on the frame
-    alone, whose curve gives, exactly, TP_k = recall_k * P and
-    FP_k = fpr_k * N (pixels with certainty >= t_k); the bins are their
-    differences.
+    The histograms of a :class:`freepath.metrics.CurveAccumulator` of the
+    frame alone; summed over frames and given back to one with
+    ``add_counts``, they make the pooled curve.
     """
     accumulator = metrics.CurveAccumulator()
     accumulator.add(certainty, labels)
-    curve = accumulator.result()  # a frame without free pixels warns (silenced by the caller)
-    counts = np.zeros((2, metrics.KITTI_N_THRESHOLDS + 1), dtype=np.int64)
-    for row, (rates, total) in enumerate(((curve.recall, curve.n_positive), (curve.fpr, curve.n_negative))):
-        if total:
-            counts[row, :-1] = np.rint(rates * total).astype(np.int64)  # >= t_k, exact integers
-    return counts[:, :-1] - counts[:, 1:]
+    return np.stack(accumulator.counts())
 
 
 def pooled_curve(histograms: np.ndarray) -> metrics.CurveResult:
-    """The KITTI curve, MaxF and AP of all frames from their summed (2, 256) histograms.
-
-    Notes
-    -----
-    freepath.metrics has no public constructor of a curve from histograms
-    (CurveAccumulator keeps them private), so this calls its
-    ``_curve_result``, the function ``CurveAccumulator.result`` returns.
-    """
-    thresholds = np.arange(metrics.KITTI_N_THRESHOLDS, dtype=np.float64) / (metrics.KITTI_N_THRESHOLDS - 1)
-    return metrics._curve_result(thresholds, histograms[0], histograms[1])
+    """The KITTI curve, MaxF and AP of all frames from their summed (2, 256) histograms."""
+    accumulator = metrics.CurveAccumulator()
+    accumulator.add_counts(histograms[0], histograms[1])
+    return accumulator.result()
 
 
 def _start_worker() -> None:

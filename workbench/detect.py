@@ -157,7 +157,7 @@ def detect(
     selection = parse_frame_range(frames) if frames is not None else None
     output = check_recording_path(output, overwrite=overwrite)
     reader = SessionReader(session)
-    calib = _calibration(reader, calibration)
+    calib = session_calibration(reader, calibration)
     params = rig_params(baseline_m=calib.baseline_m, height_m=camera_height_m, num_disparities=num_disparities)
     start, stop, total = _frame_selection(reader, selection, text=frames)
     pipeline = Pipeline(
@@ -170,7 +170,7 @@ def detect(
     _summary(output, tally, names, time.perf_counter() - began)
 
 
-def _calibration(reader: SessionReader, path: Path | None) -> StereoCalibration:
+def session_calibration(reader: SessionReader, path: Path | None) -> StereoCalibration:
     """The calibration file given, else the session's; it must be for the session's image size."""
     if path is not None:
         calib, source = read_calibration(path).calibration, str(path)
@@ -267,7 +267,7 @@ class Pipeline:
             clock = now
 
         left, right = rectify(self.maps, frame.left, frame.right)
-        left_grey, right_grey = _grey(left), _grey(right)
+        left_grey, right_grey = grey_image(left), grey_image(right)
         lap(ent.STAGE_RECTIFY)
         disparity = freepath.compute_disparity(left_grey, right_grey, params=self.stereo)
         lap(ent.STAGE_DISPARITY)
@@ -295,7 +295,7 @@ class FrameProducts:
     timings_ms: dict[str, float]
 
 
-def _grey(image: np.ndarray) -> np.ndarray:
+def grey_image(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY) if image.ndim == 3 else image
 
 

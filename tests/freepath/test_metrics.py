@@ -647,3 +647,23 @@ def test_threshold_bins_match_searchsorted_at_ties(n_thresholds):
     ).clip(0.0, 1.0)
     expected = np.searchsorted(thresholds, values, side="right") - 1
     np.testing.assert_array_equal(_threshold_bins(values, thresholds), expected)
+
+
+def test_counts_added_from_elsewhere_give_the_pooled_curve():
+    rng = np.random.default_rng(7)
+    frames = [(rng.random((9, 14)), rng.choice(np.array([0, 1, 255], np.uint8), (9, 14))) for _ in range(3)]
+    pooled = CurveAccumulator()
+    for certainty, labels in frames:
+        pooled.add(certainty, labels)
+    merged = CurveAccumulator()
+    for certainty, labels in frames:
+        part = CurveAccumulator()
+        part.add(certainty, labels)
+        merged.add_counts(*part.counts())
+    a, b = pooled.result(), merged.result()
+    assert merged.n_frames == 3 and a.max_f == b.max_f and a.average_precision == b.average_precision
+    np.testing.assert_array_equal(a.precision, b.precision)
+    with pytest.raises(InvalidInputError, match="positive"):
+        merged.add_counts(np.ones(5, np.int64), np.ones(256, np.int64))
+    with pytest.raises(InvalidInputError, match="negative"):
+        merged.add_counts(np.ones(256, np.int64), -np.ones(256, np.int64))
