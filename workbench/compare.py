@@ -43,6 +43,7 @@ from ._files import write_atomic
 from .annotations import AnnotationStore, FrameStatus
 from .detect import EmptySessionError, Pipeline, rig_params
 from .errors import UsageError, WorkbenchError
+from .options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, check_camera_height
 from .rerun_log import CompareLog, FreeClass, check_recording_path, jpeg_bytes, recording_file
 from .session import SessionReader
 
@@ -196,16 +197,12 @@ def compare(
     include_proposals: bool = typer.Option(
         False, "--include-proposals", help="Also score frames whose mask is only a detector's proposal."
     ),
-    matcher: Matcher = typer.Option(Matcher.SGBM, "--matcher", case_sensitive=False, help="Disparity matcher."),
+    matcher: Matcher = MATCHER_OPTION,
     calibration: Path | None = typer.Option(
         None, "--calibration", help="Stereo calibration file (OpenCV YAML) for every session; default: each session's own."
     ),
-    num_disparities: int = typer.Option(
-        128, "--num-disparities", min=16, help="Disparity range of the matcher, px, a multiple of 16."
-    ),
-    camera_height_m: float = typer.Option(
-        1.5, "--camera-height-m", help="Height of the cameras above the ground, m (the v-disparity ground slope)."
-    ),
+    num_disparities: int = NUM_DISPARITIES_OPTION,
+    camera_height_m: float = CAMERA_HEIGHT_OPTION,
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the output files if they exist."),
 ) -> None:
     """Score detectors against the ground truth of sessions: tables, a Rerun report, JSON and CSV.
@@ -215,8 +212,7 @@ def compare(
     report with `rerun OUTPUT.rrd`. See docs/compare.md.
     """
     specs = parse_method_specs(methods)
-    if not (np.isfinite(camera_height_m) and camera_height_m > 0):
-        raise UsageError("--camera-height-m", "a height in metres > 0", camera_height_m)
+    check_camera_height(camera_height_m)
     output = check_recording_path(output, overwrite=overwrite)
     for path in (json_path, csv_path):
         if path is not None and path.exists() and not overwrite:

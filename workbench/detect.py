@@ -35,7 +35,7 @@ from freepath.vdisparity import VDisparityParams
 from . import entities as ent
 from .calibration_file import CalibrationMismatchError, read_calibration
 from .errors import UsageError, WorkbenchError
-from .options import parse_methods
+from .options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, check_camera_height, parse_methods
 from .rerun_log import DetectLog, check_recording_path, recording_file
 from .session import SessionReader, StereoFrame
 
@@ -131,16 +131,12 @@ def detect(
     denoise: bool = typer.Option(
         False, "--denoise/--no-denoise", help="Give the detectors the denoised disparity (its mask is logged anyway)."
     ),
-    matcher: Matcher = typer.Option(Matcher.SGBM, "--matcher", case_sensitive=False, help="Disparity matcher."),
+    matcher: Matcher = MATCHER_OPTION,
     calibration: Path | None = typer.Option(
         None, "--calibration", help="Stereo calibration file (OpenCV YAML); default: the session's own."
     ),
-    num_disparities: int = typer.Option(
-        128, "--num-disparities", min=16, help="Disparity range of the matcher, px, a multiple of 16."
-    ),
-    camera_height_m: float = typer.Option(
-        1.5, "--camera-height-m", help="Height of the cameras above the ground, m (the v-disparity ground slope)."
-    ),
+    num_disparities: int = NUM_DISPARITIES_OPTION,
+    camera_height_m: float = CAMERA_HEIGHT_OPTION,
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT if it exists."),
 ) -> None:
     """Run the detectors over a session and log every stage to one Rerun recording (.rrd).
@@ -151,8 +147,7 @@ def detect(
     layout. Open it with `rerun OUTPUT.rrd`. See docs/rerun.md.
     """
     names = parse_methods(methods)
-    if not (np.isfinite(camera_height_m) and camera_height_m > 0):
-        raise UsageError("--camera-height-m", "a height in metres > 0", camera_height_m)
+    check_camera_height(camera_height_m)
     stereo = StereoParams(matcher=matcher, num_disparities=num_disparities)
     selection = parse_frame_range(frames) if frames is not None else None
     output = check_recording_path(output, overwrite=overwrite)

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import math
 import re
 
+import typer
+
 from freepath import get_method, method_names
+from freepath.stereo import Matcher
 
 from .errors import UsageError
 
@@ -27,3 +31,20 @@ def parse_methods(text: str, *, option: str = "--methods") -> tuple[str, ...]:
     if len(set(names)) != len(names):
         raise UsageError(option, "each method once", text)
     return names
+
+
+# Options of the per-frame pipeline, shared by every command that runs it (detect, compare).
+MATCHER_OPTION = typer.Option(Matcher.SGBM, "--matcher", case_sensitive=False, help="Disparity matcher.")
+NUM_DISPARITIES_OPTION = typer.Option(
+    128, "--num-disparities", min=16, help="Disparity range of the matcher, px, a multiple of 16."
+)
+CAMERA_HEIGHT_OPTION = typer.Option(
+    1.5, "--camera-height-m", help="Height of the cameras above the ground, m (the v-disparity ground slope)."
+)
+
+
+def check_camera_height(height_m: float, *, option: str = "--camera-height-m") -> float:
+    """A camera height in metres, finite and > 0."""
+    if not (math.isfinite(height_m) and height_m > 0):
+        raise UsageError(option, "a height in metres > 0", height_m)
+    return height_m
