@@ -610,6 +610,9 @@ def _read_manifest(path: Path) -> _Manifest | None:
             f"{path}: not valid JSON ({error.msg} at line {error.lineno}, column {error.colno}); "
             "fix it by hand or restore it, nothing was changed"
         ) from None
+    except (ValueError, RecursionError) as error:  # e.g. an integer of > 4300 digits, nesting too deep
+        raise ManifestError(f"{path}: JSON that cannot be read ({error}); fix it by hand or restore it, "
+                            "nothing was changed") from None
     return _parse_manifest(document, path)
 
 

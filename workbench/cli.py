@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import typer
 
-from . import __version__, calibrate, compare, demo, detect, importing, info, record, recover
+from . import __version__, annotate, calibrate, compare, demo, detect, importing, info, record, recover
+from . import exchange
 from .errors import guard
 
 app = typer.Typer(
@@ -33,13 +34,21 @@ app.command("demo")(guard(demo.demo))
 app.command("record")(guard(record.record))
 app.command("calibrate")(guard(calibrate.calibrate))
 app.command("detect")(guard(detect.detect))
+app.command("annotate")(guard(annotate.annotate))
 app.command("compare")(guard(compare.compare))
 app.command("info")(guard(info.info))
 app.command("recover")(guard(recover.recover))
 
 import_app = typer.Typer(help="Import a data set as a session.", no_args_is_help=True)
 import_app.command("kitti")(guard(importing.kitti))
+import_app.command("coco")(guard(exchange.import_coco))
+import_app.command("cvat")(guard(exchange.import_cvat))
 app.add_typer(import_app, name="import")
+
+export_app = typer.Typer(help="Export a session's masks for other annotation tools (COCO RLE JSON, CVAT zip).", no_args_is_help=True)
+export_app.command("coco")(guard(exchange.export_coco))
+export_app.command("cvat")(guard(exchange.export_cvat))
+app.add_typer(export_app, name="export")
 
 
 def main() -> None:

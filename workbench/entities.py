@@ -120,3 +120,23 @@ def compare_summary(metric: str) -> str:
 def metric_series(metric: str, method: str) -> str:
     """``/metrics/<metric>/<method>``: the per-frame value of one metric for one method (Scalars)."""
     return f"{METRICS}/{metric}/{entity_name(method)}"
+
+
+# --------------------------------------------------------------------------
+# ``workbench annotate`` review recordings
+# --------------------------------------------------------------------------
+
+ANNOTATE = "/annotate"
+#: The rectified left image the mask is drawn on (JPEG).
+ANNOTATE_IMAGE = "/annotate/image"
+#: SegmentationImage of the seeds: 0 sure not free, 1 sure free, 2 probably not free, 3 probably free.
+ANNOTATE_SEEDS = "/annotate/image/seeds"
+#: SegmentationImage of the proposal without strokes: 0 not free, 1 free.
+ANNOTATE_PROPOSAL = "/annotate/image/proposal"
+#: The strokes: LineStrips2D (polylines) and Points2D (clicks), class 0 not free, 1 free, radius as drawn.
+ANNOTATE_STROKES = "/annotate/image/strokes"
+ANNOTATE_CLICKS = "/annotate/image/clicks"
+#: SegmentationImage of the stored mask: 0 not free, 1 free, 255 ignore.
+ANNOTATE_MASK = "/annotate/image/mask"
+#: TextDocument: frame index, status, number of strokes.
+ANNOTATE_FRAME_INFO = "/annotate/frame_info"

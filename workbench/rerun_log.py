@@ -36,8 +36,9 @@ import rerun.blueprint as rrb
 
 from freepath.fuzzy import FuzzyResult
 from freepath.linear import LinearResult
+from freepath.proposal import Proposal, SeedLabel
 from freepath.result import DetectionResult
-from freepath.stereo import StereoCalibration
+from freepath.stereo import RectificationMaps, StereoCalibration, rectify
 from freepath.vdisparity import LineKind, VDisparityParams, VDisparityResult
 
 from . import entities as ent
@@ -686,3 +687,99 @@ def jpeg_bytes(image: np.ndarray) -> bytes:
     if not done:
         raise ValueError(f"OpenCV could not JPEG-encode a {image.dtype} image of shape {image.shape}")
     return buffer.tobytes()
+
+
+# --------------------------------------------------------------------------
+# ``workbench annotate`` review recordings
+# --------------------------------------------------------------------------
+
+_SEED_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=SeedLabel.NOT_FREE, label="sure not free", color=(230, 60, 50, 170)),
+        rr.AnnotationInfo(id=SeedLabel.FREE, label="sure free", color=(40, 200, 90, 170)),
+        rr.AnnotationInfo(id=SeedLabel.PROBABLY_NOT_FREE, label="probably not free", color=(230, 60, 50, 60)),
+        rr.AnnotationInfo(id=SeedLabel.PROBABLY_FREE, label="probably free", color=(40, 200, 90, 60)),
+    ]
+)
+_STROKE_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=0, label="not free", color=(255, 40, 40, 255)),
+        rr.AnnotationInfo(id=1, label="free", color=(40, 255, 120, 255)),
+    ]
+)
+
+
+def annotate_blueprint() -> rrb.Blueprint:
+    """The default layout of a ``workbench annotate`` review: seeds, proposal, strokes and mask over the image."""
+    over = lambda *paths: [ent.ANNOTATE_IMAGE, *paths]  # noqa: E731 - one-line helper
+    grid = rrb.Grid(
+        rrb.Spatial2DView(name="image", origin=ent.ANNOTATE_IMAGE, contents=over()),
+        rrb.Spatial2DView(name="seeds", origin=ent.ANNOTATE_IMAGE, contents=over(ent.ANNOTATE_SEEDS)),
+        rrb.Spatial2DView(name="proposal (no strokes)", origin=ent.ANNOTATE_IMAGE, contents=over(ent.ANNOTATE_PROPOSAL)),
+        rrb.Spatial2DView(
+            name="strokes and mask", origin=ent.ANNOTATE_IMAGE,
+            contents=over(ent.ANNOTATE_MASK, ent.ANNOTATE_STROKES, ent.ANNOTATE_CLICKS),
+        ),
+        grid_columns=2,
+    )
+    return rrb.Blueprint(
+        rrb.Vertical(grid, rrb.TextDocumentView(name="frame", origin=ent.ANNOTATE_FRAME_INFO), row_shares=[6, 1]),
+        rrb.TimePanel(timeline=ent.FRAME_TIMELINE),
+        collapse_panels=False,
+    )
+
+
+class AnnotateLog:
+    """The logging of ``workbench annotate --report``: per frame the image, seeds, proposal, strokes and mask."""
+
+    def __init__(self, rec: rr.RecordingStream) -> None:
+        self.rec = rec
+        rec.send_blueprint(annotate_blueprint())
+        rec.log(ent.ANNOTATE_SEEDS, _SEED_CONTEXT, static=True)
+        rec.log(ent.ANNOTATE_PROPOSAL, _TRUTH_CONTEXT, static=True)
+        rec.log(ent.ANNOTATE_MASK, _TRUTH_CONTEXT, static=True)
+        rec.log(ent.ANNOTATE_STROKES, _STROKE_CONTEXT, static=True)
+        rec.log(ent.ANNOTATE_CLICKS, _STROKE_CONTEXT, static=True)
+
+    def log_frame(self, frame, left: np.ndarray, unstroked: Proposal, final: Proposal, strokes, *, status: str) -> None:
+        """A recomputed frame: `unstroked` is the proposal without strokes, `final` the stored one."""
+        rec = self.rec
+        set_frame(rec, frame.index, capture_time_ns=frame.left_time_ns)
+        rec.log(ent.ANNOTATE_IMAGE, _jpeg(left))
+        rec.log(ent.ANNOTATE_SEEDS, rr.SegmentationImage(final.seeds))
+        rec.log(ent.ANNOTATE_PROPOSAL, rr.SegmentationImage(unstroked.mask))
+        rec.log(ent.ANNOTATE_MASK, rr.SegmentationImage(final.mask))
+        self._log_strokes(strokes)
+        self._log_info(frame.index, status, len(strokes))
+
+    def log_kept(self, frame, maps: RectificationMaps, mask: np.ndarray, *, status: str) -> None:
+        """A frame kept as stored: its image and mask only."""
+        rec = self.rec
+        set_frame(rec, frame.index, capture_time_ns=frame.left_time_ns)
+        left, _ = rectify(maps, frame.left, frame.right)
+        rec.log(ent.ANNOTATE_IMAGE, _jpeg(left))
+        rec.log(ent.ANNOTATE_MASK, rr.SegmentationImage(mask))
+        for path in (ent.ANNOTATE_SEEDS, ent.ANNOTATE_PROPOSAL, ent.ANNOTATE_STROKES, ent.ANNOTATE_CLICKS):
+            rec.log(path, rr.Clear(recursive=False))
+        self._log_info(frame.index, status, None)
+
+    def _log_strokes(self, strokes) -> None:
+        lines = [s for s in strokes if len(s.points_xy) > 1]
+        clicks = [s for s in strokes if len(s.points_xy) == 1]
+        label = {"free": 1, "not_free": 0}
+        if lines:
+            self.rec.log(ent.ANNOTATE_STROKES, rr.LineStrips2D(
+                [np.array(s.points_xy, np.float32) for s in lines], radii=[s.radius_px for s in lines],
+                class_ids=[label[s.label] for s in lines]))
+        else:
+            self.rec.log(ent.ANNOTATE_STROKES, rr.Clear(recursive=False))
+        if clicks:
+            self.rec.log(ent.ANNOTATE_CLICKS, rr.Points2D(
+                np.array([s.points_xy[0] for s in clicks], np.float32), radii=[s.radius_px for s in clicks],
+                class_ids=[label[s.label] for s in clicks]))
+        else:
+            self.rec.log(ent.ANNOTATE_CLICKS, rr.Clear(recursive=False))
+
+    def _log_info(self, index: int, status: str, n_strokes: int | None) -> None:
+        text = f"frame **{index}**: {status}" + ("" if n_strokes is None else f", {n_strokes} stroke(s)")
+        self.rec.log(ent.ANNOTATE_FRAME_INFO, rr.TextDocument(text, media_type="text/markdown"))

@@ -1,0 +1,398 @@
+"""``workbench annotate``: free-path ground truth proposed by the detectors, corrected by strokes.
+
+Per selected frame: the detect pipeline (rectification, disparity, each
+detector), then :func:`freepath.proposal.propose` seeded by the detectors'
+agreement, the previous frame's mask and the frame's strokes, refined on the
+rectified image. The mask and its record (status, methods, settings,
+strokes, history) go to the annotation store (:mod:`workbench.annotations`).
+
+Who decided what:
+
+* a new mask without strokes is ``proposed``; with strokes it is ``edited``;
+* ``--accept`` marks frames ``reviewed`` (a person looked and agreed);
+* an ``edited``, ``reviewed`` or ``imported`` frame is kept as it is unless
+  strokes are added to it (then it is recomputed from all its strokes and
+  becomes ``edited``) or ``--force`` is given. A mask made outside annotate
+  (imported ground truth, a mask corrected in CVAT) cannot be rebuilt from
+  strokes, so adding strokes to it needs ``--force`` too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import time
+import warnings
+from collections import defaultdict
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from freepath.errors import FreepathWarning
+from freepath.proposal import Proposal, ProposalParams, Refiner, propose
+from freepath.stereo import Matcher, StereoParams, rectification_maps
+
+from .annotations import PROTECTED_STATUSES, AnnotationStore, FrameRecord, FrameStatus
+from .detect import Pipeline, rig_params, session_calibration
+from .errors import UsageError, WorkbenchError
+from .options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, check_camera_height, parse_methods
+from .rerun_log import AnnotateLog, check_recording_path, recording_file
+from .session import SessionReader, StereoFrame
+from .strokes import StrokeRecord, check_strokes_fit, parse_strokes, read_strokes
+
+DEFAULT_METHODS = "fuzzy,linear,vdisparity"
+#: The previous frame's mask seeds a frame only when it is at most this many frames back.
+PREVIOUS_MAX_GAP = 3
+
+
+class AnnotateError(WorkbenchError):
+    """A request ``workbench annotate`` cannot carry out as asked."""
+
+    exit_code = 1
+
+
+class Action(str, enum.Enum):
+    """What annotate did with a frame."""
+
+    PROPOSED = "proposed"  # a new proposal, no strokes
+    EDITED = "edited"  # recomputed from its strokes
+    KEPT = "kept"  # a person's or imported mask, left as it was
+    ACCEPTED = "accepted"  # its mask left as it was, marked reviewed
+
+
+@dataclass(frozen=True)
+class FrameOutcome:
+    """One frame's result: what was done, its status now, its strokes and free fraction."""
+
+    index: int
+    action: Action
+    status: FrameStatus
+    strokes: int
+    free_fraction: float
+    seconds: float
+
+
+@dataclass(frozen=True)
+class AnnotateRequest:
+    """Everything an annotate run needs (the command's options, checked)."""
+
+    session: Path
+    annotations: Path
+    methods: tuple[str, ...]
+    frames: tuple[int, ...] | None = None  # None: see `every` / the strokes
+    every: int | None = None
+    strokes: tuple[StrokeRecord, ...] = ()
+    accept: tuple[int, ...] | str = ()  # frame indices, or "all"
+    report: Path | None = None
+    force: bool = False
+    overwrite: bool = False
+    proposal: ProposalParams = ProposalParams()
+    matcher: Matcher = Matcher.SGBM
+    num_disparities: int = 128
+    camera_height_m: float = 1.65
+    calibration: Path | None = None
+
+
+# --------------------------------------------------------------------------
+# The command
+# --------------------------------------------------------------------------
+
+
+def annotate(
+    session: Path = typer.Argument(..., help="Session to annotate (.mcap), e.g. recordings/walk.mcap."),
+    annotations: Path = typer.Option(Path("annotations"), "--annotations", help="Annotation root folder."),
+    frames: str | None = typer.Option(None, "--frames", help="Frame indices, comma-separated, e.g. 0,30,60."),
+    every: int | None = typer.Option(None, "--every", min=1, help="Every N-th frame of the session (0, N, 2N...)."),
+    methods: str = typer.Option(DEFAULT_METHODS, "--methods", help="Detectors whose agreement seeds the proposal."),
+    strokes: Path | None = typer.Option(None, "--strokes", help="Correction strokes, a JSON file (docs/annotate.md)."),
+    accept: str | None = typer.Option(None, "--accept", help="Frames to mark reviewed: indices 0,30 or 'all'."),
+    report: Path | None = typer.Option(None, "--report", help="Rerun review recording to write (.rrd)."),
+    refiner: Refiner = typer.Option(Refiner.GRAPH_CUT, "--refiner", help="How seeds grow into a mask."),
+    force: bool = typer.Option(False, "--force", help="Recompute edited, reviewed and imported frames too."),
+    matcher: Matcher = MATCHER_OPTION,
+    calibration: Path | None = typer.Option(None, "--calibration", help="Stereo calibration file; default: the session's."),
+    num_disparities: int = NUM_DISPARITIES_OPTION,
+    camera_height_m: float = CAMERA_HEIGHT_OPTION,
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the --report file if it exists."),
+) -> None:
+    """Propose free-path masks from the detectors and correct them with strokes.
+
+    Masks go to ANNOTATIONS/<session stem>/<frame>.png with their record in
+    manifest.json (status, methods, settings, strokes, history). Strokes
+    are added to those stored for their frame, and the frame is recomputed
+    from all of them. Frames a person edited or reviewed, and imported
+    ones, are kept unless strokes are added or --force is given.
+    """
+    if frames is not None and every is not None:
+        raise UsageError("--frames/--every", "one of them, not both", f"--frames {frames} --every {every}")
+    check_camera_height(camera_height_m)
+    request = AnnotateRequest(
+        session=session,
+        annotations=annotations,
+        methods=parse_methods(methods),
+        frames=None if frames is None else parse_frame_list(frames, option="--frames"),
+        every=every,
+        strokes=tuple(read_strokes(strokes)) if strokes is not None else (),
+        accept=() if accept is None else ("all" if accept.strip() == "all" else parse_frame_list(accept, option="--accept")),
+        report=None if report is None else check_recording_path(report, overwrite=overwrite, option="--report"),
+        force=force,
+        overwrite=overwrite,
+        proposal=ProposalParams(refiner=refiner),
+        matcher=matcher,
+        num_disparities=num_disparities,
+        camera_height_m=camera_height_m,
+        calibration=calibration,
+    )
+    began = time.perf_counter()
+    outcomes = run_annotate(request)
+    _print_summary(request, outcomes, time.perf_counter() - began)
+
+
+def parse_frame_list(text: str, *, option: str) -> tuple[int, ...]:
+    """``"0,30,60"`` to sorted unique frame indices."""
+    parts = [part.strip() for part in text.split(",")]
+    if not parts or not all(part.isdigit() for part in parts):
+        raise UsageError(option, "frame indices >= 0, comma-separated, e.g. 0,30,60", text)
+    return tuple(sorted({int(part) for part in parts}))
+
+
+# --------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------
+
+
+def run_annotate(request: AnnotateRequest) -> list[FrameOutcome]:
+    """Carry out `request`; everything is checked before the first mask is written.
+
+    Returns
+    -------
+    list of FrameOutcome
+        One per frame processed or accepted, by increasing index.
+    """
+    reader = SessionReader(request.session)
+    times = {frame.index: frame.left_time_ns for frame in reader.frames(decode=False)}
+    if not times:
+        raise AnnotateError(f"{reader.path} has no frames to annotate")
+    calib = session_calibration(reader, request.calibration)
+    check_strokes_fit(request.strokes, frames=times, shape=calib.image_shape)
+    store = AnnotationStore.for_session(request.annotations, request.session)
+    records = {record.index: record for record in store.frames()}  # a broken manifest stops us here
+    selected = _selection(request, times)
+    accepted = _accepted(request, selected, records)
+    new_strokes = _by_frame(request.strokes)
+    _check_rebuildable(new_strokes, records, force=request.force)
+    params = rig_params(baseline_m=calib.baseline_m, height_m=request.camera_height_m,
+                        num_disparities=request.num_disparities)
+    pipeline = Pipeline(
+        maps=rectification_maps(calib),
+        stereo=StereoParams(matcher=request.matcher, num_disparities=request.num_disparities),
+        methods=request.methods, params=params, apply_denoise=False,
+    )
+    context = _Context(request, store, pipeline, new_strokes, accepted, times)
+    if request.report is None:
+        return context.run(reader, selected, log=None)
+    with recording_file(request.report, overwrite=request.overwrite, name=f"annotate {store.session_stem}") as rec:
+        return context.run(reader, selected, log=AnnotateLog(rec))
+
+
+def _selection(request: AnnotateRequest, times: dict[int, int]) -> tuple[int, ...]:
+    """Frames to process: --frames, --every, else the strokes' frames, else all; strokes' frames always."""
+    known = sorted(times)
+    if request.frames is not None:
+        missing = [i for i in request.frames if i not in times]
+        if missing:
+            raise UsageError("--frames", f"frames of the session ({known[0]} to {known[-1]})", ",".join(map(str, missing)))
+        chosen = set(request.frames)
+    elif request.every is not None:
+        chosen = {i for i in known if (i - known[0]) % request.every == 0}
+    elif request.strokes:
+        chosen = set()
+    elif request.accept:
+        chosen = set()  # accepting alone recomputes nothing
+    else:
+        chosen = set(known)
+    return tuple(sorted(chosen | {s.frame for s in request.strokes}))
+
+
+def _accepted(request: AnnotateRequest, selected: Sequence[int], records: dict[int, FrameRecord]) -> set[int]:
+    """Frames to mark reviewed; each must have a mask already or be processed in this run."""
+    if request.accept == "all":
+        return set(records) | set(selected)
+    missing = [i for i in request.accept if i not in records and i not in selected]
+    if missing:
+        raise UsageError(
+            "--accept", "frames that have a mask or are annotated in this run", ",".join(map(str, missing))
+        )
+    return set(request.accept)
+
+
+def _by_frame(strokes: Iterable[StrokeRecord]) -> dict[int, list[StrokeRecord]]:
+    grouped: dict[int, list[StrokeRecord]] = defaultdict(list)
+    for stroke in strokes:
+        grouped[stroke.frame].append(stroke)
+    return dict(grouped)
+
+
+def _check_rebuildable(new_strokes: dict[int, list[StrokeRecord]], records: dict[int, FrameRecord], *, force: bool) -> None:
+    """Strokes recompute a frame from the detectors: refuse that, without --force, for a mask they cannot rebuild.
+
+    Only masks annotate made (their settings hold ``proposal``) are rebuilt
+    from detectors and strokes; imported ground truth and masks drawn or
+    corrected in another tool would be replaced.
+    """
+    foreign = [i for i in new_strokes if i in records and records[i].status in PROTECTED_STATUSES
+               and "proposal" not in records[i].params]
+    if foreign and not force:
+        raise AnnotateError(
+            f"frame(s) {', '.join(map(str, sorted(foreign)))} hold masks made outside annotate (imported or corrected "
+            "in another tool), which strokes cannot rebuild: adding strokes would replace them by a corrected "
+            "proposal. Nothing was written; pass --force to do so"
+        )
+
+
+class _Context:
+    """The fixed parts of one run, and the frame loop."""
+
+    def __init__(self, request, store, pipeline, new_strokes, accepted, times) -> None:
+        self.request, self.store, self.pipeline = request, store, pipeline
+        self.new_strokes, self.accepted, self.times = new_strokes, accepted, times
+
+    def run(self, reader: SessionReader, selected: Sequence[int], *, log: AnnotateLog | None) -> list[FrameOutcome]:
+        outcomes = []
+        wanted = set(selected)
+        previous: tuple[int, np.ndarray] | None = None
+        if selected:
+            for frame in reader.frames(start=selected[0], stop=selected[-1] + 1):
+                if frame.index not in wanted:
+                    continue
+                outcome, mask = self._frame(frame, previous, log)
+                previous = (frame.index, mask)
+                outcomes.append(outcome)
+        for index in sorted(self.accepted - wanted):  # accepted without being recomputed
+            outcomes.append(self._accept_only(index))
+        return sorted(outcomes, key=lambda o: o.index)
+
+    def _frame(self, frame: StereoFrame, previous, log) -> tuple[FrameOutcome, np.ndarray]:
+        began = time.perf_counter()
+        record = self.store.get(frame.index)
+        added = self.new_strokes.get(frame.index, [])
+        if record is not None and record.status in PROTECTED_STATUSES and not added and not self.request.force:
+            mask = self.store.read_mask(frame.index)
+            if frame.index in self.accepted and record.status is not FrameStatus.REVIEWED:
+                record = self._rewrite_status(record, mask, FrameStatus.REVIEWED)
+            action = Action.ACCEPTED if frame.index in self.accepted else Action.KEPT
+            if log is not None:
+                log.log_kept(frame, self.pipeline.maps, mask, status=record.status.value)
+            return _outcome(frame.index, action, record, mask, began), mask
+        strokes = _stored_strokes(record) + list(added)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FreepathWarning)  # a detector that sees nothing just seeds nothing
+            products = self.pipeline.process(frame)
+        prior = previous[1] if previous is not None and frame.index - previous[0] <= PREVIOUS_MAX_GAP else None
+        params = self.request.proposal
+        proposal = propose(products.left, products.disparity, products.results, params=params, previous=prior,
+                           strokes=[s.to_stroke() for s in strokes])
+        status = FrameStatus.EDITED if strokes else FrameStatus.PROPOSED
+        if frame.index in self.accepted:
+            status = FrameStatus.REVIEWED
+        record = self.store.write(
+            frame.index, proposal.mask, status=status, capture_time_ns=frame.left_time_ns,
+            source_name=frame.source_name, methods=self.request.methods,
+            params=self._settings(None if prior is None else previous[0]),
+            strokes=[s.to_json() for s in strokes], force=self.request.force or bool(added),
+        )
+        if log is not None:
+            unstroked = propose(products.left, products.disparity, products.results, params=params,
+                                previous=prior) if strokes else proposal
+            log.log_frame(frame, products.left, unstroked, proposal, strokes, status=status.value)
+        action = Action.EDITED if strokes else Action.PROPOSED
+        return _outcome(frame.index, action, record, proposal.mask, began), proposal.mask
+
+    def _accept_only(self, index: int) -> FrameOutcome:
+        began = time.perf_counter()
+        record = self.store.get(index)
+        mask = self.store.read_mask(index)
+        if record.status is not FrameStatus.REVIEWED:
+            record = self._rewrite_status(record, mask, FrameStatus.REVIEWED)
+        return _outcome(index, Action.ACCEPTED, record, mask, began)
+
+    def _rewrite_status(self, record: FrameRecord, mask: np.ndarray, status: FrameStatus) -> FrameRecord:
+        return self.store.write(
+            record.index, mask, status=status, capture_time_ns=record.capture_time_ns, source_name=record.source_name,
+            methods=record.methods, params=dict(record.params), strokes=list(record.strokes),
+        )
+
+    def _settings(self, previous_frame: int | None) -> dict[str, Any]:
+        """Every setting the mask depends on, JSON-compatible, so that it can be rebuilt."""
+        request, pipeline = self.request, self.pipeline
+        return {
+            "proposal": jsonable(request.proposal),
+            "stereo": jsonable(pipeline.stereo),
+            "detectors": {name: jsonable(pipeline.params.for_method(name)) for name in request.methods},
+            "camera_height_m": request.camera_height_m,
+            "calibration": None if request.calibration is None else str(request.calibration),
+            "previous_frame": previous_frame,
+        }
+
+
+def _stored_strokes(record: FrameRecord | None) -> list[StrokeRecord]:
+    if record is None or not record.strokes:
+        return []
+    return parse_strokes(list(record.strokes), where=f"the manifest's strokes of frame {record.index}")
+
+
+def _outcome(index: int, action: Action, record: FrameRecord, mask: np.ndarray, began: float) -> FrameOutcome:
+    labelled = mask != 255
+    free = float(np.count_nonzero(mask == 1) / max(1, np.count_nonzero(labelled)))
+    return FrameOutcome(index=index, action=action, status=record.status, strokes=len(record.strokes),
+                        free_fraction=free, seconds=time.perf_counter() - began)
+
+
+def jsonable(value: object) -> Any:
+    """A settings object as JSON-compatible data: dataclasses as dicts, enums as values, NaN as None."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, enum.Enum):
+        return value.value
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, (np.integer, np.floating)):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+# --------------------------------------------------------------------------
+# Output
+# --------------------------------------------------------------------------
+
+
+def _print_summary(request: AnnotateRequest, outcomes: list[FrameOutcome], seconds: float) -> None:
+    console = Console()
+    table = Table(title=f"annotate {request.session.name}")
+    for column in ("frame", "done", "status", "strokes", "free %", "s"):
+        table.add_column(column, justify="right" if column != "done" and column != "status" else "left")
+    for o in outcomes:
+        table.add_row(str(o.index), o.action.value, o.status.value, str(o.strokes), f"{100 * o.free_fraction:.1f}",
+                      f"{o.seconds:.2f}")
+    console.print(table)
+    counts = {action: sum(o.action is action for o in outcomes) for action in Action}
+    store = AnnotationStore.for_session(request.annotations, request.session)
+    typer.echo(
+        f"{len(outcomes)} frame(s) in {store.folder} ({', '.join(f'{n} {a.value}' for a, n in counts.items() if n)}), "
+        f"{seconds:.1f} s"
+    )
+    if request.report is not None:
+        typer.echo(f"review: rerun {request.report}")
