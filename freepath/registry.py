@@ -99,7 +99,7 @@ def detect(method: str, disparity: np.ndarray, *, params: Any = None, image: np.
 
 
 def _register_builtins() -> None:
-    from . import fuzzy, linear, vdisparity
+    from . import curb, fuzzy, linear, ransac, vdisparity
 
     def drop_image(fn: Callable[..., DetectionResult]) -> Callable[..., DetectionResult]:
         def run(disparity, *, params, image=None):
@@ -133,6 +133,25 @@ def _register_builtins() -> None:
             vdisparity.VDisparityParams,
             "ground profile from Hough lines in the v-disparity image",
             "Labayrade, Aubert & Tarel, IEEE IV 2002; improved Hough fitting (paper 003)",
+        )
+    )
+
+    register(
+        Method(
+            "ransac",
+            ransac.detect_ransac,
+            ransac.RansacParams,
+            "obstacles where disparity departs from a RANSAC ground plane (orientation prior, Kalman-trackable)",
+            "Se & Brady, Stereo Vision-based Obstacle Detection for Partially Sighted People",
+        )
+    )
+    register(
+        Method(
+            "curb",
+            curb.detect_curb,
+            curb.CurbParams,
+            "curb and drop-off edges of the median-filtered ground departure; not free beyond the first",
+            "Coughlan & Shen, Terrain Analysis for Blind Wheelchair Users (curbs and negative obstacles)",
         )
     )
 

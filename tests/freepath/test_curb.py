@@ -1,0 +1,251 @@
+"""The curb detector: NaN-aware median, step edges up and down, the ground beyond, the four tests, bad input."""
+
+from __future__ import annotations
+
+import functools
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from freepath import synthetic
+from freepath.curb import CurbParams, detect_curb, median_filter
+from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
+from freepath.ransac import RansacParams
+from freepath.roi import RegionOfInterest
+
+from .scenes import ground_with_boxes
+
+# A wheelchair-height camera looking down (rows != cols so that axis swaps show); it sees the ground from 1 m.
+RIG = synthetic.Rig(shape=(240, 320), focal_px=262.5, height_m=1.0, pitch_rad=0.35)
+PARAMS = CurbParams.for_rig(focal_px=RIG.focal_px, baseline_m=RIG.baseline_m, max_distance_m=5.0)
+INTERIOR = slice(2, -2)  # the outermost columns cannot hold an edge (their neighbours lie outside)
+
+
+@functools.lru_cache(maxsize=None)
+def _frame(forward_m: float | None, height_m: float) -> synthetic.Frame:
+    world = synthetic.World() if forward_m is None else synthetic.World(step=synthetic.Step(forward_m, height_m))
+    return synthetic.render(world, RIG, supersample=1)
+
+
+def _disparity(frame: synthetic.Frame) -> np.ndarray:
+    disparity = frame.disparity.copy()
+    disparity[~np.isfinite(frame.depth_m)] = np.nan
+    return disparity
+
+
+def _first_from_bottom(mask: np.ndarray) -> np.ndarray:
+    """Per column, the lowest row where `mask` is set (-1 where it never is)."""
+    n_rows = mask.shape[0]
+    return np.where(mask.any(axis=0), n_rows - 1 - np.argmax(mask[::-1], axis=0), -1)
+
+
+# --------------------------------------------------------------- the median
+
+
+def _brute_median(values: np.ndarray, window: int, quantum: float) -> np.ndarray:
+    codes = np.clip(np.rint(values / quantum), -126, 126) * quantum
+    half = window // 2
+    out = np.full(values.shape, np.nan)
+    for row, col in zip(*np.nonzero(np.isfinite(values))):  # reference only: a handful of pixels
+        block = codes[max(0, row - half) : row + half + 1, max(0, col - half) : col + half + 1]
+        block = np.sort(block[np.isfinite(block)])
+        out[row, col] = block[(len(block) - 1) // 2]
+    return out
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    rows=st.integers(1, 24),
+    cols=st.integers(1, 31),
+    half=st.integers(0, 6),
+    seed=st.integers(0, 2**16),
+    nan_fraction=st.floats(0, 1),
+    blob=st.booleans(),
+)
+def test_median_is_exact_on_the_valid_pixels(rows, cols, half, seed, nan_fraction, blob):
+    rng = np.random.default_rng(seed)
+    values = rng.normal(0.0, 3.0, (rows, cols)).astype(np.float32)
+    values[rng.random((rows, cols)) < nan_fraction] = np.nan
+    if blob:  # an invalid region with a slanted edge splits the fills unevenly
+        grid_r, grid_c = np.mgrid[0:rows, 0:cols]
+        values[grid_r > 0.7 * grid_c + rows / 3] = np.nan
+    window = 2 * half + 1
+    filtered = median_filter(values, window_px=window, quantum_px=0.0625)
+    np.testing.assert_array_equal(filtered, _brute_median(values.astype(np.float64), window, 0.0625).astype(np.float32))
+
+
+def test_median_resolution_and_range():
+    values = np.full((9, 11), 0.3, dtype=np.float32)
+    values[4, 5] = 100.0  # beyond the range: clipped, and outvoted anyway
+    filtered = median_filter(values, window_px=5, quantum_px=0.125)
+    np.testing.assert_array_equal(filtered, np.float32(0.25))  # 0.3 to the nearest 1/8, error <= quantum / 2
+    assert median_filter(values, window_px=1, quantum_px=0.125)[4, 5] == pytest.approx(126 * 0.125)
+
+
+def test_window_scales_with_the_rows():
+    params = CurbParams()
+    assert [params.window_px(n) for n in (240, 375, 480, 24)] == [21, 33, 43, 3]
+
+
+# ------------------------------------------------------------------ steps
+
+
+@pytest.mark.parametrize("height_m", [0.10, 0.15, -0.10, -0.15])
+@pytest.mark.parametrize("forward_m", [2.0, 3.0, 4.0])
+def test_a_step_is_found_at_its_row(forward_m, height_m):
+    frame = _frame(forward_m, height_m)
+    result = detect_curb(_disparity(frame), params=PARAMS)
+    not_free = ~frame.free & np.isfinite(frame.depth_m)
+    true_row = _first_from_bottom(not_free)[INTERIOR]
+    found_row = _first_from_bottom(result.edges)[INTERIOR]
+    # Stated tolerance: the lowest edge of each column within 2 rows of the step's first row.
+    assert np.all(np.abs(found_row - true_row) <= 2), (found_row.min(), found_row.max(), true_row.min(), true_row.max())
+    # Beyond the step (past the tolerance) nothing is free; before it (likewise) everything is.
+    rows = np.arange(RIG.shape[0])[:, None]
+    beyond = not_free[:, INTERIOR] & (rows < true_row - 2)
+    assert not result.free[:, INTERIOR][beyond].any() and result.blocked[:, INTERIOR][beyond].all()
+    before = frame.free[:, INTERIOR] & (rows > true_row + 2)
+    assert result.free[:, INTERIOR][before].all()
+
+
+def test_flat_ground_has_no_edge_and_is_free():
+    frame = _frame(None, 0.0)
+    result = detect_curb(_disparity(frame), params=PARAMS)
+    assert not result.edges.any() and not result.blocked.any()
+    assert result.free[frame.free].all()
+    assert np.nanmax(result.gradient) < 0.1 * np.hypot(result.plane.plane.a, result.plane.plane.b)
+
+
+def test_a_distant_step_fails_the_near_camera_test():
+    frame = _frame(3.0, 0.15)
+    near = detect_curb(_disparity(frame), params=CurbParams.for_rig(focal_px=RIG.focal_px, baseline_m=RIG.baseline_m, max_distance_m=2.5))
+    assert not near.edges.any()
+
+
+def test_saturated_pixels_are_no_edge():
+    frame = _frame(3.0, 0.12)
+    disparity = _disparity(frame)
+    image = np.full(RIG.shape, 120, dtype=np.uint8)
+    image[:, :160] = 255  # the left half is saturated
+    result = detect_curb(disparity, params=PARAMS, image=image)
+    assert not result.edges[:, :160].any() and result.edges[:, 162:-2].any(axis=0).all()
+    assert detect_curb(disparity, params=PARAMS).edges[:, 2:160].any(axis=0).all()
+    dim = CurbParams.for_rig(focal_px=RIG.focal_px, baseline_m=RIG.baseline_m, saturation_level=100)
+    assert not detect_curb(disparity, params=dim, image=image).edges.any()
+
+
+def test_edges_next_to_invalid_pixels_are_dropped():
+    frame = _frame(3.0, 0.12)
+    disparity = _disparity(frame)
+    clean = detect_curb(disparity, params=PARAMS)
+    holed = disparity.copy()
+    hole = (slice(None), slice(100, 104))
+    holed[hole] = np.nan
+    result = detect_curb(holed, params=PARAMS)
+    assert not result.edges[:, 99:105].any() and clean.edges[:, 99:105].any()
+    assert not result.free[hole].any() and np.all(result.certainty[hole] == 0)
+
+
+def test_boxes_block_their_columns_above_their_foot():
+    scene = ground_with_boxes(shape=(200, 300), horizon_row=30.0, boxes=((90, 120, 150, 180),))
+    result = detect_curb(scene.disparity, params=CurbParams(min_disparity_px=0.0))
+    foot = _first_from_bottom(result.edges)[130:170]
+    assert np.all(np.abs(foot - 149) <= 2)
+    assert not result.free[:147, 130:170].any() and result.free[152:, 130:170].all()
+
+
+# ------------------------------------------------------------------ bad input
+
+
+@pytest.mark.parametrize(
+    "disparity, match",
+    [
+        (np.zeros((0, 4), np.float32), "at least"),
+        (np.zeros((2, 40), np.float32), "at least"),
+        (np.zeros((3, 4, 5), np.float32), "2-D"),
+        (np.array([["a", "b", "c"]] * 3), "dtype"),
+    ],
+)
+def test_bad_input_names_the_argument(disparity, match):
+    with pytest.raises(InvalidInputError, match=match):
+        detect_curb(disparity)
+
+
+def test_bad_companions_are_refused():
+    scene = ground_with_boxes(shape=(60, 90), horizon_row=10.0, boxes=())
+    with pytest.raises(InvalidInputError, match="image"):
+        detect_curb(scene.disparity, image=np.zeros((61, 90), np.uint8))
+    with pytest.raises(InvalidParameterError, match="params"):
+        detect_curb(scene.disparity, params=RansacParams())
+    with pytest.raises(InvalidParameterError, match="window_px"):
+        median_filter(scene.disparity, window_px=4)
+    with pytest.raises(InvalidInputError, match="values"):
+        median_filter(np.zeros(5), window_px=3)
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("window_paper_px", 0),
+        ("median_quantum_px", 0.0),
+        ("edge_threshold", 0.0),
+        ("near_ground_px", 9.0),  # beyond the median's +-126 quanta
+        ("min_disparity_px", -1.0),
+        ("saturation_level", 256),
+        ("plane", None),
+        ("roi", "whole_image"),
+    ],
+)
+def test_params_are_checked(field, value):
+    with pytest.raises(InvalidParameterError, match=field):
+        CurbParams(**{field: value})
+
+
+def test_all_invalid_gives_nothing_free_with_a_warning():
+    with pytest.warns(FreepathWarning):
+        result = detect_curb(np.full((50, 70), np.nan, np.float32))
+    assert not result.free.any() and not result.edges.any() and not result.plane.found
+
+
+def test_the_roi_bounds_the_free_path():
+    scene = ground_with_boxes(shape=(160, 240), horizon_row=20.0, boxes=())
+    result = detect_curb(scene.disparity, params=CurbParams(roi=RegionOfInterest.BOTTOM_QUARTER))
+    assert result.free[120:].all() and not result.free[:120].any()
+
+
+# ----------------------------------------------------------------- invariants
+
+
+@settings(max_examples=30, deadline=None)
+@given(
+    rows=st.integers(3, 60),
+    cols=st.integers(3, 90),
+    seed=st.integers(0, 2**16),
+    nan_fraction=st.floats(0, 1),
+    slope=st.floats(-0.5, 0.5),
+    with_image=st.booleans(),
+)
+def test_result_shapes_and_ranges(rows, cols, seed, nan_fraction, slope, with_image):
+    rng = np.random.default_rng(seed)
+    grid = np.arange(rows, dtype=np.float32)[:, None]
+    disparity = (slope * grid + 5.0 + rng.normal(0, 1.0, (rows, cols))).astype(np.float32)
+    disparity[rng.random((rows, cols)) < nan_fraction] = np.nan
+    image = rng.integers(0, 256, (rows, cols), dtype=np.uint8) if with_image else None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FreepathWarning)
+        result = detect_curb(disparity, image=image, rng=seed)
+    for name in ("certainty", "free", "roi", "edges", "blocked", "gradient", "departure", "filtered_departure"):
+        assert getattr(result, name).shape == (rows, cols), name
+    assert result.certainty.dtype == np.float32 and result.edges.dtype == bool
+    assert np.all((result.certainty >= 0) & (result.certainty <= 1))
+    np.testing.assert_array_equal(result.free, result.certainty >= 0.5)
+    valid = np.isfinite(disparity)
+    assert not result.free[~valid].any() and not result.edges[~valid].any()
+    assert not (result.free & result.blocked).any() and not (result.edges & ~result.blocked).any()
+    # Blocked runs from each column's lowest edge to the top.
+    assert not (result.blocked[1:] & ~result.blocked[:-1]).any()
+    if image is not None:
+        assert not result.edges[image == 255].any()
