@@ -129,6 +129,10 @@ class ProposalParams:
     min_path_px : int
         Fewest path pixels to fit a plane to; with fewer, the agreement alone
         gives the seeds.
+    ground_erosion_px : int or None
+        The ground near the path's plane (and, with `use_colour`, of the
+        path's colour), eroded by this radius, pixels, becomes surely free;
+        None = only the bottom-centre patch is surely free.
     use_colour : bool
         Demote ground whose colour is unlike the path's.
     colour_bins : int
@@ -138,8 +142,10 @@ class ProposalParams:
         other way, whose colour is within this many levels (per channel) of
         the stroke's points; 0 = the stroke's own pixels only; 0 ... 255.
     stroke_reach_px : int
-        How far beyond its radius a stroke acts: its flood fill stops there,
-        and hard seeds of the other label there become probable, pixels, >= 0.
+        How far beyond its radius a stroke's flood fill goes, pixels, >= 0.
+    stroke_release_px : int
+        How far beyond its radius hard seeds of the other label become
+        probable ones, for the refinement to decide again, pixels, >= 0.
     previous_erosion_px : int
         Erosion of the previous frame's mask before it seeds this frame,
         pixels, >= 0.
@@ -166,12 +172,14 @@ class ProposalParams:
     obstacle_factor: float = 3.0
     min_plane_disparity_px: float = 1.0
     min_path_px: int = 50
+    ground_erosion_px: int | None = 16
     use_colour: bool = True
     colour_bins: int = 16
     previous_erosion_px: int = 10
     previous_min_overlap: float = 0.5
     stroke_colour_tolerance: int = 12
-    stroke_reach_px: int = 120
+    stroke_reach_px: int = 160
+    stroke_release_px: int = 90
     refiner: Refiner = Refiner.GRAPH_CUT
     scale: float = 0.5
     iterations: int = 3
@@ -188,12 +196,15 @@ class ProposalParams:
         check_range("obstacle_factor", self.obstacle_factor, 1.0)
         check_range("min_plane_disparity_px", self.min_plane_disparity_px, 0.0)
         check_int("min_path_px", self.min_path_px, 3)
+        if self.ground_erosion_px is not None:
+            check_int("ground_erosion_px", self.ground_erosion_px, 0, 200)
         check_bool("use_colour", self.use_colour)
         check_int("colour_bins", self.colour_bins, 2, 64)
         check_int("previous_erosion_px", self.previous_erosion_px, 0, 200)
         check_range("previous_min_overlap", self.previous_min_overlap, 0.0, 1.0)
         check_int("stroke_colour_tolerance", self.stroke_colour_tolerance, 0, 255)
         check_int("stroke_reach_px", self.stroke_reach_px, 0, 10000)
+        check_int("stroke_release_px", self.stroke_release_px, 0, 10000)
         if not isinstance(self.refiner, Refiner):
             raise InvalidParameterError("refiner", f"one of {[r.value for r in Refiner]}", self.refiner)
         check_range("scale", self.scale, 0.0, 1.0, low_open=True)
@@ -367,9 +378,12 @@ def _seeds(image, disparity, results, params: ProposalParams):
     ground = _component_touching(ground | path, path)
     seeds[ground] = SeedLabel.PROBABLY_FREE
     sure = _erode(path, params.seed_erosion_px) & _path_patch(path.shape, params)
+    alike = ground
     if params.use_colour and sure.any():
-        unlike = _colour_log_ratio(image, sure, ~ground | obstacle, params.colour_bins) < 0
-        seeds[ground & unlike] = SeedLabel.PROBABLY_NOT_FREE
+        alike = ground & (_colour_log_ratio(image, sure, ~ground | obstacle, params.colour_bins) >= 0)
+        seeds[ground & ~alike] = SeedLabel.PROBABLY_NOT_FREE
+    if params.ground_erosion_px is not None:
+        sure |= _erode(alike, params.ground_erosion_px)
     seeds[sure] = SeedLabel.FREE
     seeds[_erode(obstacle, params.seed_erosion_px)] = SeedLabel.NOT_FREE
     return seeds, plane, path
@@ -445,16 +459,20 @@ def _plane_classes(disparity, valid, plane, params: ProposalParams) -> tuple[np.
     return ground, obstacle
 
 
+_PSEUDO_COUNT = 0.01
+
+
 def _colour_log_ratio(image: np.ndarray, inside: np.ndarray, outside: np.ndarray, bins: int) -> np.ndarray:
-    """log p(colour | inside) - log p(colour | outside) per pixel, from histograms with add-one smoothing."""
+    """log p(colour | inside) - log p(colour | outside) per pixel, from smoothed histograms."""
     if image.ndim == 3:
         q = (cv2.cvtColor(image, cv2.COLOR_BGR2Lab).astype(np.int32) * bins) >> 8
         index = (q[..., 0] * bins + q[..., 1]) * bins + q[..., 2]
         n_bins = bins**3
     else:
         index, n_bins = (image.astype(np.int32) * bins) >> 8, bins
-    h_in = np.bincount(index[inside], minlength=n_bins) + 1.0
-    h_out = np.bincount(index[outside], minlength=n_bins) + 1.0
+    # a small pseudo-count: add-one over thousands of bins would flatten a small inside sample
+    h_in = np.bincount(index[inside], minlength=n_bins) + _PSEUDO_COUNT
+    h_out = np.bincount(index[outside], minlength=n_bins) + _PSEUDO_COUNT
     log_ratio = np.log(h_in / h_in.sum()) - np.log(h_out / h_out.sum())
     return log_ratio[index]
 
@@ -540,20 +558,23 @@ _OTHER_SIDE = {
 
 
 def _apply_stroke(image: np.ndarray, seeds: np.ndarray, stroke: Stroke, params: ProposalParams) -> None:
-    """What a stroke means beyond its own pixels, within ``stroke_reach_px`` of it.
+    """What a stroke means beyond its own pixels.
 
-    Around the stroke, hard seeds of the other label become probable ones
-    (the person says the evidence there is wrong, so the refinement decides
-    again), and the 4-connected region seeded the other way whose colour is
-    within ``stroke_colour_tolerance`` of the stroke's points is claimed for
-    the stroke's label.
+    Within ``stroke_release_px`` of the stroke, hard seeds of the other
+    label become probable ones (the person says the evidence there is wrong,
+    so the refinement decides again); within ``stroke_reach_px``, the
+    4-connected region seeded the other way whose colour is within
+    ``stroke_colour_tolerance`` of the stroke's points is claimed for the
+    stroke's label.
     """
-    reach = _reach_mask(seeds.shape, stroke, params.stroke_reach_px)
     sure_other = _SURE[FREE if stroke.label == NOT_FREE else NOT_FREE]
-    seeds[reach & (seeds == sure_other)] = _PROBABLE[sure_other]
+    release = _reach_mask(seeds.shape, stroke, params.stroke_release_px)
+    seeds[release & (seeds == sure_other)] = _PROBABLE[sure_other]
+    reach = _reach_mask(seeds.shape, stroke, params.stroke_reach_px)
     if params.stroke_colour_tolerance == 0:
         return
     rows, cols = seeds.shape
+    image = image if image.flags.writeable else image.copy()  # OpenCV's binding wants it writable
     blocked = np.ones((rows + 2, cols + 2), np.uint8)
     blocked[1:-1, 1:-1] = ~(reach & np.isin(seeds, _OTHER_SIDE[stroke.label]))
     tolerance = (params.stroke_colour_tolerance,) * 3
@@ -604,7 +625,8 @@ def _refine(image: np.ndarray, seeds: np.ndarray, params: ProposalParams, stroke
     return mask
 
 
-_MIN_CLASS_PX = 16  # GrabCut fits 5-component GMMs to each side
+_MIN_CLASS_PX = 16
+_GRABCUT_SEED = 0  # GrabCut fits 5-component GMMs to each side
 
 
 def _resize(array: np.ndarray, scale: float, interpolation: int) -> np.ndarray:
@@ -622,6 +644,9 @@ def _graph_cut(image: np.ndarray, seeds: np.ndarray, iterations: int) -> np.ndar
     """GrabCut from a full seed map; True = free."""
     labels = seeds.copy()
     background, foreground = np.zeros((1, 65), np.float64), np.zeros((1, 65), np.float64)
+    # GrabCut seeds its k-means from OpenCV's global generator and takes no
+    # other: seed it, so that a mask is rebuilt exactly from its inputs
+    cv2.setRNGSeed(_GRABCUT_SEED)
     cv2.grabCut(image, labels, None, background, foreground, iterations, cv2.GC_INIT_WITH_MASK)
     return (labels == cv2.GC_FGD) | (labels == cv2.GC_PR_FGD)
 
