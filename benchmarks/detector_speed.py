@@ -10,7 +10,9 @@ round). Frames: a real 1242x375 KITTI road pair from ../shared/data, and a
 640x480 frame of freepath's synthetic world.
 
 Targets (issue 2): the three detectors together at most 10 % of SGBM, the
-fuzzy detector alone at most 5 %.
+fuzzy detector alone at most 5 %. Issue 7: ransac (a fresh fit, and tracked:
+with the previous frame's Kalman state) and curb each at most 5 %, measured
+side by side in the same rounds.
 """
 
 from __future__ import annotations
@@ -27,11 +29,13 @@ import numpy as np
 
 import freepath
 from freepath import synthetic
+from freepath.ransac import detect_ransac
 from freepath.stereo import plain_sgbm_disparity
 
 ROOT = Path(__file__).resolve().parents[1]
 KITTI = ROOT.parent / "shared" / "data" / "kitti_road_train" / "training"
 DETECTORS = ("fuzzy", "linear", "vdisparity")
+SEED_DETECTORS = ("ransac", "curb")  # issue 7
 
 
 def frames() -> list[tuple[str, np.ndarray, np.ndarray]]:
@@ -55,10 +59,14 @@ def _timed(fn) -> float:
 def measure(left: np.ndarray, right: np.ndarray, rounds: int) -> dict[str, dict[str, float]]:
     """Per stage: median time (ms) and median ratio to the same round's SGBM."""
     disparity = freepath.compute_disparity(left, right)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", freepath.FreepathWarning)
+        state = detect_ransac(disparity).state  # the previous frame's track
     stages = {
         "compute_disparity (default pipeline)": lambda: freepath.compute_disparity(left, right),
         "denoise": lambda: freepath.denoise_mask(disparity),
-        **{name: (lambda n=name: freepath.detect(n, disparity)) for name in DETECTORS},
+        **{name: (lambda n=name: freepath.detect(n, disparity)) for name in DETECTORS + SEED_DETECTORS},
+        "ransac (tracked)": lambda: detect_ransac(disparity, state=state),
     }
     times: dict[str, list[float]] = {"sgbm": [], **{k: [] for k in stages}}
     ratios: dict[str, list[float]] = {k: [] for k in stages}
@@ -88,7 +96,7 @@ def main() -> None:
     parser.add_argument("--markdown", action="store_true", help="print a Markdown table for docs/benchmarks.md")
     args = parser.parse_args()
     print(f"cv2 {cv2.__version__}, numpy {np.__version__}, cv2 threads {cv2.getNumThreads()}, rounds {args.rounds}")
-    targets = {"fuzzy": 0.05, "three detectors": 0.10}
+    targets = {"fuzzy": 0.05, "three detectors": 0.10, "ransac": 0.05, "ransac (tracked)": 0.05, "curb": 0.05}
     for title, left, right in frames():
         report = measure(left, right, args.rounds)
         if args.markdown:

@@ -3,7 +3,9 @@
 Every frame with ground truth in ``ROOT/<session stem>/`` is run through the
 pipeline of ``workbench detect`` (rectification, disparity, denoising mask)
 and each method; its decision is scored with :mod:`freepath.metrics` over the
-frame's labelled pixels (label 255 ignored). The frames may run in parallel
+frame's labelled pixels (label 255 ignored). What carries over between frames
+(ransac's Kalman plane track, ``--temporal`` smoothing) runs over each run of
+consecutive scored frames, in order, in one worker call. The frames may run in parallel
 processes (``--workers``); the results are put back in (session, frame)
 order, so a parallel run gives the same numbers as a serial one. Only small
 data comes back from a worker (metrics, the labels, each method's free mask
@@ -37,13 +39,24 @@ import freepath
 from freepath import metrics
 from freepath.errors import FreepathWarning
 from freepath.stereo import Matcher, StereoParams, rectification_maps
+from freepath.temporal import TemporalParams
 
 from . import detect as detect_module
 from ._files import write_atomic
 from .annotations import AnnotationStore, FrameStatus
-from .detect import EmptySessionError, Pipeline, rig_params
+from .detect import EmptySessionError, Pipeline, Tracker, calibration_rig_params, run_detector
 from .errors import UsageError, WorkbenchError
-from .options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, check_camera_height
+from .options import (
+    CAMERA_HEIGHT_OPTION,
+    MATCHER_OPTION,
+    NUM_DISPARITIES_OPTION,
+    PARAMS_OPTION,
+    TEMPORAL_OPTION,
+    TRACKING_OPTION,
+    check_camera_height,
+    temporal_params,
+)
+from .params_file import ParamsFile, read_params_file
 from .rerun_log import CompareLog, FreeClass, check_recording_path, jpeg_bytes, recording_file
 from .session import SessionReader
 
@@ -136,6 +149,19 @@ class Settings:
     camera_height_m: float
     calibration_path: str | None
     annotations_root: str
+    tracking: bool = True
+    temporal: TemporalParams | None = None
+    params: ParamsFile | None = None
+
+    def rig_params(self, calib) -> detect_module.RigParams:
+        """The detectors' settings for a session's rig, with the parameter file's overrides."""
+        rig = calibration_rig_params(calib, height_m=self.camera_height_m, num_disparities=self.num_disparities)
+        return rig if self.params is None else self.params.apply(rig)
+
+    @property
+    def carries_state(self) -> bool:
+        """Whether a frame's result depends on the previous frames (ransac tracking, temporal smoothing)."""
+        return self.temporal is not None or (self.tracking and any(s.base == "ransac" for s in self.specs))
 
 
 @dataclass(frozen=True)
@@ -203,6 +229,9 @@ def compare(
     ),
     num_disparities: int = NUM_DISPARITIES_OPTION,
     camera_height_m: float = CAMERA_HEIGHT_OPTION,
+    tracking: bool = TRACKING_OPTION,
+    temporal: float | None = TEMPORAL_OPTION,
+    params_path: Path | None = PARAMS_OPTION,
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the output files if they exist."),
 ) -> None:
     """Score detectors against the ground truth of sessions: tables, a Rerun report, JSON and CSV.
@@ -213,6 +242,7 @@ def compare(
     """
     specs = parse_method_specs(methods)
     check_camera_height(camera_height_m)
+    smoothing = temporal_params(temporal)
     output = check_recording_path(output, overwrite=overwrite)
     for path in (json_path, csv_path):
         if path is not None and path.exists() and not overwrite:
@@ -220,10 +250,11 @@ def compare(
     settings = Settings(
         specs=specs, matcher=matcher, num_disparities=num_disparities, camera_height_m=camera_height_m,
         calibration_path=None if calibration is None else str(calibration), annotations_root=str(annotations),
+        tracking=tracking, temporal=smoothing, params=None if params_path is None else read_params_file(params_path),
     )
     statuses = TRUTH_STATUSES + ((FrameStatus.PROPOSED,) if include_proposals else ())
     planned, stems = _plan(sessions, settings, statuses)
-    tasks = _chunks(planned, workers=workers)
+    tasks = _chunks(planned, workers=workers, keep_runs=settings.carries_state)
     total = sum(len(task.frames) for task in tasks)
     began = time.perf_counter()
     with recording_file(output, overwrite=overwrite, name="compare") as rec:
@@ -257,6 +288,7 @@ def _plan(
     for position, path in enumerate(sessions):
         reader = SessionReader(path)
         calib = detect_module.session_calibration(reader, calibration)
+        settings.rig_params(calib)  # a parameter file's values refused for this rig stop us here
         indices = {frame.index for frame in reader.frames(decode=False)}
         if not indices:
             raise EmptySessionError(f"{reader.path} has no frames")
@@ -286,9 +318,20 @@ def _plan(
     return tasks, stems
 
 
-def _chunks(sessions: list[_Task], *, workers: int) -> list[_Task]:
+def _chunks(sessions: list[_Task], *, workers: int, keep_runs: bool = False) -> list[_Task]:
     """Each session's frames cut in chunks of at most CHUNK_FRAMES, smaller when there are few frames
-    so that every worker gets some (two chunks per worker at least)."""
+    so that every worker gets some (two chunks per worker at least).
+
+    With `keep_runs` (results carried from frame to frame) the chunks are instead the runs of
+    consecutive frame indices, never cut: a run is scored in order by one worker, so that the
+    numbers do not depend on the number of workers.
+    """
+    if keep_runs:
+        return [
+            _Task(task.session_path, task.session_position, run)
+            for task in sessions
+            for run in _consecutive_runs(task.frames)
+        ]
     total = sum(len(task.frames) for task in sessions)
     size = max(1, min(CHUNK_FRAMES, total // (2 * workers)))
     return [
@@ -296,6 +339,13 @@ def _chunks(sessions: list[_Task], *, workers: int) -> list[_Task]:
         for task in sessions
         for i in range(0, len(task.frames), size)
     ]
+
+
+def _consecutive_runs(frames: tuple[int, ...]) -> list[tuple[int, ...]]:
+    """``(0, 1, 2, 5, 6, 9)`` -> ``[(0, 1, 2), (5, 6), (9,)]`` (the indices in increasing order)."""
+    ordered = np.asarray(sorted(frames), dtype=np.int64)
+    cuts = np.flatnonzero(np.diff(ordered) != 1) + 1
+    return [tuple(int(i) for i in run) for run in np.split(ordered, cuts) if len(run)]
 
 
 # --------------------------------------------------------------------------
@@ -308,21 +358,23 @@ def _score_chunk(task: _Task, settings: Settings) -> list[FrameOutcome]:
     reader = SessionReader(task.session_path)
     calibration = None if settings.calibration_path is None else Path(settings.calibration_path)
     calib = detect_module.session_calibration(reader, calibration)
-    params = rig_params(
-        baseline_m=calib.baseline_m, height_m=settings.camera_height_m, num_disparities=settings.num_disparities
-    )
+    params = settings.rig_params(calib)
     stereo = StereoParams(matcher=settings.matcher, num_disparities=settings.num_disparities)
     pipeline = Pipeline(maps=rectification_maps(calib), stereo=stereo, methods=(), params=params, apply_denoise=False)
     store = AnnotationStore.for_session(settings.annotations_root, task.session_path)
     wanted = set(task.frames)
+    tracker = Tracker(tracking=settings.tracking, temporal=settings.temporal)
     outcomes = []
     for frame in reader.frames(start=min(task.frames), stop=max(task.frames) + 1):
         if frame.index in wanted:
-            outcomes.append(_score_frame(pipeline, frame, store.read_mask(frame.index), task, settings))
+            tracker.start_frame(frame.index)  # frames skipped in between end the tracks
+            outcomes.append(_score_frame(pipeline, frame, store.read_mask(frame.index), task, settings, tracker))
     return outcomes
 
 
-def _score_frame(pipeline: Pipeline, frame, labels: np.ndarray, task: _Task, settings: Settings) -> FrameOutcome:
+def _score_frame(
+    pipeline: Pipeline, frame, labels: np.ndarray, task: _Task, settings: Settings, tracker: Tracker
+) -> FrameOutcome:
     with warnings.catch_warnings():
         # a detector that finds nothing, a frame without labelled pixels: their NaNs are the answer
         warnings.simplefilter("ignore", FreepathWarning)
@@ -332,7 +384,9 @@ def _score_frame(pipeline: Pipeline, frame, labels: np.ndarray, task: _Task, set
         free_classes, histograms, scores = {}, {}, {}
         for spec in settings.specs:
             disparity = denoised if spec.denoise else products.disparity
-            result = freepath.detect(spec.base, disparity, params=pipeline.params.for_method(spec.base), image=grey)
+            result = run_detector(
+                spec.base, disparity, params=pipeline.params, image=grey, tracker=tracker, label=spec.label
+            )
             free = result.free & result.roi  # outside its roi a method says nothing is free
             scores[spec.label] = metrics.frame_metrics(result.certainty, labels, free=free)
             free_classes[spec.label] = np.where(result.roi, free.view(np.uint8), np.uint8(FreeClass.OUTSIDE_ROI))
@@ -556,11 +610,15 @@ def report_markdown(results: Results, settings: Settings, sessions: Sequence[Pat
         f"- annotations: `{settings.annotations_root}`", f"- methods: {specs}",
         f"- matcher: {settings.matcher.value}, {settings.num_disparities} disparities",
         f"- camera height: {settings.camera_height_m} m",
+        f"- ransac plane tracking (Kalman, over consecutive scored frames): {'on' if settings.tracking else 'off'}",
+        "- temporal smoothing of the certainty: "
+        + ("off" if settings.temporal is None else f"alpha {settings.temporal.alpha} ({settings.temporal})"),
         f"- calibration: {settings.calibration_path or 'each session' + chr(39) + 's own'}",
         "- scored region: every labelled pixel of the frame (label 255 ignored); outside a method's roi "
         "a pixel counts as not free",
         "- decision: the method's free mask; MaxF and AP pooled over all frames, 256 thresholds (KITTI devkit)",
-        "- detector settings: `rig_params` of workbench detect (paper units on the matcher's range)",
+        "- detector settings: `rig_params` of workbench detect (paper units on the matcher's range)"
+        + ("" if settings.params is None else f", overridden by `{settings.params.source}`: {settings.params.to_json()['methods']}"),
     ]
     return "\n".join(lines) + "\n"
 

@@ -9,6 +9,7 @@ are streamed: read, processed, logged and dropped one at a time.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import re
 import time
 import warnings
@@ -24,10 +25,13 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeRemainingColumn
 
 import freepath
+from freepath.curb import CurbParams
 from freepath.denoise import DenoiseParams
 from freepath.errors import FreepathWarning
 from freepath.fuzzy import FuzzyParams
 from freepath.linear import LinearParams
+from freepath.ransac import PlaneState, RansacParams, RansacResult, detect_ransac
+from freepath.temporal import TemporalParams, TemporalState, plane_change_px, smooth_certainty
 from freepath.stereo import Matcher, RectificationMaps, StereoCalibration, StereoParams, rectification_maps, rectify
 from freepath.units import PaperUnits
 from freepath.vdisparity import VDisparityParams
@@ -35,7 +39,18 @@ from freepath.vdisparity import VDisparityParams
 from . import entities as ent
 from .calibration_file import CalibrationMismatchError, read_calibration
 from .errors import UsageError, WorkbenchError
-from .options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, check_camera_height, parse_methods
+from .options import (
+    CAMERA_HEIGHT_OPTION,
+    MATCHER_OPTION,
+    NUM_DISPARITIES_OPTION,
+    PARAMS_OPTION,
+    TEMPORAL_OPTION,
+    TRACKING_OPTION,
+    check_camera_height,
+    parse_methods,
+    temporal_params,
+)
+from .params_file import load_params
 from .rerun_log import DetectLog, check_recording_path, recording_file
 from .session import SessionReader, StereoFrame
 
@@ -59,6 +74,13 @@ class EmptySessionError(WorkbenchError):
 # --------------------------------------------------------------------------
 
 
+#: The settings class of each built-in detector that :class:`RigParams` sets for a rig.
+METHOD_SETTINGS: dict[str, type] = {
+    "fuzzy": FuzzyParams, "linear": LinearParams, "vdisparity": VDisparityParams,
+    "ransac": RansacParams, "curb": CurbParams,
+}
+
+
 @dataclass(frozen=True)
 class RigParams:
     """Settings of the denoising and the built-in detectors for one rig and matcher range.
@@ -72,6 +94,13 @@ class RigParams:
     linear : LinearParams
     vdisparity : VDisparityParams
         With the obstacle/ground split of the rig's expected ground slope.
+    ransac : RansacParams
+        The paper's obstacle (10 cm at 5 m) in the rig's pixels
+        (:meth:`RansacParams.for_rig`).
+    curb : CurbParams
+        Near-camera test at 5 m for the rig (:meth:`CurbParams.for_rig`), its
+        ground plane fitted with the default RANSAC settings under the rig's
+        orientation prior (`min_row_gradient_px` of `ransac`).
     """
 
     units: PaperUnits
@@ -79,17 +108,35 @@ class RigParams:
     fuzzy: FuzzyParams
     linear: LinearParams
     vdisparity: VDisparityParams
+    ransac: RansacParams
+    curb: CurbParams
 
     def for_method(self, name: str) -> object | None:
         """The settings of detector `name`; None (its defaults) for a detector this does not know."""
-        return {"fuzzy": self.fuzzy, "linear": self.linear, "vdisparity": self.vdisparity}.get(name)
+        return self.methods().get(name)
+
+    def methods(self) -> dict[str, object]:
+        """Each built-in detector's settings by registered name."""
+        return {name: getattr(self, name) for name in METHOD_SETTINGS}
+
+    def replaced(self, settings: dict[str, object]) -> RigParams:
+        """A copy with the settings of the detectors named in `settings` replaced (e.g. from a params file)."""
+        unknown = sorted(set(settings) - set(self.methods()))
+        if unknown:
+            raise ValueError(f"RigParams has no settings for {unknown}")
+        return dataclasses.replace(self, **settings)
 
 
-def rig_params(*, baseline_m: float, height_m: float, num_disparities: int, pitch_rad: float = 0.0) -> RigParams:
-    """Each stage's settings for a rig: paper units on the matcher's range, v-disparity split for the rig.
+def rig_params(
+    *, focal_px: float, baseline_m: float, height_m: float, num_disparities: int, pitch_rad: float = 0.0
+) -> RigParams:
+    """Each stage's settings for a rig: paper units on the matcher's range, the detectors set for the rig.
 
     Parameters
     ----------
+    focal_px : float
+        Focal length of the rectified cameras, px, > 0
+        (``StereoCalibration.focal_px``).
     baseline_m : float
         Stereo baseline, metres, > 0.
     height_m : float
@@ -105,6 +152,7 @@ def rig_params(*, baseline_m: float, height_m: float, num_disparities: int, pitc
         A value the settings refuse (e.g. a height <= 0).
     """
     units = PaperUnits(max_disparity_px=float(num_disparities))
+    ransac = RansacParams.for_rig(focal_px=focal_px, baseline_m=baseline_m, height_m=height_m)
     return RigParams(
         units=units,
         denoise=DenoiseParams(units=units),
@@ -113,6 +161,19 @@ def rig_params(*, baseline_m: float, height_m: float, num_disparities: int, pitc
         vdisparity=VDisparityParams.for_rig(
             baseline_m=baseline_m, height_m=height_m, pitch_rad=pitch_rad, max_disparity_px=float(num_disparities)
         ),
+        ransac=ransac,
+        # the curb's robust plane keeps its 1 px tolerance; only the orientation prior follows the rig
+        curb=CurbParams.for_rig(
+            focal_px=focal_px, baseline_m=baseline_m, units=units,
+            plane=RansacParams(min_row_gradient_px=ransac.min_row_gradient_px),
+        ),
+    )
+
+
+def calibration_rig_params(calib: StereoCalibration, *, height_m: float, num_disparities: int) -> RigParams:
+    """:func:`rig_params` for a calibrated rig: its rectified focal length and baseline."""
+    return rig_params(
+        focal_px=calib.focal_px, baseline_m=calib.baseline_m, height_m=height_m, num_disparities=num_disparities
     )
 
 
@@ -137,6 +198,9 @@ def detect(
     ),
     num_disparities: int = NUM_DISPARITIES_OPTION,
     camera_height_m: float = CAMERA_HEIGHT_OPTION,
+    tracking: bool = TRACKING_OPTION,
+    temporal: float | None = TEMPORAL_OPTION,
+    params_path: Path | None = PARAMS_OPTION,
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT if it exists."),
 ) -> None:
     """Run the detectors over a session and log every stage to one Rerun recording (.rrd).
@@ -145,15 +209,21 @@ def detect(
     mask, each detector's certainty, free-path mask and fits, and the time of
     every stage, on the timelines `frame` and `capture_time`, with a default
     layout. Open it with `rerun OUTPUT.rrd`. See docs/rerun.md.
+
+    ransac tracks its ground plane across consecutive frames (--no-tracking:
+    a fresh fit per frame); --temporal ALPHA smooths every detector's
+    certainty over the frames; --params FILE overrides detector settings
+    (docs/tune.md).
     """
     names = parse_methods(methods)
     check_camera_height(camera_height_m)
+    smoothing = temporal_params(temporal)
     stereo = StereoParams(matcher=matcher, num_disparities=num_disparities)
     selection = parse_frame_range(frames) if frames is not None else None
     output = check_recording_path(output, overwrite=overwrite)
     reader = SessionReader(session)
     calib = session_calibration(reader, calibration)
-    params = rig_params(baseline_m=calib.baseline_m, height_m=camera_height_m, num_disparities=num_disparities)
+    params = load_params(params_path, calibration_rig_params(calib, height_m=camera_height_m, num_disparities=num_disparities))
     start, stop, total = _frame_selection(reader, selection, text=frames)
     pipeline = Pipeline(
         maps=rectification_maps(calib), stereo=stereo, methods=names, params=params, apply_denoise=denoise
@@ -161,7 +231,8 @@ def detect(
     began = time.perf_counter()
     with recording_file(output, overwrite=overwrite, name=Path(session).stem) as rec:
         log = DetectLog(rec, methods=names, calibration=calib, num_disparities=num_disparities)
-        tally = _run(reader.frames(start=start, stop=stop), pipeline, log, total=total)
+        tracker = Tracker(tracking=tracking, temporal=smoothing)
+        tally = _run(reader.frames(start=start, stop=stop), pipeline, log, total=total, tracker=tracker)
     _summary(output, tally, names, time.perf_counter() - began)
 
 
@@ -250,8 +321,12 @@ class Pipeline:
     params: RigParams
     apply_denoise: bool
 
-    def process(self, frame: StereoFrame) -> FrameProducts:
-        """Run every stage on one decoded pair, timing each (ms)."""
+    def process(self, frame: StereoFrame, *, tracker: Tracker | None = None) -> FrameProducts:
+        """Run every stage on one decoded pair, timing each (ms).
+
+        With a `tracker`, what carries over from the previous frame (the
+        ransac plane track, the smoothed certainties) is used and updated.
+        """
         timings: dict[str, float] = {}
         clock = time.perf_counter()
 
@@ -269,13 +344,134 @@ class Pipeline:
         kept = freepath.denoise_mask(disparity, params=self.params.denoise)
         detected_on = np.where(kept, disparity, np.float32(np.nan)) if self.apply_denoise else disparity
         lap(ent.STAGE_DENOISE)
+        if tracker is not None:
+            tracker.start_frame(frame.index)
         results = []
         for name in self.methods:
-            results.append(freepath.detect(name, detected_on, params=self.params.for_method(name), image=left_grey))
+            results.append(run_detector(name, detected_on, params=self.params, image=left_grey, tracker=tracker))
             lap(name)
         return FrameProducts(
             left=left, right=right, disparity=disparity, kept=kept, results=tuple(results), timings_ms=timings
         )
+
+
+def run_detector(
+    name: str,
+    disparity: np.ndarray,
+    *,
+    params: RigParams,
+    image: np.ndarray | None,
+    tracker: Tracker | None = None,
+    label: str | None = None,
+) -> freepath.DetectionResult:
+    """Detector `name` on one disparity map, with what `tracker` carries between frames.
+
+    Parameters
+    ----------
+    name : str
+        A registered detector.
+    disparity : (H, W) float32 ndarray, px; NaN = invalid
+    params : RigParams
+        The settings (``params.for_method(name)``).
+    image : (H, W) uint8 ndarray or None
+        The rectified left grey image.
+    tracker : Tracker, optional
+        None = the registry's stateless call.
+    label : str, optional
+        Key of the carried state (default `name`): compare runs a detector on
+        the raw and the denoised disparity, each with its own track.
+    """
+    settings = params.for_method(name)
+    if tracker is None:
+        return freepath.detect(name, disparity, params=settings, image=image)
+    return tracker.detect(label or name, name, disparity, params=settings, image=image)
+
+
+class Tracker:
+    """What one run carries from a frame to the next: the ransac plane track and the smoothed certainties.
+
+    The registry is stateless; a run keeps one Tracker, calls
+    :meth:`start_frame` with each frame's index, in order, and runs the
+    detectors through :meth:`detect`. Everything is dropped when a frame
+    does not follow the previous one (a gap, a new chunk of frames).
+
+    Parameters
+    ----------
+    tracking : bool
+        Pass each ransac frame's Kalman state to the next (Se & Brady's
+        dynamic recalibration); False = a fresh fit every frame.
+    temporal : TemporalParams or None
+        Smooth every detector's certainty along the frames
+        (:func:`freepath.temporal.smooth_certainty`); None = not.
+    """
+
+    def __init__(self, *, tracking: bool = True, temporal: TemporalParams | None = None) -> None:
+        self.tracking = tracking
+        self.temporal = temporal
+        self._last_index: int | None = None
+        self._planes: dict[str, PlaneState | None] = {}
+        self._smoothed: dict[str, TemporalState] = {}
+        self._plane_seen: dict[str, tuple[float, float, float]] = {}
+        #: Restarts of each track (ransac plane or certainty filter) so far, by label: for the summary.
+        self.resets: Counter = Counter()
+
+    def start_frame(self, index: int) -> None:
+        """Announce frame `index`; a frame that is not the previous one's successor drops the carried state."""
+        if self._last_index is not None and index != self._last_index + 1:
+            self.reset()
+        self._last_index = index
+
+    def reset(self) -> None:
+        """Drop everything carried (the next frame starts new tracks)."""
+        self._planes.clear()
+        self._smoothed.clear()
+        self._plane_seen.clear()
+
+    def plane_state(self, label: str = "ransac") -> PlaneState | None:
+        """The ransac track after the last frame, or None."""
+        return self._planes.get(label)
+
+    def detect(
+        self, label: str, name: str, disparity: np.ndarray, *, params: object, image: np.ndarray | None
+    ) -> freepath.DetectionResult:
+        """Run detector `name` under `label`'s carried state, and update it."""
+        if name == "ransac" and self.tracking:
+            settings = params if params is not None else RansacParams()
+            result = detect_ransac(disparity, params=settings, state=self._planes.get(label), image=image)
+            self._planes[label] = result.state
+        else:
+            result = freepath.detect(name, disparity, params=params, image=image)
+        if self.temporal is None:
+            return result
+        return self._smooth(label, result)
+
+    def _smooth(self, label: str, result: freepath.DetectionResult) -> freepath.DetectionResult:
+        """The result with its certainty filtered over the frames and the decision taken on it."""
+        plane = _result_plane(result)
+        reset = False
+        if plane is not None:
+            previous = self._plane_seen.get(label)
+            jump = previous is not None and plane_change_px(previous, plane, shape=result.certainty.shape) > (
+                self.temporal.reset_plane_px
+            )
+            reset = jump or not all(np.isfinite(plane))
+            self._plane_seen[label] = plane
+        before = self._smoothed.get(label)
+        smoothed, state = smooth_certainty(result.certainty, state=before, params=self.temporal, reset=reset)
+        if state.frames == 1:
+            self.resets[label] += 1
+        self._smoothed[label] = state
+        free = (smoothed >= np.float32(self.temporal.free_threshold)) & result.roi
+        return dataclasses.replace(result, certainty=smoothed, free=free)
+
+
+def _result_plane(result: freepath.DetectionResult) -> tuple[float, float, float] | None:
+    """The ground plane a detector fitted (ransac: the tracked one; curb: its fit), else None."""
+    if isinstance(result, RansacResult):
+        return tuple(float(v) for v in result.plane)
+    plane = getattr(result, "plane", None)
+    inner = getattr(plane, "plane", None)  # the curb's PlaneFit
+    return None if inner is None else tuple(float(v) for v in inner)
 
 
 @dataclass(frozen=True, eq=False)
@@ -302,8 +498,10 @@ class _Tally:
     warned: Counter
 
 
-def _run(frames: Iterator[StereoFrame], pipeline: Pipeline, log: DetectLog, *, total: int) -> _Tally:
-    """Process and log each frame as it is read; nothing is kept from one frame to the next."""
+def _run(
+    frames: Iterator[StereoFrame], pipeline: Pipeline, log: DetectLog, *, total: int, tracker: Tracker | None = None
+) -> _Tally:
+    """Process and log each frame as it is read; only `tracker` carries anything to the next frame."""
     count, first, last, warned = 0, None, None, Counter()
     with _progress(total) as (progress, task):
         clock = time.perf_counter()
@@ -311,7 +509,7 @@ def _run(frames: Iterator[StereoFrame], pipeline: Pipeline, log: DetectLog, *, t
             read_ms = (time.perf_counter() - clock) * 1e3
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", FreepathWarning)
-                products = pipeline.process(frame)
+                products = pipeline.process(frame, tracker=tracker)
             # the stage that warned, from the message's "stage: ..." prefix
             warned.update(str(w.message).split(":")[0] for w in caught if issubclass(w.category, FreepathWarning))
             logged = time.perf_counter()

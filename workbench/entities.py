@@ -66,6 +66,22 @@ VDISPARITY_LINES = "/methods/vdisparity/lines"
 VDISPARITY_GROUND_PROFILE = "/methods/vdisparity/ground_profile"
 
 
+#: The ransac detector's plane ``d = a col + b row + c`` (the tracked one when tracking):
+#: one Scalars series per coefficient under it, ``/methods/ransac/plane/a`` (px per column),
+#: ``.../b`` (px per row) and ``.../c`` (px).
+RANSAC_PLANE = "/methods/ransac/plane"
+RANSAC_PLANE_FIELDS = ("a", "b", "c")
+#: SegmentationImage of the departure from the plane: 0 invalid, 1 within the threshold,
+#: 2 above the plane (nearer: an obstacle), 3 below it (farther: a drop).
+RANSAC_DEPARTURE = "/methods/ransac/departure"
+#: SegmentationImage of the curb detector's edges: 0 none (transparent), 1 curb or drop-off edge.
+CURB_EDGES = "/methods/curb/edges"
+
+
+def ransac_plane(field: str) -> str:
+    """``/methods/ransac/plane/<field>``: one coefficient of the ransac plane per frame (Scalars)."""
+    return f"{RANSAC_PLANE}/{field}"
+
 def timing(stage: str) -> str:
     """``/timing/<stage>``: milliseconds the stage took on each frame (Scalars)."""
     return f"{TIMING}/{stage}"

@@ -8,7 +8,9 @@ import re
 import typer
 
 from freepath import get_method, method_names
+from freepath.errors import InvalidParameterError
 from freepath.stereo import Matcher
+from freepath.temporal import TemporalParams
 
 from .errors import UsageError
 
@@ -48,3 +50,30 @@ def check_camera_height(height_m: float, *, option: str = "--camera-height-m") -
     if not (math.isfinite(height_m) and height_m > 0):
         raise UsageError(option, "a height in metres > 0", height_m)
     return height_m
+
+
+# Options of what a run carries from frame to frame (detect, compare).
+TRACKING_OPTION = typer.Option(
+    True, "--tracking/--no-tracking",
+    help="ransac: track the ground plane across consecutive frames with its Kalman filter (else a fresh fit per frame).",
+)
+TEMPORAL_OPTION = typer.Option(
+    None, "--temporal", metavar="ALPHA",
+    help="Smooth every detector's certainty over consecutive frames, c = ALPHA new + (1 - ALPHA) previous, "
+    "ALPHA in (0, 1]; off by default. See docs/methods/temporal.md.",
+)
+
+
+def temporal_params(alpha: float | None, *, option: str = "--temporal") -> TemporalParams | None:
+    """The certainty filter of ``--temporal ALPHA`` (its other settings the defaults); None when not given."""
+    if alpha is None:
+        return None
+    try:
+        return TemporalParams(alpha=alpha)
+    except InvalidParameterError:
+        raise UsageError(option, "a weight of the new frame in (0, 1], e.g. 0.5", alpha) from None
+
+
+PARAMS_OPTION = typer.Option(
+    None, "--params", help="Detector settings file (JSON, e.g. from `workbench tune`) over the rig's; see docs/tune.md."
+)

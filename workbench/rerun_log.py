@@ -34,9 +34,11 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from freepath.curb import CurbResult
 from freepath.fuzzy import FuzzyResult
 from freepath.linear import LinearResult
 from freepath.proposal import Proposal, SeedLabel
+from freepath.ransac import RansacParams, RansacResult
 from freepath.result import DetectionResult
 from freepath.stereo import RectificationMaps, StereoCalibration, rectify
 from freepath.vdisparity import LineKind, VDisparityParams, VDisparityResult
@@ -81,6 +83,22 @@ class LineClass(enum.IntEnum):
     GROUND_PROFILE = 4
 
 
+class DepartureClass(enum.IntEnum):
+    """Class ids of ``/methods/ransac/departure``: the measured disparity against the plane's."""
+
+    INVALID = 0
+    ON_PLANE = 1  # within threshold_px of the plane
+    ABOVE = 2  # nearer than the plane: an obstacle standing on it
+    BELOW = 3  # farther than the plane: a drop
+
+
+class EdgeClass(enum.IntEnum):
+    """Class ids of ``/methods/curb/edges``."""
+
+    NONE = 0
+    EDGE = 1
+
+
 _LINE_CLASSES = {
     LineKind.GROUND: LineClass.GROUND,
     LineKind.OBSTACLE: LineClass.OBSTACLE,
@@ -108,6 +126,20 @@ _LINE_CONTEXT = rr.AnnotationContext(
         rr.AnnotationInfo(id=LineClass.OBSTACLE, label="obstacle", color=(230, 60, 50, 255)),
         rr.AnnotationInfo(id=LineClass.OTHER, label="other", color=(120, 140, 255, 255)),
         rr.AnnotationInfo(id=LineClass.GROUND_PROFILE, label="ground profile", color=(255, 210, 0, 255)),
+    ]
+)
+_DEPARTURE_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=DepartureClass.INVALID, label="invalid", color=(0, 0, 0, 0)),
+        rr.AnnotationInfo(id=DepartureClass.ON_PLANE, label="on the plane", color=(40, 200, 90, 150)),
+        rr.AnnotationInfo(id=DepartureClass.ABOVE, label="above the plane (obstacle)", color=(230, 60, 50, 200)),
+        rr.AnnotationInfo(id=DepartureClass.BELOW, label="below the plane (drop)", color=(60, 120, 255, 200)),
+    ]
+)
+_EDGE_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=EdgeClass.NONE, label="no edge", color=(0, 0, 0, 0)),
+        rr.AnnotationInfo(id=EdgeClass.EDGE, label="curb / drop-off edge", color=(255, 210, 0, 255)),
     ]
 )
 
@@ -325,6 +357,17 @@ def _fit_views(method: str) -> list[rrb.Container | rrb.View]:
         contents = [ent.VDISPARITY_IMAGE, ent.VDISPARITY_LINES, ent.VDISPARITY_GROUND_PROFILE]
         origin = ent.method_root("vdisparity")
         return [rrb.Spatial2DView(name="v-disparity (row x disparity bin)", origin=origin, contents=contents)]
+    if method == "ransac":
+        series = [
+            rrb.TimeSeriesView(name=f"ransac plane {field}", origin=ent.ransac_plane(field))
+            for field in ent.RANSAC_PLANE_FIELDS
+        ]
+        departure = rrb.Spatial2DView(
+            name="ransac: departure from the plane", origin="/", contents=[ent.DISPARITY, ent.RANSAC_DEPARTURE]
+        )
+        return [rrb.Tabs(departure, *series, name="ransac plane")]
+    if method == "curb":
+        return [rrb.Spatial2DView(name="curb: edges over disparity", origin="/", contents=[ent.DISPARITY, ent.CURB_EDGES])]
     return []
 
 
@@ -376,6 +419,12 @@ class DetectLog:
             rec.log(ent.free(method), _FREE_CONTEXT, static=True)
         if "vdisparity" in self.methods:
             rec.log(ent.method_root("vdisparity"), _LINE_CONTEXT, static=True)
+        if "ransac" in self.methods:
+            rec.log(ent.RANSAC_DEPARTURE, _DEPARTURE_CONTEXT, static=True)
+            for field in ent.RANSAC_PLANE_FIELDS:
+                rec.log(ent.ransac_plane(field), rr.SeriesLines(names=[field]), static=True)
+        if "curb" in self.methods:
+            rec.log(ent.CURB_EDGES, _EDGE_CONTEXT, static=True)
         for stage in (*ent.STAGES, *self.methods):
             rec.log(ent.timing(stage), rr.SeriesLines(names=[stage]), static=True)
 
@@ -437,6 +486,11 @@ class DetectLog:
         elif isinstance(result, VDisparityResult):
             settings = params if isinstance(params, VDisparityParams) else VDisparityParams()
             self._log_vdisparity(result, settings.bins_per_px)
+        elif isinstance(result, RansacResult):
+            settings = params if isinstance(params, RansacParams) else RansacParams()
+            self._log_ransac(result, settings.threshold_px)
+        elif isinstance(result, CurbResult):
+            self.rec.log(ent.CURB_EDGES, rr.SegmentationImage(result.edges.view(np.uint8)))
 
     def log_timings(self, timings_ms: Mapping[str, float]) -> None:
         """Milliseconds per stage of the current frame."""
@@ -466,6 +520,12 @@ class DetectLog:
             values = np.asarray(getattr(result.fits, field), dtype=np.float32)
             self.rec.log(ent.fits("linear", field), rr.BarChart(values, abscissa=centres, widths=widths))
 
+    def _log_ransac(self, result: RansacResult, threshold_px: float) -> None:
+        """The plane's coefficients (NaN, a gap in the plot, without a plane) and the departure classes."""
+        for field, value in zip(ent.RANSAC_PLANE_FIELDS, result.plane):
+            self.rec.log(ent.ransac_plane(field), rr.Scalars(float(value)))
+        self.rec.log(ent.RANSAC_DEPARTURE, rr.SegmentationImage(departure_classes(result.departure, threshold_px)))
+
     def _log_vdisparity(self, result: VDisparityResult, bins_per_px: int) -> None:
         self.rec.log(ent.VDISPARITY_IMAGE, rr.Image(_log_counts(result.vdisparity)))
         # (row0, col0, row1, col1) -> strips of (x, y) points, at the centres of the cells.
@@ -482,6 +542,16 @@ class DetectLog:
 # --------------------------------------------------------------------------
 # Helpers
 # --------------------------------------------------------------------------
+
+
+def departure_classes(departure: np.ndarray, threshold_px: float) -> np.ndarray:
+    """(H, W) uint8 :class:`DepartureClass` ids of a departure map (px, NaN = invalid) at `threshold_px`."""
+    classes = np.full(departure.shape, DepartureClass.ON_PLANE, dtype=np.uint8)
+    with np.errstate(invalid="ignore"):
+        classes[departure > threshold_px] = DepartureClass.ABOVE
+        classes[departure < -threshold_px] = DepartureClass.BELOW
+    classes[np.isnan(departure)] = DepartureClass.INVALID
+    return classes
 
 
 def _jpeg(image: np.ndarray) -> rr.EncodedImage:

@@ -21,7 +21,7 @@ from tests.workbench.test_detect import rig_calibration
 from workbench import cli, entities as ent
 from workbench.annotations import AnnotationStore, FrameStatus
 from workbench.compare import CSV_FIELDS, _Task, _chunks
-from workbench.detect import rig_params
+from workbench.detect import calibration_rig_params
 from workbench.rerun_log import ErrorClass
 from workbench.session import SessionInfo, SessionReader, SessionWriter
 
@@ -80,7 +80,7 @@ def expected_counts(session: Path, labels: list[np.ndarray]):
     """TP, FP, FN, TN per frame of each method, by freepath on the same disparity, counted with numpy;
     and each method's KITTI curve over the frames' float certainties (freepath.metrics.curve)."""
     reader = SessionReader(session)
-    params = rig_params(baseline_m=reader.calibration.baseline_m, height_m=HEIGHT_M, num_disparities=NUM_DISPARITIES)
+    params = calibration_rig_params(reader.calibration, height_m=HEIGHT_M, num_disparities=NUM_DISPARITIES)
     maps = rectification_maps(reader.calibration)
     counts = {"fuzzy": [], "linear": [], "vdisparity": [], "fuzzy:denoise": []}
     certainties = {label: [] for label in counts}
@@ -298,3 +298,51 @@ def test_kitti_training_frames_give_plausible_metrics(tmp_path):
     for name, block in document["methods"].items():
         assert 0 < block["mean"]["iou"] < 1 and block["mean"]["accuracy"] > 0.5, (name, block["mean"])
         assert 0 < block["maxf"] < 1 and 0 < block["ap"] < 1, name
+
+
+# -- ransac and curb, tracking and temporal smoothing ---------------------------------------------
+
+
+def test_ransac_and_curb_are_compared_tracked_in_order_whatever_the_workers(world, tmp_path):
+    from freepath.ransac import detect_ransac
+
+    folder, labels = world
+    documents = {}
+    for workers in (1, 2):
+        result = run(folder / "walk.mcap", "--annotations", folder / "ann", "--methods", "ransac,curb",
+                     "-o", tmp_path / f"s{workers}.rrd", "--json", tmp_path / f"s{workers}.json",
+                     "--workers", workers, *COMMON)
+        assert result.exit_code == 0, result.output
+        documents[workers] = (tmp_path / f"s{workers}.json").read_text()
+    assert documents[1] == documents[2]
+    per_frame = json.loads(documents[1])["methods"]["ransac"]["per_frame"]
+    # the direct tracked chain over the session's consecutive frames
+    reader = SessionReader(folder / "walk.mcap")
+    params = calibration_rig_params(reader.calibration, height_m=HEIGHT_M, num_disparities=NUM_DISPARITIES)
+    maps = rectification_maps(reader.calibration)
+    state = None
+    for frame, truth, scored in zip(reader.frames(), labels, per_frame):
+        left, right = rectify(maps, frame.left, frame.right)
+        disparity = freepath.compute_disparity(left, right, params=StereoParams(num_disparities=NUM_DISPARITIES))
+        detected = detect_ransac(disparity, params=params.ransac, state=state)
+        state = detected.state
+        free = detected.free & detected.roi
+        assert (scored["tp"], scored["fp"]) == (int(np.sum(free & (truth == 1))), int(np.sum(free & (truth == 0))))
+
+
+def test_with_state_carried_the_chunks_are_the_runs_of_consecutive_frames():
+    sessions = [_Task("a.mcap", 0, (0, 1, 2, 3, 4, 5, 6, 9, 10)), _Task("b.mcap", 1, (4,))]
+    chunks = _chunks(sessions, workers=2, keep_runs=True)
+    assert [(c.session_position, c.frames) for c in chunks] == [(0, (0, 1, 2, 3, 4, 5, 6)), (0, (9, 10)), (1, (4,))]
+
+
+def test_temporal_smoothing_changes_the_scores_and_is_reported(world, tmp_path):
+    folder, _ = world
+    scores = {}
+    for name, extra in (("plain", ()), ("smooth", ("--temporal", "0.3"))):
+        result = run(folder / "walk.mcap", "--annotations", folder / "ann", "--methods", "fuzzy",
+                     "-o", tmp_path / f"{name}.rrd", "--json", tmp_path / f"{name}.json", *extra, *COMMON)
+        assert result.exit_code == 0, result.output
+        scores[name] = json.loads((tmp_path / f"{name}.json").read_text())["methods"]["fuzzy"]["per_frame"]
+    assert scores["plain"][0] == scores["smooth"][0]  # the first frame is its own
+    assert scores["plain"][1:] != scores["smooth"][1:]

@@ -16,7 +16,9 @@ from typer.testing import CliRunner
 import freepath
 from freepath import registry, synthetic
 from freepath.errors import InvalidInputError
+from freepath.curb import CurbParams
 from freepath.fuzzy import FuzzyParams
+from freepath.ransac import RansacParams
 from freepath.linear import LinearParams
 from freepath.result import DetectionResult
 from freepath.stereo import StereoCalibration, rectification_maps
@@ -218,7 +220,7 @@ def _expected_products(session: Path, index: int, *, denoise: bool):
     """The pipeline run directly on one frame, as the command runs it."""
     reader = SessionReader(session)
     calibration = reader.calibration
-    params = detect_module.rig_params(baseline_m=calibration.baseline_m, height_m=1.5, num_disparities=128)
+    params = detect_module.calibration_rig_params(calibration, height_m=1.5, num_disparities=128)
     pipeline = detect_module.Pipeline(
         maps=rectification_maps(calibration), stereo=freepath.StereoParams(num_disparities=128),
         methods=METHODS, params=params, apply_denoise=denoise,
@@ -328,12 +330,17 @@ def test_overwrite_replaces_an_existing_recording(session, tmp_path):
 
 
 def test_rig_params_scale_the_papers_units_and_split_the_v_disparity_for_the_rig():
-    params = detect_module.rig_params(baseline_m=0.12, height_m=1.5, num_disparities=64)
+    params = detect_module.rig_params(focal_px=525.0, baseline_m=0.12, height_m=1.5, num_disparities=64)
     assert params.units.max_disparity_px == 64.0 and params.denoise.units == params.units
     assert isinstance(params.for_method("fuzzy"), FuzzyParams) and params.fuzzy.units == params.units
     assert isinstance(params.for_method("linear"), LinearParams) and params.linear.units == params.units
     expected = VDisparityParams.for_rig(baseline_m=0.12, height_m=1.5, max_disparity_px=64.0)
     assert params.for_method("vdisparity") == expected
+    assert params.for_method("ransac") == RansacParams.for_rig(focal_px=525.0, baseline_m=0.12, height_m=1.5)
+    assert params.ransac.threshold_px == pytest.approx(525.0 * 0.12 * 0.10 / (5.0 * 1.5))  # 10 cm at 5 m
+    curb = params.for_method("curb")
+    assert isinstance(curb, CurbParams) and curb.min_disparity_px == pytest.approx(525.0 * 0.12 / 5.0)
+    assert curb.plane.min_row_gradient_px == params.ransac.min_row_gradient_px
     assert params.for_method("someone_elses") is None
 
 
@@ -488,3 +495,158 @@ def test_detect_on_imported_kitti_frames(tmp_path):
     # KITTI's road: the v-disparity finds a ground line in both frames
     kinds = contents.cells[(ent.VDISPARITY_LINES, "LineStrips2D:class_ids")]
     assert len(kinds) == 2 and all(LineClass.GROUND in frame_kinds for frame_kinds in kinds), kinds
+
+
+# -- ransac and curb, tracking, temporal smoothing -----------------------------------------------
+
+PLANE_CELLS = (*KEPT_CELLS, "Scalars:scalars")
+
+
+@pytest.fixture(scope="module")
+def seed_recorded(session, tmp_path_factory):
+    """ransac and curb with tracking (the default), and ransac without, on the same session."""
+    folder = tmp_path_factory.mktemp("seed")
+    out = {}
+    for name, extra in (("tracked", ()), ("untracked", ("--no-tracking",))):
+        result = run(session, "-o", folder / f"{name}.rrd", "--methods", "ransac,curb", *extra)
+        assert result.exit_code == 0, result.output
+        out[name] = read_rrd(folder / f"{name}.rrd", keep=PLANE_CELLS)
+    out["path"] = folder / "tracked.rrd"
+    return out
+
+
+def _seed_products(session: Path, *, tracker):
+    """Every frame through the pipeline with ransac and curb, one tracker (or None) across them."""
+    reader = SessionReader(session)
+    params = detect_module.calibration_rig_params(reader.calibration, height_m=1.5, num_disparities=128)
+    pipeline = detect_module.Pipeline(
+        maps=rectification_maps(reader.calibration), stereo=freepath.StereoParams(num_disparities=128),
+        methods=("ransac", "curb"), params=params, apply_denoise=False,
+    )
+    return [pipeline.process(frame, tracker=tracker) for frame in reader.frames()], params
+
+
+def _logged_plane(contents: Contents, frame: int) -> tuple[float, ...]:
+    return tuple(cell_of(contents, ent.ransac_plane(f), "Scalars:scalars", frame)[0] for f in ("a", "b", "c"))
+
+
+def test_ransac_and_curb_are_logged_with_their_legends_and_views(seed_recorded):
+    contents = seed_recorded["tracked"]
+    for entity, component in ((ent.RANSAC_DEPARTURE, "SegmentationImage:buffer"), (ent.CURB_EDGES, "SegmentationImage:buffer"),
+                              *((ent.ransac_plane(f), "Scalars:scalars") for f in ent.RANSAC_PLANE_FIELDS),
+                              *((ent.certainty(m), "DepthImage:buffer") for m in ("ransac", "curb"))):
+        assert component in contents.temporal[entity], sorted(contents.temporal)
+        assert sorted(contents.frames[entity]) == list(range(N_FRAMES))
+    for entity in (ent.RANSAC_DEPARTURE, ent.CURB_EDGES, ent.free("ransac"), ent.free("curb")):
+        assert "AnnotationContext:context" in contents.static[entity]
+    assert {ent.ransac_plane("a"), ent.certainty("ransac"), ent.certainty("curb")} <= contents.origins
+
+
+def test_rerun_verifies_the_ransac_and_curb_recording(seed_recorded):
+    executable = shutil.which("rerun")
+    if executable is None:
+        pytest.skip("the rerun CLI (rerun-sdk) is not on PATH")
+    done = subprocess.run([executable, "rrd", "verify", str(seed_recorded["path"])], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_the_logged_plane_departure_and_edges_are_the_detectors(seed_recorded, session):
+    from workbench.rerun_log import DepartureClass, departure_classes
+
+    contents = seed_recorded["tracked"]
+    products, params = _seed_products(session, tracker=detect_module.Tracker())
+    for index in (0, N_FRAMES - 1):
+        ransac, curb = products[index].results
+        assert _logged_plane(contents, index) == pytest.approx(tuple(ransac.plane), rel=1e-6)
+        logged = image_of(contents, ent.RANSAC_DEPARTURE, "SegmentationImage", index, np.uint8)
+        assert np.array_equal(logged, departure_classes(ransac.departure, params.ransac.threshold_px))
+        assert np.count_nonzero(logged == DepartureClass.ON_PLANE) > 0.3 * logged.size  # the ground, below the horizon
+        edges = image_of(contents, ent.CURB_EDGES, "SegmentationImage", index, np.uint8)
+        assert np.array_equal(edges == 1, curb.edges)
+    b = [_logged_plane(contents, i)[1] for i in range(N_FRAMES)]
+    rig = synthetic.Rig(shape=SHAPE)
+    expected_b = rig.baseline_m * np.cos(rig.pitch_rad) / rig.height_m  # a flat ground's px per row
+    assert np.allclose(b, expected_b, rtol=0.25), b  # the ground, not a wall (b <= 0); the matcher's bias aside
+
+
+def test_tracking_passes_each_frame_s_plane_state_to_the_next(seed_recorded, session):
+    from freepath.ransac import detect_ransac
+
+    tracked, untracked = seed_recorded["tracked"], seed_recorded["untracked"]
+    products, params = _seed_products(session, tracker=None)
+    for index, frame_products in enumerate(products):  # without tracking: a fresh fit per frame
+        assert _logged_plane(untracked, index) == pytest.approx(tuple(frame_products.results[0].plane), rel=1e-6)
+    # with it: frame k is detected with frame k-1's state
+    state = None
+    for index, frame_products in enumerate(products):
+        disparity = frame_products.disparity
+        result = detect_ransac(disparity, params=params.ransac, state=state)
+        state = result.state
+        assert _logged_plane(tracked, index) == pytest.approx(tuple(result.plane), rel=1e-6)
+    assert _logged_plane(tracked, N_FRAMES - 1) != pytest.approx(_logged_plane(untracked, N_FRAMES - 1), rel=1e-6)
+
+
+def test_the_tracker_drops_its_state_when_frames_are_not_consecutive(session):
+    reader = SessionReader(session)
+    params = detect_module.calibration_rig_params(reader.calibration, height_m=1.5, num_disparities=128)
+    pipeline = detect_module.Pipeline(
+        maps=rectification_maps(reader.calibration), stereo=freepath.StereoParams(num_disparities=128),
+        methods=("ransac",), params=params, apply_denoise=False,
+    )
+    frames = {frame.index: frame for frame in reader.frames()}
+    tracker = detect_module.Tracker()
+    pipeline.process(frames[0], tracker=tracker)
+    after_first = tracker.plane_state()
+    assert after_first is not None
+    pipeline.process(frames[1], tracker=tracker)
+    assert tracker.plane_state() is not after_first
+    skipped = pipeline.process(frames[3], tracker=tracker)  # frame 2 skipped: a new track
+    fresh = pipeline.process(frames[3], tracker=None)
+    assert tuple(skipped.results[0].plane) == tuple(fresh.results[0].plane)
+    untracked = detect_module.Tracker(tracking=False)
+    pipeline.process(frames[0], tracker=untracked)
+    assert untracked.plane_state() is None
+
+
+def test_temporal_smoothing_filters_the_logged_certainty(session, tmp_path):
+    out = tmp_path / "smooth.rrd"
+    result = run(session, "-o", out, "--methods", "fuzzy,ransac", "--temporal", "0.5", "--frames", "0:3")
+    assert result.exit_code == 0, result.output
+    contents = read_rrd(out)
+    products, _ = _seed_products(session, tracker=detect_module.Tracker())  # raw certainties, ransac tracked
+    raw = [p.results[0].certainty for p in products[:3]]
+    smoothed = raw[0]
+    for index in range(3):
+        if index:
+            smoothed = 0.5 * raw[index] + 0.5 * smoothed
+        logged = image_of(contents, ent.certainty("ransac"), "DepthImage", index, np.uint8) / CERTAINTY_SCALE
+        np.testing.assert_allclose(logged, smoothed, atol=0.5 / CERTAINTY_SCALE + 1e-6)
+
+
+@pytest.mark.parametrize("alpha", ["0", "1.5", "-0.2", "nan"])
+def test_a_temporal_weight_outside_0_1_is_refused(session, tmp_path, alpha):
+    check_refused(run(session, "-o", tmp_path / "t.rrd", "--temporal", alpha), tmp_path, 2, "--temporal", "(0, 1]")
+
+
+def test_temporal_smoothing_restarts_when_the_plane_jumps(session, monkeypatch):
+    import dataclasses
+
+    from freepath.ransac import Plane, detect_ransac
+    from freepath.temporal import TemporalParams
+
+    products, params = _seed_products(session, tracker=None)
+    real = detect_ransac(products[0].disparity, params=params.ransac)
+    dimmer = dataclasses.replace(real, certainty=real.certainty * np.float32(0.9))
+    moved = dataclasses.replace(dimmer, plane=Plane(real.plane.a, real.plane.b, real.plane.c + 3.0))
+    for second, restarted in ((dimmer, False), (moved, True)):
+        queue = [real, second]
+        monkeypatch.setattr(detect_module, "detect_ransac", lambda *args, **kwargs: queue.pop(0))
+        tracker = detect_module.Tracker(temporal=TemporalParams(alpha=0.5, reset_plane_px=2.0))
+        tracker.start_frame(0)
+        tracker.detect("ransac", "ransac", products[0].disparity, params=params.ransac, image=None)
+        tracker.start_frame(1)
+        out = tracker.detect("ransac", "ransac", products[0].disparity, params=params.ransac, image=None)
+        expected = second.certainty if restarted else 0.5 * second.certainty + 0.5 * real.certainty
+        np.testing.assert_allclose(out.certainty, expected, atol=1e-6)
+        assert np.array_equal(out.free, (out.certainty >= 0.5) & out.roi)
+        assert tracker.resets["ransac"] == (2 if restarted else 1)
