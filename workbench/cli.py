@@ -5,7 +5,7 @@ from __future__ import annotations
 import typer
 
 from . import __version__, annotate, calibrate, compare, demo, detect, importing, info, record, recover
-from . import exchange
+from . import exchange, tune
 from .errors import guard
 
 app = typer.Typer(
@@ -36,6 +36,7 @@ app.command("calibrate")(guard(calibrate.calibrate))
 app.command("detect")(guard(detect.detect))
 app.command("annotate")(guard(annotate.annotate))
 app.command("compare")(guard(compare.compare))
+app.command("tune")(guard(tune.tune))
 app.command("info")(guard(info.info))
 app.command("recover")(guard(recover.recover))
 
