@@ -40,9 +40,10 @@ from freepath.proposal import Proposal, ProposalParams, Refiner, propose
 from freepath.stereo import Matcher, StereoParams, rectification_maps
 
 from .annotations import PROTECTED_STATUSES, AnnotationStore, FrameRecord, FrameStatus
-from .detect import Pipeline, rig_params, session_calibration
+from .detect import Pipeline, calibration_rig_params, session_calibration
 from .errors import UsageError, WorkbenchError
-from .options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, check_camera_height, parse_methods
+from .options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, PARAMS_OPTION, check_camera_height, parse_methods
+from .params_file import load_params
 from .rerun_log import AnnotateLog, check_recording_path, recording_file
 from .session import SessionReader, StereoFrame
 from .strokes import StrokeRecord, check_strokes_fit, parse_strokes, read_strokes
@@ -98,6 +99,7 @@ class AnnotateRequest:
     num_disparities: int = 128
     camera_height_m: float = 1.65
     calibration: Path | None = None
+    params: Path | None = None  # --params: detector settings file over the rig's
 
 
 # --------------------------------------------------------------------------
@@ -120,6 +122,7 @@ def annotate(
     calibration: Path | None = typer.Option(None, "--calibration", help="Stereo calibration file; default: the session's."),
     num_disparities: int = NUM_DISPARITIES_OPTION,
     camera_height_m: float = CAMERA_HEIGHT_OPTION,
+    params_path: Path | None = PARAMS_OPTION,
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the --report file if it exists."),
 ) -> None:
     """Propose free-path masks from the detectors and correct them with strokes.
@@ -149,6 +152,7 @@ def annotate(
         num_disparities=num_disparities,
         camera_height_m=camera_height_m,
         calibration=calibration,
+        params=params_path,
     )
     began = time.perf_counter()
     outcomes = run_annotate(request)
@@ -188,8 +192,9 @@ def run_annotate(request: AnnotateRequest) -> list[FrameOutcome]:
     accepted = _accepted(request, selected, records)
     new_strokes = _by_frame(request.strokes)
     _check_rebuildable(new_strokes, records, force=request.force)
-    params = rig_params(baseline_m=calib.baseline_m, height_m=request.camera_height_m,
-                        num_disparities=request.num_disparities)
+    params = load_params(
+        request.params, calibration_rig_params(calib, height_m=request.camera_height_m, num_disparities=request.num_disparities)
+    )
     pipeline = Pipeline(
         maps=rectification_maps(calib),
         stereo=StereoParams(matcher=request.matcher, num_disparities=request.num_disparities),
@@ -267,19 +272,23 @@ class _Context:
     def run(self, reader: SessionReader, selected: Sequence[int], *, log: AnnotateLog | None) -> list[FrameOutcome]:
         outcomes = []
         wanted = set(selected)
-        previous: tuple[int, np.ndarray] | None = None
         if selected:
             for frame in reader.frames(start=selected[0], stop=selected[-1] + 1):
-                if frame.index not in wanted:
-                    continue
-                outcome, mask = self._frame(frame, previous, log)
-                previous = (frame.index, mask)
-                outcomes.append(outcome)
+                if frame.index in wanted:
+                    outcomes.append(self._frame(frame, self._previous(frame.index), log))
         for index in sorted(self.accepted - wanted):  # accepted without being recomputed
             outcomes.append(self._accept_only(index))
         return sorted(outcomes, key=lambda o: o.index)
 
-    def _frame(self, frame: StereoFrame, previous, log) -> tuple[FrameOutcome, np.ndarray]:
+    def _previous(self, index: int) -> tuple[int, np.ndarray] | None:
+        """The stored mask of the nearest earlier frame at most PREVIOUS_MAX_GAP back (frames go in order,
+        so one recomputed in this run is already stored)."""
+        for earlier in range(index - 1, max(-1, index - PREVIOUS_MAX_GAP - 1), -1):
+            if self.store.get(earlier) is not None:
+                return earlier, self.store.read_mask(earlier)
+        return None
+
+    def _frame(self, frame: StereoFrame, previous, log) -> FrameOutcome:
         began = time.perf_counter()
         record = self.store.get(frame.index)
         added = self.new_strokes.get(frame.index, [])
@@ -290,12 +299,12 @@ class _Context:
             action = Action.ACCEPTED if frame.index in self.accepted else Action.KEPT
             if log is not None:
                 log.log_kept(frame, self.pipeline.maps, mask, status=record.status.value)
-            return _outcome(frame.index, action, record, mask, began), mask
+            return _outcome(frame.index, action, record, mask, began)
         strokes = _stored_strokes(record) + list(added)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FreepathWarning)  # a detector that sees nothing just seeds nothing
             products = self.pipeline.process(frame)
-        prior = previous[1] if previous is not None and frame.index - previous[0] <= PREVIOUS_MAX_GAP else None
+        prior = None if previous is None else previous[1]
         params = self.request.proposal
         proposal = propose(products.left, products.disparity, products.results, params=params, previous=prior,
                            strokes=[s.to_stroke() for s in strokes])
@@ -313,7 +322,7 @@ class _Context:
                                 previous=prior) if strokes else proposal
             log.log_frame(frame, products.left, unstroked, proposal, strokes, status=status.value)
         action = Action.EDITED if strokes else Action.PROPOSED
-        return _outcome(frame.index, action, record, proposal.mask, began), proposal.mask
+        return _outcome(frame.index, action, record, proposal.mask, began)
 
     def _accept_only(self, index: int) -> FrameOutcome:
         began = time.perf_counter()

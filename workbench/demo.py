@@ -1,99 +1,198 @@
-"""``workbench demo``: the detectors on freepath's synthetic world, scored against its exact truth."""
+"""``workbench demo``: the whole chain on the built-in synthetic world, record -> annotate -> compare.
+
+Each step runs the real command in-process and prints it, so the output is
+also a recipe for one's own recordings:
+
+1. ``workbench record --source synthetic``: a short walk into ``demo.mcap``;
+2. ``workbench annotate``: masks proposed from the detectors' agreement; then
+   the world's exact masks play the person: in each round the simulated
+   annotator clicks the middle of the largest wrong region of every frame
+   still below the target IoU, the clicks go to ``annotate --strokes``, and
+   at the end every frame is accepted (``--accept all``);
+3. ``workbench compare``: the three detectors against those masks, with a
+   Rerun report and JSON.
+
+Everything goes to one folder (``recordings/demo`` by default). An earlier
+demo there is set aside while the chain runs and removed when it has
+finished, or put back if a step fails.
+"""
 
 from __future__ import annotations
 
-import warnings
+import contextlib
+import functools
+import os
+import shlex
+import shutil
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import typer
 from rich.console import Console
 from rich.table import Table
 
-import freepath
-from freepath import metrics, synthetic
-from freepath.roi import roi_mask
-from freepath.stereo import bad_pixel_fraction
+from freepath.proposal import free_iou, simulated_click
 
-from .detect import rig_params
+from . import strokes as stroke_file
+from ._files import write_atomic
+from .annotations import AnnotationStore
+from .errors import UsageError, WorkbenchError
 from .options import parse_methods, parse_size
+from .sources import synthetic_walk
 
-METRICS = ("mse", "precision", "accuracy", "pacc", "fpr", "fnr", "iou", "f1")
-LOWER_IS_BETTER = {"mse", "fpr", "fnr"}
+DEMO_FOLDER = Path("recordings") / "demo"
+SESSION_NAME = "demo.mcap"
+TARGET_IOU = 0.9
+CLICK_RADIUS_PX = 6.0
+
+
+class DemoError(WorkbenchError):
+    """A step of the demo failed, or its folder cannot be replaced."""
+
+    exit_code = 1
+
+
+@dataclass(frozen=True)
+class _Round:
+    """One round of simulated corrections: clicks made and the masks' IoU against the world after it."""
+
+    clicks: int
+    mean_iou: float
+    min_iou: float
+    below_target: int
 
 
 def demo(
-    frames: int = typer.Option(5, "--frames", min=1, max=1000, help="Frames of the synthetic walk."),
+    output: Path = typer.Option(DEMO_FOLDER, "-o", "--output", help="Folder for everything the demo writes."),
+    frames: int = typer.Option(6, "--frames", min=1, max=300, help="Frames of the synthetic walk."),
     size: str = typer.Option("640x480", "--size", help="Image size, COLSxROWS."),
-    methods: str = typer.Option("fuzzy,linear,vdisparity", "--methods", help="Detectors, comma-separated."),
-    denoise: bool = typer.Option(False, "--denoise/--no-denoise", help="Apply the fuzzy paper's denoising first."),
-    num_disparities: int = typer.Option(
-        64, "--num-disparities", min=16, help="Disparity range of the matcher, a multiple of 16."
-    ),
-    seed: int = typer.Option(0, "--seed", help="Seed of the world's texture and sensor noise."),
+    methods: str = typer.Option("fuzzy,linear,vdisparity", "--methods", help="Detectors to compare."),
+    rounds: int = typer.Option(3, "--rounds", min=0, max=20, help="Rounds of simulated clicks."),
+    num_disparities: int = typer.Option(64, "--num-disparities", min=16, help="Matcher range, a multiple of 16."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT if it holds an earlier demo."),
 ) -> None:
-    """Run the detectors on a synthetic stereo walk and score them against its exact ground truth.
+    """Run the whole chain on the synthetic world: record, annotate (a simulated person clicks), compare.
 
-    Each frame is rendered, matched by freepath's disparity stage and passed to
-    every detector. All methods are scored on the same pixels, the bottom
-    quarter of rows (the papers' region of interest), against the world's
-    exact free-path mask.
+    Writes OUTPUT/demo.mcap (the session), OUTPUT/annotations/demo/ (masks
+    and manifest), OUTPUT/strokes-N.json (the clicks of each round),
+    OUTPUT/annotate.rrd (the proposals), OUTPUT/annotate-round-N.rrd (each
+    round of clicks) and OUTPUT/compare.rrd (Rerun), OUTPUT/compare.json.
     """
     shape = parse_size(size)
     names = parse_methods(methods)
+    _check_output(output, overwrite=overwrite)
     console = Console()
-    rig = synthetic.Rig(shape=shape)
-    stereo = freepath.StereoParams(num_disparities=num_disparities)
-    params = rig_params(
-        baseline_m=rig.baseline_m, height_m=rig.height_m, pitch_rad=rig.pitch_rad, num_disparities=num_disparities
-    )
-    region = roi_mask(shape, freepath.RegionOfInterest.BOTTOM_QUARTER)
-    per_method: dict[str, list[metrics.FrameMetrics]] = {name: [] for name in names}
-    bad_px = []
-    rng = np.random.default_rng(seed)
-    with console.status("rendering and detecting...") as status:
-        for frame in synthetic.walk(synthetic.default_world(), rig, frames, rng=rng):
-            status.update(f"frame {frame.index + 1}/{frames}")
-            disparity = freepath.compute_disparity(frame.left, frame.right, params=stereo)
-            bad_px.append(bad_pixel_fraction(disparity, np.where(frame.disparity > 0, frame.disparity, np.nan)))
-            if denoise:
-                disparity = freepath.remove_noise(disparity, params=params.denoise)
-            for name in names:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", freepath.FreepathWarning)
-                    result = freepath.detect(name, disparity, params=params.for_method(name), image=frame.left)
-                labels = np.where(region, frame.labels, 255).astype(np.uint8)
-                per_method[name].append(metrics.frame_metrics(result.certainty, labels, free=result.free))
-    console.print(_table(names, per_method, frames, shape, denoise))
+    with _fresh_folder(output):
+        rounds_done = _chain(console, output, shape=shape, n_frames=frames, names=names, rounds=rounds,
+                             num_disparities=num_disparities)
+    _print_end(console, output, rounds_done)
+
+
+@contextlib.contextmanager
+def _fresh_folder(output: Path):
+    """An empty `output` for the chain; an earlier one is set aside and comes back if the chain fails."""
+    aside = output.with_name(f".{output.name}.{uuid.uuid4().hex[:8]}.old") if output.exists() else None
+    if aside is not None:
+        os.replace(output, aside)
+    output.mkdir(parents=True)
+    try:
+        yield
+    except BaseException:
+        shutil.rmtree(output, ignore_errors=True)
+        if aside is not None:
+            os.replace(aside, output)
+        raise
+    if aside is not None:
+        shutil.rmtree(aside, ignore_errors=True)
+
+
+def _check_output(output: Path, *, overwrite: bool) -> None:
+    if output.exists() and not output.is_dir():
+        raise UsageError("-o/--output", "a folder for the demo's files", str(output))
+    if output.is_dir() and any(output.iterdir()) and not overwrite:
+        raise DemoError(f"{output} already holds files (an earlier demo?); pass --overwrite to replace it")
+    if not output.parent.exists():
+        output.parent.mkdir(parents=True)
+
+
+def _chain(console: Console, folder: Path, *, shape, n_frames: int, names, rounds: int, num_disparities: int):
+    run = functools.partial(_run, console)
+    session = folder / SESSION_NAME
+    root = folder / "annotations"
+    rows, cols = shape
+    common = ["--num-disparities", str(num_disparities), "--camera-height-m", "1.5"]
+    console.rule("1. record")
+    run("record", "--source", "synthetic", "--size", f"{cols}x{rows}", "--frames", str(n_frames),
+         "-o", str(session))
+    console.rule("2. annotate")
+    run("annotate", str(session), "--annotations", str(root), "--report", str(folder / "annotate.rrd"),
+         *common)
+    truth = {frame.index: frame.labels for frame in synthetic_walk(shape, n_frames=n_frames)}
+    store = AnnotationStore.for_session(root, session)
+    history = [_score(store, truth, clicks=0)]
+    for number in range(1, rounds + 1):
+        clicks = _clicks(store, truth)
+        if not clicks:
+            break
+        path = folder / f"strokes-{number}.json"
+        write_atomic(path, stroke_file.write_strokes_json(clicks))
+        run("annotate", str(session), "--annotations", str(root), "--strokes", str(path),
+             "--report", str(folder / f"annotate-round-{number}.rrd"), *common)
+        history.append(_score(store, truth, clicks=len(clicks)))
+    run("annotate", str(session), "--annotations", str(root), "--accept", "all", *common)
+    console.rule("3. compare")
+    run("compare", str(session), "--annotations", str(root), "--methods", ",".join(names),
+         "-o", str(folder / "compare.rrd"), "--json", str(folder / "compare.json"), *common)
+    return history
+
+
+def _run(console: Console, *args: str) -> None:
+    """Run one workbench command in-process, as typed on the command line."""
+    from .cli import app  # the app assembles this module: import it late
+
+    console.print(f"[bold]$ workbench {shlex.join(args)}[/bold]")
+    with contextlib.suppress(SystemExit):
+        code = typer.main.get_command(app).main(args=list(args), prog_name="workbench", standalone_mode=False)
+        if code:  # guard has already printed the error
+            raise DemoError(f"the demo stopped: `workbench {args[0]}` failed with exit code {code}")
+
+
+def _clicks(store: AnnotationStore, truth: dict[int, np.ndarray]) -> list[stroke_file.StrokeRecord]:
+    """One simulated click per frame whose mask is below the target IoU against the world's truth."""
+    clicks = []
+    for index, labels in truth.items():
+        mask = store.read_mask(index)
+        if free_iou(mask, labels) >= TARGET_IOU:
+            continue
+        click = simulated_click(mask, labels, radius_px=CLICK_RADIUS_PX)
+        if click is not None:
+            clicks.append(stroke_file.StrokeRecord.from_stroke(index, click))
+    return clicks
+
+
+def _score(store: AnnotationStore, truth: dict[int, np.ndarray], *, clicks: int) -> _Round:
+    ious = np.array([free_iou(store.read_mask(i), labels) for i, labels in truth.items()])
+    return _Round(clicks=clicks, mean_iou=float(ious.mean()), min_iou=float(ious.min()),
+                  below_target=int(np.count_nonzero(ious < TARGET_IOU)))
+
+
+def _print_end(console: Console, output: Path, history: list[_Round]) -> None:
+    table = Table(title="annotation against the world's exact masks (free-path IoU)")
+    for column in ("round", "clicks", "mean IoU", "min IoU", f"frames < {TARGET_IOU}"):
+        table.add_column(column, justify="right")
+    for number, entry in enumerate(history):
+        table.add_row("proposal" if number == 0 else str(number), str(entry.clicks), f"{entry.mean_iou:.3f}",
+                      f"{entry.min_iou:.3f}", str(entry.below_target))
+    console.rule("done")
+    console.print(table)
     console.print(
-        f"disparity stage: {100 * float(np.mean(bad_px)):.1f} % of pixels off by more than 2 px "
-        "(invalid counted as wrong), mean over frames"
+        f"Files in {output}/:\n"
+        f"  {SESSION_NAME}            the session   -> rerun {output / SESSION_NAME}  (or open it in Foxglove)\n"
+        f"  annotations/demo/    masks (palette PNG) and manifest.json, every status, stroke and change\n"
+        f"  annotate.rrd         seeds and proposals        -> rerun {output / 'annotate.rrd'}\n"
+        f"  annotate-round-N.rrd each round's clicks and corrected masks (N = 1...)\n"
+        f"  compare.rrd          the detectors against the masks -> rerun {output / 'compare.rrd'}\n"
+        f"  compare.json         the same metrics as JSON"
     )
-
-
-def _table(names, per_method, n_frames: int, shape: tuple[int, int], denoise: bool) -> Table:
-    title = (
-        f"synthetic walk, {n_frames} frame(s) of {shape[1]}x{shape[0]}"
-        f"{', denoised' if denoise else ''}: metrics over the bottom quarter of rows"
-    )
-    table = Table(title=title)
-    table.add_column("metric")
-    table.add_column("")
-    for name in names:
-        table.add_column(name, justify="right")
-    summaries = {name: metrics.summarize(per_method[name]) for name in names}
-    for key in METRICS:
-        for stat in ("mean", "min", "max"):
-            values = [getattr(summaries[name], stat)[key] for name in names]
-            table.add_row(key if stat == "mean" else "", stat, *_marked(values, key in LOWER_IS_BETTER))
-        table.add_section()
-    return table
-
-
-def _marked(values: list[float], lower_is_better: bool) -> list[str]:
-    """Format values, the best of the row in bold."""
-    finite = [v for v in values if np.isfinite(v)]
-    best = (min if lower_is_better else max)(finite) if finite else None
-    return [
-        "n/a" if not np.isfinite(v) else (f"[bold]{v:.4f}[/bold]" if v == best and len(values) > 1 else f"{v:.4f}")
-        for v in values
-    ]

@@ -715,6 +715,17 @@ def rig_calibration(rig: synthetic.Rig) -> StereoCalibration:
     )
 
 
+def synthetic_walk(
+    shape: tuple[int, int], *, fps: float = DEFAULT_FPS, n_frames: int = _SYNTHETIC_FRAMES
+) -> Iterator[synthetic.Frame]:
+    """The frames the ``synthetic`` source delivers, with their exact disparity and labels.
+
+    Rendering is deterministic, so frame ``i`` here is the pair a synthetic
+    recording holds as frame ``i`` (before its image encoding).
+    """
+    return synthetic.walk(synthetic.default_world(), synthetic.Rig(shape=shape), n_frames, fps=fps, supersample=1)
+
+
 class SyntheticSource(StereoSource):
     """freepath's synthetic walk (``walk(default_world(), Rig(shape=...))``), grey images.
 
@@ -747,7 +758,7 @@ class SyntheticSource(StereoSource):
     def open(self) -> None:
         rig = synthetic.Rig(shape=self.image_shape)  # FreepathError on a shape the rig refuses
         self.calibration = rig_calibration(rig)
-        walk = synthetic.walk(synthetic.default_world(), rig, _SYNTHETIC_FRAMES, fps=self.fps, supersample=1)
+        walk = synthetic_walk(self.image_shape, fps=self.fps)
         ready = list(itertools.islice(walk, self._prerender))  # rendered before the clock starts
         self._frames = itertools.chain(ready, walk)
         self.start_time_ns = time.time_ns()

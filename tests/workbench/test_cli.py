@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import typer
 from typer.testing import CliRunner
@@ -24,18 +26,68 @@ def test_version():
     assert result.exit_code == 0 and result.output.startswith("workbench ")
 
 
-def test_demo_scores_every_method_on_the_synthetic_world():
-    result = runner.invoke(app, ["demo", "--frames", "2", "--size", "400x300"])
+@pytest.fixture(scope="module")
+def demo_folder(tmp_path_factory):
+    """One short demo run: 2 frames of 320x240, one round of clicks."""
+    folder = tmp_path_factory.mktemp("demo") / "demo"
+    result = runner.invoke(app, ["demo", "-o", str(folder), "--frames", "2", "--size", "320x240", "--rounds", "1"])
     assert result.exit_code == 0, result.output
-    for word in ("fuzzy", "linear", "vdisparity", "iou", "pacc", "mean", "min", "max", "disparity stage"):
-        assert word in result.output
-    assert "n/a" not in result.output.split("iou")[1].split("\n")[0]  # every method scored its IoU
+    return folder, result.output
 
 
-def test_demo_with_denoising_and_one_method():
-    result = runner.invoke(app, ["demo", "--frames", "1", "--size", "320x240", "--methods", "fuzzy", "--denoise"])
+def test_demo_runs_the_whole_chain(demo_folder):
+    folder, output = demo_folder
+    for step in ("workbench record --source synthetic", "workbench annotate", "--accept all", "workbench compare"):
+        assert step in output
+    assert ".partial" not in output  # the commands are shown for the finished folder
+    names = {p.name for p in folder.iterdir()}
+    assert {"demo.mcap", "annotations", "annotate.rrd", "compare.rrd", "compare.json"} <= names
+    manifest = json.loads((folder / "annotations" / "demo" / "manifest.json").read_text())
+    assert [f["index"] for f in manifest["frames"]] == [0, 1]
+    assert all(f["status"] == "reviewed" for f in manifest["frames"])  # every frame accepted at the end
+    document = json.loads((folder / "compare.json").read_text())
+    assert document["frames"] == 2 and set(document["methods"]) == {"fuzzy", "linear", "vdisparity"}
+    assert f"rerun {folder / 'compare.rrd'}" in " ".join(output.split())
+
+
+def test_demo_clicks_are_stored_as_strokes(demo_folder):
+    folder, output = demo_folder
+    manifest = json.loads((folder / "annotations" / "demo" / "manifest.json").read_text())
+    clicked = [f for f in manifest["frames"] if f["strokes"]]
+    if (folder / "strokes-1.json").exists():
+        clicks = json.loads((folder / "strokes-1.json").read_text())
+        assert sorted(c["frame"] for c in clicks) == [f["index"] for f in clicked]
+        assert all(f["history"][-2]["status"] == "edited" for f in clicked)
+    else:  # every proposal already reached the target IoU
+        assert not clicked and "round" in output
+
+
+def test_demo_refuses_a_folder_with_files_and_replaces_it_with_overwrite(tmp_path):
+    folder = tmp_path / "demo"
+    folder.mkdir()
+    (folder / "mine.txt").write_text("keep me")
+    result = runner.invoke(app, ["demo", "-o", str(folder), "--frames", "1", "--size", "160x96", "--rounds", "0"])
+    assert result.exit_code == 1 and "--overwrite" in result.output and "Traceback" not in result.output
+    assert (folder / "mine.txt").read_text() == "keep me"
+    result = runner.invoke(
+        app, ["demo", "-o", str(folder), "--frames", "1", "--size", "160x96", "--rounds", "0", "--overwrite"]
+    )
     assert result.exit_code == 0, result.output
-    assert "denoised" in result.output and "linear" not in result.output
+    assert not (folder / "mine.txt").exists() and (folder / "demo.mcap").exists()
+    assert [p.name for p in tmp_path.iterdir()] == ["demo"]  # no staging folder left behind
+
+
+def test_a_failing_step_leaves_the_old_folder_as_it_was(tmp_path):
+    folder = tmp_path / "demo"
+    folder.mkdir()
+    (folder / "mine.txt").write_text("keep me")
+    result = runner.invoke(
+        app, ["demo", "-o", str(folder), "--frames", "1", "--size", "160x96", "--num-disparities", "24", "--overwrite"]
+    )
+    assert result.exit_code != 0 and "Traceback" not in result.output
+    assert "the demo stopped" in result.output
+    assert [p.name for p in folder.iterdir()] == ["mine.txt"]
+    assert [p.name for p in tmp_path.iterdir()] == ["demo"]
 
 
 def test_unknown_method_is_one_clear_message():
