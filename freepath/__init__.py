@@ -2,9 +2,11 @@
 
 Pure functions on NumPy arrays: rectification and disparity (:mod:`.stereo`),
 the fuzzy paper's denoising (:mod:`.denoise`), the detectors (:mod:`.fuzzy`,
-:mod:`.linear`, :mod:`.vdisparity`, found by name through :func:`detect`),
-evaluation (:mod:`.metrics`) and a synthetic stereo world
-(:mod:`.synthetic`). No file I/O happens here.
+:mod:`.linear`, :mod:`.vdisparity`, :mod:`.ransac`, :mod:`.curb`, found by
+name through :func:`detect`), smoothing of certainty over frames
+(:mod:`.temporal`), masks proposed for annotation and the simulated
+annotator (:mod:`.proposal`), evaluation (:mod:`.metrics`) and a synthetic
+stereo world (:mod:`.synthetic`). No file I/O happens here.
 """
 
 from .denoise import DenoiseParams, denoise_mask, remove_noise

@@ -31,6 +31,7 @@ tests, benchmarks and the demo.
 from __future__ import annotations
 
 import enum
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -51,6 +52,7 @@ __all__ = [
     "clicks_to_target",
     "propose",
     "rasterise_strokes",
+    "image_similarity",
     "simulated_click",
 ]
 
@@ -144,8 +146,9 @@ class ProposalParams:
     stroke_reach_px : int
         How far beyond its radius a stroke's flood fill goes, pixels, >= 0.
     stroke_release_px : int
-        How far beyond its radius hard seeds of the other label become
-        probable ones, for the refinement to decide again, pixels, >= 0.
+        How far beyond its radius hard seeds of the other label, of a colour
+        like the stroke's, become probable ones, for the refinement to
+        decide again, pixels, >= 0.
     previous_erosion_px : int
         Erosion of the previous frame's mask before it seeds this frame,
         pixels, >= 0.
@@ -153,6 +156,9 @@ class ProposalParams:
         The previous mask is used only when at least this fraction of its
         eroded free region falls on this frame's free side (else the scene
         changed), in [0, 1].
+    previous_min_similarity : float
+        With the previous frame's image given, its mask is used only when
+        the two images' :func:`image_similarity` is at least this, in [-1, 1].
     refiner : Refiner
     scale : float
         The refinement runs on the image resized by this factor, in (0, 1].
@@ -177,9 +183,10 @@ class ProposalParams:
     colour_bins: int = 16
     previous_erosion_px: int = 10
     previous_min_overlap: float = 0.5
+    previous_min_similarity: float = 0.85
     stroke_colour_tolerance: int = 12
     stroke_reach_px: int = 160
-    stroke_release_px: int = 90
+    stroke_release_px: int = 160
     refiner: Refiner = Refiner.GRAPH_CUT
     scale: float = 0.5
     iterations: int = 3
@@ -202,6 +209,7 @@ class ProposalParams:
         check_int("colour_bins", self.colour_bins, 2, 64)
         check_int("previous_erosion_px", self.previous_erosion_px, 0, 200)
         check_range("previous_min_overlap", self.previous_min_overlap, 0.0, 1.0)
+        check_range("previous_min_similarity", self.previous_min_similarity, -1.0, 1.0)
         check_int("stroke_colour_tolerance", self.stroke_colour_tolerance, 0, 255)
         check_int("stroke_reach_px", self.stroke_reach_px, 0, 10000)
         check_int("stroke_release_px", self.stroke_release_px, 0, 10000)
@@ -254,6 +262,7 @@ def propose(
     *,
     params: ProposalParams | None = None,
     previous: np.ndarray | None = None,
+    previous_image: np.ndarray | None = None,
     strokes: Sequence[Stroke] = (),
 ) -> Proposal:
     """Propose a frame's free-path mask from the detectors' output, the previous mask and strokes.
@@ -269,6 +278,10 @@ def propose(
     params : ProposalParams, optional
     previous : (H, W) uint8 ndarray, optional
         The previous frame's mask (0 = not free, 1 = free, 255 = ignore).
+    previous_image : (H, W) or (H, W, 3) uint8 ndarray, optional
+        The previous frame's rectified left image: the previous mask is used
+        only if it looks like this frame's (see
+        ``ProposalParams.previous_min_similarity``).
     strokes : sequence of Stroke
         Corrections, in the order drawn (a later stroke wins where they overlap).
 
@@ -301,8 +314,12 @@ def propose(
     results = _checked_results(results, disparity.shape)
     stroke_map = rasterise_strokes(strokes, disparity.shape)
     seeds, plane, path = _seeds(image, disparity, results, params)
-    used_previous = previous is not None and _add_previous(
-        seeds, _checked_previous(previous, disparity.shape), params.previous_erosion_px, params.previous_min_overlap
+    used_previous = (
+        previous is not None
+        and (previous_image is None
+             or image_similarity(_checked_image(previous_image, disparity.shape), image) >= params.previous_min_similarity)
+        and _add_previous(seeds, _checked_previous(previous, disparity.shape), params.previous_erosion_px,
+                          params.previous_min_overlap)
     )
     for stroke in strokes:
         _apply_stroke(image, seeds, stroke, params)
@@ -494,6 +511,24 @@ def _add_previous(seeds: np.ndarray, previous: np.ndarray, erosion_px: int, min_
     return True
 
 
+def image_similarity(first: np.ndarray, second: np.ndarray) -> float:
+    """Normalised cross-correlation of two images at 1/8 of their size, in [-1, 1].
+
+    Consecutive frames of a video score about 0.9 and more; frames of
+    other places (the KITTI training frames, in sequence) 0.8 and less.
+    """
+    a, b = (_coarse_grey(image) for image in (first, second))
+    norm = float(np.sqrt(cv2.norm(a, cv2.NORM_L2SQR) * cv2.norm(b, cv2.NORM_L2SQR)))
+    return 0.0 if norm == 0.0 else float(cv2.sumElems(cv2.multiply(a, b))[0]) / norm
+
+
+def _coarse_grey(image: np.ndarray) -> np.ndarray:
+    grey = image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    size = (max(1, grey.shape[1] // 8), max(1, grey.shape[0] // 8))
+    coarse = cv2.resize(grey, size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    return coarse - np.float32(coarse.mean())
+
+
 def _erode(mask: np.ndarray, radius_px: int) -> np.ndarray:
     if radius_px <= 0:
         return mask.copy()
@@ -550,6 +585,7 @@ def rasterise_strokes(strokes: Sequence[Stroke], shape: tuple[int, int], *, scal
 
 
 _SURE = {FREE: SeedLabel.FREE, NOT_FREE: SeedLabel.NOT_FREE}
+_RELEASE_TOLERANCE_FACTOR = 3
 _PROBABLE = {SeedLabel.FREE: SeedLabel.PROBABLY_FREE, SeedLabel.NOT_FREE: SeedLabel.PROBABLY_NOT_FREE}
 _OTHER_SIDE = {
     FREE: (SeedLabel.NOT_FREE, SeedLabel.PROBABLY_NOT_FREE),
@@ -561,15 +597,17 @@ def _apply_stroke(image: np.ndarray, seeds: np.ndarray, stroke: Stroke, params: 
     """What a stroke means beyond its own pixels.
 
     Within ``stroke_release_px`` of the stroke, hard seeds of the other
-    label become probable ones (the person says the evidence there is wrong,
-    so the refinement decides again); within ``stroke_reach_px``, the
+    label whose colour is within twice ``stroke_colour_tolerance`` of a
+    stroke point's become probable ones (the person says the evidence there
+    is wrong, so the refinement decides again); within ``stroke_reach_px``, the
     4-connected region seeded the other way whose colour is within
     ``stroke_colour_tolerance`` of the stroke's points is claimed for the
     stroke's label.
     """
     sure_other = _SURE[FREE if stroke.label == NOT_FREE else NOT_FREE]
-    release = _reach_mask(seeds.shape, stroke, params.stroke_release_px)
-    seeds[release & (seeds == sure_other)] = _PROBABLE[sure_other]
+    release = _reach_mask(seeds.shape, stroke, params.stroke_release_px) & (seeds == sure_other)
+    release &= _colour_alike(image, stroke, _RELEASE_TOLERANCE_FACTOR * params.stroke_colour_tolerance)
+    seeds[release] = _PROBABLE[sure_other]
     reach = _reach_mask(seeds.shape, stroke, params.stroke_reach_px)
     if params.stroke_colour_tolerance == 0:
         return
@@ -583,6 +621,18 @@ def _apply_stroke(image: np.ndarray, seeds: np.ndarray, stroke: Stroke, params: 
         if blocked[row + 1, col + 1] == 0:
             cv2.floodFill(image, blocked, (int(col), int(row)), 0, tolerance, tolerance, flags)
     seeds[blocked[1:-1, 1:-1] == 2] = _SURE[stroke.label]
+
+
+def _colour_alike(image: np.ndarray, stroke: Stroke, tolerance: int) -> np.ndarray:
+    """Pixels within `tolerance` levels, in every channel, of the colour at one of the stroke's points."""
+    rows, cols = image.shape[:2]
+    points = np.clip(np.round(stroke.points_rc).astype(int), 0, [rows - 1, cols - 1])
+    alike = np.zeros((rows, cols), bool)
+    for row, col in points:  # a loop over the stroke's few points, each a vectorised comparison
+        colour = image[row, col].astype(np.int16)
+        difference = np.abs(image.astype(np.int16) - colour)
+        alike |= (difference <= tolerance) if image.ndim == 2 else (difference <= tolerance).all(axis=2)
+    return alike
 
 
 def _reach_mask(shape: tuple[int, int], stroke: Stroke, reach_px: int) -> np.ndarray:
@@ -662,8 +712,11 @@ def _random_walker(image: np.ndarray, seeds: np.ndarray, beta: float) -> np.ndar
         # without both sure classes the walker has nothing to decide: keep the probable classes
         return np.isin(seeds, (SeedLabel.FREE, SeedLabel.PROBABLY_FREE))
     lab = cv2.cvtColor(_colour(image), cv2.COLOR_BGR2Lab).astype(np.float32) / 255.0
-    probability = random_walker(lab, labels, beta=beta, mode="cg_j", tol=1e-3, channel_axis=-1,
-                                return_full_prob=True)
+    with warnings.catch_warnings():
+        # its loose-tolerance notice about probabilities slightly outside [0, 1]: only the 0.5 cut is used
+        warnings.filterwarnings("ignore", message="The probability range is outside", category=UserWarning)
+        probability = random_walker(lab, labels, beta=beta, mode="cg_j", tol=1e-3, channel_axis=-1,
+                                    return_full_prob=True)
     return probability[0] >= 0.5
 
 

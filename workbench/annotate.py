@@ -37,7 +37,7 @@ from rich.table import Table
 
 from freepath.errors import FreepathWarning
 from freepath.proposal import Proposal, ProposalParams, Refiner, propose
-from freepath.stereo import Matcher, StereoParams, rectification_maps
+from freepath.stereo import Matcher, StereoParams, rectification_maps, rectify
 
 from .annotations import PROTECTED_STATUSES, AnnotationStore, FrameRecord, FrameStatus
 from .detect import Pipeline, calibration_rig_params, session_calibration
@@ -97,7 +97,7 @@ class AnnotateRequest:
     proposal: ProposalParams = ProposalParams()
     matcher: Matcher = Matcher.SGBM
     num_disparities: int = 128
-    camera_height_m: float = 1.65
+    camera_height_m: float = CAMERA_HEIGHT_OPTION.default
     calibration: Path | None = None
     params: Path | None = None  # --params: detector settings file over the rig's
 
@@ -272,20 +272,24 @@ class _Context:
     def run(self, reader: SessionReader, selected: Sequence[int], *, log: AnnotateLog | None) -> list[FrameOutcome]:
         outcomes = []
         wanted = set(selected)
+        images: dict[int, StereoFrame] = {}  # the last few frames read, for the previous frame's image
         if selected:
-            for frame in reader.frames(start=selected[0], stop=selected[-1] + 1):
+            for frame in reader.frames(start=max(0, selected[0] - PREVIOUS_MAX_GAP), stop=selected[-1] + 1):
                 if frame.index in wanted:
-                    outcomes.append(self._frame(frame, self._previous(frame.index), log))
+                    outcomes.append(self._frame(frame, self._previous(frame.index, images), log))
+                images = {i: f for i, f in images.items() if i >= frame.index - PREVIOUS_MAX_GAP} | {frame.index: frame}
         for index in sorted(self.accepted - wanted):  # accepted without being recomputed
             outcomes.append(self._accept_only(index))
         return sorted(outcomes, key=lambda o: o.index)
 
-    def _previous(self, index: int) -> tuple[int, np.ndarray] | None:
-        """The stored mask of the nearest earlier frame at most PREVIOUS_MAX_GAP back (frames go in order,
-        so one recomputed in this run is already stored)."""
+    def _previous(self, index: int, images: dict[int, StereoFrame]) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """Index, stored mask and rectified left image of the nearest earlier frame at most
+        PREVIOUS_MAX_GAP back (frames go in order, so one recomputed in this run is already stored)."""
         for earlier in range(index - 1, max(-1, index - PREVIOUS_MAX_GAP - 1), -1):
-            if self.store.get(earlier) is not None:
-                return earlier, self.store.read_mask(earlier)
+            if self.store.get(earlier) is not None and earlier in images:
+                frame = images[earlier]
+                left, _ = rectify(self.pipeline.maps, frame.left, frame.right)
+                return earlier, self.store.read_mask(earlier), left
         return None
 
     def _frame(self, frame: StereoFrame, previous, log) -> FrameOutcome:
@@ -304,22 +308,22 @@ class _Context:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FreepathWarning)  # a detector that sees nothing just seeds nothing
             products = self.pipeline.process(frame)
-        prior = None if previous is None else previous[1]
+        prior, prior_image = (None, None) if previous is None else previous[1:]
         params = self.request.proposal
         proposal = propose(products.left, products.disparity, products.results, params=params, previous=prior,
-                           strokes=[s.to_stroke() for s in strokes])
+                           previous_image=prior_image, strokes=[s.to_stroke() for s in strokes])
         status = FrameStatus.EDITED if strokes else FrameStatus.PROPOSED
         if frame.index in self.accepted:
             status = FrameStatus.REVIEWED
         record = self.store.write(
             frame.index, proposal.mask, status=status, capture_time_ns=frame.left_time_ns,
             source_name=frame.source_name, methods=self.request.methods,
-            params=self._settings(None if prior is None else previous[0]),
+            params=self._settings(previous[0] if proposal.used_previous else None),
             strokes=[s.to_json() for s in strokes], force=self.request.force or bool(added),
         )
         if log is not None:
             unstroked = propose(products.left, products.disparity, products.results, params=params,
-                                previous=prior) if strokes else proposal
+                                previous=prior, previous_image=prior_image) if strokes else proposal
             log.log_frame(frame, products.left, unstroked, proposal, strokes, status=status.value)
         action = Action.EDITED if strokes else Action.PROPOSED
         return _outcome(frame.index, action, record, proposal.mask, began)

@@ -68,7 +68,9 @@ def demo(
     output: Path = typer.Option(DEMO_FOLDER, "-o", "--output", help="Folder for everything the demo writes."),
     frames: int = typer.Option(6, "--frames", min=1, max=300, help="Frames of the synthetic walk."),
     size: str = typer.Option("640x480", "--size", help="Image size, COLSxROWS."),
-    methods: str = typer.Option("fuzzy,linear,vdisparity", "--methods", help="Detectors to compare."),
+    methods: str = typer.Option(
+        "fuzzy,linear,vdisparity", "--methods", help="Detectors to compare (the proposals use annotate's default)."
+    ),
     rounds: int = typer.Option(3, "--rounds", min=0, max=20, help="Rounds of simulated clicks."),
     num_disparities: int = typer.Option(64, "--num-disparities", min=16, help="Matcher range, a multiple of 16."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT if it holds an earlier demo."),
@@ -193,6 +195,7 @@ def _print_end(console: Console, output: Path, history: list[_Round]) -> None:
         f"  annotations/demo/    masks (palette PNG) and manifest.json, every status, stroke and change\n"
         f"  annotate.rrd         seeds and proposals        -> rerun {output / 'annotate.rrd'}\n"
         f"  annotate-round-N.rrd each round's clicks and corrected masks (N = 1...)\n"
+        f"  strokes-N.json       the clicks of round N, as `workbench annotate --strokes` reads them\n"
         f"  compare.rrd          the detectors against the masks -> rerun {output / 'compare.rrd'}\n"
         f"  compare.json         the same metrics as JSON"
     )

@@ -22,6 +22,7 @@ from freepath.proposal import (
     agreement,
     clicks_to_target,
     free_iou,
+    image_similarity,
     propose,
     rasterise_strokes,
     simulated_click,
@@ -279,3 +280,19 @@ def test_bad_inputs_are_refused(world_frame, detections):
 def test_bad_settings_are_refused(field, value):
     with pytest.raises(InvalidParameterError, match=field):
         dataclasses.replace(ProposalParams(), **{field: value})
+
+
+def test_the_previous_mask_of_another_place_is_not_used(world_frame, detections):
+    _, frame, disparity = world_frame
+    truth = np.where(frame.labels == IGNORE, NOT_FREE, frame.labels).astype(np.uint8)
+    other = np.ascontiguousarray(frame.left[::-1])  # another picture: the same frame upside down
+    assert image_similarity(frame.left, frame.left) == pytest.approx(1.0)
+    assert image_similarity(frame.left, other) < 0.85
+    assert propose(frame.left, disparity, detections, previous=truth, previous_image=frame.left).used_previous
+    assert not propose(frame.left, disparity, detections, previous=truth, previous_image=other).used_previous
+
+
+def test_image_similarity_of_the_next_frame_of_a_walk_is_high():
+    rig = synthetic.Rig(shape=SHAPE, focal_px=300.0)
+    first, second = list(synthetic.walk(synthetic.easy_world(), rig, 2, supersample=1))
+    assert image_similarity(first.left, second.left) >= 0.85
