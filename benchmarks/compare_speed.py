@@ -39,7 +39,7 @@ from freepath import metrics  # noqa: E402
 from freepath.stereo import StereoParams, rectification_maps  # noqa: E402
 from workbench import cli  # noqa: E402
 from workbench.annotations import AnnotationStore  # noqa: E402
-from workbench.detect import Pipeline, rig_params  # noqa: E402
+from workbench.detect import Pipeline, calibration_rig_params  # noqa: E402
 from workbench.session import SessionReader  # noqa: E402
 
 HEIGHT = ("--camera-height-m", "1.65")
@@ -64,7 +64,7 @@ def metrics_seconds(session: Path, store: AnnotationStore) -> float:
     """Time of the metrics alone (frame_metrics and the curve) on the pipeline's detections."""
     reader = SessionReader(session)
     calib = reader.calibration
-    params = rig_params(baseline_m=calib.baseline_m, height_m=1.65, num_disparities=128)
+    params = calibration_rig_params(calib, height_m=1.65, num_disparities=128)
     pipeline = Pipeline(maps=rectification_maps(calib), stereo=StereoParams(), methods=("fuzzy", "linear", "vdisparity"),
                         params=params, apply_denoise=False)
     curves = {name: metrics.CurveAccumulator() for name in pipeline.methods}
