@@ -17,7 +17,8 @@ Target (issue 7): at least 5x faster at equal accuracy.
 
 Part 2 times each round one plain OpenCV SGBM of the pair (as in
 ``detector_speed.py``) and then the ransac and curb detectors on that pair's
-disparity; the ratio is the median over rounds of (detector / SGBM).
+disparity (curb also with ``paper_resolution=False``, its median at the map's
+own size); the ratio is the median over rounds of (detector / SGBM).
 Target: each detector at most 5 % of SGBM.
 """
 
@@ -123,13 +124,14 @@ def compare_sklearn(disparity: np.ndarray, rig: synthetic.Rig | None, seeds: int
 def measure_detectors(left: np.ndarray, right: np.ndarray, rounds: int) -> dict[str, dict[str, float]]:
     """Median ms and median ratio to the same round's SGBM, per detector."""
     disparity = freepath.compute_disparity(left, right)
-    from freepath.curb import detect_curb
+    from freepath.curb import CurbParams, detect_curb
     from freepath.ransac import detect_ransac
 
     stages = {
         "ransac": lambda: detect_ransac(disparity),
         "ransac fit_ground_plane only": lambda: fit_ground_plane(disparity),
         "curb": lambda: detect_curb(disparity),
+        "curb, median at full size": lambda: detect_curb(disparity, params=CurbParams(paper_resolution=False)),
     }
     times: dict[str, list[float]] = {"sgbm": [], **{k: [] for k in stages}}
     ratios: dict[str, list[float]] = {k: [] for k in stages}

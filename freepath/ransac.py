@@ -764,7 +764,8 @@ def detect_ransac(
     departs by ``μ = g s / (1 - s)`` (eq. 2) and is detected with ``p_det =
     P(Δ > t)``, ``Δ ~ N(μ, σ²)`` (eq. 3). ``Φ`` is evaluated with the
     logistic approximation of Bowling et al. (2009), absolute error below
-    1.5e-4.
+    1.5e-4. ``1 / σ`` and ``p_det``, smooth in (row, col), are exact on a
+    grid of nodes and bilinear in between (adding at most 2e-5).
 
     References
     ----------
@@ -838,61 +839,87 @@ def _classify(disp: np.ndarray, plane: Plane, covariance: np.ndarray, fit: Plane
     """Departure everywhere; obstacles, probabilities and certainty from the first row that can be ground.
 
     Masks are applied by multiplication and table look-ups: NumPy's masked
-    copies are several times slower than a full pass.
+    copies are several times slower than a full pass. The maps are carved
+    from one block (:func:`_carve`).
     """
     n_rows, n_cols = disp.shape
+    shape = (n_rows, n_cols)
+    departure, certainty, p_detection, p_false_alarm, free, obstacle = _carve([(shape, np.float32)] * 4 + [(shape, bool)] * 2)
     ground_row = np.float32(plane.b) * np.arange(n_rows, dtype=np.float32)[:, None] + np.float32(plane.c)
     ground_col = np.float32(plane.a) * np.arange(n_cols, dtype=np.float32)[None, :]
-    departure = np.subtract(disp, ground_col)
+    np.subtract(disp, ground_col, out=departure)
     departure -= ground_row
     top = max(first_roi_row(n_rows, params.roi), _horizon_top(plane, n_rows, n_cols))
-    maps = _Maps(
-        departure=departure,
-        certainty=np.empty(disp.shape, dtype=np.float32),
-        free=np.empty(disp.shape, dtype=bool),
-        obstacle=np.empty(disp.shape, dtype=bool),
-        p_detection=np.empty(disp.shape, dtype=np.float32),
-        p_false_alarm=np.empty(disp.shape, dtype=np.float32),
-    )
+    maps = _Maps(departure, certainty, free, obstacle, p_detection, p_false_alarm)
     for array, value in zip(maps[1:], (0.0, False, False, np.nan, np.nan)):
         array[:top] = value
     if top < n_rows:
-        _classify_rows(maps, ground_row[top:] + ground_col, plane, covariance, fit, params, top)
+        _classify_rows(maps, plane, covariance, fit, params, top)
     return maps
 
 
-def _classify_rows(maps: _Maps, ground: np.ndarray, plane: Plane, covariance, fit: PlaneFit, params: RansacParams, top: int) -> None:
-    """Fill the maps' rows from `top` on; `ground` is the plane's disparity there."""
+def _carve(specs: list[tuple[tuple[int, ...], type]]) -> list[np.ndarray]:
+    """C-contiguous arrays of the given (shape, dtype) carved from one allocation of at least 4 MiB.
+
+    NumPy asks the kernel to back allocations of 4 MiB and more with huge
+    pages: a fresh full-size map then costs one page fault per 2 MiB
+    instead of one per 4 KiB (up to 0.5 ms per fresh map otherwise).
+    """
+    sizes = [math.prod(shape) * np.dtype(dtype).itemsize for shape, dtype in specs]
+    offsets = np.concatenate([[0], np.cumsum([-(-n // 64) * 64 for n in sizes])])  # 64-byte aligned
+    buffer = np.empty(max(int(offsets[-1]), _HUGE_BLOCK_BYTES), dtype=np.uint8)
+    return [buffer[o : o + n].view(dtype).reshape(shape) for (shape, dtype), o, n in zip(specs, offsets, sizes)]
+
+
+_HUGE_BLOCK_BYTES = 1 << 22  # NumPy's threshold for huge pages
+
+
+class _Scratch(NamedTuple):
+    """Work maps of the classified rows: views of output maps not yet written (no fresh memory)."""
+
+    a: np.ndarray
+    b: np.ndarray
+    flagged: np.ndarray
+    raw: np.ndarray
+
+
+def _classify_rows(maps: _Maps, plane: Plane, covariance, fit: PlaneFit, params: RansacParams, top: int) -> None:
+    """Fill the maps' rows from `top` on.
+
+    The work maps borrow the rows of outputs written later: `certainty`
+    (|r|, then 1 - P), `p_false_alarm` (1 / σ), `p_detection` (the flag
+    probability, then |r| again) and `free` (the raw obstacle mask).
+    """
     dep = maps.departure[top:]
-    below = ground > 0
-    valid = np.isfinite(dep)
-    kept = valid & below
+    work = _Scratch(a=maps.certainty[top:], b=maps.p_false_alarm[top:], flagged=maps.p_detection[top:], raw=maps.free[top:])
     sigma_d = fit.residual_std_px if params.disparity_sigma_px is None else params.disparity_sigma_px
     if not math.isfinite(sigma_d):  # a track without this frame's fit: the paper's assumption
         sigma_d = 1.0
-    inv_sigma = _inverse_sigma(plane, covariance, sigma_d, params.coordinate_sigma_px, maps.departure.shape, top)
-    flagged = _flag_probability(dep, inv_sigma, params.threshold_px)
-    p_fa = _exclude_single_pixels(flagged, out=maps.p_false_alarm[top:])
+    grid = _SigmaGrid(plane, covariance, sigma_d, params.coordinate_sigma_px, maps.departure.shape, top)
+    kept = np.isfinite(dep)
+    band, below = _below_horizon(plane, maps.departure.shape, top)
+    kept[band] &= below
+    inv_sigma = grid.spread(grid.nodes, grid.row_step, grid.col_step, out=work.b)
+    flagged = _flag_probability(dep, inv_sigma, params.threshold_px, work)
+    p_fa = _exclude_single_pixels(flagged, out=maps.p_false_alarm[top:], scratch=work.a)
     certainty = np.subtract(np.float32(1.0), p_fa, out=maps.certainty[top:])
     certainty *= kept
-    p_fa += _nan_unless(kept)
-    obstacle = _obstacles(dep, params.threshold_px, out=maps.obstacle[top:])
+    p_fa += _nan_unless(kept, out=work.flagged)
+    obstacle = _obstacles(dep, params.threshold_px, out=maps.obstacle[top:], scratch=work)
     np.greater(kept, obstacle, out=maps.free[top:])  # kept and not an obstacle
-    ratio = params.obstacle_height_m / params.camera_height_m
-    # An obstacle S high where the ground is at g departs by g S / (H - S) (eq. 2).
-    z = cv2.addWeighted(ground, ratio / (1.0 - ratio), ground, 0.0, -params.threshold_px)
-    z *= inv_sigma
-    p_det = normal_cdf(z, out=maps.p_detection[top:])
-    p_det += _nan_unless(below)
+    p_det = _detection_probability(plane, grid, params, out=maps.p_detection[top:])
+    p_det[band] += _nan_unless(below)
 
 
 _NAN_UNLESS = np.zeros((1, 256), dtype=np.float32)
 _NAN_UNLESS[0, 0] = np.nan
 
 
-def _nan_unless(mask: np.ndarray) -> np.ndarray:
-    """float32 0 where `mask`, NaN elsewhere (one table look-up, to be added)."""
-    return cv2.LUT(mask.view(np.uint8), _NAN_UNLESS)
+def _nan_unless(mask: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
+    """float32 0 where `mask`, NaN elsewhere (one table look-up, to be added), into `out` when given."""
+    if mask.size == 0:
+        return np.zeros(mask.shape, dtype=np.float32)
+    return cv2.LUT(np.ascontiguousarray(mask).view(np.uint8), _NAN_UNLESS, dst=out)
 
 
 def _horizon_top(plane: Plane, n_rows: int, n_cols: int) -> int:
@@ -903,27 +930,95 @@ def _horizon_top(plane: Plane, n_rows: int, n_cols: int) -> int:
     return int(np.clip(math.floor(min(rows)), 0, n_rows))
 
 
-def _inverse_sigma(plane: Plane, covariance: np.ndarray, sigma_d: float, sigma_u: float, shape, top: int) -> np.ndarray:
-    """(H - top, W) float32 ``1 / σ`` of the normal model; ``x^T Σ x`` is a quadratic in (col, row)."""
+def _below_horizon(plane: Plane, shape, top: int) -> tuple[slice, np.ndarray]:
+    """The rows (from `top`) where ``g > 0`` fails somewhere, and ``g > 0`` on them (bool).
+
+    ``g`` is linear, so only a band of rows below `top` is mixed; below it
+    ``g > 0`` everywhere.
+    """
     n_rows, n_cols = shape
-    cov = np.asarray(covariance, dtype=np.float64)
-    rows = np.arange(top, n_rows, dtype=np.float64)
-    cols = np.arange(n_cols, dtype=np.float64)
-    base = sigma_d**2 + sigma_u**2 * (plane.a**2 + plane.b**2)
-    row_part = ((cov[1, 1] * rows + 2 * cov[1, 2]) * rows + cov[2, 2] + base).astype(np.float32)
-    col_part = ((cov[0, 0] * cols + 2 * cov[0, 2]) * cols).astype(np.float32)
-    variance = np.multiply.outer((2 * cov[0, 1] * rows).astype(np.float32), cols.astype(np.float32))
-    variance += col_part
-    variance += row_part[:, None]
-    np.maximum(variance, np.float32(max(base, 1e-12)), out=variance)  # x^T Σ x >= 0, whatever the rounding
-    return cv2.pow(variance, -0.5)
+    last_mixed = max((-plane.c - plane.a * col) / plane.b for col in (0.0, n_cols - 1.0))
+    stop = int(np.clip(math.floor(last_mixed) + 1, top, n_rows))
+    rows = np.arange(top, stop, dtype=np.float32)[:, None]
+    ground = np.float32(plane.b) * rows + np.float32(plane.c) + np.float32(plane.a) * np.arange(n_cols, dtype=np.float32)
+    return slice(0, stop - top), ground > 0
 
 
-def _flag_probability(departure: np.ndarray, inv_sigma: np.ndarray, threshold: float) -> np.ndarray:
-    """``P(|Δ| > t)`` for ``Δ ~ N(r, σ²)``: ``2 - Φ((t - |r|)/σ) - Φ((t + |r|)/σ)``; 0 where r is NaN."""
-    magnitude = np.abs(departure)
+class _SigmaGrid:
+    """``1 / σ`` of the normal model, exact on a grid of nodes, bilinear in between.
+
+    ``σ^2 = σ_d^2 + x^T Σ x + σ_u^2 (a^2 + b^2)`` is a quadratic in (row,
+    col) that varies by a few percent over a map; its inverse is evaluated
+    at every `row_step`-th row from `top` and every `col_step`-th column
+    (nodes beyond the map included) and interpolated by ``cv2.warpAffine``,
+    whose 1/32 px sub-steps hold the node spacing exactly.
+    """
+
+    row_step = 8
+    col_step = 16
+
+    def __init__(self, plane: Plane, covariance, sigma_d: float, sigma_u: float, shape, top: int) -> None:
+        self.shape = (shape[0] - top, shape[1])
+        self.top = top
+        self._cov = np.asarray(covariance, dtype=np.float64)
+        self._base = sigma_d**2 + sigma_u**2 * (plane.a**2 + plane.b**2)
+        self.nodes = self.at(self.node_rows(self.row_step), self.node_cols(self.col_step))
+        self.high = float(self.nodes.max())  # bilinear stays within the nodes' range
+
+    def node_rows(self, step: int) -> np.ndarray:
+        return self.top + step * np.arange(-(-(self.shape[0] - 1) // step) + 1, dtype=np.float64)
+
+    def node_cols(self, step: int) -> np.ndarray:
+        return step * np.arange(-(-(self.shape[1] - 1) // step) + 1, dtype=np.float64)
+
+    def at(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """(len(rows), len(cols)) float64 ``1 / σ`` at those rows and columns, exactly."""
+        cov = self._cov
+        r, c = rows[:, None], cols[None, :]
+        variance = (cov[1, 1] * r + 2 * cov[1, 2]) * r + cov[2, 2] + self._base + (cov[0, 0] * c + 2 * cov[0, 2] + 2 * cov[0, 1] * r) * c
+        return 1.0 / np.sqrt(np.maximum(variance, max(self._base, 1e-12)))  # x^T Σ x >= 0, whatever the rounding
+
+    def spread(self, nodes: np.ndarray, row_step: int, col_step: int, *, out: np.ndarray | None = None) -> np.ndarray:
+        """(H - top, W) float32 bilinear interpolation of values at nodes of that spacing, into `out` when given."""
+        warp = np.float32([[1.0 / col_step, 0.0, 0.0], [0.0, 1.0 / row_step, 0.0]])
+        size = (self.shape[1], self.shape[0])
+        src = np.ascontiguousarray(nodes, dtype=np.float32)
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        return cv2.warpAffine(src, warp, size, dst=out, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _detection_probability(plane: Plane, grid: _SigmaGrid, params: RansacParams, *, out: np.ndarray) -> np.ndarray:
+    """``p_det = Φ((g s / (1 - s) - t) / σ)`` (eq. 2, 3): exact on nodes, bilinear between.
+
+    The nodes' spacing keeps the change of the argument between two nodes
+    under 0.026, so that interpolation errs by less than ``0.026^2 / 8
+    max|Φ''|``, 2e-5.
+    """
+    ratio = params.obstacle_height_m / params.camera_height_m
+    scale = 2.0 * ratio / (1.0 - ratio) * grid.high  # 2: margin for the change of σ along a row
+    row_step, col_step = (_node_step(_DETECTION_ARGUMENT_STEP / (abs(v) * scale + 1e-12)) for v in (plane.b, plane.a))
+    rows, cols = grid.node_rows(row_step), grid.node_cols(col_step)
+    ground = plane.a * cols[None, :] + plane.b * rows[:, None] + plane.c
+    z = (ground * (ratio / (1.0 - ratio)) - params.threshold_px) * grid.at(rows, cols)
+    return grid.spread(normal_cdf(z.astype(np.float32)), row_step, col_step, out=out)
+
+
+_DETECTION_ARGUMENT_STEP = 0.026
+
+
+def _node_step(limit: float) -> int:
+    """The largest power of 2 up to 32 that is at most `limit` (1 at least)."""
+    return 1 << int(np.clip(math.floor(math.log2(max(limit, 1.0))), 0, 5))
+
+
+def _flag_probability(departure: np.ndarray, inv_sigma: np.ndarray, threshold: float, work: _Scratch) -> np.ndarray:
+    """``P(|Δ| > t)`` for ``Δ ~ N(r, σ²)``: ``2 - Φ((t - |r|)/σ) - Φ((t + |r|)/σ)``; 0 where r is NaN.
+
+    Into ``work.flagged``; ``work.a`` is overwritten.
+    """
+    magnitude = np.abs(departure, out=work.a)
     t = np.float32(threshold)
-    near = np.subtract(t, magnitude)
+    near = np.subtract(t, magnitude, out=work.flagged)
     near *= inv_sigma
     normal_cdf(near, out=near)
     far = np.add(magnitude, t, out=magnitude)
@@ -934,9 +1029,12 @@ def _flag_probability(departure: np.ndarray, inv_sigma: np.ndarray, threshold: f
     return np.fmax(flagged, np.float32(0.0), out=flagged)  # fmax turns NaN (invalid: never reported) into 0
 
 
-def _exclude_single_pixels(flagged: np.ndarray, *, out: np.ndarray) -> np.ndarray:
-    """``P_i - (1 - P_{i-1}) P_i (1 - P_{i+1})`` down each column into `out`; outside the map counts as 0."""
-    clear = np.subtract(np.float32(1.0), flagged)
+def _exclude_single_pixels(flagged: np.ndarray, *, out: np.ndarray, scratch: np.ndarray) -> np.ndarray:
+    """``P_i - (1 - P_{i-1}) P_i (1 - P_{i+1})`` down each column into `out`; outside the map counts as 0.
+
+    `scratch` (float32, the shape of `flagged`) is overwritten.
+    """
+    clear = np.subtract(np.float32(1.0), flagged, out=scratch)
     out[0] = 1.0
     out[1:] = clear[:-1]
     out[:-1] *= clear[1:]
@@ -945,9 +1043,12 @@ def _exclude_single_pixels(flagged: np.ndarray, *, out: np.ndarray) -> np.ndarra
     return out
 
 
-def _obstacles(departure: np.ndarray, threshold: float, *, out: np.ndarray) -> np.ndarray:
-    """``|r| > t`` with single pixels along the column discarded, into `out` (the crisp counterpart of P_FA)."""
-    raw = np.abs(departure) > threshold  # NaN compares False
+def _obstacles(departure: np.ndarray, threshold: float, *, out: np.ndarray, scratch: _Scratch) -> np.ndarray:
+    """``|r| > t`` with single pixels along the column discarded, into `out` (the crisp counterpart of P_FA).
+
+    ``scratch.flagged`` and ``scratch.raw`` are overwritten.
+    """
+    raw = np.greater(np.abs(departure, out=scratch.flagged), np.float32(threshold), out=scratch.raw)  # NaN compares False
     out[0] = False
     out[1:] = raw[:-1]
     out[:-1] |= raw[1:]

@@ -249,3 +249,54 @@ def test_result_shapes_and_ranges(rows, cols, seed, nan_fraction, slope, with_im
     assert not (result.blocked[1:] & ~result.blocked[:-1]).any()
     if image is not None:
         assert not result.edges[image == 255].any()
+
+
+# ------------------------------------------------------- paper resolution
+
+
+def test_median_is_exact_without_invalid_pixels():
+    # Without invalid pixels only the pad is filled (periodic fills) and only the corners need the second run.
+    rng = np.random.default_rng(7)
+    values = rng.normal(0.0, 3.0, (47, 61)).astype(np.float32)
+    for window in (3, 7, 13, 21):
+        filtered = median_filter(values, window_px=window, quantum_px=0.0625)
+        np.testing.assert_array_equal(filtered, _brute_median(values.astype(np.float64), window, 0.0625).astype(np.float32))
+
+
+RIG_480 = synthetic.Rig(shape=(480, 640), focal_px=525.0, height_m=1.0, pitch_rad=0.35)
+
+
+@functools.lru_cache(maxsize=None)
+def _frame_480(forward_m: float, height_m: float) -> synthetic.Frame:
+    return synthetic.render(synthetic.World(step=synthetic.Step(forward_m, height_m)), RIG_480, supersample=1)
+
+
+@pytest.mark.parametrize("paper_resolution", [True, False])
+@pytest.mark.parametrize("forward_m, height_m", [(2.0, 0.10), (4.0, -0.15)])
+def test_a_step_is_found_on_a_larger_map_at_paper_resolution(forward_m, height_m, paper_resolution):
+    frame = _frame_480(forward_m, height_m)
+    params = CurbParams.for_rig(focal_px=RIG_480.focal_px, baseline_m=RIG_480.baseline_m, paper_resolution=paper_resolution)
+    result = detect_curb(_disparity(frame), params=params)
+    assert result.filter_shape == ((240, 320) if paper_resolution else (480, 640))
+    assert result.window_px == (21 if paper_resolution else 43)
+    not_free = ~frame.free & np.isfinite(frame.depth_m)
+    interior = slice(4, -4)
+    true_row = _first_from_bottom(not_free)[interior]
+    found_row = _first_from_bottom(result.edges)[interior]
+    # Stated tolerance: 2 rows of the paper's 240-row map, 4 px here.
+    assert np.all(np.abs(found_row - true_row) <= 4), (found_row.min(), found_row.max(), true_row.min(), true_row.max())
+    rows = np.arange(RIG_480.shape[0])[:, None]
+    beyond = not_free[:, interior] & (rows < true_row - 4)
+    assert not result.free[:, interior][beyond].any()
+    before = frame.free[:, interior] & (rows > true_row + 4)
+    assert result.free[:, interior][before].all()
+    for name in ("filtered_departure", "gradient"):  # NaN exactly where the disparity is invalid
+        np.testing.assert_array_equal(np.isnan(getattr(result, name)), np.isnan(result.departure))
+
+
+def test_paper_resolution_is_checked_and_leaves_small_maps_alone():
+    with pytest.raises(InvalidParameterError, match="paper_resolution"):
+        CurbParams(paper_resolution=1)
+    assert CurbParams().filter_shape((240, 320)) == (240, 320)
+    assert CurbParams().filter_shape((375, 1242)) == (240, 795)
+    assert CurbParams(paper_resolution=False).filter_shape((375, 1242)) == (375, 1242)

@@ -431,3 +431,52 @@ def test_result_shapes_and_ranges(rows, cols, seed, nan_fraction, slope):
     assert isinstance(result.objects, tuple)
     if result.state is not None:
         assert np.all(np.linalg.eigvalsh(result.state.covariance) > -1e-12)
+
+
+def test_probabilities_follow_the_normal_model_everywhere_on_a_tilted_plane():
+    # sigma and p_detection are interpolated between exact nodes: check random pixels, a side slope and a wide covariance.
+    rows, cols = np.mgrid[0:130, 0:410].astype(np.float64)
+    truth = 0.3 * rows + 0.07 * cols - 15.0
+    rng = np.random.default_rng(3)
+    disparity = (truth + rng.normal(0.0, 0.4, truth.shape)).astype(np.float32)
+    disparity[truth < 0] = np.nan
+    params = RansacParams(disparity_sigma_px=1.0, max_tilt_deg=20.0)
+    first = detect_ransac(disparity, params=params)
+    wide = PlaneState(first.state.mean, first.state.covariance * 400.0)
+    result = detect_ransac(disparity, params=params, state=wide)
+    cov, (a, b, c) = result.state.covariance, result.plane
+    phi = np.vectorize(_phi)
+    sample_r, sample_c = rng.integers(1, 129, 300), rng.integers(0, 410, 300)
+    ground = a * sample_c + b * sample_r + c
+    keep = ground > 0
+    sample_r, sample_c, ground = sample_r[keep], sample_c[keep], ground[keep]
+    x = np.stack([sample_c, sample_r, np.ones_like(sample_r)], axis=1).astype(np.float64)
+    sigma = np.sqrt(1.0 + np.einsum("ni,ij,nj->n", x, cov, x) + a * a + b * b)
+    s = 0.10 / 1.5
+    expected_det = 1.0 - phi((1.7 - ground * s / (1 - s)) / sigma)
+    np.testing.assert_allclose(result.p_detection[sample_r, sample_c], expected_det, atol=3e-4)
+
+    def flagged(r):
+        dep = result.departure[r, sample_c].astype(np.float64)
+        value = 2.0 - phi((1.7 - np.abs(dep)) / sigma) - phi((1.7 + np.abs(dep)) / sigma)
+        return np.where(np.isfinite(dep) & (a * sample_c + b * r + c > 0), value, 0.0)
+
+    here, up, down = flagged(sample_r), flagged(sample_r - 1), flagged(sample_r + 1)
+    expected_fa = here - (1 - up) * here * (1 - down)
+    valid = np.isfinite(result.departure[sample_r, sample_c])
+    np.testing.assert_allclose(result.p_false_alarm[sample_r, sample_c][valid], expected_fa[valid], atol=3e-4)
+
+
+def test_the_horizon_crossing_the_rows_masks_per_pixel():
+    # With a side slope the plane's horizon runs across several rows: NaN p_detection and nothing free exactly where g <= 0.
+    rows, cols = np.mgrid[0:90, 0:300].astype(np.float64)
+    plane = Plane(0.06, 0.3, -20.0)
+    disparity = np.full(rows.shape, 1.0, dtype=np.float32)  # valid everywhere, also above the horizon
+    ground = plane(rows, cols)
+    disparity[ground > 0] = ground[ground > 0].astype(np.float32)
+    result = detect_ransac(disparity, params=RansacParams(max_tilt_deg=20.0))
+    g = result.plane(rows, cols)
+    mixed = (g > 0).any(axis=1) & (g <= 0).any(axis=1)
+    assert mixed.sum() > 10  # the band of mixed rows is exercised
+    np.testing.assert_array_equal(np.isnan(result.p_detection), g <= 0)
+    assert not result.free[g <= 0].any() and np.all(result.certainty[g <= 0] == 0)
