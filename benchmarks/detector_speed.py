@@ -100,18 +100,24 @@ def main() -> None:
     for title, left, right in frames():
         report = measure(left, right, args.rounds)
         if args.markdown:
-            print(f"\n**{title}** (plain SGBM: {report['sgbm']['ms']:.1f} ms median)\n")
-            print("| stage | median ms | ratio to SGBM | target |")
-            print("| --- | ---: | ---: | ---: |")
-            for key, row in report.items():
-                target = f"<= {targets[key]:.0%}" if key in targets else ""
-                print(f"| {key} | {row['ms']:.2f} | {row['ratio']:.1%} | {target} |")
+            print(f"\n**{title}** (plain SGBM: {report['sgbm']['ms']:.1f} ms median)")
         else:
             print(f"\n{title}")
-            for key, row in report.items():
-                target = f"  (target <= {targets[key]:.0%})" if key in targets else ""
-                print(f"  {key:40s} {row['ms']:8.2f} ms  {row['ratio']:7.1%}{target}")
+        print_report(report, targets, markdown=args.markdown)
 
+
+def print_report(report: dict, targets: dict[str, float], *, markdown: bool) -> None:
+    """Each stage's median ms and ratio to SGBM, as a Markdown table or plain lines."""
+    if markdown:
+        print("\n| stage | median ms | ratio to SGBM | target |")
+        print("| --- | ---: | ---: | ---: |")
+        for key, row in report.items():
+            target = f"<= {targets[key]:.0%}" if key in targets else ""
+            print(f"| {key} | {row['ms']:.2f} | {row['ratio']:.1%} | {target} |")
+    else:
+        for key, row in report.items():
+            target = f"  (target <= {targets[key]:.0%})" if key in targets else ""
+            print(f"  {key:40s} {row['ms']:8.2f} ms  {row['ratio']:7.1%}{target}")
 
 if __name__ == "__main__":
     main()

@@ -39,6 +39,9 @@ from freepath import synthetic
 from freepath.ransac import RansacParams, fit_ground_plane
 from freepath.stereo import plain_sgbm_disparity
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from detector_speed import print_report  # noqa: E402 - the sibling script's table
+
 ROOT = Path(__file__).resolve().parents[1]
 KITTI = ROOT.parent / "shared" / "data" / "kitti_road_train" / "training"
 SKLEARN_TRIALS = (10, 20, 50, 100, 200)
@@ -193,17 +196,8 @@ def main() -> None:
                 _print_sklearn(compare_sklearn(freepath.compute_disparity(left, right), rig, args.seeds), args.markdown)
         report = measure_detectors(left, right, args.rounds)
         if args.markdown:
-            print(f"\n(plain SGBM: {report['sgbm']['ms']:.1f} ms median)\n")
-            print("| stage | median ms | ratio to SGBM | target |")
-            print("| --- | ---: | ---: | ---: |")
-            for key, row in report.items():
-                target = f"<= {targets[key]:.0%}" if key in targets else ""
-                print(f"| {key} | {row['ms']:.2f} | {row['ratio']:.1%} | {target} |")
-        else:
-            for key, row in report.items():
-                target = f"  (target <= {targets[key]:.0%})" if key in targets else ""
-                print(f"  {key:40s} {row['ms']:8.2f} ms  {row['ratio']:7.1%}{target}")
-
+            print(f"\n(plain SGBM: {report['sgbm']['ms']:.1f} ms median)")
+        print_report(report, targets, markdown=args.markdown)
 
 if __name__ == "__main__":
     main()
