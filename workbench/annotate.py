@@ -25,7 +25,7 @@ import math
 import time
 import warnings
 from collections import defaultdict
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -36,7 +36,7 @@ from rich.console import Console
 from rich.table import Table
 
 from freepath.errors import FreepathWarning
-from freepath.proposal import Proposal, ProposalParams, Refiner, propose
+from freepath.proposal import ProposalParams, Refiner, propose
 from freepath.stereo import Matcher, StereoParams, rectification_maps, rectify
 
 from .annotations import PROTECTED_STATUSES, AnnotationStore, FrameRecord, FrameStatus

@@ -53,7 +53,6 @@ from .options import (
     CAMERA_HEIGHT_OPTION,
     MATCHER_OPTION,
     NUM_DISPARITIES_OPTION,
-    PARAMS_OPTION,
     check_camera_height,
     parse_methods,
 )
