@@ -128,3 +128,17 @@ def warn_no_valid(stage: str) -> None:
         FreepathWarning,
         stacklevel=3,
     )
+
+
+def as_real_array(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    """`value` as a read-only finite float64 array of exactly `shape`."""
+    array = np.asarray(value)
+    if array.dtype == bool or not (np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)):
+        raise InvalidInputError(name, f"a real {shape} array", describe(array))
+    if array.shape != shape:
+        raise InvalidInputError(name, f"an array of shape {shape}", describe(array))
+    if not np.all(np.isfinite(array)):
+        raise InvalidInputError(name, "finite values", "NaN or inf values")
+    out = array.astype(np.float64, copy=True)
+    out.setflags(write=False)
+    return out

@@ -23,7 +23,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from ._checks import as_disparity, as_image, check_int, check_range, check_same_shape, describe
+from ._checks import as_disparity, as_image, as_real_array, check_int, check_range, check_same_shape
 from .errors import FreepathWarning, InvalidInputError, InvalidParameterError
 from .result import DetectionResult
 from .roi import RegionOfInterest, first_roi_row, roi_mask
@@ -355,8 +355,8 @@ class PlaneState:
     misses: int = 0
 
     def __post_init__(self) -> None:
-        mean = _finite_array("state.mean", self.mean, (3,))
-        covariance = _finite_array("state.covariance", self.covariance, (3, 3))
+        mean = as_real_array("state.mean", self.mean, (3,))
+        covariance = as_real_array("state.covariance", self.covariance, (3, 3))
         check_int("misses", self.misses, 0)
         object.__setattr__(self, "mean", mean)
         object.__setattr__(self, "covariance", 0.5 * (covariance + covariance.T))
@@ -476,7 +476,7 @@ def fit_ground_plane(
     disp = as_disparity(disparity, min_shape=(2, 2))
     generator = np.random.default_rng(params.seed if rng is None else rng)
     if guess is not None:
-        guess = Plane(*(float(v) for v in _finite_array("guess", guess, (3,))))
+        guess = Plane(*(float(v) for v in as_real_array("guess", guess, (3,))))
     return _fit(disp, params, generator, guess)
 
 
@@ -1229,19 +1229,6 @@ def _check_fit(measurement, *, found: bool) -> None:
         raise InvalidInputError("measurement", "a PlaneFit", type(measurement).__name__)
     if found and not measurement.found:
         raise InvalidInputError("measurement", "a PlaneFit that found a plane", "found=False")
-
-
-def _finite_array(name: str, value, shape: tuple[int, ...]) -> np.ndarray:
-    array = np.asarray(value)
-    if array.dtype == bool or not (np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)):
-        raise InvalidInputError(name, f"a real array of shape {shape}", describe(array))
-    if array.shape != shape:
-        raise InvalidInputError(name, f"shape {shape}", describe(array))
-    if not np.all(np.isfinite(array)):
-        raise InvalidInputError(name, "finite values", "NaN or inf values")
-    out = array.astype(np.float64, copy=True)
-    out.setflags(write=False)
-    return out
 
 
 _DEFAULT_PARAMS = RansacParams()

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ._checks import as_disparity, as_image, check_bool, check_int, check_range, check_same_shape, describe
+from ._checks import as_disparity, as_image, as_real_array, check_bool, check_int, check_range, check_same_shape, describe
 from .errors import FreepathWarning, InvalidInputError, InvalidParameterError
 
 __all__ = [
@@ -60,22 +60,8 @@ _REMAP_DTYPES = (np.uint8, np.uint16, np.int16, np.float32, np.float64)
 # --------------------------------------------------------------------------
 
 
-def _real_matrix(name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
-    """`value` as a read-only finite float64 array of exactly `shape`."""
-    array = np.asarray(value)
-    if array.dtype == bool or not (np.issubdtype(array.dtype, np.integer) or np.issubdtype(array.dtype, np.floating)):
-        raise InvalidInputError(name, f"a real {shape} array", describe(array))
-    if array.shape != shape:
-        raise InvalidInputError(name, f"an array of shape {shape}", describe(array))
-    if not np.all(np.isfinite(array)):
-        raise InvalidInputError(name, "finite values", "NaN or inf values")
-    out = array.astype(np.float64, copy=True)
-    out.setflags(write=False)
-    return out
-
-
 def _camera_matrix(name: str, value: object) -> np.ndarray:
-    matrix = _real_matrix(name, value, (3, 3))
+    matrix = as_real_array(name, value, (3, 3))
     if not (matrix[0, 0] > 0 and matrix[1, 1] > 0 and np.allclose(matrix[2], (0.0, 0.0, 1.0))):
         expected = "a camera matrix [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0"
         raise InvalidInputError(name, expected, f"{matrix.tolist()}")
@@ -88,11 +74,11 @@ def _distortion(name: str, value: object) -> np.ndarray:
         array = array.reshape(-1)  # OpenCV files store (1, n) or (n, 1)
     if array.ndim != 1 or array.size not in _DISTORTION_LENGTHS:
         raise InvalidInputError(name, f"a (n,) distortion vector with n in {_DISTORTION_LENGTHS}", describe(array))
-    return _real_matrix(name, array, array.shape)
+    return as_real_array(name, array, array.shape)
 
 
 def _rotation(name: str, value: object) -> np.ndarray:
-    matrix = _real_matrix(name, value, (3, 3))
+    matrix = as_real_array(name, value, (3, 3))
     if not (np.allclose(matrix.T @ matrix, np.eye(3), atol=1e-6) and np.linalg.det(matrix) > 0):
         raise InvalidInputError(name, "a rotation matrix (orthonormal, determinant +1)", f"{matrix.tolist()}")
     return matrix
@@ -102,7 +88,7 @@ def _translation(name: str, value: object) -> np.ndarray:
     array = np.asarray(value)
     if array.shape == (3, 1):
         array = array.reshape(3)
-    vector = _real_matrix(name, array, (3,))
+    vector = as_real_array(name, array, (3,))
     if not np.linalg.norm(vector) > 0:
         raise InvalidInputError(name, "a non-zero translation (the baseline)", f"{vector.tolist()}")
     return vector
@@ -187,7 +173,7 @@ class StereoCalibration:
             raise InvalidParameterError("R1, R2, P1, P2, Q", "all five given or none", f"only {', '.join(given)}")
         if given:
             for name, shape in _RECTIFICATION_SHAPES.items():
-                store(name, _real_matrix(name, getattr(self, name), shape))
+                store(name, as_real_array(name, getattr(self, name), shape))
             store("_precomputed", True)
         else:
             for name, matrix in zip(_RECTIFICATION_SHAPES, _stereo_rectify(self, alpha=0.0)):

@@ -200,7 +200,7 @@ def run_annotate(request: AnnotateRequest) -> list[FrameOutcome]:
         stereo=StereoParams(matcher=request.matcher, num_disparities=request.num_disparities),
         methods=request.methods, params=params, apply_denoise=False,
     )
-    context = _Context(request, store, pipeline, new_strokes, accepted, times)
+    context = _Context(request, store, pipeline, new_strokes, accepted, times, annotated=set(records))
     if request.report is None:
         return context.run(reader, selected, log=None)
     with recording_file(request.report, overwrite=request.overwrite, name=f"annotate {store.session_stem}") as rec:
@@ -265,9 +265,10 @@ def _check_rebuildable(new_strokes: dict[int, list[StrokeRecord]], records: dict
 class _Context:
     """The fixed parts of one run, and the frame loop."""
 
-    def __init__(self, request, store, pipeline, new_strokes, accepted, times) -> None:
+    def __init__(self, request, store, pipeline, new_strokes, accepted, times, *, annotated: set[int]) -> None:
         self.request, self.store, self.pipeline = request, store, pipeline
         self.new_strokes, self.accepted, self.times = new_strokes, accepted, times
+        self.annotated = annotated  # frames with a stored mask: the manifest read once, then this run's writes
 
     def run(self, reader: SessionReader, selected: Sequence[int], *, log: AnnotateLog | None) -> list[FrameOutcome]:
         outcomes = []
@@ -286,7 +287,7 @@ class _Context:
         """Index, stored mask and rectified left image of the nearest earlier frame at most
         PREVIOUS_MAX_GAP back (frames go in order, so one recomputed in this run is already stored)."""
         for earlier in range(index - 1, max(-1, index - PREVIOUS_MAX_GAP - 1), -1):
-            if self.store.get(earlier) is not None and earlier in images:
+            if earlier in self.annotated and earlier in images:
                 frame = images[earlier]
                 left, _ = rectify(self.pipeline.maps, frame.left, frame.right)
                 return earlier, self.store.read_mask(earlier), left
@@ -321,6 +322,7 @@ class _Context:
             params=self._settings(previous[0] if proposal.used_previous else None),
             strokes=[s.to_json() for s in strokes], force=self.request.force or bool(added),
         )
+        self.annotated.add(frame.index)
         if log is not None:
             unstroked = propose(products.left, products.disparity, products.results, params=params,
                                 previous=prior, previous_image=prior_image) if strokes else proposal
