@@ -39,7 +39,16 @@ from freepath.errors import FreepathWarning
 from freepath.proposal import ProposalParams, Refiner, propose
 from freepath.stereo import Matcher, StereoParams, rectification_maps, rectify
 
-from .annotations import PROTECTED_STATUSES, AnnotationStore, FrameRecord, FrameStatus
+from .annotations import (
+    PROTECTED_STATUSES,
+    AnnotationConflictError,
+    AnnotationStore,
+    FrameRecord,
+    FrameStatus,
+    MaskKind,
+    StaleRecordError,
+    write_conflict,
+)
 from .detect import Pipeline, calibration_rig_params, session_calibration
 from .errors import UsageError, WorkbenchError
 from .options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, PARAMS_OPTION, check_camera_height, parse_methods
@@ -51,6 +60,8 @@ from .strokes import StrokeRecord, check_strokes_fit, parse_strokes, read_stroke
 DEFAULT_METHODS = "fuzzy,linear,vdisparity"
 #: The previous frame's mask seeds a frame only when it is at most this many frames back.
 PREVIOUS_MAX_GAP = 3
+#: How often a frame changed by another run meanwhile is recomputed with the strokes merged before giving up.
+MERGE_ATTEMPTS = 8
 
 
 class AnnotateError(WorkbenchError):
@@ -246,20 +257,23 @@ def _by_frame(strokes: Iterable[StrokeRecord]) -> dict[int, list[StrokeRecord]]:
 
 
 def _check_rebuildable(new_strokes: dict[int, list[StrokeRecord]], records: dict[int, FrameRecord], *, force: bool) -> None:
-    """Strokes recompute a frame from the detectors: refuse that, without --force, for a mask they cannot rebuild.
+    """Strokes recompute a frame from the detectors: refuse that early, without --force, where the store would.
 
-    Only masks annotate made (their settings hold ``proposal``) are rebuilt
-    from detectors and strokes; imported ground truth and masks drawn or
-    corrected in another tool would be replaced.
+    The store checks the same rule (:func:`workbench.annotations.write_conflict`)
+    again inside the transaction that writes, so a mask imported while this
+    run is under way is not replaced either.
     """
-    foreign = [i for i in new_strokes if i in records and records[i].status in PROTECTED_STATUSES
-               and "proposal" not in records[i].params]
+    foreign = [i for i in new_strokes if i in records and _rebuild_conflict(records[i]) is not None]
     if foreign and not force:
         raise AnnotateError(
             f"frame(s) {', '.join(map(str, sorted(foreign)))} hold masks made outside annotate (imported or corrected "
             "in another tool), which strokes cannot rebuild: adding strokes would replace them by a corrected "
             "proposal. Nothing was written; pass --force to do so"
         )
+
+
+def _rebuild_conflict(record: FrameRecord | None) -> str | None:
+    return write_conflict(record, status=FrameStatus.EDITED, kind=MaskKind.STROKES, mask_sha256="")
 
 
 class _Context:
@@ -271,17 +285,16 @@ class _Context:
         self.annotated = annotated  # frames with a stored mask: the manifest read once, then this run's writes
 
     def run(self, reader: SessionReader, selected: Sequence[int], *, log: AnnotateLog | None) -> list[FrameOutcome]:
-        outcomes = []
+        outcomes: dict[int, FrameOutcome] = {}
         wanted = set(selected)
         images: dict[int, StereoFrame] = {}  # the last few frames read, for the previous frame's image
         if selected:
             for frame in reader.frames(start=max(0, selected[0] - PREVIOUS_MAX_GAP), stop=selected[-1] + 1):
                 if frame.index in wanted:
-                    outcomes.append(self._frame(frame, self._previous(frame.index, images), log))
+                    outcomes[frame.index] = self._frame(frame, self._previous(frame.index, images), log)
                 images = {i: f for i, f in images.items() if i >= frame.index - PREVIOUS_MAX_GAP} | {frame.index: frame}
-        for index in sorted(self.accepted - wanted):  # accepted without being recomputed
-            outcomes.append(self._accept_only(index))
-        return sorted(outcomes, key=lambda o: o.index)
+        outcomes.update(self._accept(outcomes))
+        return [outcomes[i] for i in sorted(outcomes)]
 
     def _previous(self, index: int, images: dict[int, StereoFrame]) -> tuple[int, np.ndarray, np.ndarray] | None:
         """Index, stored mask and rectified left image of the nearest earlier frame at most
@@ -294,55 +307,82 @@ class _Context:
         return None
 
     def _frame(self, frame: StereoFrame, previous, log) -> FrameOutcome:
+        """Keep, or recompute and write, one frame; a write that another run overtook is redone on its record."""
         began = time.perf_counter()
-        record = self.store.get(frame.index)
         added = self.new_strokes.get(frame.index, [])
-        if record is not None and record.status in PROTECTED_STATUSES and not added and not self.request.force:
-            mask = self.store.read_mask(frame.index)
-            if frame.index in self.accepted and record.status is not FrameStatus.REVIEWED:
-                record = self._rewrite_status(record, mask, FrameStatus.REVIEWED)
-            action = Action.ACCEPTED if frame.index in self.accepted else Action.KEPT
+        products = None
+        for _ in range(MERGE_ATTEMPTS):
+            record = self.store.get(frame.index)
+            if record is not None and record.status in PROTECTED_STATUSES and not added and not self.request.force:
+                mask = self.store.read_mask(frame.index)
+                if log is not None:
+                    log.log_kept(frame, self.pipeline.maps, mask, status=record.status.value)
+                return _outcome(frame.index, Action.KEPT, record, mask, began)
+            if added and not self.request.force and _rebuild_conflict(record) is not None:
+                raise AnnotationConflictError(_rebuild_conflict(record) + " (it changed while this run was under way)",
+                                              index=frame.index)
+            if products is None:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", FreepathWarning)  # a detector that sees nothing just seeds nothing
+                    products = self.pipeline.process(frame)
+            # Strokes accumulate: this run's go after whatever the store holds now, another run's included.
+            strokes = _stored_strokes(record) + list(added)
+            proposal = self._propose(products, previous, strokes)
+            status = FrameStatus.EDITED if strokes else FrameStatus.PROPOSED
+            try:
+                record = self.store.write(
+                    frame.index, proposal.mask, status=status, capture_time_ns=frame.left_time_ns,
+                    source_name=frame.source_name, methods=self.request.methods,
+                    params=self._settings(previous[0] if proposal.used_previous else None),
+                    strokes=[s.to_json() for s in strokes], force=self.request.force,
+                    expected_version=None if record is None else record.version,
+                )
+            except StaleRecordError:
+                continue  # another run wrote this frame meanwhile: merge with its record and recompute
+            self.annotated.add(frame.index)
             if log is not None:
-                log.log_kept(frame, self.pipeline.maps, mask, status=record.status.value)
-            return _outcome(frame.index, action, record, mask, began)
-        strokes = _stored_strokes(record) + list(added)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FreepathWarning)  # a detector that sees nothing just seeds nothing
-            products = self.pipeline.process(frame)
+                unstroked = self._propose(products, previous, []) if strokes else proposal
+                log.log_frame(frame, products.left, unstroked, proposal, strokes, status=status.value)
+            action = Action.EDITED if strokes else Action.PROPOSED
+            return _outcome(frame.index, action, record, proposal.mask, began)
+        raise AnnotateError(
+            f"frame {frame.index} of {self.store.folder} was changed by other runs {MERGE_ATTEMPTS} times while this "
+            "run recomputed it; its strokes were not written. Run the command again"
+        )
+
+    def _propose(self, products, previous, strokes: Sequence[StrokeRecord]):
         prior, prior_image = (None, None) if previous is None else previous[1:]
-        params = self.request.proposal
-        proposal = propose(products.left, products.disparity, products.results, params=params, previous=prior,
-                           previous_image=prior_image, strokes=[s.to_stroke() for s in strokes])
-        status = FrameStatus.EDITED if strokes else FrameStatus.PROPOSED
-        if frame.index in self.accepted:
-            status = FrameStatus.REVIEWED
-        record = self.store.write(
-            frame.index, proposal.mask, status=status, capture_time_ns=frame.left_time_ns,
-            source_name=frame.source_name, methods=self.request.methods,
-            params=self._settings(previous[0] if proposal.used_previous else None),
-            strokes=[s.to_json() for s in strokes], force=self.request.force or bool(added),
-        )
-        self.annotated.add(frame.index)
-        if log is not None:
-            unstroked = propose(products.left, products.disparity, products.results, params=params,
-                                previous=prior, previous_image=prior_image) if strokes else proposal
-            log.log_frame(frame, products.left, unstroked, proposal, strokes, status=status.value)
-        action = Action.EDITED if strokes else Action.PROPOSED
-        return _outcome(frame.index, action, record, proposal.mask, began)
+        return propose(products.left, products.disparity, products.results, params=self.request.proposal,
+                       previous=prior, previous_image=prior_image, strokes=[s.to_stroke() for s in strokes])
 
-    def _accept_only(self, index: int) -> FrameOutcome:
+    def _accept(self, outcomes: dict[int, FrameOutcome]) -> dict[int, FrameOutcome]:
+        """Mark the accepted frames reviewed, all in one transaction or none.
+
+        Each must still be at the version this run wrote or read, and its mask
+        file must be there; otherwise nothing is accepted.
+        """
+        if not self.accepted:
+            return {}
         began = time.perf_counter()
-        record = self.store.get(index)
-        mask = self.store.read_mask(index)
-        if record.status is not FrameStatus.REVIEWED:
-            record = self._rewrite_status(record, mask, FrameStatus.REVIEWED)
-        return _outcome(index, Action.ACCEPTED, record, mask, began)
-
-    def _rewrite_status(self, record: FrameRecord, mask: np.ndarray, status: FrameStatus) -> FrameRecord:
-        return self.store.write(
-            record.index, mask, status=status, capture_time_ns=record.capture_time_ns, source_name=record.source_name,
-            methods=record.methods, params=dict(record.params), strokes=list(record.strokes),
-        )
+        records = {index: self.store.get(index) for index in sorted(self.accepted)}
+        missing = [i for i, r in records.items() if r is None]
+        if missing:
+            raise AnnotateError(f"--accept: frames {missing[:10]} have no mask in {self.store.folder}; nothing was accepted")
+        masks = {index: self.store.read_mask(index) for index in records}  # a missing or broken mask stops it here
+        with self.store.transaction() as txn:
+            for index, record in records.items():
+                if record.status is not FrameStatus.REVIEWED:
+                    txn.set_status(index, FrameStatus.REVIEWED, expected_version=record.version)
+        done = {**records, **txn.records}
+        seconds = (time.perf_counter() - began) / max(1, len(records))
+        accepted = {}
+        for index, record in done.items():
+            earlier = outcomes.get(index)
+            action = Action.ACCEPTED if earlier is None or earlier.action is Action.KEPT else earlier.action
+            outcome = _outcome(index, action, record, masks[index], time.perf_counter() - seconds)
+            accepted[index] = outcome if earlier is None else dataclasses.replace(
+                outcome, seconds=earlier.seconds + seconds)
+        return accepted
 
     def _settings(self, previous_frame: int | None) -> dict[str, Any]:
         """Every setting the mask depends on, JSON-compatible, so that it can be rebuilt."""

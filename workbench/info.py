@@ -1,33 +1,100 @@
-"""``workbench info``: what a session holds, and whether the file is complete."""
+"""``workbench info``: what a session holds, whether the file is complete, and its annotations.
+
+``--json`` prints one JSON object on stdout (documented in ``docs/annotate.md``)::
+
+    {"session": {"path": ..., "session_id": ..., "frames": 8, "complete": true, ...},
+     "annotations": {"root": ..., "folder": ..., "counts": {"edited": 1, ...},
+                     "frames": [{"index": 5, "status": "edited", "strokes": 2,
+                                 "history": ["proposed", "edited"], ...}, ...]}}
+"""
 
 from __future__ import annotations
 
+import json
+from collections import Counter
 from pathlib import Path
+from typing import Any
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
+from .annotations import AnnotationStore, FrameRecord, FrameStatus
 from .session import SessionReader
 
 
-def info(session: Path = typer.Argument(..., help="A session file (.mcap, or a .mcap.partial left by a crash).")) -> None:
-    """Frames, duration, size, fps, drops, the calibration, and whether the file is complete."""
+def info(
+    session: Path = typer.Argument(..., help="A session file (.mcap, or a .mcap.partial left by a crash)."),
+    annotations: Path = typer.Option(Path("annotations"), "--annotations", help="Annotation root to report on."),
+    as_json: bool = typer.Option(False, "--json", help="Print one JSON object on stdout instead of tables."),
+) -> None:
+    """Frames, duration, size, fps, drops, the calibration, completeness, and the session's annotation state."""
     with SessionReader(session) as reader:
-        rows = _rows(reader)
+        n_frames, first_ns, last_ns = _scan(reader)
+        rows = _rows(reader, n_frames, first_ns, last_ns)
+        session_id = reader.session_id if hasattr(reader, "session_id") else None
+    store = AnnotationStore.for_session(annotations, session)
+    records = store.frames()
+    if as_json:
+        document = {
+            "session": {"path": str(session), "session_id": session_id, "frames": n_frames,
+                        "duration_s": _duration_s(n_frames, first_ns, last_ns, reader), "complete": reader.complete,
+                        "size": None if reader.info is None else [reader.info.image_shape[1], reader.info.image_shape[0]],
+                        "fps": None if reader.info is None else reader.info.fps},
+            "annotations": _annotations_json(store, records),
+        }
+        typer.echo(json.dumps(document, indent=1))
+        return
     table = Table(title=str(session), show_header=False)
     table.add_column("field", style="bold")
     table.add_column("value")
-    for field, value in rows:
+    for field, value in rows + _annotation_rows(store, records):
         table.add_row(field, value)
     Console().print(table)
 
 
-def _rows(reader: SessionReader) -> list[tuple[str, str]]:
-    n_frames, first_ns, last_ns = _scan(reader)
+def _duration_s(n_frames: int, first_ns: int, last_ns: int, reader: SessionReader) -> float | None:
+    """Frames times the frame period (as record counts it): 6 frames at 30 fps last 0.2 s."""
+    if not n_frames:
+        return 0.0
+    if reader.info is not None:
+        return n_frames / reader.info.fps
+    return (last_ns - first_ns) / 1e9
+
+
+def _annotations_json(store: AnnotationStore, records: list[FrameRecord]) -> dict[str, Any]:
+    return {
+        "root": str(store.root),
+        "folder": str(store.folder),
+        "exists": store.folder.is_dir(),
+        "bound_session_id": store.bound_session_id(),
+        "counts": {status.value: n for status, n in _counts(records).items()},
+        "frames": [
+            {"index": r.index, "status": r.status.value, "strokes": len(r.strokes),
+             "history": [h.status.value for h in r.history], "version": r.version, "made_by": r.kind.value,
+             "capture_time_ns": r.capture_time_ns, "methods": list(r.methods), "mask": r.mask_name,
+             "imported_from": r.params.get("imported_from")}
+            for r in records
+        ],
+    }
+
+
+def _counts(records: list[FrameRecord]) -> dict[FrameStatus, int]:
+    counted = Counter(r.status for r in records)
+    return {status: counted[status] for status in FrameStatus if counted[status]}
+
+
+def _annotation_rows(store: AnnotationStore, records: list[FrameRecord]) -> list[tuple[str, str]]:
+    if not records:
+        return [("annotations", f"none in {store.folder}")]
+    counts = ", ".join(f"{n} {status.value}" for status, n in _counts(records).items())
+    return [("annotations", f"{len(records)} frames in {store.folder}: {counts}")]
+
+
+def _rows(reader: SessionReader, n_frames: int, first_ns: int, last_ns: int) -> list[tuple[str, str]]:
     rows = [("frames", str(n_frames))]
     if n_frames:
-        rows.append(("duration", f"{(last_ns - first_ns) / 1e9:.3f} s"))
+        rows.append(("duration", f"{_duration_s(n_frames, first_ns, last_ns, reader):.3f} s"))
     meta = reader.info
     if meta is not None:
         rows += [
