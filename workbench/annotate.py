@@ -310,6 +310,12 @@ class _Context:
         """Keep, or recompute and write, one frame; a write that another run overtook is redone on its record."""
         began = time.perf_counter()
         added = self.new_strokes.get(frame.index, [])
+        if not added:
+            return self._frame_attempts(frame, previous, log, added, began)
+        with self.store.frame_lock(frame.index):  # concurrent stroke runs on this frame take turns
+            return self._frame_attempts(frame, previous, log, added, began)
+
+    def _frame_attempts(self, frame: StereoFrame, previous, log, added: list[StrokeRecord], began: float) -> FrameOutcome:
         products = None
         for _ in range(MERGE_ATTEMPTS):
             record = self.store.get(frame.index)

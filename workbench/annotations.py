@@ -101,6 +101,7 @@ INDEX_NAME = STORE_MARKERS[0]  # "index.sqlite3"
 MANIFEST_NAME = STORE_MARKERS[1]  # "manifest.json", of version-1 stores
 MIGRATED_MANIFEST_NAME = "manifest.v1.json"
 LOCK_NAME = ".lock"
+FRAME_LOCK_NAME = ".frames.lock"
 MAX_FRAME_INDEX = 999_999  # six digits in the mask file name keep the folder sorted
 _LABELS = (NOT_FREE, FREE, IGNORE)
 _SESSION_SUFFIXES = (".mcap.partial", ".mcap")
@@ -764,6 +765,27 @@ class AnnotationStore:
         if self._session_path is not None and meta.get("session_path") != self._session_path:
             db.execute("INSERT OR REPLACE INTO meta (key, value) VALUES ('session_path', ?)", (self._session_path,))
 
+    @contextlib.contextmanager
+    def frame_lock(self, index: int) -> Iterator[None]:
+        """Hold off other writers of frame `index` that ask for the same lock, while a change to it is computed.
+
+        Cooperative: annotate takes it around reading a frame's record,
+        recomputing the mask and writing it, so that concurrent runs on one
+        frame take turns instead of recomputing after a refused write. The
+        compare-and-swap of :meth:`write` stays the guarantee for writers that
+        do not take it. A POSIX byte-range lock on a file of its own (closing
+        any descriptor of a file drops a process's POSIX locks on it, so no
+        other code opens this one).
+        """
+        index = _checked_index(index)
+        self._folder.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self._folder / FRAME_LOCK_NAME, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW, 0o644)
+        try:
+            fcntl.lockf(fd, fcntl.LOCK_EX, 1, index)
+            yield
+        finally:
+            os.close(fd)  # releases the lock
+
     # -- the index file ----------------------------------------------------------------
 
     @contextlib.contextmanager
@@ -789,6 +811,8 @@ class AnnotationStore:
             _migrate(self._folder, self._stem)
         if self.index_path.is_symlink():
             raise ManifestError(f"{self.index_path}: a symbolic link; the index must be a file of the folder")
+        if create and not self.index_path.exists():
+            _create_index(self._folder, self._stem)
         try:
             db = sqlite3.connect(self.index_path, timeout=60, isolation_level=None)
             db.execute("PRAGMA busy_timeout = 60000")
@@ -859,6 +883,21 @@ def _session_id_of(session_path: str | os.PathLike[str]) -> str | None:
     from .session import SessionReader  # the store sits beside the session files, which know their identity
 
     return getattr(SessionReader(session_path), "session_id", None)
+
+
+def _create_index(folder: Path, stem: str) -> None:
+    """A new, empty index, made whole under a temporary name and renamed into place (the caller holds the lock)."""
+    temp = folder / f".{INDEX_NAME}.new"
+    temp.unlink(missing_ok=True)
+    db = sqlite3.connect(temp, isolation_level=None)
+    try:
+        _create_schema(db, stem)
+    finally:
+        db.close()
+    with open(temp, "rb+") as file:
+        os.fsync(file.fileno())
+    os.replace(temp, folder / INDEX_NAME)
+    _fsync_folder(folder)
 
 
 def _create_schema(db: sqlite3.Connection, stem: str) -> None:
@@ -957,18 +996,17 @@ def _new_mask_name(index: int) -> str:
 
 
 def _stage_file(path: Path, data: bytes) -> None:
-    """Write a new mask file under its own name: temporary file, fsync, then a link that never replaces a file."""
-    temp = path.with_name(f".{path.name}.tmp")
-    fd = os.open(temp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
-    try:
-        with os.fdopen(fd, "wb") as file:
-            file.write(data)
-            file.flush()
-            os.fsync(file.fileno())
-        os.link(temp, path)  # fails if the name exists: a mask file is never overwritten
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(temp)
+    """Write a new mask file under its own, new name, and fsync it.
+
+    The name is listed as pending in the index before this runs, so a crash
+    half-way leaves a file the next write removes; no record points at it
+    until the commit. ``O_EXCL`` means an existing file is never overwritten.
+    """
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
+    with os.fdopen(fd, "wb") as file:
+        file.write(data)
+        file.flush()
+        os.fsync(file.fileno())
 
 
 def _fsync_folder(folder: Path) -> None:
@@ -989,14 +1027,20 @@ def _collect_garbage(db: sqlite3.Connection, folder: Path) -> None:
 
 
 def _remove_files(db: sqlite3.Connection, folder: Path, names: Sequence[str]) -> None:
-    if not names:
-        return
+    removed = []
     for name in names:
-        with contextlib.suppress(FileNotFoundError):
+        try:
             os.unlink(folder / name)
+        except FileNotFoundError:
+            pass
+        except OSError:
+            continue  # nothing after the commit may fail the write: the row stays, for the next write
+        removed.append(name)
+    if not removed:
+        return
     with contextlib.suppress(sqlite3.Error):  # on a full disk the rows stay; the next write removes them
         with _atomic(db):
-            db.executemany("DELETE FROM files WHERE name = ?", [(n,) for n in names])
+            db.executemany("DELETE FROM files WHERE name = ?", [(n,) for n in removed])
 
 
 def _discard_staged(db: sqlite3.Connection, folder: Path, names: Sequence[str]) -> None:
