@@ -408,7 +408,7 @@ def test_a_folder_bound_to_one_session_refuses_another(tmp_path):
     other = AnnotationStore(tmp_path, "walk", session_path="b/walk.mcap", session_id="id-b")
     for action in (other.frames, lambda: other.get(0), lambda: other.read_mask(0),
                    lambda: other.write(1, _mask(1), status="proposed", capture_time_ns=0)):
-        with pytest.raises(SessionMismatchError, match=r"another session with the same name .* --annotations"):
+        with pytest.raises(SessionMismatchError, match=r"another session with the same name .*--annotations"):
             action()
     assert [r.index for r in first.frames()] == [0]
 
@@ -512,3 +512,81 @@ def test_eight_processes_of_fifty_stroke_writes_lose_no_stroke(tmp_path):
     assert sum(len(r.strokes) for r in store.frames()) == kept  # no stroke twice
     _assert_consistent(store)
     print(f"{kept} strokes stored, {lost} refused with a non-zero exit")
+
+
+# --------------------------------------------------------------------------
+# The found cases, through the commands
+# --------------------------------------------------------------------------
+
+
+def _annotated(tmp_path: Path, runner: CliRunner) -> tuple[Path, Path, list[str]]:
+    session = _record_session(tmp_path / "rec", runner)
+    root = tmp_path / "ann"
+    common = ["--annotations", str(root), "--methods", "vdisparity", "--num-disparities", "16"]
+    assert runner.invoke(app, ["annotate", str(session), *common]).exit_code == 0
+    return session, root, common
+
+
+def _strokes_file(tmp_path: Path, frame: int, name: str = "s.json") -> Path:
+    path = tmp_path / name
+    path.write_text(json.dumps([{"frame": frame, "label": "free", "points_xy": [[60, 80]], "radius_px": 2}]))
+    return path
+
+
+def test_an_import_that_lands_while_annotate_runs_is_not_replaced(tmp_path, monkeypatch):
+    """Found: the rule on masks made elsewhere was checked once, at the start of a run."""
+    runner = CliRunner()
+    session, root, common = _annotated(tmp_path, runner)
+    store = AnnotationStore.for_session(root, session)
+    imported = _mask(5, (96, 128))
+    from workbench import detect as detect_module
+
+    original = detect_module.Pipeline.process
+
+    def process_and_import_meanwhile(self, frame, **kwargs):
+        if frame.index == 2:  # another process imports frame 3's mask while this run is on frame 2
+            store.write(3, imported, status="edited", capture_time_ns=0, params={"imported_from": {"format": "cvat"}})
+        return original(self, frame, **kwargs)
+
+    monkeypatch.setattr(detect_module.Pipeline, "process", process_and_import_meanwhile)
+    strokes = tmp_path / "s.json"
+    strokes.write_text(json.dumps([{"frame": 3, "label": "free", "points_xy": [[60, 80]], "radius_px": 2}]))
+    result = runner.invoke(app, ["annotate", str(session), *common, "--frames", "0,1,2,3", "--strokes", str(strokes)])
+    assert result.exit_code == 1, result.output
+    assert "frame 3" in result.output and "made outside annotate" in result.output
+    assert "Traceback" not in result.output
+    record = store.get(3)
+    assert record.params["imported_from"] == {"format": "cvat"} and record.strokes == ()
+    np.testing.assert_array_equal(store.read_mask(3), imported)
+
+
+def test_accept_all_with_one_mask_file_missing_accepts_nothing(tmp_path):
+    runner = CliRunner()
+    session, root, common = _annotated(tmp_path, runner)
+    store = AnnotationStore.for_session(root, session)
+    store.mask_path(2).unlink()
+    result = runner.invoke(app, ["annotate", str(session), *common, "--accept", "all"])
+    assert result.exit_code == 4 and "mask file is missing" in result.output, result.output
+    assert {r.status for r in store.frames()} == {FrameStatus.PROPOSED}
+
+
+def test_annotate_strokes_on_a_full_disk_leaves_the_reviewed_frame_as_it_was(tmp_path, small_disk):
+    """Found: a full disk left the new mask under the old record."""
+    runner = CliRunner()
+    session = _record_session(tmp_path / "rec", runner)
+    root = small_disk / "ann"
+    common = ["--annotations", str(root), "--methods", "vdisparity", "--num-disparities", "16"]
+    assert runner.invoke(app, ["annotate", str(session), *common]).exit_code == 0
+    assert runner.invoke(app, ["annotate", str(session), *common, "--accept", "all"]).exit_code == 0
+    store = AnnotationStore.for_session(root, session)
+    before, mask = store.get(1), store.read_mask(1)
+    filler = _fill(small_disk, 0)
+    try:
+        result = runner.invoke(app, ["annotate", str(session), *common, "--strokes", str(_strokes_file(tmp_path, 1))])
+    finally:
+        filler.unlink()
+    assert result.exit_code == 4, result.output
+    assert result.output.startswith("error:") and "Traceback" not in result.output
+    assert store.get(1) == before and before.status is FrameStatus.REVIEWED
+    np.testing.assert_array_equal(store.read_mask(1), mask)
+    _assert_consistent(store)
