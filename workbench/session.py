@@ -10,27 +10,34 @@ format; in short:
   camera and frame; the MCAP ``sequence`` is the frame index, ``log_time`` =
   ``publish_time`` = capture time in ns) and :data:`LEFT_CALIBRATION_TOPIC`,
   :data:`RIGHT_CALIBRATION_TOPIC` (once, at the start time);
-* metadata ``session`` (:class:`SessionInfo`), written when the session is
-  closed, and ``session_start`` (the same keys at the start, for files cut
-  short); metadata ``sources`` maps frame indices to source names;
+* metadata ``session`` (:class:`SessionInfo`, with the session's
+  ``session_id``), written when the session is closed, and ``session_start``
+  (the same keys at the start, for files cut short); metadata ``sources``
+  maps frame indices to source names;
 * attachment ``calibration.yml`` (:mod:`workbench.calibration_file`).
 
 The writer closes a chunk at least every second of capture time and flushes
 it to disk, so a crash loses at most about the last second: it writes to
 ``<path>.partial`` and renames to ``<path>`` when closed; :class:`SessionReader`
-reads a file cut short and :func:`recover` rewrites it as a complete one.
+reads a file cut short and :func:`recover` rewrites it as a complete one
+(also around a damaged chunk, keeping the session's identity).
 """
 
 from __future__ import annotations
 
+import bisect
 import enum
 import errno
+import hashlib
 import io
+import itertools
 import json
 import math
 import os
+import re
 import struct
 import tempfile
+import uuid
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
@@ -56,6 +63,7 @@ from freepath.errors import InvalidInputError, InvalidParameterError
 from freepath.stereo import StereoCalibration
 
 from . import __version__
+from ._files import check_output
 from .calibration_file import calibration_from_yaml, calibration_to_yaml
 from .errors import WorkbenchError
 
@@ -72,6 +80,7 @@ __all__ = [
     "EncodedImage",
     "ImageFormat",
     "NotASessionError",
+    "NothingToRecoverError",
     "RecoveryReport",
     "SessionError",
     "SessionExistsError",
@@ -101,6 +110,8 @@ _FOOTER_LENGTH = 1 + 8 + 8 + 8 + 4  # opcode, record length, summary_start, summ
 _MAX_SEQUENCE = 2**32 - 1  # MCAP's message sequence is a uint32
 _MAX_TIME_NS = 2**63 - 1
 _NOT_A_SESSION = f"expected an MCAP file with {LEFT_IMAGE_TOPIC} and {RIGHT_IMAGE_TOPIC}"
+_SESSION_ID = re.compile(r"[0-9A-Za-z_-]{1,64}")
+_CONTENT_ID_PREFIX = "content-"
 
 
 # --------------------------------------------------------------------------
@@ -136,6 +147,10 @@ class SessionWriteError(SessionError):
 
 class SessionFormatError(SessionError):
     """A session whose content is damaged or malformed (bad metadata, a corrupt chunk)."""
+
+
+class NothingToRecoverError(SessionError):
+    """:func:`recover` found no complete, undamaged frame in the source: nothing is written."""
 
 
 # --------------------------------------------------------------------------
@@ -209,6 +224,11 @@ class SessionInfo:
         Stereo frames in the session (the writer sets it when closing).
     dropped_frames : int
         Frames the capture dropped (not in the session).
+    session_id : str or None
+        The session's identity: 1 to 64 characters of ``[0-9A-Za-z_-]``.
+        :class:`SessionWriter` gives a new session a random one (a UUID4 in
+        hex) when it is None; None in files written before ids (see
+        :attr:`SessionReader.session_id`).
     """
 
     rig: str = "unknown"
@@ -220,6 +240,7 @@ class SessionInfo:
     start_time_ns: int
     frame_count: int = 0
     dropped_frames: int = 0
+    session_id: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("rig", "pixel_format", "software_version"):
@@ -243,10 +264,15 @@ class SessionInfo:
             if not (_is_count(value) and 0 <= value <= _MAX_TIME_NS):
                 raise InvalidParameterError(name, "an integer >= 0", value)
             object.__setattr__(self, name, int(value))
+        if self.session_id is not None and not (
+            isinstance(self.session_id, str) and _SESSION_ID.fullmatch(self.session_id)
+        ):
+            raise InvalidParameterError("session_id", "None or 1 to 64 characters of [0-9A-Za-z_-]", self.session_id)
 
     def to_metadata(self) -> dict[str, str]:
-        """The MCAP metadata map (every value a string; ``devices`` a JSON list)."""
+        """The MCAP metadata map (every value a string; ``devices`` a JSON list; no ``session_id`` if None)."""
         rows, cols = self.image_shape
+        identity = {} if self.session_id is None else {"session_id": self.session_id}
         return {
             "format_version": FORMAT_VERSION,
             "rig": self.rig,
@@ -259,6 +285,7 @@ class SessionInfo:
             "start_time_ns": str(self.start_time_ns),
             "frame_count": str(self.frame_count),
             "dropped_frames": str(self.dropped_frames),
+            **identity,
         }
 
     @classmethod
@@ -288,6 +315,7 @@ class SessionInfo:
                 start_time_ns=parse.integer("start_time_ns"),
                 frame_count=parse.integer("frame_count", default=0),
                 dropped_frames=parse.integer("dropped_frames", default=0),
+                session_id=metadata.get("session_id"),
             )
         except InvalidParameterError as error:
             raise SessionFormatError(f"session metadata: {error}") from None
@@ -376,9 +404,18 @@ class RecoveryReport:
         Capture times (left camera) of the first and last frame; None if no
         frame was recovered.
     complete_source : bool
-        The source was a complete session (nothing was lost in it).
+        The source was a complete session (it had a summary and footer).
     destination : Path
         The session written.
+    damaged_chunks : int
+        Chunks of the source that failed their CRC or did not parse, skipped.
+    lost_frames : tuple of int
+        Indices of the frames lost with those chunks: the indices missing
+        between the frames recovered before and after each damaged chunk
+        (from index 0 before the first frame recovered, and for a damaged
+        last chunk of a complete source up to its ``frame_count``). Empty
+        where nothing is known to be lost (e.g. a damaged last chunk of a file
+        cut short).
     """
 
     frames: int
@@ -386,6 +423,8 @@ class RecoveryReport:
     last_time_ns: int | None
     complete_source: bool
     destination: Path | None = None
+    damaged_chunks: int = 0
+    lost_frames: tuple[int, ...] = ()
 
 
 # --------------------------------------------------------------------------
@@ -402,7 +441,9 @@ class SessionWriter:
         The session file to write (conventionally ``*.mcap``).
     info : SessionInfo
         The session's description; its ``frame_count`` is replaced by the
-        frames written, its ``dropped_frames`` increased by :meth:`add_dropped`.
+        frames written, its ``dropped_frames`` increased by :meth:`add_dropped`;
+        a ``session_id`` of None is replaced by a new random id
+        (``uuid.uuid4().hex``).
     calibration : StereoCalibration, optional
         The rig's calibration, stored as attachment and calibration topics.
     calibration_rms_px : float, optional
@@ -456,7 +497,7 @@ class SessionWriter:
         )
         self.path = Path(path)
         self.partial_path = Path(partial_path) if partial_path is not None else Path(f"{self.path}{PARTIAL_SUFFIX}")
-        self._info = info
+        self._info = info if info.session_id is not None else replace(info, session_id=uuid.uuid4().hex)
         self._calibration = calibration
         self._image_format = ImageFormat(image_format)
         is_jpeg = self._image_format is ImageFormat.JPEG
@@ -860,7 +901,7 @@ def _read_records(file, start: int, end: int, *, wanted=None) -> Iterator[tuple[
             raise _Damaged(f"a record header at byte {offset} is cut")
         opcode, length = struct.unpack("<BQ", prefix)
         if offset + 9 + length > end:
-            raise _Damaged(f"the record at byte {offset} runs past the end of the file")
+            raise _Damaged(f"the record at byte {offset} runs past byte {end}")
         body = None
         if wanted is None or wanted(opcode):
             body = file.read(length)
@@ -904,7 +945,7 @@ def _chunk_records(chunk: mcap_records.Chunk) -> list:
     try:
         return breakup_chunk(chunk, validate_crc=True)
     except Exception as error:  # noqa: BLE001 - zstd/lz4, CRC and parse errors all mean a damaged chunk
-        raise _Damaged(f"a chunk is corrupt ({type(error).__name__}: {error})") from None
+        raise _Damaged(f"its content is corrupt ({type(error).__name__}: {error})") from None
 
 
 @dataclass
@@ -916,6 +957,20 @@ class _Summary:
     metadata: list = field(default_factory=list)  # mcap Metadata records in file order
     attachments: list = field(default_factory=list)  # mcap Attachment records
     statistics: object = None
+    summary_start: int | None = None  # where the summary section starts: the end of the data section
+    metadata_offsets: list = field(default_factory=list)  # where the metadata indexes put metadata records
+
+
+@dataclass(frozen=True)
+class _Skipped:
+    """A damaged chunk that a walk with ``skip_damaged`` went around."""
+
+    offset: int  # byte offset of the chunk record
+    problem: str
+    after_index: int | None  # the last frame yielded before it; None if none was
+
+
+_DAMAGED = "<damaged chunk>"  # the topic of the items by which _stream reports a skipped chunk
 
 
 class SessionReader:
@@ -938,6 +993,8 @@ class SessionReader:
     calibration_rms_px : float or None
     complete : bool
         The summary and footer are present and intact.
+    session_id : str
+        The session's identity (see :attr:`session_id`).
 
     Raises
     ------
@@ -956,6 +1013,8 @@ class SessionReader:
         self.path = Path(path)
         self._count: int | None = None
         self._recovered: int | None = None
+        self._session_id: str | None = None
+        self._skipped: list[_Skipped] = []
         with open(self.path, "rb") as file:
             size = os.fstat(file.fileno()).st_size
             if size == 0:
@@ -1028,6 +1087,57 @@ class SessionReader:
         return self._recovered
 
     @property
+    def session_id(self) -> str:
+        """The session's identity: the same for a session and every :func:`recover` of it (computed once).
+
+        The ``session_id`` of its metadata (``session``, else ``session_start``)
+        when it has one, as every session the workbench writes has. A file
+        written before ids has a fingerprint of what recovery keeps:
+        ``"content-"`` and the first 32 hex digits of the SHA-256 of the line
+        ``"workbench-session-content-v1 {rows}x{cols} {index} {left_time_ns}
+        {right_time_ns} {left_bytes} {right_bytes}\\n"`` (the image shape of
+        the metadata, ``unknown`` without it; the first complete frame's index,
+        capture times and stored image sizes), followed by that frame's left
+        and right stored image bytes. Only that first frame is read (damaged
+        chunks before it are skipped).
+
+        Raises
+        ------
+        SessionFormatError
+            The file has no ``session_id`` and no frame to derive one from.
+        """
+        if self._session_id is None:
+            if self.info is not None and self.info.session_id is not None:
+                self._session_id = self.info.session_id
+            else:
+                self._session_id = self._content_id()
+        return self._session_id
+
+    def _content_id(self) -> str:
+        frames = self._frames(start=0, stop=None, decode=False, skipped=[])
+        try:
+            first = next(frames, None)
+        finally:
+            frames.close()
+        if first is None:
+            raise SessionFormatError(
+                f"{self.path}: the session has no frames and no session id, so it has no identity; "
+                "expected a session_id in its metadata or at least one complete frame"
+            )
+        shape = "x".join(map(str, self.info.image_shape)) if self.info is not None else "unknown"
+        left, right = first.left.data, first.right.data
+        line = f"workbench-session-content-v1 {shape} {first.index} {first.left_time_ns} {first.right_time_ns}"
+        digest = hashlib.sha256(f"{line} {len(left)} {len(right)}\n".encode("ascii"))
+        digest.update(left)
+        digest.update(right)
+        return _CONTENT_ID_PREFIX + digest.hexdigest()[:32]
+
+    @property
+    def damaged_chunks(self) -> tuple[int, ...]:
+        """Byte offsets of the damaged chunks the latest ``frames(skip_damaged=True)`` went around so far."""
+        return tuple(skipped.offset for skipped in self._skipped)
+
+    @property
     def source_names(self) -> dict[int, str]:
         """Source name of every frame that has one (read from the whole file)."""
         names: dict[int, str] = {}
@@ -1037,7 +1147,9 @@ class SessionReader:
 
     # -- frames ------------------------------------------------------------------
 
-    def frames(self, *, start: int = 0, stop: int | None = None, decode: bool = True) -> Iterator[StereoFrame]:
+    def frames(
+        self, *, start: int = 0, stop: int | None = None, decode: bool = True, skip_damaged: bool = False
+    ) -> Iterator[StereoFrame]:
         """The stereo pairs with ``start <= index < stop``, in index order, read lazily.
 
         Parameters
@@ -1047,6 +1159,13 @@ class SessionReader:
         decode : bool
             Decode the images to arrays; False gives the stored bytes as
             :class:`EncodedImage`.
+        skip_damaged : bool
+            Go around damaged chunks (a failed CRC, content that does not
+            parse) instead of raising (a complete file) or ending (a file cut
+            short): the walk goes on with the next record, or, where the
+            record framing itself is broken in a complete file, at the next
+            chunk of the summary's chunk index. The offsets of the chunks
+            skipped are in :attr:`damaged_chunks`.
 
         Yields
         ------
@@ -1057,14 +1176,23 @@ class SessionReader:
         Raises
         ------
         SessionFormatError
-            A chunk of a complete file is corrupt, or an image cannot be decoded.
+            A chunk of a complete file is damaged (the message names its byte
+            offset and ``workbench recover``; not with `skip_damaged`), or an
+            image cannot be decoded.
         """
         if not (_is_count(start) and start >= 0):
             raise InvalidParameterError("start", "a frame index >= 0", start)
         if stop is not None and not (_is_count(stop) and stop >= 0):
             raise InvalidParameterError("stop", "a frame index >= 0 or None", stop)
+        skipped = None
+        if skip_damaged:
+            skipped = self._skipped = []
+        yield from self._frames(start=start, stop=stop, decode=decode, skipped=skipped)
+
+    def _frames(self, *, start: int, stop: int | None, decode: bool, skipped: list | None) -> Iterator[StereoFrame]:
+        """:meth:`frames`; with `skipped` a list, damaged chunks are gone around and noted in it."""
         count = 0
-        for index, left, right, name in self._pairs(start=start, stop=stop):
+        for index, left, right, name in self._pairs(start=start, stop=stop, skipped=skipped):
             count += 1
             yield StereoFrame(
                 index=index,
@@ -1074,7 +1202,7 @@ class SessionReader:
                 right=self._image(right, index, "right", decode),
                 source_name=name,
             )
-        if start == 0 and stop is None and self._count is None:
+        if start == 0 and stop is None and self._count is None and skipped is None:
             self._count = count
 
     def _image(self, message, index: int, side: str, decode: bool) -> np.ndarray | EncodedImage:
@@ -1091,11 +1219,21 @@ class SessionReader:
             raise SessionFormatError(f"{self.path}: {problem}")
         return array
 
-    def _pairs(self, *, start: int, stop: int | None) -> Iterator[tuple[int, object, object, str | None]]:
-        """``(index, left message, right message, source name)`` of every complete pair."""
+    def _pairs(
+        self, *, start: int, stop: int | None, skipped: list | None = None
+    ) -> Iterator[tuple[int, object, object, str | None]]:
+        """``(index, left message, right message, source name)`` of every complete pair.
+
+        With `skipped` a list, damaged chunks are gone around and noted in it
+        (as :class:`_Skipped`, with the index of the last pair yielded before).
+        """
         pending: dict[int, dict[str, object]] = {}
         names: dict[int, str] = {}
-        for channel_topic, message, _, sources in self._stream():
+        last = None
+        for channel_topic, message, offset, sources in self._stream(skip_damaged=skipped is not None):
+            if channel_topic == _DAMAGED:
+                skipped.append(_Skipped(offset=offset, problem=message, after_index=last))
+                continue
             names.update(sources)
             if message is None:
                 continue
@@ -1109,37 +1247,90 @@ class SessionReader:
             if len(sides) == 2:
                 for older in [i for i in pending if i <= index]:
                     del pending[older]  # a lone half of an older pair never completes
+                last = index
                 yield index, sides[LEFT_IMAGE_TOPIC], sides[RIGHT_IMAGE_TOPIC], names.pop(index, None)
 
-    def _stream(self) -> Iterator[tuple[str | None, object, int, dict[int, str]]]:
+    def _stream(self, *, skip_damaged: bool = False) -> Iterator[tuple[str | None, object, int, dict[int, str]]]:
         """``(topic, image message or None, offset, new source names)`` through the data section.
 
         Reads chunk by chunk from the start; a file cut short ends at its
-        first incomplete or damaged record.
+        first incomplete or damaged record, a damaged record of a complete
+        file raises :class:`SessionFormatError`. With `skip_damaged` a damaged
+        chunk gives ``(_DAMAGED, problem, its offset, {})`` instead, and the
+        walk goes on with the next record; in a complete file, where the
+        framing is broken, with the next chunk or metadata record that the
+        summary indexes (:meth:`_sections`).
         """
         topics = dict(self._summary.channels)
+        wanted = lambda opcode: opcode in (Opcode.METADATA, Opcode.CHUNK)  # noqa: E731 - indexes are skipped
         with open(self.path, "rb") as file:
-            try:
-                wanted = lambda opcode: opcode in (Opcode.METADATA, Opcode.CHUNK)  # noqa: E731 - indexes are skipped
-                for offset, opcode, body in _read_records(file, len(_MAGIC), self._size, wanted=wanted):
-                    if opcode == Opcode.DATA_END or opcode == Opcode.FOOTER:
-                        return
-                    if opcode == Opcode.METADATA:
-                        record = _parse(opcode, body)
-                        if record.name == SOURCES_METADATA:
-                            yield None, None, offset, _source_names(record.metadata)
-                    elif opcode == Opcode.CHUNK:
-                        for record in _chunk_records(_parse(opcode, body)):
+            for start, end, expected in self._sections():
+                indexed = expected == Opcode.CHUNK
+                chunk_read = False
+                try:
+                    for offset, opcode, body in _read_records(file, start, end, wanted=wanted):
+                        if expected is not None and offset == start and opcode != expected:
+                            what = "a chunk's" if indexed else "a metadata record's"
+                            raise _Damaged(f"its record has opcode {opcode:#04x}, not {what}")
+                        if opcode == Opcode.DATA_END or opcode == Opcode.FOOTER:
+                            break
+                        if opcode not in (Opcode.METADATA, Opcode.CHUNK):
+                            continue
+                        kind = "chunk" if opcode == Opcode.CHUNK else "metadata record"
+                        try:
+                            record = _parse(opcode, body)
+                            records = _chunk_records(record) if opcode == Opcode.CHUNK else []
+                        except _Damaged as damage:
+                            problem = f"the {kind} at byte {offset}: {damage}"
+                            if skip_damaged:
+                                if opcode == Opcode.CHUNK:
+                                    yield _DAMAGED, problem, offset, {}
+                                continue  # a damaged record whose framing holds: on with the next one
+                            if self.complete:
+                                raise self._damaged_error(problem) from None
+                            return  # the end of a file cut short
+                        if opcode == Opcode.METADATA:
+                            if record.name == SOURCES_METADATA:
+                                yield None, None, offset, _source_names(record.metadata)
+                            continue
+                        chunk_read = True
+                        for record in records:
                             if isinstance(record, mcap_records.Channel):
                                 topics[record.id] = record.topic
                             elif isinstance(record, mcap_records.Message):
                                 topic = topics.get(record.channel_id)
                                 if topic in (LEFT_IMAGE_TOPIC, RIGHT_IMAGE_TOPIC):
                                     yield topic, record, offset, {}
-            except _Damaged as damage:
-                if self.complete:
-                    raise SessionFormatError(f"{self.path} is damaged: {damage}") from None
-                return  # the end of a file cut short
+                except _Damaged as damage:  # the record framing is broken
+                    if not self.complete:
+                        return  # the end of a file cut short
+                    problem = f"the {'chunk' if indexed else 'record'} at byte {start}: {damage}"
+                    if not skip_damaged:
+                        raise self._damaged_error(problem) from None
+                    if indexed and not chunk_read:
+                        yield _DAMAGED, problem, start, {}
+                    # else the damage lies outside a chunk (its message indexes, metadata): no frame is lost
+
+    def _damaged_error(self, problem: str) -> SessionFormatError:
+        return SessionFormatError(
+            f"{self.path} is damaged: {problem}; `workbench recover {self.path} -o FIXED.mcap` "
+            "rewrites every other frame into a complete file"
+        )
+
+    def _sections(self) -> list[tuple[int, int, int | None]]:
+        """The spans of the data section, walked one by one: ``(start, end, opcode indexed at start or None)``.
+
+        A complete file is cut where its summary indexes a chunk or a
+        metadata record, so that a record whose framing is broken costs only
+        its own span; a file cut short is one span, to its end.
+        """
+        if not self.complete or self._summary.summary_start is None:
+            return [(len(_MAGIC), self._size, None)]
+        end = self._summary.summary_start
+        starts = {c.chunk_start_offset: Opcode.CHUNK for c in self._summary.chunk_indexes}
+        starts.update({offset: Opcode.METADATA for offset in self._summary.metadata_offsets if offset not in starts})
+        bounds = [len(_MAGIC), *sorted(o for o in starts if len(_MAGIC) < o < end), end]
+        return [(a, b, starts.get(a) if i else None) for i, (a, b) in enumerate(itertools.pairwise(bounds))]
 
     def close(self) -> None:
         """Nothing stays open between calls; kept for the context manager."""
@@ -1181,7 +1372,7 @@ def _read_summary(file, size: int) -> _Summary | None:
     covered = file.read(footer_offset + _FOOTER_LENGTH - 4 - summary_start)  # summary and footer up to its CRC
     if crc != 0 and zlib.crc32(covered) != crc:
         return None
-    summary = _Summary()
+    summary = _Summary(summary_start=summary_start)
     try:
         for _, opcode, body in _read_records(file, summary_start, footer_offset):
             record = _parse(opcode, body)
@@ -1192,6 +1383,8 @@ def _read_summary(file, size: int) -> _Summary | None:
             elif isinstance(record, mcap_records.Statistics):
                 summary.statistics = record
             elif isinstance(record, (mcap_records.MetadataIndex, mcap_records.AttachmentIndex)):
+                if isinstance(record, mcap_records.MetadataIndex):
+                    summary.metadata_offsets.append(record.offset)
                 _read_indexed(file, record, summary, size)
     except _Damaged:
         return None
@@ -1246,9 +1439,13 @@ def recover(source: str | os.PathLike, destination: str | os.PathLike, *, overwr
     """Rewrite every complete frame of a session (e.g. a ``.partial`` file cut short) as a complete session.
 
     The images are copied as they are stored (no re-encoding); the session
-    info (with the recovered ``frame_count``), calibration and source names
-    are kept. The destination is written atomically: nothing is left of it if
-    recovery fails.
+    info (with the recovered ``frame_count``), its identity
+    (:attr:`SessionReader.session_id`, also where the source has it only as
+    a content fingerprint), calibration and source names are kept. Damaged
+    chunks (a failed CRC, content that does not parse) are gone around:
+    every other frame is kept, and the report names the frames lost. The
+    destination is written atomically: nothing is left of it if recovery
+    fails.
 
     Parameters
     ----------
@@ -1269,19 +1466,41 @@ def recover(source: str | os.PathLike, destination: str | os.PathLike, *, overwr
         `source` is not a session.
     SessionFormatError
         `source` has no session metadata (its image size and rate are unknown).
+    NothingToRecoverError
+        `source` holds no complete, undamaged frame; nothing is written.
     SessionExistsError
         `destination` exists and `overwrite` is False.
+    workbench.errors.UsageError
+        `destination` does not end in ``.mcap``.
+    workbench._files.OutputIsInputError
+        `destination` is `source` itself (even with `overwrite`), or lies
+        inside an annotation store.
     SessionWriteError
         `destination` cannot be written.
     """
     source, destination = Path(source), Path(destination)
-    if destination.exists() and not overwrite:
-        raise SessionExistsError(destination)
     if not destination.parent.is_dir():
         raise SessionWriteError(f"cannot write {destination}: the folder {destination.parent} does not exist")
+    check_output(destination, overwrite=True, suffixes=(".mcap",), inputs=(source,))  # not the source itself
+    if destination.exists() and not overwrite:
+        raise SessionExistsError(destination)
     reader = SessionReader(source)
     if reader.info is None:
         raise SessionFormatError(f"{source} has no session metadata; its image size and frame rate are unknown")
+    skipped: list[_Skipped] = []
+    frames = reader._frames(start=0, stop=None, decode=False, skipped=skipped)
+    try:
+        return _recover_frames(reader, frames, skipped, destination, overwrite)
+    finally:
+        frames.close()
+
+
+def _recover_frames(reader: SessionReader, frames, skipped: list, destination: Path, overwrite: bool) -> RecoveryReport:
+    """:func:`recover` once the checks are done: `frames` walks the source around its damaged chunks."""
+    first_frame = next(frames, None)
+    if first_frame is None:
+        raise NothingToRecoverError(_nothing_to_recover(reader, skipped, destination))
+    info = replace(reader.info, session_id=reader.session_id)
     # A temporary name of its own: the source may be the very `<destination>.partial`.
     descriptor, temporary = tempfile.mkstemp(
         dir=destination.parent, prefix=f".{destination.name}.", suffix=f".recovering{PARTIAL_SUFFIX}"
@@ -1289,23 +1508,59 @@ def recover(source: str | os.PathLike, destination: str | os.PathLike, *, overwr
     os.close(descriptor)
     os.unlink(temporary)
     writer = SessionWriter(
-        destination, info=reader.info, calibration=reader.calibration, calibration_rms_px=reader.calibration_rms_px,
+        destination, info=info, calibration=reader.calibration, calibration_rms_px=reader.calibration_rms_px,
         overwrite=overwrite, partial_path=temporary,
     )
     first = last = None
+    indices = []
     try:
-        for frame in reader.frames(decode=False):
+        for frame in itertools.chain([first_frame], frames):
             writer.write_frame(
                 frame.index, frame.left, frame.right,
                 left_time_ns=frame.left_time_ns, right_time_ns=frame.right_time_ns, source_name=frame.source_name,
             )
             first = frame.left_time_ns if first is None else first
             last = frame.left_time_ns
+            indices.append(frame.index)
     except BaseException:
         writer._discard()
         raise
     writer.close()
+    final = reader.complete and any(m.name == SESSION_METADATA for m in reader._summary.metadata)
     return RecoveryReport(
         frames=writer.frame_count, first_time_ns=first, last_time_ns=last,
-        complete_source=reader.complete, destination=destination,
+        complete_source=reader.complete, destination=destination, damaged_chunks=len(skipped),
+        lost_frames=_lost_frames(skipped, indices, reader.info.frame_count if final else None),
+    )
+
+
+def _lost_frames(skipped: list, indices: list[int], frame_count: int | None) -> tuple[int, ...]:
+    """The frame indices missing around each damaged chunk, given the indices recovered (increasing).
+
+    Sessions the workbench writes number their frames 0, 1, 2...: the frames
+    lost are those between the last frame recovered before a damaged chunk
+    (or -1) and the first one after it; after the last frame recovered, as
+    many as the source's final `frame_count` (None: unknown) says are missing.
+    """
+    lost: list[int] = []
+    for after in sorted({-1 if s.after_index is None else s.after_index for s in skipped}):
+        following = bisect.bisect_right(indices, after)
+        if following < len(indices):
+            lost.extend(range(after + 1, indices[following]))
+        elif frame_count is not None:
+            lost.extend(range(after + 1, after + 1 + max(frame_count - len(indices) - len(lost), 0)))
+    return tuple(lost)
+
+
+def _nothing_to_recover(reader: SessionReader, skipped: list, destination: Path) -> str:
+    why = []
+    if skipped:
+        why.append(f"{len(skipped)} damaged chunk{'s' if len(skipped) != 1 else ''} skipped")
+    if not reader.complete:
+        why.append(f"it ends after {reader._size} bytes, before a whole chunk of frames")
+    elif not skipped:
+        why.append("the session has no frames")
+    return (
+        f"no complete frame can be recovered from {reader.path} ({'; '.join(why)}); expected a session with at "
+        f"least one whole, undamaged chunk of frames; nothing was written to {destination}"
     )

@@ -6,6 +6,7 @@ import shutil
 
 import numpy as np
 import pytest
+from mcap.reader import make_reader
 from typer.testing import CliRunner
 
 from tests.conftest import data_path
@@ -111,6 +112,77 @@ def test_info_and_recover_on_a_truncated_file(tmp_path):
         assert reader.complete
         n = sum(1 for _ in reader.frames(decode=False))
     assert 0 < n < 40 and f"recovered {n} frames" in result.output
+
+
+def _kitti_session(tmp_path, n_frames: int):
+    """An imported session of `n_frames` at 10 fps: chunks of a second, 10 frames each."""
+    make_kitti(tmp_path / "kitti", names=tuple(f"um_{i:06d}" for i in range(n_frames)))
+    assert _import(tmp_path, "--fps", "10").exit_code == 0
+    return tmp_path / "k.mcap"
+
+
+def _chunks(path):
+    with open(path, "rb") as file:
+        return sorted(make_reader(file).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+
+
+def test_recover_goes_around_a_damaged_chunk_and_names_the_frames_lost(tmp_path):
+    path = _kitti_session(tmp_path, 40)
+    chunks = _chunks(path)
+    assert len(chunks) >= 3
+    middle = chunks[1]
+    data = bytearray(path.read_bytes())
+    data[middle.chunk_start_offset + middle.chunk_length // 2] ^= 0x10  # one flipped bit in an image
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(bytes(data))
+    with SessionReader(path) as reader:
+        originals = {f.index: f for f in reader.frames(decode=False)}
+        source_id = reader.session_id
+    lost = [i for i, f in originals.items() if middle.message_start_time <= f.left_time_ns <= middle.message_end_time]
+    assert lost == list(range(lost[0], lost[-1] + 1)) and 0 < lost[0] and lost[-1] < 39
+
+    info = runner.invoke(app, ["info", str(damaged)])
+    assert info.exit_code == 4 and "Traceback" not in info.output
+    assert f"is damaged: the chunk at byte {middle.chunk_start_offset}" in info.output
+    assert "workbench recover" in info.output
+    result = runner.invoke(app, ["recover", str(damaged), "-o", str(tmp_path / "fixed.mcap")])
+    assert result.exit_code == 0, result.output
+    assert "(damaged)" in result.output and f"recovered {40 - len(lost)} frames" in result.output
+    assert f"lost frames {lost[0]}-{lost[-1]} (1 damaged chunk)" in result.output
+    with SessionReader(tmp_path / "fixed.mcap") as fixed:
+        assert fixed.complete and fixed.session_id == source_id
+        frames = list(fixed.frames(decode=False))
+    assert [f.index for f in frames] == [i for i in range(40) if i not in lost]
+    for frame in frames:
+        original = originals[frame.index]
+        assert (frame.left, frame.right, frame.source_name) == (original.left, original.right, original.source_name)
+
+
+def test_recover_of_a_partial_without_a_whole_chunk_fails_and_writes_nothing(tmp_path):
+    path = _kitti_session(tmp_path, 3)
+    first = _chunks(path)[0]
+    crash = tmp_path / "crash"
+    crash.mkdir()
+    partial = crash / "k.mcap.partial"
+    partial.write_bytes(path.read_bytes()[: first.chunk_start_offset + first.chunk_length - 1])
+    result = runner.invoke(app, ["recover", str(partial), "-o", str(crash / "k.mcap")])
+    assert result.exit_code == 4, result.output
+    assert "error: no complete frame can be recovered" in result.output and "nothing was written" in result.output
+    assert "Traceback" not in result.output
+    assert sorted(p.name for p in crash.iterdir()) == ["k.mcap.partial"]
+
+
+def test_recover_refuses_to_write_onto_its_source(tmp_path):
+    path = _kitti_session(tmp_path, 3)
+    before = path.read_bytes()
+    result = runner.invoke(app, ["recover", str(path), "-o", str(path), "--overwrite"])
+    assert result.exit_code == 4 and "is also an input" in result.output and "Traceback" not in result.output
+    assert path.read_bytes() == before
+    partial = tmp_path / "k.mcap.partial"  # a file cut short onto its own session name: allowed
+    partial.write_bytes(before[: _chunks(path)[0].chunk_start_offset + _chunks(path)[0].chunk_length + 10])
+    result = runner.invoke(app, ["recover", str(partial), "-o", str(path), "--overwrite"])
+    assert result.exit_code == 0, result.output
+    assert "recovered 3 frames" in result.output
 
 
 def test_info_on_garbage_is_one_clear_message(tmp_path):

@@ -5,8 +5,10 @@ from __future__ import annotations
 import collections
 import dataclasses
 import errno
+import hashlib
 import io
 import os
+import re
 import shutil
 import subprocess
 
@@ -22,6 +24,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
 from tests.workbench.test_calibration_file import assert_same_calibration, chessboard_like, kitti_like
 from workbench import __version__, session
+from workbench._files import OutputIsInputError
 from workbench.errors import exit_code_for
 from workbench.session import (
     CALIBRATION_ATTACHMENT,
@@ -34,6 +37,7 @@ from workbench.session import (
     EncodedImage,
     ImageFormat,
     NotASessionError,
+    NothingToRecoverError,
     SessionExistsError,
     SessionFormatError,
     SessionInfo,
@@ -187,7 +191,8 @@ def test_images_of_the_wrong_shape_or_type_are_refused(tmp_path):
 def test_info_and_calibration_round_trip(tmp_path, calibration):
     path = write_session(tmp_path / "walk.mcap", make_pairs(4), calibration=calibration, rms_px=0.42)
     reader = SessionReader(path)
-    assert reader.info == dataclasses.replace(make_info(), frame_count=4)
+    assert re.fullmatch("[0-9a-f]{32}", reader.session_id)  # a new random id (uuid4 hex)
+    assert reader.info == dataclasses.replace(make_info(), frame_count=4, session_id=reader.session_id)
     assert reader.info.software_version == __version__
     assert reader.calibration_rms_px == 0.42
     assert_same_calibration(reader.calibration, calibration)
@@ -209,6 +214,8 @@ def test_metadata_and_attachment_as_the_mcap_library_sees_them(tmp_path):
         reader = make_reader(file)
         metadata = {record.name: record.metadata for record in reader.iter_metadata()}
         attachments = list(reader.iter_attachments())
+    session_id = metadata[SESSION_METADATA].pop("session_id")
+    assert metadata["session_start"]["session_id"] == session_id and re.fullmatch("[0-9a-f]{32}", session_id)
     assert metadata[SESSION_METADATA] == {
         "format_version": "1", "rig": "bench-rig", "devices": '["/dev/video0", "/dev/video2"]', "pixel_format": "MJPG",
         "width": "160", "height": "90", "fps": "30.0", "software_version": __version__,
@@ -228,11 +235,12 @@ def test_metadata_and_attachment_as_the_mcap_library_sees_them(tmp_path):
     rows=st.integers(1, 5000), cols=st.integers(1, 5000),
     fps=st.floats(min_value=1e-3, max_value=1e4, allow_nan=False),
     start=st.integers(0, 2**63 - 1), frames=st.integers(0, 2**32), dropped=st.integers(0, 10**6),
+    session_id=st.none() | st.from_regex(r"[0-9A-Za-z_-]{1,64}", fullmatch=True),
 )
-def test_session_info_metadata_round_trip(rig, devices, rows, cols, fps, start, frames, dropped):
+def test_session_info_metadata_round_trip(rig, devices, rows, cols, fps, start, frames, dropped, session_id):
     info = SessionInfo(
         rig=rig, devices=devices, image_shape=(rows, cols), fps=fps, start_time_ns=start,
-        frame_count=frames, dropped_frames=dropped,
+        frame_count=frames, dropped_frames=dropped, session_id=session_id,
     )
     metadata = info.to_metadata()
     assert all(isinstance(v, str) for v in metadata.values())
@@ -258,6 +266,10 @@ def test_session_info_checks_its_values():
         make_info(image_shape=(480,))
     with pytest.raises(ValueError, match="devices"):
         make_info(devices="/dev/video0")
+    for bad in ("", "x" * 65, "a b", "../a", 12):
+        with pytest.raises(ValueError, match="session_id"):
+            make_info(session_id=bad)
+    assert make_info(session_id="A-z_09").session_id == "A-z_09"
 
 
 # -- the mcap library's own reader ---------------------------------------------------------
@@ -401,7 +413,8 @@ def test_recover_writes_a_complete_session_of_the_complete_frames(tmp_path, long
 
     reader = SessionReader(tmp_path / "walk.mcap")
     assert reader.complete and reader.frame_count == expected
-    assert reader.info == dataclasses.replace(make_info(), frame_count=expected)
+    assert reader.session_id == SessionReader(path).session_id == SessionReader(partial).session_id  # kept
+    assert reader.info == dataclasses.replace(make_info(), frame_count=expected, session_id=reader.session_id)
     assert reader.calibration_rms_px == 0.3
     assert_same_calibration(reader.calibration, chessboard_like())
     originals = {f.index: f for f in SessionReader(path).frames(stop=expected, decode=False)}
@@ -432,6 +445,158 @@ def test_a_recording_cut_before_its_first_chunk_has_no_frames(tmp_path, long_ses
     reader = SessionReader(partial)
     assert reader.recovered_frames == 0 and list(reader.frames()) == []
     assert reader.info.rig == "bench-rig"
+    assert reader.session_id == SessionReader(path).session_id  # in the session_start metadata
+    with pytest.raises(NothingToRecoverError, match="no complete frame can be recovered .*nothing was written") as caught:
+        recover(partial, tmp_path / "walk.mcap")
+    assert exit_code_for(caught.value) == 4
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["walk.mcap.partial"]  # no destination, no temporary
+
+
+def test_recover_refuses_to_write_onto_its_source(tmp_path, long_session):
+    path, _ = long_session
+    copy = tmp_path / "walk.mcap"
+    shutil.copyfile(path, copy)
+    before = copy.read_bytes()
+    for overwrite in (False, True):
+        with pytest.raises(OutputIsInputError, match="is also an input") as caught:
+            recover(copy, copy, overwrite=overwrite)
+        assert exit_code_for(caught.value) == 4
+    os.link(copy, tmp_path / "alias.mcap")
+    with pytest.raises(OutputIsInputError):
+        recover(tmp_path / "alias.mcap", copy, overwrite=True)
+    assert copy.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["alias.mcap", "walk.mcap"]
+
+
+# -- session identity ------------------------------------------------------------------------------
+
+
+def write_without_id(monkeypatch, path, pairs, **options):
+    """A session as written before session ids: no ``session_id`` in its metadata."""
+    original = SessionInfo.to_metadata
+
+    def before_ids(self):
+        metadata = original(self)
+        del metadata["session_id"]
+        return metadata
+
+    with monkeypatch.context() as patch:
+        patch.setattr(SessionInfo, "to_metadata", before_ids)
+        return write_session(path, pairs, **options)
+
+
+def test_every_new_session_gets_its_own_id(tmp_path):
+    first = SessionReader(write_session(tmp_path / "a" / "walk.mcap", make_pairs(2)))
+    second = SessionReader(write_session(tmp_path / "b" / "walk.mcap", make_pairs(2)))  # same stem, same content
+    assert first.session_id != second.session_id
+    assert all(re.fullmatch("[0-9a-f]{32}", r.session_id) and r.info.session_id == r.session_id for r in (first, second))
+    with SessionWriter(tmp_path / "given.mcap", info=make_info(session_id="rig-7_walk-2")) as writer:
+        assert writer.info.session_id == "rig-7_walk-2"
+    assert SessionReader(tmp_path / "given.mcap").session_id == "rig-7_walk-2"
+    metadata = make_info().to_metadata()
+    assert "session_id" not in metadata and SessionInfo.from_metadata(metadata).session_id is None
+    with pytest.raises(SessionFormatError, match="session_id"):
+        SessionInfo.from_metadata({**metadata, "session_id": "not an id"})
+
+
+def test_a_session_without_an_id_has_a_content_id_that_recovery_keeps(tmp_path, monkeypatch):
+    path = write_without_id(monkeypatch, tmp_path / "old.mcap", make_pairs(75), image_format=ImageFormat.PNG)
+    with open(path, "rb") as file:
+        assert all("session_id" not in record.metadata for record in make_reader(file).iter_metadata())
+    reader = SessionReader(path)
+    assert reader.info.session_id is None
+    content_id = reader.session_id
+    assert re.fullmatch("content-[0-9a-f]{32}", content_id)
+    assert SessionReader(path).session_id == content_id  # deterministic
+    first = next(reader.frames(decode=False))
+    line = f"workbench-session-content-v1 90x160 0 {times(0)[0]} {times(0)[1]} {len(first.left.data)} {len(first.right.data)}\n"
+    digest = hashlib.sha256(line.encode() + first.left.data + first.right.data).hexdigest()
+    assert content_id == "content-" + digest[:32]  # as docs/format.md states it
+    other = write_without_id(monkeypatch, tmp_path / "other.mcap", make_pairs(2, seed=5))
+    assert SessionReader(other).session_id != content_id
+
+    partial = tmp_path / "cut.mcap.partial"
+    partial.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    assert SessionReader(partial).session_id == content_id  # recover keeps the first frame, so the id
+    for source, name in ((path, "whole.mcap"), (partial, "cut.mcap")):
+        recover(source, tmp_path / name)
+        fixed = SessionReader(tmp_path / name)
+        assert fixed.info.session_id == fixed.session_id == content_id  # now written in the metadata
+
+    empty = write_without_id(monkeypatch, tmp_path / "empty.mcap", [])
+    with pytest.raises(SessionFormatError, match="has no frames and no session id"):
+        _ = SessionReader(empty).session_id
+
+
+# -- damaged chunks ----------------------------------------------------------------------------------
+
+
+def flip_bit(path, position, destination):
+    data = bytearray(path.read_bytes())
+    data[position] ^= 0x01
+    destination.write_bytes(bytes(data))
+    return destination
+
+
+@pytest.mark.parametrize("how", ["content", "length", "opcode"])
+@pytest.mark.parametrize("which", [1, 0, -1], ids=["middle", "first", "last"])
+def test_recover_goes_around_a_damaged_chunk(tmp_path, long_session, which, how):
+    path, _ = long_session
+    chunks = sorted(chunk_indexes(path), key=lambda c: c.chunk_start_offset)
+    assert len(chunks) >= 3
+    chunk = chunks[which]
+    lost = [i for i in range(90) if chunk.message_start_time <= times(i)[0] <= chunk.message_end_time]
+    assert lost
+    # a bit in the images (CRC), in the record's length (its framing), in its opcode (no chunk where indexed)
+    offset = chunk.chunk_start_offset
+    position = {"content": offset + chunk.chunk_length // 2, "length": offset + 6, "opcode": offset}[how]
+    damaged = flip_bit(path, position, tmp_path / "walk.mcap")
+
+    reader = SessionReader(damaged)
+    assert reader.complete
+    message = rf"walk.mcap is damaged: the chunk at byte {offset}: .*`workbench recover .*walk.mcap -o FIXED.mcap`"
+    with pytest.raises(SessionFormatError, match=message):
+        list(reader.frames(decode=False))
+    kept = [f.index for f in reader.frames(decode=False, skip_damaged=True)]
+    assert kept == [i for i in range(90) if i not in lost] and reader.damaged_chunks == (offset,)
+
+    report = recover(damaged, tmp_path / "fixed.mcap")
+    assert (report.frames, report.damaged_chunks, report.lost_frames) == (90 - len(lost), 1, tuple(lost))
+    fixed = SessionReader(tmp_path / "fixed.mcap")
+    assert fixed.complete and fixed.session_id == SessionReader(path).session_id
+    originals = {f.index: f for f in SessionReader(path).frames(decode=False)}
+    frames = list(fixed.frames(decode=False))
+    assert [f.index for f in frames] == kept
+    for frame in frames:
+        original = originals[frame.index]
+        assert (frame.left, frame.right) == (original.left, original.right)  # byte for byte
+        assert (frame.left_time_ns, frame.right_time_ns, frame.source_name) == (
+            original.left_time_ns, original.right_time_ns, original.source_name,
+        )
+    assert_same_calibration(fixed.calibration, chessboard_like())
+
+
+def test_recover_goes_around_a_damaged_chunk_of_a_file_cut_short(tmp_path, long_session):
+    path, _ = long_session
+    chunks = sorted(chunk_indexes(path), key=lambda c: c.chunk_start_offset)
+    middle = chunks[1]
+    lost = [i for i in range(90) if middle.message_start_time <= times(i)[0] <= middle.message_end_time]
+    damaged = flip_bit(path, middle.chunk_start_offset + middle.chunk_length // 2, tmp_path / "damaged.mcap")
+    partial = tmp_path / "walk.mcap.partial"
+    partial.write_bytes(damaged.read_bytes()[: chunks[-1].chunk_start_offset + chunks[-1].chunk_length])
+    reader = SessionReader(partial)
+    assert not reader.complete and reader.recovered_frames == lost[0]  # an ordinary read stops at the damage
+    report = recover(partial, tmp_path / "walk.mcap")
+    assert report.damaged_chunks == 1 and report.lost_frames == tuple(lost) and report.frames == 90 - len(lost)
+
+
+def test_recover_of_a_session_whose_every_chunk_is_damaged(tmp_path):
+    path = write_session(tmp_path / "walk.mcap", make_pairs(2))
+    (chunk,) = chunk_indexes(path)
+    damaged = flip_bit(path, chunk.chunk_start_offset + chunk.chunk_length // 2, tmp_path / "damaged.mcap")
+    with pytest.raises(NothingToRecoverError, match=r"no complete frame .*\(1 damaged chunk skipped\)"):
+        recover(damaged, tmp_path / "fixed.mcap")
+    assert not (tmp_path / "fixed.mcap").exists()
 
 
 def test_the_partial_file_of_a_running_recording_holds_all_but_the_open_chunk(tmp_path):
@@ -609,7 +774,8 @@ def test_a_damaged_chunk_in_a_complete_file(tmp_path):
     path.write_bytes(bytes(data))
     reader = SessionReader(path)
     assert reader.complete
-    with pytest.raises(SessionFormatError, match="is damaged: a chunk is corrupt"):
+    message = rf"is damaged: the chunk at byte {chunk.chunk_start_offset}: its content is corrupt .*`workbench recover"
+    with pytest.raises(SessionFormatError, match=message):
         list(reader.frames(decode=False))
 
 
