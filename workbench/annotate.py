@@ -139,7 +139,7 @@ def annotate(
     """Propose free-path masks from the detectors and correct them with strokes.
 
     Masks go to ANNOTATIONS/<session stem>/<frame>.png with their record in
-    manifest.json (status, methods, settings, strokes, history). Strokes
+    the store's index (status, methods, settings, strokes, history). Strokes
     are added to those stored for their frame, and the frame is recomputed
     from all of them. Frames a person edited or reviewed, and imported
     ones, are kept unless strokes are added or --force is given.
@@ -155,7 +155,8 @@ def annotate(
         every=every,
         strokes=tuple(read_strokes(strokes)) if strokes is not None else (),
         accept=() if accept is None else ("all" if accept.strip() == "all" else parse_frame_list(accept, option="--accept")),
-        report=None if report is None else check_recording_path(report, overwrite=overwrite, option="--report"),
+        report=None if report is None else check_recording_path(report, overwrite=overwrite, option="--report",
+                                                                inputs=(session, strokes, params_path, calibration)),
         force=force,
         overwrite=overwrite,
         proposal=ProposalParams(refiner=refiner),
@@ -198,7 +199,7 @@ def run_annotate(request: AnnotateRequest) -> list[FrameOutcome]:
     calib = session_calibration(reader, request.calibration)
     check_strokes_fit(request.strokes, frames=times, shape=calib.image_shape)
     store = AnnotationStore.for_session(request.annotations, request.session)
-    records = {record.index: record for record in store.frames()}  # a broken manifest stops us here
+    records = {record.index: record for record in store.frames()}  # an unreadable index stops us here
     selected = _selection(request, times)
     accepted = _accepted(request, selected, records)
     new_strokes = _by_frame(request.strokes)
@@ -282,7 +283,7 @@ class _Context:
     def __init__(self, request, store, pipeline, new_strokes, accepted, times, *, annotated: set[int]) -> None:
         self.request, self.store, self.pipeline = request, store, pipeline
         self.new_strokes, self.accepted, self.times = new_strokes, accepted, times
-        self.annotated = annotated  # frames with a stored mask: the manifest read once, then this run's writes
+        self.annotated = annotated  # frames with a stored mask: the index read once, then this run's writes
 
     def run(self, reader: SessionReader, selected: Sequence[int], *, log: AnnotateLog | None) -> list[FrameOutcome]:
         outcomes: dict[int, FrameOutcome] = {}
@@ -406,7 +407,7 @@ class _Context:
 def _stored_strokes(record: FrameRecord | None) -> list[StrokeRecord]:
     if record is None or not record.strokes:
         return []
-    return parse_strokes(list(record.strokes), where=f"the manifest's strokes of frame {record.index}")
+    return parse_strokes(list(record.strokes), where=f"the stored strokes of frame {record.index}")
 
 
 def _outcome(index: int, action: Action, record: FrameRecord, mask: np.ndarray, began: float) -> FrameOutcome:

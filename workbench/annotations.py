@@ -819,12 +819,14 @@ class AnnotationStore:
             if create:
                 db.execute("PRAGMA journal_mode = WAL")
             db.execute("PRAGMA synchronous = FULL")
-            if create:
-                _create_schema(db, self._stem)
             meta = _meta(db)
         except sqlite3.Error as error:
             raise _index_error(self.index_path, error) from None
-        if meta.get("schema_version") not in (None, str(SCHEMA_VERSION)):
+        if meta.get("schema_version") is None:  # an empty or foreign SQLite file: never given a schema here
+            db.close()
+            raise ManifestError(f"{self.index_path}: not a workbench annotation index (it has no schema version); "
+                                "nothing was changed. Restore the folder from a backup")
+        if meta.get("schema_version") != str(SCHEMA_VERSION):
             db.close()
             raise ManifestError(f"{self.index_path}: schema version {meta.get('schema_version')}, this workbench "
                                 f"reads version {SCHEMA_VERSION}; nothing was changed")
@@ -880,9 +882,13 @@ def _session_id_of(session_path: str | os.PathLike[str]) -> str | None:
     """The session's identity, or None where the file is not there to ask (a store made ahead of its session)."""
     if not Path(session_path).is_file():
         return None
-    from .session import SessionReader  # the store sits beside the session files, which know their identity
+    from .session import SessionFormatError, SessionReader  # the session files know their identity
 
-    return getattr(SessionReader(session_path), "session_id", None)
+    reader = SessionReader(session_path)
+    try:
+        return reader.session_id
+    except SessionFormatError:
+        return None  # no id and no frame to derive one from: nothing to annotate, nothing to bind
 
 
 def _create_index(folder: Path, stem: str) -> None:

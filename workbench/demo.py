@@ -78,7 +78,7 @@ def demo(
     """Run the whole chain on the synthetic world: record, annotate (a simulated person clicks), compare.
 
     Writes OUTPUT/demo.mcap (the session), OUTPUT/annotations/demo/ (masks
-    and manifest), OUTPUT/strokes-N.json (the clicks of each round),
+    and index.sqlite3), OUTPUT/strokes-N.json (the clicks of each round),
     OUTPUT/annotate.rrd (the proposals), OUTPUT/annotate-round-N.rrd (each
     round of clicks) and OUTPUT/compare.rrd (Rerun), OUTPUT/compare.json.
     """
@@ -192,7 +192,7 @@ def _print_end(console: Console, output: Path, history: list[_Round]) -> None:
     console.print(
         f"Files in {output}/:\n"
         f"  {SESSION_NAME}            the session   -> rerun {output / SESSION_NAME}  (or open it in Foxglove)\n"
-        f"  annotations/demo/    masks (palette PNG) and manifest.json, every status, stroke and change\n"
+        f"  annotations/demo/    masks (palette PNG) and index.sqlite3, every status, stroke and change\n"
         f"  annotate.rrd         seeds and proposals        -> rerun {output / 'annotate.rrd'}\n"
         f"  annotate-round-N.rrd each round's clicks and corrected masks (N = 1...)\n"
         f"  strokes-N.json       the clicks of round N, as `workbench annotate --strokes` reads them\n"

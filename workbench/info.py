@@ -32,7 +32,7 @@ def info(
     with SessionReader(session) as reader:
         n_frames, first_ns, last_ns = _scan(reader)
         rows = _rows(reader, n_frames, first_ns, last_ns)
-        session_id = reader.session_id if hasattr(reader, "session_id") else None
+        session_id = reader.session_id if n_frames or reader.info is not None and reader.info.session_id else None
     store = AnnotationStore.for_session(annotations, session)
     records = store.frames()
     if as_json:

@@ -9,7 +9,9 @@ hard seeds.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -27,7 +29,7 @@ from freepath.proposal import rasterise_strokes, simulated_click
 from tests.conftest import data_path
 from tests.workbench.test_detect import rig_calibration
 from workbench import cli, entities as ent
-from workbench.annotations import AnnotationStore, FrameStatus
+from workbench.annotations import AnnotationStore, FrameRecord, FrameStatus
 from workbench.session import SessionInfo, SessionReader, SessionWriter
 from workbench.strokes import StrokeRecord, parse_strokes
 
@@ -119,14 +121,37 @@ def snapshot(root: Path) -> dict[str, bytes]:
     return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def entries(root: Path) -> dict[int, dict]:
-    """The manifest's frame entries as stored, by index."""
-    document = json.loads((root / "walk" / "manifest.json").read_text())
-    return {entry["index"]: entry for entry in document["frames"]}
+def entries(root: Path) -> dict[int, FrameRecord]:
+    """The store's frame records as read back from its index, by index."""
+    return {record.index: record for record in store(root).frames()}
 
 
-def png(root: Path, index: int) -> bytes:
-    return (root / "walk" / f"{index:06d}.png").read_bytes()
+def png(root: Path, index: int) -> tuple[str, bytes]:
+    """Name and bytes of the file that holds frame `index`'s mask."""
+    path = store(root).mask_path(index)
+    return path.name, path.read_bytes()
+
+
+MASK_NAME = re.compile(r"(\d{6})\.[0-9a-f]{8}\.png")
+LOCK_NAME = re.compile(r"\.([\w-]+\.)?lock")  # .lock, and any other lock file the store keeps (.<name>.lock)
+
+
+def assert_layout(folder: Path, indices) -> None:
+    """The index, the lock and exactly one mask file NNNNNN.<8 hex>.png per frame of `indices`: no temporary file.
+
+    Besides ``.lock``, the store may keep other empty lock files (``.<name>.lock``); nothing else."""
+    names = sorted(p.name for p in folder.iterdir())
+    masks = [name for name in names if MASK_NAME.fullmatch(name)]
+    locks = [name for name in names if LOCK_NAME.fullmatch(name)]
+    assert sorted(set(names) - set(masks) - set(locks)) == ["index.sqlite3"], names
+    assert ".lock" in locks and all((folder / name).stat().st_size == 0 for name in locks), names
+    assert sorted(int(MASK_NAME.fullmatch(name).group(1)) for name in masks) == sorted(indices), names
+    records = AnnotationStore(folder.parent, folder.name).frames()
+    assert sorted(r.mask_name for r in records) == masks  # each the mask its record points to
+
+
+def fields_but(record: FrameRecord, *names: str) -> dict:
+    return {f.name: getattr(record, f.name) for f in dataclasses.fields(record) if f.name not in names}
 
 
 def write_strokes(path: Path, strokes: list[dict]) -> Path:
@@ -186,11 +211,10 @@ def test_a_first_run_proposes_every_frame(session, proposed):
         mask = store(root).read_mask(record.index)
         assert mask.shape == SHAPE and mask.dtype == np.uint8
         assert set(np.unique(mask).tolist()) == {NOT_FREE, FREE}  # the walk has ground and obstacles
-    with Image.open(root / "walk" / "000000.png") as image:
+    with Image.open(store(root).mask_path(0)) as image:
         assert image.mode == "P" and image.size == (SHAPE[1], SHAPE[0])
     assert store(root).session_path() == str(session)
-    names = sorted(p.name for p in (root / "walk").iterdir())
-    assert names == [".lock", *(f"{i:06d}.png" for i in range(N_FRAMES)), "manifest.json"]  # no temporary file
+    assert_layout(root / "walk", range(N_FRAMES))
 
 
 def test_the_summary_lists_each_frame(proposed):
@@ -228,7 +252,7 @@ def test_an_unknown_method_lists_the_known(session, tmp_path):
 def test_frames_and_every_choose_the_frames(session, tmp_path, args, expected):
     ok(run_on(session, tmp_path / "ann", *args))
     assert [r.index for r in store(tmp_path / "ann").frames()] == expected
-    assert sorted(p.name for p in (tmp_path / "ann" / "walk").glob("*.png")) == [f"{i:06d}.png" for i in expected]
+    assert_layout(tmp_path / "ann" / "walk", expected)
 
 
 def test_frames_with_every_is_a_usage_error(session, tmp_path):
@@ -376,9 +400,10 @@ def test_force_recomputes_edited_reviewed_and_imported_frames(session, root, tmp
     ok(run_on(session, root, "--force"))
     after = {r.index: r for r in store(root).frames()}
     for i in range(N_FRAMES):
-        assert len(after[i].history) == len(before[i]["history"]) + 1, i
+        assert len(after[i].history) == len(before[i].history) + 1, i
+        assert after[i].history[:-1] == before[i].history and after[i].version == before[i].version + 1, i
     # the edited frame is rebuilt from its strokes and stays edited
-    assert after[0].status is FrameStatus.EDITED and list(after[0].strokes) == before[0]["strokes"]
+    assert after[0].status is FrameStatus.EDITED and after[0].strokes == before[0].strokes
     assert len(after[0].strokes) == len(strokes)
     assert_strokes_hold(store(root).read_mask(0), list(after[0].strokes))
     # the reviewed and the imported frame are proposals again
@@ -436,9 +461,9 @@ def test_accept_marks_a_frame_reviewed_and_keeps_its_mask(session, root):
     record = store(root).get(1)
     assert record.status is FrameStatus.REVIEWED
     assert [h.status for h in record.history] == [FrameStatus.PROPOSED, FrameStatus.REVIEWED]
-    assert png(root, 1) == before[1][0]
-    assert {k: v for k, v in entries(root)[1].items() if k not in ("status", "history")} == {
-        k: v for k, v in before[1][1].items() if k not in ("status", "history")}
+    assert png(root, 1) == before[1][0]  # the same mask file
+    assert fields_but(record, "status", "history", "version") == fields_but(before[1][1], "status", "history", "version")
+    assert record.history[:-1] == before[1][1].history and record.version == before[1][1].version + 1
     for i in (0, 2, 3):
         assert (png(root, i), entries(root)[i]) == before[i]
     # accepting again changes nothing
@@ -463,10 +488,11 @@ def test_accept_of_a_frame_without_a_mask_outside_the_run_is_a_usage_error(sessi
     result = run_on(session, root, "--accept", "0,2")
     assert_refused(result, 2, "--accept", "frames that have a mask or are annotated in this run", "'2'")
     assert snapshot(root) == before
-    # the same frame annotated in this run can be accepted
+    # the same frame annotated in this run can be accepted: written as proposed, then marked reviewed
     ok(run_on(session, root, "--frames", "2", "--accept", "2"))
     record = store(root).get(2)
-    assert record.status is FrameStatus.REVIEWED and [h.status for h in record.history] == [FrameStatus.REVIEWED]
+    assert record.status is FrameStatus.REVIEWED
+    assert [h.status for h in record.history] == [FrameStatus.PROPOSED, FrameStatus.REVIEWED]
     assert store(root).get(0).status is FrameStatus.PROPOSED
 
 
@@ -517,43 +543,78 @@ def test_a_huge_integer_in_the_strokes_is_refused_with_a_message(session, root, 
     assert snapshot(root) == before
 
 
-def test_strokes_broken_by_hand_in_the_manifest_are_named(session, root, tmp_path):
-    manifest = root / "walk" / "manifest.json"
+def test_strokes_broken_by_hand_in_the_store_are_named(session, root, tmp_path):
     ok(run_on(session, root, "--strokes", write_strokes(tmp_path / "a.json", corrections(store(root).read_mask(1), 1))))
-    document = json.loads(manifest.read_text())
-    document["frames"][1]["strokes"][0]["label"] = "grass"
-    manifest.write_text(json.dumps(document, indent=2))
+    record = store(root).get(1)
+    broken = [dict(stroke) for stroke in record.strokes]
+    broken[0]["label"] = "grass"  # another tool, or a person, wrote strokes annotate cannot read: the mask kept
+    store(root).write(1, store(root).read_mask(1), status=record.status, capture_time_ns=record.capture_time_ns,
+                      source_name=record.source_name, methods=record.methods, params=record.params, strokes=broken,
+                      expected_version=record.version)
     before = snapshot(root)
     more = write_strokes(tmp_path / "b.json", [{"frame": 1, "label": "free", "points_xy": [[5, 90]]}])
-    assert_refused(run_on(session, root, "--strokes", more), 2, "manifest", "frame 1", "label", "'grass'")
+    assert_refused(run_on(session, root, "--strokes", more), 2, "strokes of frame 1", "label", "'grass'")
     assert snapshot(root) == before
 
 
-@pytest.mark.parametrize("args", [(), ("--accept", "all"), ("--force",), ("--strokes", "STROKES")],
-                         ids=["plain", "accept", "force", "strokes"])
-def test_a_manifest_edited_into_invalid_json_is_reported_and_left_as_it_was(session, root, tmp_path, args):
-    manifest = root / "walk" / "manifest.json"
+V1_STORE = Path(__file__).parent / "data" / "store_v1"
+
+
+def v1_store(root: Path) -> Path:
+    """A version-1 store of the session 'walk' (manifest.json, no index yet), as the code of version 1 left it
+    (with the lock file it took around every write); returns its manifest."""
+    shutil.copytree(V1_STORE, root)
+    (root / "walk" / ".lock").touch()
+    assert not (root / "walk" / "index.sqlite3").exists()
+    return root / "walk" / "manifest.json"
+
+
+RUNS = pytest.mark.parametrize("args", [(), ("--accept", "all"), ("--force",), ("--strokes", "STROKES")],
+                               ids=["plain", "accept", "force", "strokes"])
+
+
+@RUNS
+def test_a_version_1_manifest_edited_into_invalid_json_is_reported_and_left_as_it_was(session, tmp_path, args):
+    root = tmp_path / "ann"
+    manifest = v1_store(root)
     manifest.write_text(manifest.read_text()[:-40])  # cut off: no longer JSON
     strokes = write_strokes(tmp_path / "s.json", [GOOD])
     args = [strokes if a == "STROKES" else a for a in args]
     before = snapshot(root)
     result = run_on(session, root, *args, "--report", tmp_path / "r.rrd")
     assert_refused(result, 4, str(manifest), "not valid JSON", "nothing was changed")
+    assert snapshot(root) == before  # not migrated: no index, the manifest as it was
+    assert not (tmp_path / "r.rrd").exists()
+
+
+@RUNS
+def test_a_garbage_index_is_reported_and_left_as_it_was(session, root, tmp_path, args):
+    index = root / "walk" / "index.sqlite3"
+    index.write_bytes(b"not an SQLite database\n" * 100)
+    strokes = write_strokes(tmp_path / "s.json", [GOOD])
+    args = [strokes if a == "STROKES" else a for a in args]
+    before = snapshot(root)
+    result = run_on(session, root, *args, "--report", tmp_path / "r.rrd")
+    assert_refused(result, 4, str(index), "cannot be read", "nothing was changed")
     assert snapshot(root) == before
     assert not (tmp_path / "r.rrd").exists()
 
 
-def test_a_manifest_that_is_json_but_not_a_manifest_is_reported(session, root):
-    manifest = root / "walk" / "manifest.json"
+def test_a_manifest_that_is_json_but_not_a_manifest_is_reported(session, tmp_path):
+    root = tmp_path / "ann"
+    manifest = v1_store(root)
     manifest.write_text('{"version": 1, "frames": []}')
     before = snapshot(root)
     assert_refused(run_on(session, root), 4, "not a workbench annotation manifest", "'session'")
     assert snapshot(root) == before
 
 
-def test_a_manifest_json_cannot_decode_is_reported(session, root):
-    manifest = root / "walk" / "manifest.json"
-    manifest.write_text(manifest.read_text().replace('"index": 1,', '"index": 1' + "0" * 5000 + ",", 1))
+def test_a_manifest_json_cannot_decode_is_reported(session, tmp_path):
+    root = tmp_path / "ann"
+    manifest = v1_store(root)
+    text = manifest.read_text()
+    assert '"index": 1,' in text
+    manifest.write_text(text.replace('"index": 1,', '"index": 1' + "0" * 5000 + ",", 1))
     before = snapshot(root)
     assert_refused(run_on(session, root), 4, str(manifest))
     assert snapshot(root) == before
@@ -646,13 +707,12 @@ def test_two_runs_at_once_on_one_folder_keep_both_frames(session, tmp_path):
     outputs = [run.communicate(timeout=300) for run in runs]
     for run, (out, err) in zip(runs, outputs):
         assert run.returncode == 0, out + err
-    records = store(root).frames()  # a valid manifest
+    records = store(root).frames()  # a valid index
     assert [r.index for r in records] == list(range(N_FRAMES))
-    assert all(r.status is FrameStatus.PROPOSED and len(r.history) == 1 for r in records)
+    assert all(r.status is FrameStatus.PROPOSED and len(r.history) == 1 and r.version == 1 for r in records)
     for i in range(N_FRAMES):
         assert store(root).read_mask(i).shape == SHAPE
-    assert sorted(p.name for p in (root / "walk").iterdir()) == [
-        ".lock", *(f"{i:06d}.png" for i in range(N_FRAMES)), "manifest.json"]
+    assert_layout(root / "walk", range(N_FRAMES))
 
 
 # -- the review recording ------------------------------------------------------------------------
@@ -790,6 +850,7 @@ def test_kitti_ground_truth_is_kept_until_forced_and_a_simulated_click_holds(tmp
     kitti = AnnotationStore(root, "kitti")
     truth = kitti.read_mask(0)
     before = snapshot(root)
+    old = {r.index: r for r in kitti.frames()}
     click = {"frame": 0, "label": "free", "points_xy": [interior_point(truth, FREE, margin_px=10)], "radius_px": 6}
     refused = annotate(session, "--annotations", root, "--strokes", write_strokes(tmp_path / "a.json", [click]))
     assert_refused(refused, 1, "imported", "--force")
@@ -815,8 +876,11 @@ def test_kitti_ground_truth_is_kept_until_forced_and_a_simulated_click_holds(tmp
     assert proposal[row, col] != truth[row, col] and mask[row, col] == truth[row, col]
     assert_strokes_hold(mask, list(edited.strokes))
     after = snapshot(root)
-    changed = {name for name in before if before[name] != after.get(name)}
-    assert changed == {"kitti/000000.png", "kitti/manifest.json"}  # the other 27 masks are untouched
-    old = {e["index"]: e for e in json.loads(before["kitti/manifest.json"])["frames"]}
-    new = {e["index"]: e for e in json.loads(after["kitti/manifest.json"])["frames"]}
-    assert {i: e for i, e in new.items() if i != 0} == {i: e for i, e in old.items() if i != 0}
+    assert_layout(root / "kitti", range(28))
+    # frame 0's mask is a new file, its old one is gone; the index changed; the other 27 masks are untouched
+    new_locks = {name for name in set(after) - set(before) if LOCK_NAME.fullmatch(Path(name).name) and not after[name]}
+    assert set(after) - set(before) - new_locks == {f"kitti/{edited.mask_name}"}
+    assert set(before) - set(after) == {f"kitti/{old[0].mask_name}"}
+    assert {name for name in before if name in after and before[name] != after[name]} == {"kitti/index.sqlite3"}
+    new = {r.index: r for r in kitti.frames()}
+    assert {i: r for i, r in new.items() if i != 0} == {i: r for i, r in old.items() if i != 0}

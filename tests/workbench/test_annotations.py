@@ -1,10 +1,12 @@
-"""The annotation store: masks as palette PNGs, the manifest, conflicts, locking and bad input."""
+"""The annotation store: masks as palette PNGs, the index, conflicts, locking and bad input."""
 
 from __future__ import annotations
 
 import json
 import multiprocessing
 import os
+import re
+import shutil
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -28,6 +30,7 @@ from workbench.annotations import (
     InvalidAnnotationError,
     ManifestError,
     MaskFileError,
+    MaskKind,
     session_stem,
 )
 from workbench.errors import WorkbenchError, exit_code_for
@@ -39,6 +42,19 @@ def _mask(rows: int = 6, cols: int = 9, seed: int = 0) -> np.ndarray:
 
 def _files(folder: Path) -> dict[str, bytes]:
     return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+MASK_NAME = re.compile(r"(\d{6})\.[0-9a-f]{8}\.png")
+V1_STORE = Path(__file__).parent / "data" / "store_v1"
+
+
+def _v1_store(root: Path) -> AnnotationStore:
+    """A copy of a version-1 store (manifest.json, masks 000000.png ...) under `root`, as the code of version 1 left it:
+    with the lock file it took around every write. No index yet."""
+    shutil.copytree(V1_STORE, root)
+    (root / "walk" / ".lock").touch()
+    assert not (root / "walk" / "index.sqlite3").exists()
+    return AnnotationStore(root, "walk")
 
 
 @pytest.fixture
@@ -67,22 +83,31 @@ def test_write_then_read_gives_the_mask_and_the_record(store):
     assert [h.status for h in record.history] == [FrameStatus.PROPOSED]
 
 
-def test_layout_is_six_digit_palette_pngs_and_a_manifest(store):
-    store.write(7, _mask(), status="imported", capture_time_ns=5)
+def test_layout_is_one_palette_png_per_frame_and_an_index(store):
+    record = store.write(7, _mask(), status="imported", capture_time_ns=5)
     assert store.folder == store.root / "walk"
-    assert sorted(p.name for p in store.folder.iterdir()) == [".lock", "000007.png", "manifest.json"]
-    with Image.open(store.folder / "000007.png") as image:
+    assert MASK_NAME.fullmatch(record.mask_name) and record.mask_name.startswith("000007.")
+    assert store.mask_path(7) == store.folder / record.mask_name
+    # the index, the lock and exactly one mask: no temporary file, no WAL left open
+    assert sorted(p.name for p in store.folder.iterdir()) == [".lock", record.mask_name, "index.sqlite3"]
+    header = (store.folder / "index.sqlite3").read_bytes()[:20]
+    assert header[:16] == b"SQLite format 3\x00" and header[18:20] == b"\x02\x02"  # an SQLite file in WAL mode
+    with Image.open(store.mask_path(7)) as image:
         assert image.mode == "P"
         palette = image.getpalette()
     assert palette[3 * NOT_FREE : 3 * NOT_FREE + 3] == [139, 0, 0]  # dark red
     assert palette[3 * FREE : 3 * FREE + 3] == [0, 200, 0]  # green
     assert palette[3 * IGNORE : 3 * IGNORE + 3] == [128, 128, 128]  # grey
-    manifest = json.loads((store.folder / "manifest.json").read_text())
-    assert manifest["version"] == 1
-    assert manifest["session"] == {"stem": "walk", "path": "recordings/walk.mcap"}
-    (frame,) = manifest["frames"]
-    assert frame["index"] == 7 and frame["status"] == "imported" and frame["capture_time_ns"] == 5
-    assert set(frame) == {"index", "capture_time_ns", "status", "source_name", "methods", "params", "strokes", "history"}
+    # what the index holds, read back by a new store
+    again = AnnotationStore(store.root, "walk")
+    assert again.session_stem == "walk" and again.session_path() == "recordings/walk.mcap"
+    (frame,) = again.frames()
+    assert frame == record
+    assert frame.index == 7 and frame.status is FrameStatus.IMPORTED and frame.capture_time_ns == 5
+    assert frame.source_name is None and frame.methods == () and dict(frame.params) == {} and frame.strokes == ()
+    assert [h.status for h in frame.history] == [FrameStatus.IMPORTED] and frame.history[0].strokes == 0
+    assert frame.version == 1 and frame.kind is MaskKind.EXTERNAL and frame.shape == (6, 9)
+    assert re.fullmatch(r"[0-9a-f]{64}", frame.mask_sha256)
 
 
 def test_frames_are_listed_by_index_and_unknown_frames_are_none(store):
@@ -107,7 +132,8 @@ def test_history_records_every_change_in_utc(store):
         assert entry.time_utc.endswith("Z")
         parsed = datetime.strptime(entry.time_utc, "%Y-%m-%dT%H:%M:%S.%fZ").replace(tzinfo=timezone.utc)
         assert abs(parsed.timestamp() - entry.time_ns / 1e9) < 1e-5
-    assert store.get(1).history == record.history  # as read back from the manifest
+    assert store.get(1).history == record.history  # as read back from the index
+    assert [h.strokes for h in record.history] == [0, 1, 0]  # strokes held after each change
 
 
 def test_the_store_is_shared_through_the_files(tmp_path):
@@ -126,10 +152,16 @@ def test_for_session_takes_the_stem_and_notes_the_path(tmp_path):
 
 
 def test_a_grey_label_png_written_by_opencv_is_read_too(store):
-    store.write(3, _mask(), status="proposed", capture_time_ns=0)
     mask = _mask(seed=9)
-    assert cv2.imwrite(str(store.mask_path(3)), mask)  # a hand-made mask, mode "L"
+    store.write(3, mask, status="proposed", capture_time_ns=0)
+    assert cv2.imwrite(str(store.mask_path(3)), mask)  # the same labels, re-encoded by hand as a grey PNG
+    with Image.open(store.mask_path(3)) as image:
+        assert image.mode == "L"
     np.testing.assert_array_equal(store.read_mask(3), mask)
+    # a grey PNG of other labels is not the mask the record describes
+    assert cv2.imwrite(str(store.mask_path(3)), _mask(seed=10))
+    with pytest.raises(MaskFileError, match="not the mask frame 3's record describes"):
+        store.read_mask(3)
 
 
 @settings(max_examples=40, deadline=None)
@@ -164,13 +196,44 @@ def test_a_proposal_does_not_replace_a_persons_or_imported_work(store, status):
     np.testing.assert_array_equal(store.read_mask(5), _mask(seed=2))
 
 
-def test_proposals_replace_proposals_and_people_replace_anything(store):
+def test_proposals_replace_proposals_and_a_persons_work_only_its_own_mask_or_force(store):
     store.write(5, _mask(), status="proposed", capture_time_ns=0)
     store.write(5, _mask(seed=1), status="proposed", capture_time_ns=0)
-    store.write(5, _mask(seed=2), status="imported", capture_time_ns=0)
-    store.write(5, _mask(seed=3), status="edited", capture_time_ns=0)
-    assert store.get(5).status is FrameStatus.EDITED
+    store.write(5, _mask(seed=2), status="imported", capture_time_ns=0)  # anything replaces a proposal
+    before = _files(store.folder)
+    with pytest.raises(AnnotationConflictError, match="frame 5 of session 'walk' is imported and holds a different mask"):
+        store.write(5, _mask(seed=3), status="edited", capture_time_ns=0)
+    assert _files(store.folder) == before and store.get(5).status is FrameStatus.IMPORTED
+    # the same mask under another status (a person accepts it) needs no force
+    record = store.write(5, _mask(seed=2), status="reviewed", capture_time_ns=0)
+    assert record.status is FrameStatus.REVIEWED
+    # a different mask does
+    record = store.write(5, _mask(seed=3), status="edited", capture_time_ns=0, force=True)
+    assert record.status is FrameStatus.EDITED and record.kind is MaskKind.EXTERNAL
+    assert [h.status for h in record.history] == [FrameStatus.PROPOSED, FrameStatus.PROPOSED, FrameStatus.IMPORTED,
+                                                  FrameStatus.REVIEWED, FrameStatus.EDITED]
     np.testing.assert_array_equal(store.read_mask(5), _mask(seed=3))
+    # annotate's rebuild from strokes cannot replace a mask made elsewhere either
+    rebuild = {"status": "edited", "capture_time_ns": 0, "params": {"proposal": {}}, "strokes": [{"label": 1}]}
+    before = _files(store.folder)
+    with pytest.raises(AnnotationConflictError, match="made outside annotate"):
+        store.write(5, _mask(seed=4), **rebuild)
+    assert _files(store.folder) == before
+
+
+def test_a_rebuild_from_strokes_replaces_a_mask_annotate_made_and_nothing_else_does(store):
+    rebuild = {"status": "edited", "capture_time_ns": 0, "params": {"proposal": {}}}
+    record = store.write(6, _mask(), strokes=[{"label": 1}], **rebuild)
+    assert record.kind is MaskKind.STROKES
+    record = store.write(6, _mask(seed=1), strokes=[{"label": 1}, {"label": 0}], **rebuild)
+    assert record.kind is MaskKind.STROKES and len(record.strokes) == 2
+    before = _files(store.folder)
+    with pytest.raises(AnnotationConflictError, match="a proposed mask would replace that work"):
+        store.write(6, _mask(seed=2), status="proposed", capture_time_ns=0, params={"proposal": {}})
+    with pytest.raises(AnnotationConflictError, match="is edited and holds a different mask, made by strokes"):
+        store.write(6, _mask(seed=2), status="edited", capture_time_ns=0)
+    assert _files(store.folder) == before
+    np.testing.assert_array_equal(store.read_mask(6), _mask(seed=1))
 
 
 # --------------------------------------------------------------------------
@@ -216,16 +279,33 @@ def test_malformed_fields_are_refused(store, fields, words):
     assert not store.folder.exists()
 
 
-def test_a_manifest_broken_by_hand_is_one_clear_error_and_is_kept(store):
-    store.write(0, _mask(), status="reviewed", capture_time_ns=0)
-    broken = store.manifest_path.read_text().replace('"frames": [', '"frames": [,', 1)
-    store.manifest_path.write_text(broken)
+def _every_call(store: AnnotationStore) -> list:
+    return [store.frames, lambda: store.get(0), lambda: store.read_mask(0), lambda: store.mask_path(0),
+            store.session_path, lambda: store.set_status(0, "reviewed"),
+            lambda: store.write(1, _mask(), status="proposed", capture_time_ns=0)]
+
+
+def test_a_version_1_manifest_broken_by_hand_is_one_clear_error_and_is_kept(tmp_path):
+    store = _v1_store(tmp_path / "annotations")
+    manifest = store.folder / "manifest.json"
+    manifest.write_text(manifest.read_text().replace('"frames": [', '"frames": [,', 1))
     before = _files(store.folder)
-    for action in (store.frames, lambda: store.get(0), lambda: store.read_mask(0),
-                   lambda: store.write(1, _mask(), status="proposed", capture_time_ns=0)):
+    for action in _every_call(store):
         with pytest.raises(ManifestError, match=r"manifest.json: not valid JSON \(.* at line \d+, column \d+\)"):
             action()
+    assert _files(store.folder) == before  # not migrated: no index, the manifest kept, no new mask
+
+
+def test_a_garbage_index_is_one_clear_error_and_is_kept(store):
+    store.write(0, _mask(), status="reviewed", capture_time_ns=0)
+    store.index_path.write_bytes(b"not an SQLite database, written over the index by hand\n" * 40)
+    before = _files(store.folder)
+    for action in _every_call(store):
+        with pytest.raises(ManifestError, match=r"index.sqlite3: the annotation index cannot be read") as info:
+            action()
+        assert "nothing was changed" in str(info.value)
     assert _files(store.folder) == before  # nothing overwritten, no new mask
+    assert exit_code_for(info.value) == 4
 
 
 @pytest.mark.parametrize(
@@ -239,23 +319,31 @@ def test_a_manifest_broken_by_hand_is_one_clear_error_and_is_kept(store):
 )
 def test_a_manifest_of_the_wrong_shape_is_a_manifest_error(store, document, words):
     store.folder.mkdir(parents=True)
-    store.manifest_path.write_text(json.dumps(document))
+    (store.folder / ".lock").touch()
+    (store.folder / "manifest.json").write_text(json.dumps(document))
+    before = _files(store.folder)
     with pytest.raises(ManifestError, match="not a workbench annotation manifest") as info:
         store.frames()
     assert words in str(info.value)
+    assert _files(store.folder) == before  # not migrated: no index
 
 
-def test_a_frame_listed_twice_or_with_an_unknown_status_is_a_manifest_error(store):
-    store.write(0, _mask(), status="proposed", capture_time_ns=0)
-    document = json.loads(store.manifest_path.read_text())
+def test_a_frame_listed_twice_or_with_an_unknown_status_is_a_manifest_error(tmp_path):
+    store = _v1_store(tmp_path / "annotations")
+    manifest = store.folder / "manifest.json"
+    document = json.loads(manifest.read_text())
     document["frames"].append(dict(document["frames"][0]))
-    store.manifest_path.write_text(json.dumps(document))
+    manifest.write_text(json.dumps(document))
+    before = _files(store.folder)
     with pytest.raises(ManifestError, match="frame 0 is listed twice"):
         store.frames()
+    assert _files(store.folder) == before  # not migrated
     document["frames"] = [dict(document["frames"][0], status="accepted")]
-    store.manifest_path.write_text(json.dumps(document))
+    manifest.write_text(json.dumps(document))
+    before = _files(store.folder)
     with pytest.raises(ManifestError, match="status 'accepted' is not one of"):
         store.frames()
+    assert _files(store.folder) == before
 
 
 def test_missing_or_foreign_mask_files_are_mask_file_errors(store):
@@ -334,5 +422,8 @@ def test_two_processes_writing_at_once_lose_no_frame(tmp_path):
         worker.join(timeout=120)
     assert [w.exitcode for w in workers] == [0, 0]
     store = AnnotationStore(tmp_path, "walk")
-    assert [r.index for r in store.frames()] == list(range(80))
-    assert not [name for name in os.listdir(store.folder) if name.endswith(".tmp")]
+    records = store.frames()
+    assert [r.index for r in records] == list(range(80))
+    names = sorted(os.listdir(store.folder))
+    assert names == sorted([".lock", "index.sqlite3", *(r.mask_name for r in records)])  # no temporary file
+    assert sorted(int(MASK_NAME.fullmatch(r.mask_name).group(1)) for r in records) == list(range(80))

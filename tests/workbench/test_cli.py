@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import re
 
 import pytest
 import typer
 from typer.testing import CliRunner
 
+from workbench.annotations import AnnotationStore, FrameStatus
 from workbench.cli import app
 from workbench.errors import UsageError, guard
 from workbench.options import parse_methods, parse_size
@@ -42,9 +44,15 @@ def test_demo_runs_the_whole_chain(demo_folder):
     assert ".partial" not in output  # the commands are shown for the finished folder
     names = {p.name for p in folder.iterdir()}
     assert {"demo.mcap", "annotations", "annotate.rrd", "compare.rrd", "compare.json"} <= names
-    manifest = json.loads((folder / "annotations" / "demo" / "manifest.json").read_text())
-    assert [f["index"] for f in manifest["frames"]] == [0, 1]
-    assert all(f["status"] == "reviewed" for f in manifest["frames"])  # every frame accepted at the end
+    records = AnnotationStore(folder / "annotations", "demo").frames()
+    assert [r.index for r in records] == [0, 1]
+    names = {p.name for p in (folder / "annotations" / "demo").iterdir()}
+    locks = {name for name in names if re.fullmatch(r"\.([\w-]+\.)?lock", name)}  # .lock, and any other lock file
+    assert ".lock" in locks
+    assert names - locks == {"index.sqlite3", *(r.mask_name for r in records)}  # one mask per frame, no temporary file
+    assert [r.mask_name[:7] for r in records] == ["000000.", "000001."]
+    assert all(r.status is FrameStatus.REVIEWED for r in records)  # every frame accepted at the end
+    assert "index.sqlite3" in output and "manifest.json" not in output
     document = json.loads((folder / "compare.json").read_text())
     assert document["frames"] == 2 and set(document["methods"]) == {"fuzzy", "linear", "vdisparity"}
     assert f"rerun {folder / 'compare.rrd'}" in " ".join(output.split())
@@ -52,12 +60,12 @@ def test_demo_runs_the_whole_chain(demo_folder):
 
 def test_demo_clicks_are_stored_as_strokes(demo_folder):
     folder, output = demo_folder
-    manifest = json.loads((folder / "annotations" / "demo" / "manifest.json").read_text())
-    clicked = [f for f in manifest["frames"] if f["strokes"]]
+    clicked = [r for r in AnnotationStore(folder / "annotations", "demo").frames() if r.strokes]
     if (folder / "strokes-1.json").exists():
         clicks = json.loads((folder / "strokes-1.json").read_text())
-        assert sorted(c["frame"] for c in clicks) == [f["index"] for f in clicked]
-        assert all(f["history"][-2]["status"] == "edited" for f in clicked)
+        assert sorted(c["frame"] for c in clicks) == [r.index for r in clicked]
+        assert all(r.history[-2].status is FrameStatus.EDITED for r in clicked)
+        assert all(r.history[-2].strokes == len(r.strokes) for r in clicked)
     else:  # every proposal already reached the target IoU
         assert not clicked and "round" in output
 

@@ -252,9 +252,13 @@ def test_unknown_method_lists_the_known(world, tmp_path):
 
 def test_ground_truth_of_another_size_is_refused(tmp_path):
     write_session(tmp_path / "s.mcap", tmp_path / "ann", n_frames=1)
-    AnnotationStore(tmp_path / "ann", "s").write(0, np.zeros((10, 12), np.uint8), status="edited", capture_time_ns=0)
+    store = AnnotationStore(tmp_path / "ann", "s")
+    # a different mask over the imported ground truth: the store asks for force
+    store.write(0, np.zeros((10, 12), np.uint8), status="edited", capture_time_ns=0, force=True)
+    assert store.get(0).shape == (10, 12)
     result = run(tmp_path / "s.mcap", "--annotations", tmp_path / "ann", "-o", tmp_path / "r.rrd", *COMMON)
-    assert_refused(result, "000000.png", "12x10", "320x240")
+    assert_refused(result, store.mask_path(0).name, "12x10", "320x240")
+    assert store.mask_path(0).name.startswith("000000.")
 
 
 def test_a_session_without_calibration_points_to_the_option(tmp_path):
