@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import os
+import re
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -72,11 +74,17 @@ def _same_file(a: Path, b: Path) -> bool:
         return os.path.realpath(a) == os.path.realpath(b)
 
 
+def _is_store_folder(folder: Path) -> bool:
+    """A store's index, or a version-1 store: its manifest beside the lock it always left."""
+    index, manifest = (folder / marker for marker in STORE_MARKERS)
+    return index.is_file() or (manifest.is_file() and (folder / ".lock").exists())
+
+
 def store_folder_of(path: str | os.PathLike[str]) -> Path | None:
     """The annotation store folder that `path` is in (or is), or None."""
     here = Path(os.path.realpath(path))
     for folder in (here, *here.parents):
-        if any((folder / marker).is_file() for marker in STORE_MARKERS):
+        if _is_store_folder(folder):
             return folder
     return None
 
@@ -194,7 +202,7 @@ def parse_json(data: bytes | str, *, source: str, expected: str) -> Any:
     limit = max_json_depth()
     depth = _nesting_depth(data)
     if depth > limit:
-        raise LimitExceededError(f"{source}: JSON nested {depth} levels deep", depth, limit, unit="levels",
+        raise LimitExceededError(f"{source}: JSON nesting depth", depth, limit, unit="levels",
                                  variable="WORKBENCH_MAX_JSON_DEPTH")
     try:
         return json.loads(data)
@@ -202,31 +210,79 @@ def parse_json(data: bytes | str, *, source: str, expected: str) -> Any:
         raise JsonInputError(
             f"{source}: not valid JSON ({error.msg} at line {error.lineno}, column {error.colno}); expected {expected}"
         ) from None
-    except (ValueError, RecursionError) as error:  # an integer of > 4300 digits; nesting past Python's stack
-        raise JsonInputError(f"{source}: JSON that cannot be read ({error}); expected {expected}") from None
+    except ValueError as error:  # an integer of more digits than Python converts (4300 by default)
+        digits = sys.get_int_max_str_digits()
+        what = f"an integer of more than {digits} digits" if "digits" in str(error) else str(error)
+        raise JsonInputError(f"{source}: JSON that cannot be read ({what}); expected {expected}") from None
+    except RecursionError:  # nesting past Python's stack, with a raised depth limit
+        raise JsonInputError(f"{source}: JSON nested too deep for Python to read; expected {expected}") from None
 
 
-def _nesting_depth(text: str) -> int:
+#: Bytes of a JSON document scanned at once by :func:`_scan_json` (its temporary arrays then take ~15 MB).
+_SCAN_CHUNK = 1 << 20
+
+
+def _nesting_depth(text: str, *, chunk: int = _SCAN_CHUNK) -> int:
     """The deepest nesting of ``[`` and ``{`` outside strings, counted without parsing (vectorised)."""
+    return _scan_json(text, chunk=chunk)[0]
+
+
+def json_array_count(text: str, *, depth: int, chunk: int = _SCAN_CHUNK) -> int:
+    """How many arrays (``[`` outside strings) open at nesting `depth` of a JSON text, counted without parsing.
+
+    Parameters
+    ----------
+    text : str
+        The JSON text (checked by nothing else: of malformed text the count is of its brackets).
+    depth : int
+        1 for the top-level value, 2 for the values in it, ...; e.g. the
+        points ``[x, y]`` of a strokes file (a list of objects holding a
+        list of points) are the arrays at depth 4.
+    chunk : int
+        Bytes scanned at once.
+
+    Returns
+    -------
+    int
+    """
+    return _scan_json(text, count_at=depth, chunk=chunk)[1]
+
+
+def _scan_json(text: str, *, count_at: int | None = None, chunk: int = _SCAN_CHUNK) -> tuple[int, int]:
+    """``(deepest nesting, arrays opened at depth count_at)`` of a JSON text, outside strings.
+
+    Escape sequences (a backslash and the character after it) are dropped
+    first, so that every quote left opens or closes a string. The bytes are
+    then scanned in chunks of `chunk` (no temporary array larger than a few
+    times `chunk`), each carrying on the previous one's nesting level and
+    whether it ended inside a string.
+    """
+    if "\\" in text:
+        text = _ESCAPE.sub("", text)
     raw = np.frombuffer(text.encode("utf-8", "surrogatepass"), np.uint8)
-    if raw.size == 0:
-        return 0
-    # A quote is escaped when an odd run of backslashes stands before it.
-    backslash = raw == ord("\\")
-    run = _run_lengths_before(backslash)
-    quote = (raw == ord('"')) & (run % 2 == 0)
-    inside = (np.cumsum(quote) % 2 == 1) & ~quote  # between an opening quote and its closing one
-    opening = ((raw == ord("[")) | (raw == ord("{"))) & ~inside
-    closing = ((raw == ord("]")) | (raw == ord("}"))) & ~inside
-    level = np.cumsum(opening.astype(np.int64) - closing.astype(np.int64))
-    return int(level.max(initial=0))
+    chunk = max(1, int(chunk))
+    deepest = level = arrays = inside = 0
+    for start in range(0, raw.size, chunk):
+        kinds = np.take(_KINDS, raw[start:start + chunk])
+        kinds = kinds[np.flatnonzero(kinds)]  # the quotes and brackets, in order
+        if kinds.size == 0:
+            continue
+        # 1 from an opening quote up to (not including) its closing one
+        within = (np.cumsum(kinds == _QUOTE, dtype=np.uint8) & 1) ^ inside
+        inside = int(within[-1])
+        steps = np.take(_STEPS, kinds)
+        steps[within.view(bool)] = 0
+        levels = np.cumsum(steps, dtype=np.int64)
+        deepest = max(deepest, level + int(levels.max()))
+        if count_at is not None:
+            arrays += int(np.count_nonzero((kinds == _ARRAY) & (steps == 1) & (levels == count_at - level)))
+        level += int(levels[-1])
+    return deepest, arrays
 
 
-def _run_lengths_before(flags: np.ndarray) -> np.ndarray:
-    """For each position, how many consecutive True flags end just before it."""
-    index = np.arange(flags.size)
-    last_false = np.maximum.accumulate(np.where(~flags, index, -1))
-    ending = np.empty(flags.size, np.int64)
-    ending[0] = 0
-    ending[1:] = np.where(flags[:-1], index[:-1] - last_false[:-1], 0)
-    return ending
+_ESCAPE = re.compile(r"\\.", re.DOTALL)
+# The scan's kind of each byte (0: neither a bracket nor a quote), and the step of the nesting level of each kind.
+_ARRAY, _OBJECT, _CLOSE, _QUOTE = 1, 2, 3, 4
+_KINDS = np.zeros(256, np.uint8)
+_KINDS[[ord("["), ord("{"), ord("]"), ord("}"), ord('"')]] = [_ARRAY, _OBJECT, _CLOSE, _CLOSE, _QUOTE]
+_STEPS = np.array([0, 1, 1, -1, 0], np.int8)

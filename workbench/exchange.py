@@ -29,13 +29,17 @@ different one (unless ``--force``).
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import functools
 import io
 import json
+import os
 import re
 import time
+import warnings
 import zipfile
+import zlib
 from collections import Counter
 from datetime import datetime, timezone
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
@@ -50,21 +54,45 @@ from PIL import Image, UnidentifiedImageError
 
 from freepath.stereo import rectification_maps, rectify
 
+try:  # zipfile reads LZMA members only where Python was built with it
+    from lzma import LZMAError
+except ImportError:  # pragma: no cover - a Python without lzma
+    LZMAError = zlib.error
+
 from . import __version__
-from ._files import write_atomic
+from ._files import (
+    JsonInputError,
+    OutputExistsError,
+    OutputIsInputError,
+    check_output,
+    parse_json,
+    write_atomic,
+)
 from .annotations import (
     FREE,
     IGNORE,
     MAX_FRAME_INDEX,
     NOT_FREE,
     PROTECTED_STATUSES,
+    AnnotationConflictError,
     AnnotationStore,
     FrameRecord,
     FrameStatus,
     MaskFileError,
+    MaskKind,
+    write_conflict,
 )
 from .detect import session_calibration
 from .errors import UsageError, WorkbenchError
+from .limits import (
+    ZIP_RATIO_FLOOR_BYTES,
+    LimitExceededError,
+    check_image_bytes,
+    check_pixels,
+    max_pixels,
+    max_zip_member_bytes,
+    max_zip_ratio,
+)
 from .session import EncodedImage, SessionReader
 
 __all__ = [
@@ -161,10 +189,7 @@ class NothingToImportError(ExchangeError):
     exit_code = 1
 
 
-class OutputExistsError(ExchangeError):
-    """An output file exists and --overwrite was not given, or it cannot be written there."""
-
-    exit_code = 4
+# OutputExistsError (exit 4): an output exists and --overwrite was not given; that of every command, from _files.
 
 
 # --------------------------------------------------------------------------
@@ -368,7 +393,10 @@ def decode_rle(rle: object, *, shape: tuple[int, int] | None = None, where: str 
     ------
     ExchangeFormatError
         Not an RLE mapping (polygons included), a size other than `shape`,
-        bad counts, or counts that do not sum to H * W.
+        bad counts, or counts that do not sum to H * W (checked on the
+        counts as integers, before any pixel is allocated).
+    workbench.limits.LimitExceededError
+        A size of more pixels than :func:`workbench.limits.max_pixels`.
     """
     if not isinstance(rle, Mapping) or "counts" not in rle or "size" not in rle:
         kind = "a polygon list" if isinstance(rle, list) else repr(rle)[:60]
@@ -384,14 +412,28 @@ def decode_rle(rle: object, *, shape: tuple[int, int] | None = None, where: str 
         raise ExchangeFormatError(
             f"{where}: RLE size [{rows}, {cols}] differs from its image's [height, width] [{shape[0]}, {shape[1]}]"
         )
+    check_pixels(rows, cols, what=f"{where}: the RLE size")
+    total = rows * cols
     counts = rle["counts"]
     if isinstance(counts, list):
+        # As Python integers first: a count of 10**30 must be an error, not an overflow of int64.
+        if len(counts) > total + 1:
+            raise ExchangeFormatError(f"{where}: {len(counts)} run lengths, more than the {rows}x{cols} image can have")
         if not all(_is_int(v) and v >= 0 for v in counts):
             raise ExchangeFormatError(f"{where}: uncompressed 'counts' should be run lengths, integers >= 0")
+        longest = max(counts, default=0)
+        if longest > total:
+            raise ExchangeFormatError(
+                f"{where}: a run length of {_count_text(longest)} pixels is longer than the {rows}x{cols} image "
+                f"({total} pixels); the run lengths should add up to {total}"
+            )
         counts = np.asarray(counts, dtype=np.int64)
     else:
+        if isinstance(counts, str) and len(counts) > _MAX_RLE_CHARS * (total + 1):
+            raise ExchangeFormatError(
+                f"{where}: a compressed RLE string of {len(counts)} characters, more than the {rows}x{cols} image can have"
+            )
         counts = rle_counts_from_string(counts, where=f"{where}: counts")
-    total = rows * cols
     if counts.size and (counts.min() < 0 or counts.max() > total):
         raise ExchangeFormatError(f"{where}: a run length is negative or longer than the {rows}x{cols} image")
     if int(counts.sum()) != total:
@@ -400,6 +442,11 @@ def decode_rle(rle: object, *, shape: tuple[int, int] | None = None, where: str 
         )
     values = (np.arange(counts.size) % 2).astype(bool)
     return np.repeat(values, counts).reshape((rows, cols), order="F")
+
+
+def _count_text(value: int) -> str:
+    """An integer for a message: its digits, or its magnitude when it has more than 30 of them."""
+    return str(value) if value < 10**30 else f"about 10^{int(value.bit_length() * 0.30103)}"
 
 
 def _bbox_xywh(mask: np.ndarray) -> list[float]:
@@ -486,6 +533,9 @@ def read_coco(data: bytes, *, source: str = "the COCO file") -> list[IncomingFra
         Not UTF-8 JSON, missing or malformed fields, an unknown image or
         category, a used category of another name, two images of one frame.
         Loading a frame raises it for bad RLE and overlapping labels.
+    workbench.limits.LimitExceededError
+        JSON nested deeper than :func:`workbench.limits.max_json_depth`, an
+        image of more pixels than :func:`workbench.limits.max_pixels`.
     """
     document = _parse_json(data, source)
     categories = _coco_categories(_list(document, "categories", source), source)
@@ -553,14 +603,11 @@ class _CocoImage:
 
 
 def _parse_json(data: bytes, source: str) -> dict:
+    """The document, through the one bounded JSON reader (nesting depth, integer digits)."""
     try:
-        document = json.loads(data.decode("utf-8"))
-    except UnicodeDecodeError:
-        raise ExchangeFormatError(f"{source}: not UTF-8 text; expected a COCO JSON file") from None
-    except json.JSONDecodeError as error:
-        raise ExchangeFormatError(
-            f"{source}: not valid JSON ({error.msg} at line {error.lineno}, column {error.colno}); expected a COCO JSON file"
-        ) from None
+        document = parse_json(data, source=source, expected="a COCO JSON file")
+    except JsonInputError as error:
+        raise ExchangeFormatError(str(error)) from None
     if not isinstance(document, dict):
         raise ExchangeFormatError(f"{source}: expected a COCO JSON object with images, annotations and categories")
     return document
@@ -603,6 +650,7 @@ def _coco_image(entry: object, where: str, *, source: str) -> _CocoImage:
     width, height = entry.get("width"), entry.get("height")
     if not (_is_int(width) and _is_int(height) and width > 0 and height > 0):
         raise ExchangeFormatError(f"{where}: expected 'width' and 'height' in pixels > 0, got {width!r} and {height!r}")
+    check_pixels(height, width, what=where)  # before a mask of that size is allocated
     file_name = entry.get("file_name")
     label = f"image {entry['id']!r}" + (f" {file_name!r}" if isinstance(file_name, str) else "")
     index = _index_from_name(file_name, where) if isinstance(file_name, str) else None
@@ -709,18 +757,31 @@ def read_cvat(data: bytes, *, source: str = "the CVAT zip") -> CvatContents:
     case). A listed image without a class mask was not annotated in CVAT and
     is left out. The zip may hold its dataset in one folder.
 
+    Every member is checked before any is read: not encrypted, compressed
+    by a method zipfile reads, and not inflating beyond
+    :func:`workbench.limits.max_zip_member_bytes` (text members: 1/64 of it)
+    or by more than :func:`workbench.limits.max_zip_ratio` to one; each is
+    then read no further than the size its header declares.
+
     Raises
     ------
     ExchangeFormatError
-        Not a zip, no labelmap.txt or image list, a malformed labelmap, an
-        image name that is no frame index, a mask that is no PNG. Loading a
-        frame raises it for a colour no label of ours has.
+        Not a zip, an encrypted member or one of an unknown compression
+        method, a member that does not inflate to what its header says (bad
+        CRC, broken deflate data), no labelmap.txt or image list, a malformed
+        labelmap, an image name that is no frame index, a mask that is no
+        PNG. Loading a frame raises it for a colour no label of ours has.
+    workbench.limits.LimitExceededError
+        A member larger or more compressed than the limits allow, a mask of
+        more pixels than :func:`workbench.limits.max_pixels`.
     """
     try:
         archive = zipfile.ZipFile(io.BytesIO(data))
         members = {info.filename: info for info in archive.infolist() if not info.is_dir()}
-    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError) as error:
+    except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError) as error:
         raise ExchangeFormatError(f'{source}: not a zip file ({error}); expected a CVAT "Segmentation mask 1.1" export') from None
+    for info in members.values():
+        _check_member(info, source)
     root = _dataset_root(members, source)
     labelmap_name = f"{root}{LABELMAP_FILE}"
     if labelmap_name not in members:
@@ -745,6 +806,7 @@ def read_cvat(data: bytes, *, source: str = "the CVAT zip") -> CvatContents:
             unannotated.append(name)
             continue
         payload = _read_member(archive, member, source)
+        check_image_bytes(payload, what=f"{source}: {member}")  # the header's size, before any pixel is decoded
         shape = _png_shape(payload, f"{source}: {member}")
         frames.append(IncomingFrame(index=index, where=f"{source}: {member}", shape=shape,
                                     load=_ClassMask(payload, f"{source}: {member}", labelmap)))
@@ -765,11 +827,72 @@ def _dataset_root(members: Mapping[str, zipfile.ZipInfo], source: str) -> str:
     return roots.pop()
 
 
+#: Compression methods zipfile reads: stored, deflate, bzip2, LZMA (99, for one, is WinZip's AES encryption).
+_ZIP_METHODS = {zipfile.ZIP_STORED: "stored", zipfile.ZIP_DEFLATED: "deflate", zipfile.ZIP_BZIP2: "bzip2",
+                zipfile.ZIP_LZMA: "LZMA"}
+#: Text members (labelmap.txt, the image lists) may inflate to this fraction of a member's limit (16 MiB of 1 GiB).
+_TEXT_MEMBER_SHARE = 64
+
+
+def _is_text_member(name: str) -> bool:
+    return name.lower().endswith(".txt")
+
+
+def _member_limit(name: str) -> int:
+    """Bytes a member may inflate to: text members get 1/64 of :func:`max_zip_member_bytes`."""
+    limit = max_zip_member_bytes()
+    return limit // _TEXT_MEMBER_SHARE if _is_text_member(name) else limit
+
+
+def _megabytes(size: int) -> str:
+    """Bytes as MiB for a message: 1536, 16, 0.01."""
+    mib = size / (1 << 20)
+    return f"{mib:.0f}" if mib >= 100 else f"{mib:.3g}"
+
+
+def _check_member(info: zipfile.ZipInfo, source: str) -> None:
+    """Refuse, from its header alone, a member that is encrypted, of an unknown method, too large or too compressed."""
+    name = info.filename
+    if info.flag_bits & 0x1:
+        raise ExchangeFormatError(f"{source}: {name} is encrypted; expected an unencrypted CVAT export zip")
+    if info.compress_type not in _ZIP_METHODS:
+        aes = " (WinZip AES encryption)" if info.compress_type == 99 else ""
+        raise ExchangeFormatError(
+            f"{source}: {name} is compressed by method {info.compress_type}{aes}, which cannot be read; "
+            f"expected one of {', '.join(_ZIP_METHODS.values())} (CVAT writes deflate)"
+        )
+    limit = _member_limit(name)
+    if info.file_size > limit:
+        share = f" (a text member: 1/{_TEXT_MEMBER_SHARE} of the limit of a zip member)" if _is_text_member(name) else ""
+        raise LimitExceededError(
+            f"{source}: {name}'s uncompressed size{share}", _megabytes(info.file_size),
+            _megabytes(limit), unit="MiB", variable="WORKBENCH_MAX_ZIP_MEMBER_MB",
+        )
+    ratio_limit = max_zip_ratio()
+    if info.file_size > ZIP_RATIO_FLOOR_BYTES and info.file_size > ratio_limit * max(info.compress_size, 1):
+        ratio = info.file_size / max(info.compress_size, 1)
+        raise LimitExceededError(
+            f"{source}: {name} inflates from {info.compress_size} to {info.file_size} bytes, a compression ratio",
+            f"{ratio:.0f}", f"{ratio_limit:g}", unit="to 1", variable="WORKBENCH_MAX_ZIP_RATIO",
+        )
+
+
 def _read_member(archive: zipfile.ZipFile, name: str, source: str) -> bytes:
+    """A member's bytes, read no further than its header's size (checked by :func:`_check_member`)."""
+    info = archive.getinfo(name)
+    _check_member(info, source)
     try:
-        return archive.read(name)
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as error:
+        with archive.open(info) as member:
+            data = member.read(info.file_size + 1)  # zipfile stops at the declared size; this is the bound
+    except (zipfile.BadZipFile, zlib.error, LZMAError, OSError, ValueError, EOFError, NotImplementedError,
+            RuntimeError) as error:  # bad CRC-32, broken deflate data, an unknown method, a password needed
         raise ExchangeFormatError(f"{source}: {name} cannot be read from the zip ({error})") from None
+    if len(data) != info.file_size:
+        raise ExchangeFormatError(
+            f"{source}: {name} inflates to {len(data)}{'+' if len(data) > info.file_size else ''} bytes, "
+            f"not the {info.file_size} its header declares"
+        )
+    return data
 
 
 def _image_names(archive: zipfile.ZipFile, members, root: str, source: str) -> list[str]:
@@ -852,13 +975,32 @@ def _parse_color(text: str, where: str) -> tuple[int, int, int]:
 
 def _png_shape(data: bytes, where: str) -> tuple[int, int]:
     try:
-        with Image.open(io.BytesIO(data)) as image:
+        with _pillow_pixels(), Image.open(io.BytesIO(data)) as image:
             if image.format != "PNG":
                 raise ExchangeFormatError(f"{where}: a {image.format} image; expected a PNG mask")
             cols, rows = image.size
-    except (UnidentifiedImageError, OSError, SyntaxError) as error:
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as error:
         raise ExchangeFormatError(f"{where}: not a readable PNG ({error})") from None
     return rows, cols
+
+
+@contextlib.contextmanager
+def _pillow_pixels() -> Iterator[None]:
+    """Pillow's own decompression-bomb limit set to the workbench's, which the caller checked before.
+
+    Pillow refuses (``DecompressionBombError``) images of more than twice its
+    ``MAX_IMAGE_PIXELS`` (179 megapixels) and warns above it: with our limit
+    raised by ``WORKBENCH_MAX_MEGAPIXELS`` beyond that, a mask we accept
+    would still end in Pillow's error.
+    """
+    previous = Image.MAX_IMAGE_PIXELS
+    Image.MAX_IMAGE_PIXELS = max_pixels()
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            yield
+    finally:
+        Image.MAX_IMAGE_PIXELS = previous
 
 
 @dataclass(frozen=True)
@@ -870,14 +1012,15 @@ class _ClassMask:
     labelmap: _Labelmap
 
     def __call__(self) -> np.ndarray:
+        check_image_bytes(self.data, what=self.where)
         try:
-            with Image.open(io.BytesIO(self.data)) as image:
+            with _pillow_pixels(), Image.open(io.BytesIO(self.data)) as image:
                 image.load()
                 mode = image.mode
                 if mode in ("P", "PA", "RGBA", "LA"):
                     image = image.convert("RGB")  # a palette or alpha: the colours shown are what counts
                 pixels = np.array(image) if image.mode in ("RGB", "L") else None
-        except (UnidentifiedImageError, OSError, SyntaxError) as error:
+        except (UnidentifiedImageError, OSError, SyntaxError, ValueError, Image.DecompressionBombError) as error:
             raise ExchangeFormatError(f"{self.where}: not a readable PNG ({error})") from None
         if pixels is None:
             raise ExchangeFormatError(f"{self.where}: expected an RGB (or indexed) 8-bit PNG, got mode {mode!r}")
@@ -1013,14 +1156,17 @@ def import_frames(
     if twice:
         raise ExchangeFormatError(f"frames {twice[:_SHOWN]} come more than once; expected each frame once")
     records = {r.index: r for r in store.frames()}
+    params = dict(origin or {})
     to_write, unchanged, conflicts = [], [], []
     for frame in incoming:  # first pass: decode and compare all, write nothing
         mask = frame.mask()
         previous = records.get(frame.index)
-        if previous is None or previous.status not in PROTECTED_STATUSES or force:
-            to_write.append(frame)
-        elif _same_mask(store, frame.index, mask):
+        if previous is not None and previous.status in PROTECTED_STATUSES and not force and _same_mask(
+                store, frame.index, mask):
             unchanged.append(frame.index)
+        elif previous is None or force or write_conflict(
+                previous, status=status, kind=MaskKind.of(status, params, ()), mask_sha256="") is None:
+            to_write.append(frame)
         else:
             conflicts.append(previous)
     if conflicts:
@@ -1030,20 +1176,18 @@ def import_frames(
             f"{len(conflicts)} frames of {store.folder} hold a person's or imported mask that differs from the "
             f"incoming one: {shown}{more}. Nothing was written; pass --force to replace them"
         )
-    written = []
-    for frame in to_write:  # second pass: decode again (no mask kept in memory) and write
-        current = store.get(frame.index)
-        before = records.get(frame.index)
-        if (current is None) != (before is None) or (current is not None and current.history != before.history):
-            raise ImportConflictError(
-                f"frame {frame.index} of {store.folder} changed while importing (another process wrote it); "
-                f"frames {written[:_SHOWN]}{'...' if len(written) > _SHOWN else ''} were imported, the rest not: "
-                "run the import again"
-            )
-        store.write(frame.index, frame.mask(), status=status, capture_time_ns=int(times_ns[frame.index]),
-                    source_name=(sources or {}).get(frame.index), params=dict(origin or {}), force=force)
-        written.append(frame.index)
-    return ImportReport(written=tuple(written), unchanged=tuple(unchanged))
+    # One transaction: every frame or none, each at the version compared above (a frame another
+    # process changed meanwhile stops the whole import, and the store checks the protection rule again).
+    try:
+        with store.transaction() as txn:
+            for frame in to_write:
+                previous = records.get(frame.index)
+                txn.write(frame.index, frame.mask(), status=status, capture_time_ns=int(times_ns[frame.index]),
+                          source_name=(sources or {}).get(frame.index), params=params, force=force,
+                          expected_version=None if previous is None else previous.version)
+    except AnnotationConflictError as error:
+        raise ImportConflictError(f"{error}. Nothing was imported: run the import again") from None
+    return ImportReport(written=tuple(frame.index for frame in to_write), unchanged=tuple(unchanged))
 
 
 def _same_mask(store: AnnotationStore, index: int, mask: np.ndarray) -> bool:
@@ -1128,7 +1272,7 @@ def import_cvat(
 def _export(session: Path, output: Path, *, annotations: Path, status: str | None, images: Path | None,
             overwrite: bool, kind: str) -> None:
     suffix = ".json" if kind == "coco" else ".zip"
-    _check_output(output, suffix=suffix, overwrite=overwrite)
+    check_output(output, overwrite=overwrite, suffixes=(suffix,), inputs=(session,))
     statuses = _parse_statuses(status)
     reader = SessionReader(session)
     store = AnnotationStore.for_session(annotations, session)
@@ -1139,6 +1283,7 @@ def _export(session: Path, output: Path, *, annotations: Path, status: str | Non
     shape = None if reader.info is None else reader.info.image_shape
     frames = [_export_frame(store, record, shape) for record in records]
     if images is not None:
+        _check_images_folder(images, store.folder, session=session, overwrite=overwrite)
         _write_images(reader, [r.index for r in records], images, overwrite=overwrite)
     if kind == "coco":
         payload = (json.dumps(coco_document(frames, session_stem=store.session_stem), indent=1) + "\n").encode("utf-8")
@@ -1158,18 +1303,26 @@ def _export_frame(store: AnnotationStore, record: FrameRecord, shape: tuple[int,
     return ExportFrame(index=record.index, mask=mask, capture_time_ns=record.capture_time_ns, status=record.status)
 
 
-def _check_output(path: Path, *, suffix: str, overwrite: bool, option: str = "-o/--output") -> None:
-    """Refuse, before any work, another suffix, a folder, an existing file (unless `overwrite`); make the folder."""
-    if path.suffix.lower() != suffix:
-        raise UsageError(option, f"a file name ending in {suffix}", str(path))
-    if path.is_dir():
-        raise OutputExistsError(f"cannot write {path}: it is a folder")
-    if path.exists() and not overwrite:
-        raise OutputExistsError(f"{path} exists; pass --overwrite to replace it")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise OutputExistsError(f"cannot write {path}: its folder cannot be made ({error.strerror or error})") from None
+def _check_images_folder(folder: Path, store_folder: Path, *, session: Path, overwrite: bool) -> Path:
+    """Check ``--images DIR`` before anything is written; make it if missing.
+
+    DIR is never the session's store folder or a folder in it (the store's
+    mask PNGs have the images' names), nor in any other annotation store,
+    even with `overwrite` (:func:`workbench._files.check_output`).
+
+    Raises
+    ------
+    workbench._files.OutputIsInputError
+    workbench._files.OutputError
+        DIR is a file, or cannot be made.
+    """
+    here, store = Path(os.path.realpath(folder)), Path(os.path.realpath(store_folder))
+    if here == store or store in here.parents:
+        raise OutputIsInputError(
+            f"--images {folder} is the annotation store {store_folder} of {session} (or a folder in it), whose mask "
+            "PNGs are the inputs of this export; choose another folder, nothing was written"
+        )
+    return check_output(folder, overwrite=overwrite, option="--images", inputs=(session,), folder=True)
 
 
 def _parse_statuses(text: str | None) -> frozenset[FrameStatus] | None:
@@ -1186,14 +1339,19 @@ def _parse_statuses(text: str | None) -> frozenset[FrameStatus] | None:
 
 
 def _write_images(reader: SessionReader, indices: Sequence[int], folder: Path, *, overwrite: bool) -> None:
-    """Each frame's rectified left image (the image its mask is on) as ``folder/NNNNNN.png``."""
-    if folder.exists() and not folder.is_dir():
-        raise OutputExistsError(f"--images {folder}: not a folder")
+    """Each frame's rectified left image (the image its mask is on) as ``folder/NNNNNN.png``.
+
+    `folder` was checked by :func:`_check_images_folder`; an existing image
+    is replaced only with `overwrite`, and never when it is an input (the
+    session, or a file of an annotation store through a link).
+    """
     paths = {index: folder / f"{frame_name(index)}.png" for index in indices}
-    existing = [str(p) for p in paths.values() if p.exists()]
+    existing = [p for p in paths.values() if p.exists()]
     if existing and not overwrite:
-        shown = ", ".join(existing[:_SHOWN]) + (" ..." if len(existing) > _SHOWN else "")
-        raise OutputExistsError(f"{shown} exist; pass --overwrite to replace them")
+        more = f" (and {len(existing) - 1} more of the images)" if len(existing) > 1 else ""
+        raise OutputExistsError(f"{existing[0]}{more}", option="--images")
+    for path in existing:
+        check_output(path, overwrite=True, option="--images", inputs=(reader.path,))
     present = {frame.index for frame in reader.frames(decode=False)}  # check all before writing one
     missing = [i for i in indices if i not in present]
     if missing:

@@ -21,6 +21,7 @@ from freepath.stereo import StereoCalibration
 from .annotations import AnnotationStore, FrameStatus, session_stem
 from .calibration_file import calibration_from_projections, read_calibration
 from .errors import WorkbenchError
+from .limits import check_image_bytes
 from .session import EncodedImage, ImageFormat, SessionInfo, SessionWriter
 
 IMAGE_SUFFIXES = {".png": ImageFormat.PNG, ".jpg": ImageFormat.JPEG, ".jpeg": ImageFormat.JPEG}
@@ -74,14 +75,19 @@ def kitti(
             left, right = _encoded(frame.left, shape), _encoded(frame.right, shape)
             time_ns = index * period_ns
             writer.write_frame(index, left, right, left_time_ns=time_ns, right_time_ns=time_ns, source_name=frame.name)
-    # Annotations only once the session is complete, so none point at a session that failed.
+    # Annotations only once the session is complete, so none point at a session that failed; all in one
+    # transaction, bound to the new session (with --overwrite, the session it replaces gives up the folder).
     n_truth = 0
-    for index, frame in enumerate(frames):
-        if store is not None and frame.ground_truth is not None:
-            labels = _labels(frame.ground_truth, shape)
-            store.write(index, labels, status=FrameStatus.IMPORTED, capture_time_ns=index * period_ns,
-                        source_name=frame.name, force=overwrite)
-            n_truth += 1
+    if store is not None:
+        store = AnnotationStore.for_session(annotations, output)
+        if overwrite:
+            store.rebind()
+        with store.transaction() as txn:
+            for index, frame in enumerate(frames):
+                if frame.ground_truth is not None:
+                    txn.write(index, _labels(frame.ground_truth, shape), status=FrameStatus.IMPORTED,
+                              capture_time_ns=index * period_ns, source_name=frame.name, force=overwrite)
+                    n_truth += 1
     typer.echo(f"{output}: {len(frames)} frames of {shape[1]}x{shape[0]}{note}")
     if store is not None:
         typer.echo(f"{store.folder}: {n_truth} ground-truth masks imported")
@@ -136,6 +142,7 @@ def _same_rig(frames: list[_KittiFrame], shape, *, explicit_calibration: bool) -
 
 
 def _image_shape(path: Path) -> tuple[int, int]:
+    check_image_bytes(path, what=str(path))  # the header's size, before a decoder allocates it
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise LayoutError(f"{path}: not a readable PNG or JPEG image")
@@ -145,6 +152,7 @@ def _image_shape(path: Path) -> tuple[int, int]:
 def _encoded(path: Path, shape: tuple[int, int]) -> EncodedImage:
     """The file's bytes as they are (no re-encoding), after checking they decode to `shape`."""
     data = path.read_bytes()
+    check_image_bytes(data, what=str(path))
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise LayoutError(f"{path}: not a readable PNG or JPEG image")
@@ -155,6 +163,7 @@ def _encoded(path: Path, shape: tuple[int, int]) -> EncodedImage:
 
 def _labels(path: Path, shape: tuple[int, int]) -> np.ndarray:
     """KITTI road ground truth (BGR): magenta = road, red = valid non-road, black = don't care."""
+    check_image_bytes(path, what=str(path))
     truth = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if truth is None or truth.shape[:2] != shape:
         found = "unreadable" if truth is None else f"{truth.shape[1]}x{truth.shape[0]}"

@@ -51,7 +51,7 @@ class LimitExceededError(WorkbenchError):
     exit_code = 3
 
     def __init__(self, what: str, value: object, limit: object, *, unit: str, variable: str) -> None:
-        self.what, self.value, self.limit, self.variable = what, value, limit, variable
+        self.what, self.value, self.limit, self.unit, self.variable = what, value, limit, unit, variable
         super().__init__(
             f"{what}: {value} {unit}, more than the limit of {limit} {unit}; "
             f"if the input is genuine, raise the limit with the environment variable {variable}"
@@ -73,8 +73,9 @@ class _Limit:
             value = float(text)
         except ValueError:
             raise WorkbenchError(f"{self.variable}: expected a positive number, got {text!r}") from None
-        if not (math.isfinite(value) and value > 0):
-            raise WorkbenchError(f"{self.variable}: expected a positive number, got {text!r}")
+        if not (math.isfinite(value) and value > 0) or (self.integer and value < 1):
+            kind = "a whole number >= 1" if self.integer else "a positive number"
+            raise WorkbenchError(f"{self.variable}: expected {kind}, got {text!r}")
         return int(value) if self.integer else value
 
 

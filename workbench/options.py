@@ -13,14 +13,26 @@ from freepath.stereo import Matcher
 from freepath.temporal import TemporalParams
 
 from .errors import UsageError
+from .limits import check_pixels
 
 
 def parse_size(text: str, *, option: str = "--size") -> tuple[int, int]:
-    """``"640x480"`` (columns x rows, as cameras state it) to ``(rows, cols)``."""
-    match = re.fullmatch(r"\s*(\d+)\s*[xX]\s*(\d+)\s*", text)
+    """``"640x480"`` (columns x rows, as cameras state it) to ``(rows, cols)``.
+
+    Raises
+    ------
+    UsageError
+        Not COLSxROWS of positive integers.
+    workbench.limits.LimitExceededError
+        More pixels than :func:`workbench.limits.max_pixels` (64 megapixels
+        unless ``WORKBENCH_MAX_MEGAPIXELS`` says more).
+    """
+    match = re.fullmatch(r"\s*(\d{1,18})\s*[xX]\s*(\d{1,18})\s*", text)  # 18 digits: no int() of thousands
     if not match or int(match[1]) == 0 or int(match[2]) == 0:
         raise UsageError(option, "COLSxROWS in pixels, e.g. 640x480", text)
-    return int(match[2]), int(match[1])
+    rows, cols = int(match[2]), int(match[1])
+    check_pixels(rows, cols, what=option)
+    return rows, cols
 
 
 def parse_methods(text: str, *, option: str = "--methods") -> tuple[str, ...]:

@@ -31,7 +31,7 @@ from pathlib import Path
 
 from freepath.errors import InvalidParameterError
 
-from ._files import write_atomic
+from ._files import JsonInputError, parse_json, write_atomic
 from .errors import WorkbenchError
 
 if typing.TYPE_CHECKING:
@@ -113,19 +113,22 @@ def read_params_file(path: str | os.PathLike, *, rig: RigParams | None = None) -
     Raises
     ------
     ParamsFileError
-        Not JSON, not version 1, an unknown method or field (the message
-        lists the valid ones), a value of the wrong type; values the
+        Not JSON (or an integer of more digits than Python reads), not
+        version 1, an unknown method or field (the message lists the valid
+        ones), a value of the wrong type; values the
         settings refuse are reported by :meth:`ParamsFile.apply`, which is
         called here once to check them.
     OSError
         The file cannot be read.
+    workbench.limits.LimitExceededError
+        JSON nested deeper than :func:`workbench.limits.max_json_depth`.
     """
     path = Path(path)
     text = path.read_bytes()
     try:
-        document = json.loads(text.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise ParamsFileError(f"{path} is not a JSON parameter file ({error}); see docs/tune.md") from None
+        document = parse_json(text, source=str(path), expected="a JSON parameter file (see docs/tune.md)")
+    except JsonInputError as error:
+        raise ParamsFileError(str(error)) from None
     parsed = parse_params(document, source=str(path))
     if rig is not None:
         parsed.apply(rig)  # values the dataclasses refuse, reported now

@@ -49,6 +49,7 @@ from freepath import synthetic
 from freepath.stereo import StereoCalibration
 
 from .errors import UsageError, WorkbenchError
+from .limits import check_image_bytes, check_pixels
 from .session import EncodedImage, ImageFormat
 
 __all__ = [
@@ -598,7 +599,7 @@ def _natural_key(path: Path) -> list:
 
 def _encoded_shape(data: bytes) -> tuple[ImageFormat, tuple[int, int]] | None:
     """Format and (rows, cols) from a JPEG or PNG header, or None for anything else."""
-    if data.startswith(_PNG_SIGNATURE) and data[12:16] == b"IHDR":
+    if data.startswith(_PNG_SIGNATURE) and data[12:16] == b"IHDR" and len(data) >= 24:
         cols, rows = struct.unpack(">II", data[16:24])
         return ImageFormat.PNG, (rows, cols)
     if not data.startswith(_JPEG_SOI):
@@ -668,15 +669,21 @@ class ImageFolderSource(StereoSource):
         return files
 
     def _read(self, path: Path, shape: tuple[int, int] | None):
-        """The file as an EncodedImage (JPEG, PNG) or decoded array; checks its size against `shape`."""
+        """The file as an EncodedImage (JPEG, PNG) or decoded array; checks its size against `shape`.
+
+        The size its header states is held to :func:`workbench.limits.max_pixels`
+        before anything is decoded (or stored, for JPEG and PNG).
+        """
         data = path.read_bytes()
         header = _encoded_shape(data)
         if header is not None:
             image_format, image_shape = header
+            check_pixels(*image_shape, what=str(path))
             image = EncodedImage(data, image_format)
         elif path.suffix.lower() in {".jpg", ".jpeg", ".png"}:
             raise SourceError(f"{path} is not a {path.suffix[1:].upper()} image (its header does not parse)")
         else:
+            check_image_bytes(data, what=str(path))
             image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_ANYCOLOR)
             if image is None:
                 raise SourceError(f"{path} is not an image OpenCV can read")

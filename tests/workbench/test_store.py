@@ -26,7 +26,6 @@ from typer.testing import CliRunner
 
 from workbench import annotations as store_module
 from workbench.annotations import (
-    ANY_VERSION,
     AnnotationConflictError,
     AnnotationPathError,
     AnnotationStore,
@@ -151,7 +150,7 @@ def test_the_protection_rule_is_checked_by_the_store(store, current, incoming, a
     status, params, strokes = current
     store.write(0, _mask(0), status=status, capture_time_ns=0, params=params, strokes=strokes)
     status, params, strokes = incoming
-    write = lambda **force: store.write(0, _mask(1), status=status, capture_time_ns=0, params=params,  # noqa: E731
+    write = lambda **force: store.write(0, _mask(1), status=status, capture_time_ns=0, params=params,
                                         strokes=strokes, **force)
     if allowed:
         write()
@@ -304,11 +303,10 @@ def _fill(folder: Path, leave_bytes: int) -> Path:
     """Fill the file system of `folder` until about `leave_bytes` remain."""
     filler = folder / "filler"
     free = shutil.disk_usage(folder).free
-    with open(filler, "wb") as file:
-        with contextlib.suppress(OSError):
-            file.write(b"\0" * max(0, free - leave_bytes))
-            file.flush()
-            os.fsync(file.fileno())
+    with open(filler, "wb") as file, contextlib.suppress(OSError):
+        file.write(b"\0" * max(0, free - leave_bytes))
+        file.flush()
+        os.fsync(file.fileno())
     return filler
 
 
