@@ -26,7 +26,8 @@ from rich.console import Console
 from freepath.stereo import StereoCalibration
 
 from ._chessboard import Board, StereoFit, calibrate_stereo, find_corners, same_order
-from .calibration_file import CalibrationFileExistsError, write_calibration
+from ._files import check_output
+from .calibration_file import CalibrationFileExistsError, check_calibration, write_calibration
 from .errors import UsageError, WorkbenchError
 from .session import SessionReader
 
@@ -100,7 +101,7 @@ def calibrate(
     and the focal lengths.
     """
     target = Board(*parse_board(board), square=_checked_square(square))
-    _check_output(output, overwrite=overwrite)
+    _check_output(output, overwrite=overwrite, inputs=_input_files(input_path, left_glob, right_glob))
     views = _views(input_path, left_glob=left_glob, right_glob=right_glob, every=every)
     found = _find_boards(views, target)
     used = len(found.left_points)
@@ -117,6 +118,7 @@ def calibrate(
     calibration = StereoCalibration(
         K1=fit.K1, D1=fit.D1, K2=fit.K2, D2=fit.D2, R=fit.R, T=fit.T, image_shape=found.image_shape
     )
+    check_calibration(calibration, source=f"the calibration of {input_path}")  # a fit the pipeline cannot use
     written = write_calibration(output, calibration, rms_px=fit.rms_px, overwrite=overwrite)
     for line in _summary(fit, calibration, target, used=used, skipped=found.skipped):
         typer.echo(line)
@@ -183,14 +185,27 @@ def _checked_square(square: float) -> float:
     return float(square)
 
 
-def _check_output(output: Path, *, overwrite: bool) -> None:
-    """Refuse before any work, not after it, when the file cannot be written."""
+def _check_output(output: Path, *, overwrite: bool, inputs: tuple[Path, ...] = ()) -> None:
+    """Refuse before any work, not after it, when the file cannot be written: it exists (unless
+    `overwrite`), is a folder or in a missing one, is one of the `inputs` (even with `overwrite`) or
+    lies inside an annotation store."""
     if output.exists() and not overwrite:
         raise CalibrationFileExistsError(output)
     if output.is_dir():
         raise CalibrationInputError(f"-o {output}: is a folder; expected the calibration file to write, e.g. calib.yml")
     if not output.parent.is_dir():
         raise CalibrationInputError(f"-o {output}: the folder {output.parent} does not exist")
+    check_output(output, overwrite=overwrite, inputs=inputs)
+
+
+def _input_files(input_path: Path, left_glob: str, right_glob: str) -> tuple[Path, ...]:
+    """INPUT and, for a folder, the files its globs name: what the output must not replace."""
+    if not input_path.is_dir():
+        return (input_path,)
+    try:
+        return (input_path, *input_path.glob(left_glob), *input_path.glob(right_glob))
+    except ValueError:  # a pattern glob refuses: find_image_pairs says so
+        return (input_path,)
 
 
 # --------------------------------------------------------------------------

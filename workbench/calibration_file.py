@@ -20,10 +20,17 @@ key                       content
 ``R1, R2, P1, P2, Q`` are written always; when a file has none of them they
 are computed from the rest (``cv2.stereoRectify``, see
 :class:`freepath.stereo.StereoCalibration`).
+
+Every calibration that is read (a file, a session's attachment) or written is
+checked by :func:`check_calibration`: finite matrices, positive focal
+lengths, proper rotations, a non-zero baseline, distortion coefficients
+within :data:`MAX_DISTORTION`, and a rectification that OpenCV computes and
+that keeps a reasonable part of each image (:data:`MIN_RECTIFIED_SHARE`).
 """
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -44,6 +51,7 @@ __all__ = [
     "calibration_from_projections",
     "calibration_from_yaml",
     "calibration_to_yaml",
+    "check_calibration",
     "read_calibration",
     "write_calibration",
 ]
@@ -54,6 +62,25 @@ _EXPECTED = (
     "an OpenCV YAML stereo calibration with the matrices K1, D1, K2, D2, R, T (and R1, R2, P1, P2, Q), "
     "image_width, image_height and optionally rms"
 )
+
+#: Largest magnitude accepted for a distortion coefficient. OpenCV's models are polynomials (and, in the
+#: rational model, a ratio of polynomials) in the normalised image radius r^2, which is at most a few units
+#: inside a camera's field of view: fits of real lenses, wide-angle rational-model fits with cancelling
+#: numerator and denominator included, stay within a few tens. 1e3 leaves a wide margin; a larger
+#: coefficient only comes from a broken file or fit (1e300 overflows the maps, making every mask 0 % free).
+#: What stays within the bound is still judged by the rectification it gives (MIN_RECTIFIED_SHARE).
+MAX_DISTORTION = 1e3
+#: Tolerance of a rotation: max |R^T R - I| and |det R - 1|. Loose enough for matrices written with 6
+#: significant digits (errors ~1e-6), tight enough to refuse any shear or scale that matters (~0.006 deg).
+ROTATION_TOLERANCE = 1e-4
+#: Share of each rectified image that must come from inside its camera's image, and share of the camera's
+#: image that the rectified one must span (bounding box). OpenCV's own rectification (alpha = 0) keeps all
+#: of the first and nearly all of the second, alpha = 1 still most of both; below a tenth the detectors
+#: would see mostly border, or a zoom into a few pixels of the camera's image.
+MIN_RECTIFIED_SHARE = 0.1
+# The rectification maps are checked on a grid of at most this many points along the longer side
+# (exactly the full maps' values at those pixels), so that a large image costs no more than a small one.
+_CHECK_GRID = 640
 
 
 class CalibrationFileError(WorkbenchError):
@@ -159,7 +186,8 @@ def calibration_from_yaml(text: str, *, source: str = "<text>") -> CalibrationFi
     ------
     CalibrationFileError
         The text is not OpenCV FileStorage, a key is missing or its value is
-        not a valid matrix or size.
+        not a valid matrix or size, or the calibration fails
+        :func:`check_calibration`.
     """
     storage = _open_storage(text, source)
     try:
@@ -175,12 +203,17 @@ def calibration_from_yaml(text: str, *, source: str = "<text>") -> CalibrationFi
         rms_px = _read_rms(storage, source)
     finally:
         storage.release()
+    for key in ("D1", "D2"):  # before cv2.stereoRectify sees them (a file without R1, R2, P1, P2, Q)
+        _check_distortion(key, matrices[key], source)
     try:
         calibration = StereoCalibration(image_shape=shape, **matrices)
     except FreepathError as error:
         key = getattr(error, "argument", None) or getattr(error, "name", "calibration")
         raise CalibrationFileError(source, f"bad key {key!r}: {error}") from None
-    return CalibrationFile(calibration=calibration, rms_px=rms_px)
+    except cv2.error as error:
+        problem = f"the rectification (cv2.stereoRectify) of K1, D1, K2, D2, R, T failed: {_cv_message(error)}"
+        raise CalibrationFileError(source, problem) from None
+    return CalibrationFile(calibration=check_calibration(calibration, source=source), rms_px=rms_px)
 
 
 def _open_storage(text: str, source: str) -> cv2.FileStorage:
@@ -232,6 +265,163 @@ def _read_rms(storage: cv2.FileStorage, source: str) -> float | None:
     return float(node.real())
 
 
+# --------------------------------------------------------------------------
+# The check every calibration passes where it enters
+# --------------------------------------------------------------------------
+
+
+def check_calibration(calibration: StereoCalibration, *, source: str) -> StereoCalibration:
+    """Check that a stereo calibration is one the pipeline can use, before any work; return it unchanged.
+
+    Applied wherever a calibration enters: a file read (:func:`read_calibration`,
+    every ``--calibration``), a session's calibration attachment
+    (:func:`calibration_from_yaml`), :func:`write_calibration`, and by the
+    commands that put a calibration into a session (``record``, ``import``).
+
+    Parameters
+    ----------
+    calibration : StereoCalibration
+        The rig, with its rectification (R1, R2, P1, P2, Q).
+    source : str
+        Where it came from (a file, a session's attachment), for messages.
+
+    Returns
+    -------
+    StereoCalibration
+        `calibration` itself.
+
+    Raises
+    ------
+    CalibrationFileError
+        Naming the field, what was expected and the value received (exit 3):
+        a matrix that is not finite; a camera matrix K1, K2 or the camera part
+        of P1, P2 without positive focal lengths; a distortion coefficient
+        beyond ``±MAX_DISTORTION``; R, R1 or R2 not a proper rotation within
+        :data:`ROTATION_TOLERANCE`; a zero baseline T; a rectification that
+        ``cv2.initUndistortRectifyMap`` refuses, or whose maps keep less than
+        :data:`MIN_RECTIFIED_SHARE` of an image.
+    TypeError
+        `calibration` is not a StereoCalibration.
+
+    Notes
+    -----
+    The maps are computed as :func:`freepath.stereo.rectification_maps`
+    computes them (the same K, D, R1/R2, P1/P2), as float maps on a grid of
+    at most ``_CHECK_GRID`` points along the longer side: their values are
+    exactly those of the full maps at the grid's pixels.
+    """
+    if not isinstance(calibration, StereoCalibration):
+        raise TypeError(f"calibration: expected a StereoCalibration, got {type(calibration).__name__}")
+    for key in MATRIX_KEYS + RECTIFICATION_KEYS:
+        _check_finite(key, np.asarray(getattr(calibration, key), dtype=np.float64), source)
+    for key in ("K1", "K2"):
+        _check_camera(key, getattr(calibration, key), source)
+    for key in ("D1", "D2"):
+        _check_distortion(key, getattr(calibration, key), source)
+    for key in ("R", "R1", "R2"):
+        _check_rotation(key, getattr(calibration, key), source)
+    baseline = float(np.linalg.norm(calibration.T))
+    if not (math.isfinite(baseline) and baseline > 0):
+        raise CalibrationFileError(
+            source, f"bad key 'T': expected a non-zero translation (the baseline), got {_shown(calibration.T)}"
+        )
+    for key in ("P1", "P2"):
+        _check_camera(key, getattr(calibration, key), source)
+    _check_rectification(calibration, "left", ("K1", "D1", "R1", "P1"), source)
+    _check_rectification(calibration, "right", ("K2", "D2", "R2", "P2"), source)
+    return calibration
+
+
+def _shown(value: np.ndarray) -> str:
+    """A matrix on one line, 6 significant digits."""
+    text = np.array2string(np.asarray(value, dtype=np.float64), precision=6, separator=", ", max_line_width=10_000)
+    return " ".join(text.split())
+
+
+def _check_finite(key: str, matrix: np.ndarray, source: str) -> None:
+    bad = int(np.count_nonzero(~np.isfinite(matrix)))
+    if bad:
+        raise CalibrationFileError(
+            source, f"bad key {key!r}: expected finite values, got {bad} NaN or infinite value(s): {_shown(matrix)}"
+        )
+
+
+def _check_camera(key: str, matrix: np.ndarray, source: str) -> None:
+    """K (3, 3) or P (3, 4): positive focal lengths and the last row (0, 0, 1) of a pinhole camera."""
+    matrix = np.asarray(matrix, dtype=np.float64)
+    fx, fy = matrix[0, 0], matrix[1, 1]
+    if not (fx > 0 and fy > 0 and np.allclose(matrix[2, :3], (0.0, 0.0, 1.0), rtol=0.0, atol=1e-9)):
+        form = "[[fx, s, cx], [0, fy, cy], [0, 0, 1]]" if matrix.shape[1] == 3 else "[[fx, 0, cx, tx], [0, fy, cy, ty], [0, 0, 1, 0]]"
+        raise CalibrationFileError(
+            source, f"bad key {key!r}: expected a camera matrix {form} with focal lengths fx, fy > 0 px, "
+            f"got fx = {fx:.6g}, fy = {fy:.6g}: {_shown(matrix)}"
+        )
+
+
+def _check_distortion(key: str, coefficients: np.ndarray, source: str) -> None:
+    values = np.asarray(coefficients, dtype=np.float64).reshape(-1)
+    _check_finite(key, values, source)
+    beyond = np.flatnonzero(np.abs(values) > MAX_DISTORTION)
+    if beyond.size:
+        first = int(beyond[0])
+        raise CalibrationFileError(
+            source, f"bad key {key!r}: expected distortion coefficients within ±{MAX_DISTORTION:g} (OpenCV's order "
+            f"k1, k2, p1, p2, k3, ...), got coefficient {first} = {values[first]:.6g}: {_shown(values)}"
+        )
+
+
+def _check_rotation(key: str, matrix: np.ndarray, source: str) -> None:
+    matrix = np.asarray(matrix, dtype=np.float64)
+    error = float(np.max(np.abs(matrix.T @ matrix - np.eye(3))))
+    det = float(np.linalg.det(matrix))
+    if not (error <= ROTATION_TOLERANCE and abs(det - 1.0) <= ROTATION_TOLERANCE):
+        raise CalibrationFileError(
+            source, f"bad key {key!r}: expected a proper rotation (R^T R = I and det = +1, within "
+            f"{ROTATION_TOLERANCE:g}), got det {det:.6g} and max |R^T R - I| = {error:.3g}: {_shown(matrix)}"
+        )
+
+
+def _check_rectification(calibration: StereoCalibration, side: str, keys: tuple[str, ...], source: str) -> None:
+    """The rectification maps of one camera: OpenCV computes them, and they keep a reasonable part of its image."""
+    camera, distortion, rotation, projection = (np.asarray(getattr(calibration, k), dtype=np.float64) for k in keys)
+    rows, cols = calibration.image_shape
+    step = max(1, math.ceil(max(rows, cols) / _CHECK_GRID))
+    grid = (-(-cols // step), -(-rows // step))  # (width, height)
+    scaled = np.diag([1.0 / step, 1.0 / step, 1.0]) @ projection[:, :3]  # grid point (j, i) = pixel (j*step, i*step)
+    named = ", ".join(keys)
+    try:
+        with np.errstate(all="ignore"):
+            map_x, map_y = cv2.initUndistortRectifyMap(camera, distortion, rotation, scaled, grid, cv2.CV_32FC1)
+    except cv2.error as error:
+        raise CalibrationFileError(
+            source, f"the rectification of the {side} camera ({named}) cannot be computed: {_cv_message(error)}"
+        ) from None
+    inside = np.isfinite(map_x) & np.isfinite(map_y)
+    inside &= (map_x >= 0) & (map_x <= cols - 1) & (map_y >= 0) & (map_y <= rows - 1)
+    kept = float(np.count_nonzero(inside)) / inside.size
+    if kept < MIN_RECTIFIED_SHARE:
+        raise CalibrationFileError(
+            source, f"bad rectification of the {side} camera ({named}): expected at least {MIN_RECTIFIED_SHARE:.0%} "
+            f"of the rectified image to come from inside the camera's {cols}x{rows} image, got {kept * 100:.2g}%; "
+            f"check {keys[1]} = {_shown(distortion)} and {keys[3]} = {_shown(projection)}"
+        )
+    xs, ys = map_x[inside], map_y[inside]
+    spanned = float((xs.max() - xs.min() + 1.0) * (ys.max() - ys.min() + 1.0)) / (cols * rows)
+    if spanned < MIN_RECTIFIED_SHARE:
+        raise CalibrationFileError(
+            source, f"bad rectification of the {side} camera ({named}): expected the rectified image to span at "
+            f"least {MIN_RECTIFIED_SHARE:.0%} of the camera's {cols}x{rows} image, got {spanned * 100:.2g}% (a zoom into a "
+            f"few of its pixels); check {keys[1]} = {_shown(distortion)} and {keys[3]} = {_shown(projection)}"
+        )
+
+
+def _cv_message(error: cv2.error) -> str:
+    """OpenCV's own reason, without its file and line."""
+    text = str(error).strip()
+    reason = text.rsplit("error: ", 1)[-1]
+    return " ".join(reason.split())
+
+
 def write_calibration(
     path: str | os.PathLike,
     calibration: StereoCalibration,
@@ -264,12 +454,15 @@ def write_calibration(
     ------
     CalibrationFileExistsError
         `path` exists and `overwrite` is False.
+    CalibrationFileError
+        The calibration fails :func:`check_calibration`.
     OSError
         The folder cannot be written.
     """
     path = Path(path)
     if path.exists() and not overwrite:
         raise CalibrationFileExistsError(path)
+    check_calibration(calibration, source=str(path))  # what is written can be read back
     text = calibration_to_yaml(calibration, rms_px=rms_px)
     write_atomic(path, text.encode("utf-8"))
     return path

@@ -42,7 +42,8 @@ from freepath.stereo import Matcher, StereoParams, rectification_maps
 from freepath.temporal import TemporalParams
 
 from . import detect as detect_module
-from ._files import write_atomic
+from . import _files
+from ._files import check_output, write_atomic
 from .annotations import AnnotationStore, FrameStatus
 from .detect import EmptySessionError, Pipeline, Tracker, calibration_rig_params, run_detector
 from .errors import UsageError, WorkbenchError
@@ -88,13 +89,8 @@ class MissingFrameError(WorkbenchError):
     exit_code = 3
 
 
-class OutputExistsError(WorkbenchError):
-    """An output file exists and --overwrite was not given."""
-
-    exit_code = 4
-
-    def __init__(self, path: Path) -> None:
-        super().__init__(f"{path} exists; pass --overwrite to replace it")
+class OutputExistsError(_files.OutputExistsError):
+    """An output file exists and --overwrite was not given (kept for importers: :func:`workbench._files.check_output` raises its base)."""
 
 
 # --------------------------------------------------------------------------
@@ -243,10 +239,6 @@ def compare(
     specs = parse_method_specs(methods)
     check_camera_height(camera_height_m)
     smoothing = temporal_params(temporal)
-    output = check_recording_path(output, overwrite=overwrite)
-    for path in (json_path, csv_path):
-        if path is not None and path.exists() and not overwrite:
-            raise OutputExistsError(path)
     settings = Settings(
         specs=specs, matcher=matcher, num_disparities=num_disparities, camera_height_m=camera_height_m,
         calibration_path=None if calibration is None else str(calibration), annotations_root=str(annotations),
@@ -254,6 +246,14 @@ def compare(
     )
     statuses = TRUTH_STATUSES + ((FrameStatus.PROPOSED,) if include_proposals else ())
     planned, stems = _plan(sessions, settings, statuses)
+    # The inputs checked first (above, cheap), then every output, before any frame is scored: none may be
+    # an input or lie in an annotation store, even with --overwrite; a missing folder of --json/--csv is made.
+    inputs = (*sessions, calibration, params_path)
+    output = check_recording_path(output, overwrite=overwrite, inputs=inputs)
+    if json_path is not None:
+        json_path = check_output(json_path, overwrite=overwrite, option="--json", suffixes=(".json",), inputs=inputs)
+    if csv_path is not None:
+        csv_path = check_output(csv_path, overwrite=overwrite, option="--csv", suffixes=(".csv",), inputs=inputs)
     tasks = _chunks(planned, workers=workers, keep_runs=settings.carries_state)
     total = sum(len(task.frames) for task in tasks)
     began = time.perf_counter()

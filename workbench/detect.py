@@ -220,11 +220,12 @@ def detect(
     smoothing = temporal_params(temporal)
     stereo = StereoParams(matcher=matcher, num_disparities=num_disparities)
     selection = parse_frame_range(frames) if frames is not None else None
-    output = check_recording_path(output, overwrite=overwrite)
     reader = SessionReader(session)
     calib = session_calibration(reader, calibration)
     params = load_params(params_path, calibration_rig_params(calib, height_m=camera_height_m, num_disparities=num_disparities))
     start, stop, total = _frame_selection(reader, selection, text=frames)
+    # the inputs checked first (cheap), then the output, before any frame is processed
+    output = check_recording_path(output, overwrite=overwrite, inputs=(session, calibration, params_path))
     pipeline = Pipeline(
         maps=rectification_maps(calib), stereo=stereo, methods=names, params=params, apply_denoise=denoise
     )

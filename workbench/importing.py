@@ -19,7 +19,7 @@ import typer
 from freepath.stereo import StereoCalibration
 
 from .annotations import AnnotationStore, FrameStatus, session_stem
-from .calibration_file import calibration_from_projections, read_calibration
+from .calibration_file import calibration_from_projections, check_calibration, read_calibration
 from .errors import WorkbenchError
 from .limits import check_image_bytes
 from .session import EncodedImage, ImageFormat, SessionInfo, SessionWriter
@@ -181,7 +181,7 @@ def _calibration(frames: list[_KittiFrame], shape, calibration: Path | None) -> 
     if frames[0].calib is None:
         return None, " (no calib/ folder: the session has no calibration)"
     calib = calibration_from_projections(*_projections(frames[0].calib), image_shape=shape)
-    return calib, f", calibration from {frames[0].calib.name}"
+    return check_calibration(calib, source=str(frames[0].calib)), f", calibration from {frames[0].calib.name}"
 
 
 def _projections(path: Path) -> tuple[np.ndarray, np.ndarray]:

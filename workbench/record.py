@@ -32,7 +32,8 @@ from rich.live import Live
 from rich.text import Text
 
 from . import __version__
-from .calibration_file import CalibrationMismatchError, read_calibration
+from ._files import check_output
+from .calibration_file import CalibrationMismatchError, check_calibration, read_calibration
 from .errors import UsageError
 from .options import parse_size
 from .session import PARTIAL_SUFFIX, ImageFormat, SessionInfo, SessionWriter, prepare_output
@@ -90,8 +91,8 @@ def record(
     if duration is not None and not duration > 0:
         raise UsageError("--duration", "a positive number of seconds", duration)
     shape = parse_size(size) if size is not None else None
-    _check_output(output, overwrite=overwrite)
-    calib = read_calibration(calibration) if calibration is not None else None
+    calib = read_calibration(calibration) if calibration is not None else None  # checked (check_calibration)
+    _check_output(output, overwrite=overwrite, inputs=(*_source_files(source), calibration))
     expected = frames if frames is not None else (None if duration is None else math.ceil(duration * (fps or DEFAULT_FPS)))
     stream = open_source(source, size=shape, fps=fps, realtime=realtime, expected_frames=expected)
     limits = _Limits(frames=frames, duration_ns=None if duration is None else round(duration * 1e9))
@@ -110,6 +111,8 @@ def record(
         if stop.reason is not None:
             typer.echo(f"stopped by {stop.reason} before the first frame: nothing written")
             return
+        if calib is None and stream.calibration is not None:  # the source's own, checked as a file's would be
+            check_calibration(stream.calibration, source=f"the calibration of --source {source}")
         writer = SessionWriter(
             output,
             info=_session_info(stream),
@@ -277,11 +280,21 @@ def _session_info(stream: StereoSource) -> SessionInfo:
     )
 
 
-def _check_output(output: Path, *, overwrite: bool) -> None:
-    """Refuse a name that is not .mcap, an existing session and a folder that cannot be written, before any capture."""
+def _check_output(output: Path, *, overwrite: bool, inputs: tuple[Path | None, ...] = ()) -> None:
+    """Refuse, before any capture, a name that is not .mcap, an existing session, one of the `inputs` (even
+    with --overwrite), a file inside an annotation store and a folder that cannot be written."""
     if output.suffix.lower() != ".mcap":
         raise UsageError("-o/--output", "a session file name ending in .mcap, e.g. recordings/walk.mcap", str(output))
-    prepare_output(output, overwrite=overwrite)
+    prepare_output(output, overwrite=overwrite)  # an existing session or .partial, the folder made and probed
+    check_output(output, overwrite=overwrite, suffixes=(".mcap",), inputs=inputs)
+
+
+def _source_files(source: str) -> tuple[Path, ...]:
+    """The files and folders a ``--source`` reads (``video:``, ``images:``, ``sbs:`` of a file), for the output check."""
+    scheme, _, argument = source.partition(":")
+    if scheme.strip().lower() not in ("video", "images", "sbs"):
+        return ()
+    return tuple(Path(part.strip()) for part in argument.split(",") if part.strip())
 
 
 def _summary(output: Path, tally: _Tally, fps: float, ended) -> None:

@@ -25,6 +25,9 @@ import contextlib
 import enum
 import errno
 import os
+import shutil
+import tempfile
+import threading
 import uuid
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
@@ -44,6 +47,7 @@ from freepath.stereo import RectificationMaps, StereoCalibration, rectify
 from freepath.vdisparity import LineKind, VDisparityParams, VDisparityResult
 
 from . import entities as ent
+from ._files import OutputExistsError, check_output
 from .errors import UsageError, WorkbenchError
 
 APPLICATION_ID = "workbench"
@@ -155,20 +159,46 @@ class RecordingFileError(WorkbenchError):
     exit_code = 4
 
 
-class RecordingExistsError(RecordingFileError):
-    """The recording to write exists, and overwriting was not asked for."""
-
-    def __init__(self, path: str | os.PathLike) -> None:
-        self.path = Path(path)
-        super().__init__(f"{path} exists; pass --overwrite to replace it")
+class RecordingExistsError(OutputExistsError, RecordingFileError):
+    """The recording to write exists, and overwriting was not asked for (an :class:`~workbench._files.OutputExistsError`)."""
 
 
 class RecordingWriteError(RecordingFileError):
-    """The recording's folder does not exist or cannot be written."""
+    """The recording cannot be written: its folder is missing or not writable, or Rerun's file sink failed
+    (a full disk, the folder removed while it was written)."""
 
 
-def check_recording_path(path: str | os.PathLike, *, overwrite: bool, option: str = "-o/--output") -> Path:
-    """Refuse, before any work, a name without .rrd, an existing file (unless `overwrite`) and a missing folder.
+#: Seconds :func:`recording_file` waits, once Rerun has closed the recording, for the copy of its last bytes.
+COPY_TIMEOUT_S = 60.0
+# Timeout of the flush of :func:`close_recording`: in effect none, but finite, because Rerun 0.41 waits
+# forever with its default (1e38 s) when its file-writer thread has already died, and raises with a finite one.
+_FLUSH_TIMEOUT_S = 1e9
+
+
+def check_recording_path(
+    path: str | os.PathLike,
+    *,
+    overwrite: bool,
+    option: str = "-o/--output",
+    inputs: tuple[str | os.PathLike | None, ...] = (),
+) -> Path:
+    """Refuse, before any work, a recording that cannot or may not be written.
+
+    Refused: a name without .rrd, a path that is a folder, a missing folder,
+    and everything :func:`workbench._files.check_output` refuses (an
+    existing file unless `overwrite`, one of the command's `inputs` even with
+    `overwrite`, a path inside an annotation store).
+
+    Parameters
+    ----------
+    path : path-like
+        The .rrd file to write.
+    overwrite : bool
+        Whether an existing file may be replaced.
+    option : str
+        The option that names it, for messages.
+    inputs : tuple of path-like
+        The command's inputs (sessions, calibration and parameter files).
 
     Returns
     -------
@@ -180,13 +210,14 @@ def check_recording_path(path: str | os.PathLike, *, overwrite: bool, option: st
         raise UsageError(option, "a Rerun recording file name ending in .rrd, e.g. recordings/walk.rrd", str(path))
     if path.is_dir():
         raise RecordingWriteError(f"cannot write {path}: it is a folder")
-    if path.exists() and not overwrite:
-        raise RecordingExistsError(path)
     folder = path.parent
     if not folder.is_dir():
         problem = "does not exist" if not folder.exists() else "is not a folder"
         raise RecordingWriteError(f"cannot write {path}: the folder {folder} {problem}")
-    return path
+    try:
+        return check_output(path, overwrite=overwrite, option=option, suffixes=(".rrd",), inputs=inputs)
+    except OutputExistsError:
+        raise RecordingExistsError(path, option=option) from None
 
 
 @contextlib.contextmanager
@@ -210,9 +241,12 @@ def recording_file(
 
     Raises
     ------
-    UsageError, RecordingExistsError, RecordingWriteError
+    UsageError, RecordingExistsError, RecordingWriteError, workbench._files.OutputError
         See :func:`check_recording_path`; RecordingWriteError also when the
-        temporary file cannot be created (a read-only folder, a full disk).
+        temporary file cannot be created (a read-only folder, a full disk),
+        and when Rerun's file sink fails while the recording is written or
+        finished (a full disk, the folder removed meanwhile): then the
+        partial file is removed and an existing `path` is left as it was.
     """
     path = check_recording_path(path, overwrite=overwrite)
     temporary = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial")
@@ -220,20 +254,45 @@ def recording_file(
         temporary.open("xb").close()  # fails now, with a clear reason, where the folder is not writable
     except OSError as error:
         raise RecordingWriteError(f"cannot write {path}: {_write_problem(error, path.parent)}") from None
+    pipe = None
     try:
-        rec = open_recording(temporary, name=name)
+        pipe = _Pipe.open(temporary, shown=path)
+        rec = open_recording(temporary if pipe is None else pipe.fifo, name=name)
+    except (RuntimeError, OSError) as error:  # the copy or Rerun's file sink could not start
+        if pipe is not None:
+            pipe.finish(timeout_s=1.0)
+        temporary.unlink(missing_ok=True)
+        raise RecordingWriteError(f"cannot write {path}: {_sink_problem(error, temporary)}") from None
     except BaseException:
+        if pipe is not None:
+            pipe.finish(timeout_s=1.0)
         temporary.unlink(missing_ok=True)
         raise
+    if pipe is not None:
+        _PIPES[id(rec)] = pipe
     try:
         yield rec
     except BaseException:
         with contextlib.suppress(Exception):
             close_recording(rec)
+        if pipe is not None:
+            _PIPES.pop(id(rec), None)
+            pipe.finish(timeout_s=COPY_TIMEOUT_S)
         temporary.unlink(missing_ok=True)
         raise
     try:
-        close_recording(rec)
+        try:
+            close_recording(rec)
+        except (RuntimeError, OSError) as error:  # the file-writer thread died: a full disk, a vanished file
+            raise RecordingWriteError(f"cannot write {path}: {_sink_problem(error, temporary)}") from None
+        finally:
+            if pipe is not None:
+                _PIPES.pop(id(rec), None)
+                copied = pipe.finish(timeout_s=COPY_TIMEOUT_S)
+        if pipe is not None and copied is not None:
+            raise RecordingWriteError(f"cannot write {path}: {_sink_problem(copied, temporary)}")
+        if not temporary.is_file():  # the folder (or the file) was removed while it was written
+            raise RecordingWriteError(f"cannot write {path}: {_sink_problem(None, temporary)}")
         if path.exists() and not overwrite:  # created by someone else meanwhile
             raise RecordingExistsError(path)
         os.replace(temporary, path)
@@ -243,12 +302,135 @@ def recording_file(
         temporary.unlink(missing_ok=True)  # gone already once renamed
 
 
+def check_recording(rec: rr.RecordingStream) -> None:
+    """Raise RecordingWriteError at once when the file of a :func:`recording_file` stream can no longer be
+    written (a full disk), rather than after the whole run; called once per logged frame."""
+    pipe = _PIPES.get(id(rec))
+    if pipe is not None and pipe.error is not None:
+        raise RecordingWriteError(f"cannot write {pipe.shown}: {_sink_problem(pipe.error, pipe.target)}")
+
+
+#: The copies of the streams of :func:`recording_file` now open, by ``id`` of the stream.
+_PIPES: dict[int, _Pipe] = {}
+
+
+class _Pipe:
+    """Rerun's file sink writing into a FIFO, whose bytes a thread copies to the real file.
+
+    Rerun 0.41's file sink cannot fail cleanly: when a write fails (a full
+    disk) its writer thread ends, and a flush waiting for it then waits
+    forever, as does every later flush, disconnect and the interpreter's exit.
+    A pipe that is always read never fails; the copy is written by Python,
+    whose errors (``OSError``, with its errno) are kept in :attr:`error` while
+    the pipe goes on being drained, so Rerun finishes normally. Where FIFOs
+    are not available (Windows), Rerun writes the file itself, and a full
+    disk can still hang the close.
+    """
+
+    def __init__(self, target: Path, shown: Path, folder: Path) -> None:
+        self.target, self.shown, self._folder = target, shown, folder
+        self.fifo = folder / "sink.rrd"
+        self.error: OSError | None = None
+        self._read = self._keep = -1
+        self._thread: threading.Thread | None = None
+
+    @classmethod
+    def open(cls, target: Path, *, shown: Path) -> _Pipe | None:
+        """The pipe ready for :func:`open_recording`, or None where FIFOs are not available (Windows).
+
+        Raises
+        ------
+        OSError
+            `target` cannot be opened for writing.
+        """
+        if not hasattr(os, "mkfifo"):
+            return None
+        try:
+            folder = Path(tempfile.mkdtemp(prefix="workbench-rrd-"))
+        except OSError:
+            return None  # no temporary folder: Rerun writes the file itself
+        pipe = cls(target, shown, folder)
+        try:
+            os.mkfifo(pipe.fifo, 0o600)
+            # Opened for reading without blocking, then kept open for writing by us too, so that the
+            # reader sees the end of the stream only once Rerun and we have both closed it.
+            pipe._read = os.open(pipe.fifo, os.O_RDONLY | os.O_NONBLOCK)
+            os.set_blocking(pipe._read, True)
+            pipe._keep = os.open(pipe.fifo, os.O_WRONLY)
+        except OSError:  # no FIFOs in the temporary folder: Rerun writes the file itself
+            pipe.finish(timeout_s=0.0)
+            return None
+        try:
+            out = open(target, "wb")  # noqa: SIM115 - closed by the copying thread
+        except OSError:
+            pipe.finish(timeout_s=0.0)
+            raise
+        pipe._thread = threading.Thread(target=pipe._copy, args=(out,), name="workbench-rrd-copy", daemon=True)
+        pipe._thread.start()
+        return pipe
+
+    def _copy(self, out) -> None:
+        """Copy the pipe to the file until the end of the stream; after an error, drain it only."""
+        while True:
+            try:
+                chunk = os.read(self._read, 1 << 20)
+            except OSError as error:
+                self.error = self.error or error
+                break
+            if not chunk:
+                break
+            if self.error is None:
+                try:
+                    out.write(chunk)
+                except OSError as error:
+                    self.error = error
+        try:
+            out.close()
+        except OSError as error:
+            self.error = self.error or error
+
+    def finish(self, *, timeout_s: float) -> OSError | None:
+        """After Rerun has closed its end: wait for the copy to end, remove the FIFO; the copy's first error."""
+        if self._keep >= 0:
+            os.close(self._keep)
+            self._keep = -1
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive() and self.error is None:
+                self.error = OSError(errno.EIO, "Rerun did not finish writing the recording")
+        if self._read >= 0 and (self._thread is None or not self._thread.is_alive()):
+            os.close(self._read)
+            self._read = -1
+        shutil.rmtree(self._folder, ignore_errors=True)
+        return self.error
+
+
 def _write_problem(error: OSError, folder: Path) -> str:
     if error.errno == errno.ENOSPC:
         return "the disk is full"
     if error.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
         return f"the folder {folder} cannot be written ({error.strerror})"
+    if error.errno == errno.ENOENT and not folder.is_dir():
+        return f"the folder {folder} was removed while it was written"
     return error.strerror or str(error)
+
+
+def _sink_problem(error: BaseException | None, temporary: Path) -> str:
+    """Why Rerun's file sink failed, in words: Rerun itself says only that its writer thread stopped."""
+    folder = temporary.parent
+    if not folder.is_dir():
+        return f"the folder {folder} was removed while it was written"
+    if not temporary.is_file():
+        return f"its temporary file {temporary.name} was removed while it was written"
+    if isinstance(error, OSError) and error.errno is not None:
+        return _write_problem(error, folder)
+    if _disk_full(folder):
+        return f"the disk is full (no space left in {folder})"
+    return f"Rerun's file sink failed ({error})" if error is not None else "Rerun's file sink failed"
+
+
+# Free space below which a failed write is put down to a full disk (Rerun writes in chunks of about this size).
+_FULL_DISK_BYTES = 1 << 20
 
 
 def open_recording(
@@ -280,15 +462,41 @@ def open_recording(
 
 
 def close_recording(rec: rr.RecordingStream) -> None:
-    """Flush everything logged to the file (blocking) and close it, footer included."""
+    """Flush everything logged to the file (blocking) and close it, footer included.
+
+    Raises
+    ------
+    RuntimeError
+        Rerun's file sink failed (``File-writer thread shut down
+        prematurely``, e.g. on a full disk, where Rerun writes the file
+        itself); :func:`recording_file` turns it into a
+        :class:`RecordingWriteError`.
+    """
     try:
-        rec.flush()
+        rec.flush(timeout_sec=_FLUSH_TIMEOUT_S)
     finally:
         rec.disconnect()
 
 
+def _disk_full(folder: Path) -> bool:
+    """Less than _FULL_DISK_BYTES free in `folder` (for this user; root may write reserved blocks too)."""
+    try:
+        stats = os.statvfs(folder)
+    except (OSError, AttributeError):  # no statvfs (Windows), or the folder is gone
+        return False
+    blocks = stats.f_bfree if hasattr(os, "geteuid") and os.geteuid() == 0 else stats.f_bavail
+    return blocks * stats.f_frsize < _FULL_DISK_BYTES
+
+
 def set_frame(rec: rr.RecordingStream, index: int, *, capture_time_ns: int) -> None:
-    """Put what is logged next on frame `index` and at the left camera's capture time."""
+    """Put what is logged next on frame `index` and at the left camera's capture time.
+
+    Raises
+    ------
+    RecordingWriteError
+        The recording's file can no longer be written (see :func:`check_recording`).
+    """
+    check_recording(rec)
     rec.set_time(ent.FRAME_TIMELINE, sequence=int(index))
     rec.set_time(ent.CAPTURE_TIME_TIMELINE, timestamp=np.datetime64(int(capture_time_ns), "ns"))
 
@@ -729,6 +937,7 @@ class CompareLog:
             The frame's measures; NaN ones are not logged (a gap in the series).
         """
         rec = self.rec
+        check_recording(rec)  # a full disk ends the comparison now, not after it
         rec.set_time(ent.FRAME_TIMELINE, sequence=int(position))
         rec.set_time(ent.SESSION_FRAME_TIMELINE, sequence=int(frame))
         rec.log(ent.COMPARE_FRAME_INFO, rr.TextDocument(f"session **{session}**, frame {frame}", media_type="text/markdown"))

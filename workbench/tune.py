@@ -45,6 +45,7 @@ from freepath import metrics
 from freepath.errors import FreepathWarning, InvalidParameterError
 from freepath.stereo import Matcher, StereoParams, rectification_maps
 
+from ._files import check_output
 from .annotations import AnnotationStore
 from .compare import TRUTH_STATUSES, NoAnnotationsError
 from .detect import METHOD_SETTINGS, Pipeline, RigParams, calibration_rig_params, grey_image, session_calibration
@@ -358,11 +359,12 @@ def tune(
         raise UsageError("-o/--output", "a parameter file name ending in .json, e.g. params/walk.json", str(output))
     if output.exists() and not overwrite:
         raise ParamsFileExistsError(output)
-    if not output.parent.is_dir():
-        raise UsageError("-o/--output", "a file in an existing folder", str(output))
     reader = SessionReader(session)
     calib = session_calibration(reader, calibration)
     rig = load_params(start, calibration_rig_params(calib, height_m=camera_height_m, num_disparities=num_disparities))
+    # the inputs checked first (cheap), then the output: never one of them (e.g. --params FILE -o FILE
+    # --overwrite) nor a file of an annotation store; a missing folder is made
+    check_output(output, overwrite=overwrite, suffixes=(".json",), inputs=(session, start, calibration))
     store = AnnotationStore.for_session(annotations, session)
     indices = [record.index for record in store.frames() if record.status in TRUTH_STATUSES]
     if not indices:
