@@ -53,6 +53,7 @@ from .detect import Pipeline, calibration_rig_params, session_calibration
 from .errors import UsageError, WorkbenchError
 from .options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, PARAMS_OPTION, check_camera_height, parse_methods
 from .params_file import load_params
+from .progress import progress_bar
 from .rerun_log import AnnotateLog, check_recording_path, recording_file
 from .session import SessionReader, StereoFrame
 from .strokes import StrokeRecord, check_strokes_fit, parse_strokes, read_strokes
@@ -290,10 +291,13 @@ class _Context:
         wanted = set(selected)
         images: dict[int, StereoFrame] = {}  # the last few frames read, for the previous frame's image
         if selected:
-            for frame in reader.frames(start=max(0, selected[0] - PREVIOUS_MAX_GAP), stop=selected[-1] + 1):
-                if frame.index in wanted:
-                    outcomes[frame.index] = self._frame(frame, self._previous(frame.index, images), log)
-                images = {i: f for i, f in images.items() if i >= frame.index - PREVIOUS_MAX_GAP} | {frame.index: frame}
+            with progress_bar("annotating", len(selected)) as (progress, task):
+                for frame in reader.frames(start=max(0, selected[0] - PREVIOUS_MAX_GAP), stop=selected[-1] + 1):
+                    if frame.index in wanted:
+                        outcomes[frame.index] = self._frame(frame, self._previous(frame.index, images), log)
+                        progress.advance(task)
+                    images = {i: f for i, f in images.items() if i >= frame.index - PREVIOUS_MAX_GAP} | {
+                        frame.index: frame}
         outcomes.update(self._accept(outcomes))
         return [outcomes[i] for i in sorted(outcomes)]
 

@@ -21,8 +21,6 @@ from pathlib import Path
 import cv2
 import numpy as np
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TextColumn, TimeRemainingColumn
 
 import freepath
 from freepath.curb import CurbParams
@@ -50,6 +48,7 @@ from .options import (
     parse_methods,
     temporal_params,
 )
+from .progress import progress_bar
 from .params_file import load_params
 from .rerun_log import DetectLog, check_recording_path, recording_file
 from .session import SessionReader, StereoFrame
@@ -504,7 +503,7 @@ def _run(
 ) -> _Tally:
     """Process and log each frame as it is read; only `tracker` carries anything to the next frame."""
     count, first, last, warned = 0, None, None, Counter()
-    with _progress(total) as (progress, task):
+    with progress_bar("detecting", total) as (progress, task):
         clock = time.perf_counter()
         for frame in frames:
             read_ms = (time.perf_counter() - clock) * 1e3
@@ -533,14 +532,6 @@ def _log_frame(log: DetectLog, frame: StereoFrame, products: FrameProducts, pipe
 
 
 @contextlib.contextmanager
-def _progress(total: int) -> Iterator[tuple[Progress, TaskID]]:
-    """A rich progress bar on stderr, silent when stderr is not a terminal."""
-    console = Console(stderr=True)
-    columns = (TextColumn("detecting"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=console, disable=not console.is_terminal, transient=True) as progress:
-        yield progress, progress.add_task("frames", total=total)
-
-
 def _summary(output: Path, tally: _Tally, names: tuple[str, ...], seconds: float) -> None:
     rate = tally.frames / seconds if seconds > 0 else float("inf")
     typer.echo(
