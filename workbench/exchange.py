@@ -1116,17 +1116,19 @@ def import_frames(
     *,
     times_ns: Mapping[int, int],
     sources: Mapping[int, str | None] | None = None,
-    status: ImportStatus | str = ImportStatus.EDITED,
+    status: ImportStatus | str | None = None,
     force: bool = False,
     origin: Mapping[str, Any] | None = None,
 ) -> ImportReport:
-    """Write incoming masks into the store, after checking all of them.
+    """Write incoming masks into the store, after checking all of them, in one transaction.
 
     A frame whose stored mask is edited, reviewed or imported and differs from
     the incoming one is a conflict: without `force` nothing is written and the
     error lists them. Such a frame whose stored mask is identical is left as it
     is (with `force`, it is written again with the new status). Proposed or
-    unannotated frames are written.
+    unannotated frames are written, except that, when `status` is not given,
+    a proposal that comes back unchanged stays as it is: a round trip through
+    another tool does not turn untouched proposals into ground truth.
 
     Parameters
     ----------
@@ -1137,8 +1139,8 @@ def import_frames(
         Capture time of every incoming frame, ns.
     sources : mapping, optional
         Source name of each frame.
-    status : ImportStatus
-        Status of the written masks.
+    status : ImportStatus, optional
+        Status of the written masks; default ``edited``, leaving unchanged proposals proposed.
     force : bool
         Replace differing edited, reviewed or imported masks.
     origin : mapping, optional
@@ -1151,7 +1153,8 @@ def import_frames(
     ExchangeFormatError
         A mask that does not decode; nothing was written.
     """
-    status = FrameStatus(ImportStatus(status).value)
+    explicit = status is not None
+    status = FrameStatus(ImportStatus(ImportStatus.EDITED if status is None else status).value)
     twice = sorted(i for i, n in Counter(frame.index for frame in incoming).items() if n > 1)
     if twice:
         raise ExchangeFormatError(f"frames {twice[:_SHOWN]} come more than once; expected each frame once")
@@ -1161,8 +1164,9 @@ def import_frames(
     for frame in incoming:  # first pass: decode and compare all, write nothing
         mask = frame.mask()
         previous = records.get(frame.index)
-        if previous is not None and previous.status in PROTECTED_STATUSES and not force and _same_mask(
-                store, frame.index, mask):
+        keeps = previous is not None and not force and (
+            previous.status in PROTECTED_STATUSES or (previous.status is FrameStatus.PROPOSED and not explicit))
+        if keeps and _same_mask(store, frame.index, mask):
             unchanged.append(frame.index)
         elif previous is None or force or write_conflict(
                 previous, status=status, kind=MaskKind.of(status, params, ()), mask_sha256="") is None:
@@ -1213,7 +1217,8 @@ IMAGES_OPTION = typer.Option(
 OVERWRITE_OPTION = typer.Option(False, "--overwrite", help="Replace OUTPUT (and images in --images DIR) if they exist.")
 IMPORT_SESSION_OPTION = typer.Option(..., "--session", help="The session (.mcap) the masks belong to.")
 IMPORT_STATUS_OPTION = typer.Option(
-    ImportStatus.EDITED, "--status", case_sensitive=False, help="Status of the imported masks."
+    None, "--status", case_sensitive=False,
+    help="Status of the imported masks; default: edited, and a proposal that comes back unchanged stays proposed.",
 )
 FORCE_OPTION = typer.Option(
     False, "--force", help="Replace edited, reviewed or imported masks that differ from the incoming ones."
@@ -1248,7 +1253,7 @@ def import_coco(
     file: Path = typer.Argument(..., help="The COCO RLE JSON file to import."),
     session: Path = IMPORT_SESSION_OPTION,
     annotations: Path = ANNOTATIONS_OPTION,
-    status: ImportStatus = IMPORT_STATUS_OPTION,
+    status: ImportStatus | None = IMPORT_STATUS_OPTION,
     force: bool = FORCE_OPTION,
 ) -> None:
     """Import masks from COCO RLE JSON (images NNNNNN.png or with frame_index; categories free, not_free, ignore)."""
@@ -1260,7 +1265,7 @@ def import_cvat(
     file: Path = typer.Argument(..., help='The CVAT "Segmentation mask 1.1" zip to import.'),
     session: Path = IMPORT_SESSION_OPTION,
     annotations: Path = ANNOTATIONS_OPTION,
-    status: ImportStatus = IMPORT_STATUS_OPTION,
+    status: ImportStatus | None = IMPORT_STATUS_OPTION,
     force: bool = FORCE_OPTION,
 ) -> None:
     """Import masks from a CVAT "Segmentation mask 1.1" zip (as CVAT exports it)."""
@@ -1385,7 +1390,7 @@ def _decode_image(image: EncodedImage, index: int, path: Path) -> np.ndarray:
 
 
 def _import(frames: list[IncomingFrame], unannotated: Iterable[str], file: Path, *, session: Path, annotations: Path,
-            status: ImportStatus, force: bool, kind: str) -> None:
+            status: ImportStatus | None, force: bool, kind: str) -> None:
     unannotated = tuple(unannotated)
     if not frames:
         raise NothingToImportError(f"{file}: no annotated images to import")
@@ -1395,7 +1400,8 @@ def _import(frames: list[IncomingFrame], unannotated: Iterable[str], file: Path,
     origin = {"imported_from": {"format": kind, "file": file.name}}
     report = import_frames(store, frames, times_ns=frames_of.times_ns, sources=frames_of.sources, status=status,
                            force=force, origin=origin)
-    typer.echo(f"{store.folder}: {len(report.written)} masks imported from {file} as {ImportStatus(status).value}"
+    shown_status = ImportStatus(status or ImportStatus.EDITED).value
+    typer.echo(f"{store.folder}: {len(report.written)} masks imported from {file} as {shown_status}"
                + (f", {len(report.unchanged)} unchanged" if report.unchanged else ""))
     if unannotated:
         shown = ", ".join(unannotated[:_SHOWN]) + (" ..." if len(unannotated) > _SHOWN else "")

@@ -527,6 +527,24 @@ def test_identical_masks_leave_a_person_s_work_as_it_is(world):
     assert [h.status for h in store.get(0).history] == [FrameStatus.PROPOSED, FrameStatus.IMPORTED]
 
 
+@pytest.mark.parametrize(("kind", "suffix"), [("coco", "json"), ("cvat", "zip")])
+def test_a_round_trip_leaves_untouched_proposals_proposed(world, kind, suffix):
+    """Found: an export/import round trip turned proposals nobody touched into edited ground truth."""
+    tmp_path, session, store, masks = world
+    out = tmp_path / f"round.{suffix}"
+    assert cli("export", kind, session, "-o", out, "--annotations", tmp_path / "ann").exit_code == 0
+    before = store.get(0)
+    result = cli("import", kind, out, "--session", session, "--annotations", tmp_path / "ann")
+    assert result.exit_code == 0, result.output
+    assert "0 masks imported" in result.output and "3 unchanged" in result.output
+    assert store.get(0) == before and before.status is FrameStatus.PROPOSED
+    # Asked for explicitly, the status is given even to an unchanged proposal.
+    result = cli("import", kind, out, "--session", session, "--annotations", tmp_path / "ann", "--status", "edited")
+    assert result.exit_code == 0, result.output
+    assert store.get(0).status is FrameStatus.EDITED
+    np.testing.assert_array_equal(store.read_mask(0), masks[0])
+
+
 def test_import_frames_refuses_conflicts_through_the_api_too(world):
     _, _, store, masks = world
     (frame,) = read_coco(json.dumps(coco_document([ExportFrame(2, np.full(SHAPE, FREE, np.uint8))], session_stem="s")).encode())
