@@ -21,7 +21,8 @@ from freepath.stereo import StereoCalibration
 from .annotations import AnnotationStore, FrameStatus, session_stem
 from .calibration_file import calibration_from_projections, check_calibration, read_calibration
 from .errors import WorkbenchError
-from .limits import check_image_bytes
+from ._files import check_output
+from .limits import check_image_bytes, check_pixels, image_header_size
 from .session import EncodedImage, ImageFormat, SessionInfo, SessionWriter
 
 IMAGE_SUFFIXES = {".png": ImageFormat.PNG, ".jpg": ImageFormat.JPEG, ".jpeg": ImageFormat.JPEG}
@@ -50,17 +51,87 @@ def kitti(
     fps: float = typer.Option(10.0, "--fps", min=0.001, help="Frame rate to time-stamp the frames with."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT and its imported annotations."),
 ) -> None:
-    """Import a KITTI road folder (or a plain pair of image folders) as a session, with its ground truth."""
-    frames = _scan(directory)
-    shape = _image_shape(frames[0].left)
-    frames = _same_rig(frames, shape, explicit_calibration=calibration is not None)
+    """Import a KITTI road folder (or a plain pair of image folders) as sessions, one per rig, with their ground truth.
+
+    KITTI road's training set mixes rigs (1242x375 and 1226x370 frames with
+    other projections); a session holds one rig, so every further rig becomes
+    a session of its own beside OUTPUT, named after its image size
+    (``kitti-1226x370.mcap``), its masks alongside.
+    """
+    rigs = _rigs(_scan(directory), explicit_calibration=calibration is not None)
+    if calibration is not None and len(rigs) > 1:
+        for rig in rigs[1:]:  # one calibration file is for one image size
+            typer.echo(f"skipped {len(rig.frames)} frames of {rig.shape[1]}x{rig.shape[0]} ({_names(rig.frames)}): "
+                       f"--calibration {calibration} is for the first rig's {rigs[0].shape[1]}x{rigs[0].shape[0]}")
+        rigs = rigs[:1]
+    outputs = _rig_outputs(output, rigs)
+    for path in outputs:  # every session is checked before the first is written
+        check_output(path, overwrite=overwrite, suffixes=(".mcap",), inputs=(calibration,))
+    stores = [_checked_store(annotations, path, rig, overwrite=overwrite) for path, rig in zip(outputs, rigs)]
+    for path, rig, store in zip(outputs, rigs, stores):
+        _import_rig(path, rig, store is not None, annotations=annotations, calibration=calibration, fps=fps,
+                    overwrite=overwrite)
+    if len(rigs) > 1:
+        typer.echo(f"{len(rigs)} rigs, one session each: " + ", ".join(
+            f"{path} ({len(rig.frames)} frames of {rig.shape[1]}x{rig.shape[0]})" for path, rig in zip(outputs, rigs)))
+
+
+@dataclass(frozen=True)
+class _Rig:
+    shape: tuple[int, int]
+    frames: tuple[_KittiFrame, ...]
+
+
+def _rigs(frames: list[_KittiFrame], *, explicit_calibration: bool) -> list[_Rig]:
+    """The frames grouped by rig (image size and, from calib/, P2/P3), in the order each rig first appears."""
+    groups: list[tuple[tuple[int, int], np.ndarray | None, list[_KittiFrame]]] = []
+    for frame in frames:
+        shape = _image_shape(frame.left)
+        projections = None if explicit_calibration or frame.calib is None else _projections(frame.calib)
+        for group_shape, group_projections, members in groups:
+            same_calib = (projections is None and group_projections is None) or (
+                projections is not None and group_projections is not None
+                and np.allclose(projections, group_projections, rtol=1e-6, atol=1e-9))
+            if group_shape == shape and same_calib:
+                members.append(frame)
+                break
+        else:
+            groups.append((shape, projections, [frame]))
+    return [_Rig(shape=shape, frames=tuple(members)) for shape, _, members in groups]
+
+
+def _rig_outputs(output: Path, rigs: list[_Rig]) -> list[Path]:
+    """OUTPUT for the first rig; ``<stem>-COLSxROWS.mcap`` beside it for the others (``-2``... for a repeated size)."""
+    stem = output.name[: -len(".mcap")] if output.name.lower().endswith(".mcap") else output.stem
+    paths, seen = [output], {}
+    for rig in rigs[1:]:
+        size = f"{rig.shape[1]}x{rig.shape[0]}"
+        seen[size] = seen.get(size, 0) + 1
+        suffix = size if seen[size] == 1 and rig.shape != rigs[0].shape else f"{size}-{seen[size] + 1}"
+        paths.append(output.with_name(f"{stem}-{suffix}.mcap"))
+    return paths
+
+
+def _names(frames: tuple[_KittiFrame, ...]) -> str:
+    return ", ".join(f.name for f in frames[:5]) + (" ..." if len(frames) > 5 else "")
+
+
+def _checked_store(annotations: Path, output: Path, rig: _Rig, *, overwrite: bool) -> AnnotationStore | None:
+    """The rig's store checked before anything is written (a person's work refused, bad masks too); None without truth."""
+    if not any(f.ground_truth for f in rig.frames):
+        return None
+    store = AnnotationStore(annotations, session_stem(output))
+    _check_store(store, overwrite=overwrite)
+    for frame in rig.frames:  # a bad mask fails the import before anything is written
+        if frame.ground_truth is not None:
+            _labels(frame.ground_truth, rig.shape)
+    return store
+
+
+def _import_rig(output: Path, rig: _Rig, has_truth: bool, *, annotations: Path, calibration: Path | None, fps: float,
+                overwrite: bool) -> None:
+    frames, shape = list(rig.frames), rig.shape
     calib, note = _calibration(frames, shape, calibration)
-    store = AnnotationStore(annotations, session_stem(output)) if any(f.ground_truth for f in frames) else None
-    if store is not None:
-        _check_store(store, overwrite=overwrite)
-        for frame in frames:  # a bad mask fails the import before anything is written
-            if frame.ground_truth is not None:
-                _labels(frame.ground_truth, shape)
     info = SessionInfo(
         rig="KITTI road" if calib is not None else "image folders",
         devices=(str(frames[0].left.parent), str(frames[0].right.parent)),
@@ -75,22 +146,22 @@ def kitti(
             left, right = _encoded(frame.left, shape), _encoded(frame.right, shape)
             time_ns = index * period_ns
             writer.write_frame(index, left, right, left_time_ns=time_ns, right_time_ns=time_ns, source_name=frame.name)
+    typer.echo(f"{output}: {len(frames)} frames of {shape[1]}x{shape[0]}{note}")
+    if not has_truth:
+        return
     # Annotations only once the session is complete, so none point at a session that failed; all in one
     # transaction, bound to the new session (with --overwrite, the session it replaces gives up the folder).
+    store = AnnotationStore.for_session(annotations, output)
+    if overwrite:
+        store.rebind()
     n_truth = 0
-    if store is not None:
-        store = AnnotationStore.for_session(annotations, output)
-        if overwrite:
-            store.rebind()
-        with store.transaction() as txn:
-            for index, frame in enumerate(frames):
-                if frame.ground_truth is not None:
-                    txn.write(index, _labels(frame.ground_truth, shape), status=FrameStatus.IMPORTED,
-                              capture_time_ns=index * period_ns, source_name=frame.name, force=overwrite)
-                    n_truth += 1
-    typer.echo(f"{output}: {len(frames)} frames of {shape[1]}x{shape[0]}{note}")
-    if store is not None:
-        typer.echo(f"{store.folder}: {n_truth} ground-truth masks imported")
+    with store.transaction() as txn:
+        for index, frame in enumerate(frames):
+            if frame.ground_truth is not None:
+                txn.write(index, _labels(frame.ground_truth, shape), status=FrameStatus.IMPORTED,
+                          capture_time_ns=index * period_ns, source_name=frame.name, force=overwrite)
+                n_truth += 1
+    typer.echo(f"{store.folder}: {n_truth} ground-truth masks imported")
 
 
 def _scan(directory: Path) -> list[_KittiFrame]:
@@ -121,28 +192,12 @@ def _truth_path(root: Path, name: str) -> Path | None:
     return path if path.is_file() else None
 
 
-def _same_rig(frames: list[_KittiFrame], shape, *, explicit_calibration: bool) -> list[_KittiFrame]:
-    """The frames of the first frame's size and P2/P3; the others are skipped, each with a message.
-
-    KITTI mixes recordings of slightly different rigs (e.g. 1226x370 at 707 px
-    among 1242x375 at 721 px); a session holds one rig.
-    """
-    first = None if explicit_calibration or frames[0].calib is None else _projections(frames[0].calib)
-    kept = []
-    for frame in frames:
-        frame_shape = _image_shape(frame.left)
-        if frame_shape != shape:
-            typer.echo(f"skipped {frame.name}: {frame_shape[1]}x{frame_shape[0]}, not the session's {shape[1]}x{shape[0]}")
-            continue
-        if first is not None and (frame.calib is None or not np.allclose(_projections(frame.calib), first, rtol=1e-6, atol=1e-9)):
-            typer.echo(f"skipped {frame.name}: its calib P2/P3 differ from {frames[0].name}'s")
-            continue
-        kept.append(frame)
-    return kept
-
-
 def _image_shape(path: Path) -> tuple[int, int]:
-    check_image_bytes(path, what=str(path))  # the header's size, before a decoder allocates it
+    """(rows, cols) from the image's header (checked against the pixel limit), decoding only a file without one."""
+    size = image_header_size(path)
+    if size is not None:
+        check_pixels(*size, what=str(path))
+        return size
     image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if image is None:
         raise LayoutError(f"{path}: not a readable PNG or JPEG image")

@@ -638,6 +638,8 @@ class ImageFolderSource(StereoSource):
         self._files: list[tuple[Path, Path]] = []
         self.fps = float(fps)
         self.devices = (str(left), str(right))
+        #: A message for each pair skipped because its size is not the first pair's.
+        self.skipped: list[str] = []
 
     def open(self) -> None:
         listings = [self._listing(folder) for folder in self._folders]
@@ -696,12 +698,21 @@ class ImageFolderSource(StereoSource):
         return image, tuple(image_shape)
 
     def pairs(self) -> Iterator[SourcePair]:
+        """The pairs in file-name order; a pair of another size than the first is skipped (see :attr:`skipped`)."""
         if not self._files:
             raise RuntimeError("open the source first")
-        for index, (left_path, right_path) in enumerate(self._files):
-            left, _ = self._read(left_path, self.image_shape)
-            right, _ = self._read(right_path, self.image_shape)
+        index = 0
+        for left_path, right_path in self._files:
+            left, left_shape = self._read(left_path, None)
+            right, right_shape = self._read(right_path, None)
+            other = next((s for s in (left_shape, right_shape) if tuple(s) != self.image_shape), None)
+            if other is not None:  # a session holds one image size: the rule import kitti follows too
+                rows, cols = self.image_shape
+                self.skipped.append(f"skipped {left_path.name} / {right_path.name}: {other[1]}x{other[0]}, "
+                                    f"not the session's {cols}x{rows}")
+                continue
             time_ns = self.start_time_ns + round(index * 1e9 / self.fps)
+            index += 1
             if self._realtime:
                 _sleep_until(time_ns)
             yield SourcePair(left, right, time_ns, time_ns, source_name=left_path.stem)

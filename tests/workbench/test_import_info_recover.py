@@ -194,13 +194,33 @@ def test_info_on_garbage_is_one_clear_message(tmp_path):
     assert missing.exit_code != 0 and "none.mcap" in missing.output
 
 
+def test_every_rig_of_a_mixed_folder_becomes_a_session_of_its_own(tmp_path):
+    make_kitti(tmp_path / "kitti", names=("um_000000", "um_000001"))
+    make_kitti(tmp_path / "kitti", names=("umm_000000",), shape=(40, 90))  # a second rig, another size
+    result = _import(tmp_path)
+    assert result.exit_code == 0, result.output
+    second = tmp_path / "k-90x40.mcap"
+    assert f"{tmp_path / 'k.mcap'}: 2 frames of 100x48" in result.output
+    assert f"{second}: 1 frames of 90x40" in result.output or f"{second}: 1 frame of 90x40" in result.output
+    assert SessionReader(second).info.image_shape == (40, 90)
+    assert [r.index for r in AnnotationStore.for_session(tmp_path / "ann", second).frames()] == [0]
+    assert [r.index for r in AnnotationStore.for_session(tmp_path / "ann", tmp_path / "k.mcap").frames()] == [0, 1]
+    again = _import(tmp_path)  # both sessions exist now: refused before anything is written
+    assert again.exit_code == 4 and "exists" in again.output and "Traceback" not in again.output
+
+
 def test_import_the_real_kitti_training_frames(tmp_path):
     root = data_path("kitti_road_train")
     result = runner.invoke(app, ["import", "kitti", str(root), "-o", str(tmp_path / "kitti.mcap"), "--annotations", str(tmp_path / "ann")])
     assert result.exit_code == 0, result.output
-    # um_000087 and um_000092 are 1226x370 from another rig: skipped, each with a message.
+    # um_000087 and um_000092 are 1226x370 from another rig: a session of their own, masks alongside.
     assert "28 frames of 1242x375" in result.output and "28 ground-truth masks imported" in result.output
-    assert "skipped um_000087" in result.output and "skipped um_000092" in result.output
-    store = AnnotationStore(tmp_path / "ann", "kitti")
-    road = np.mean([np.mean(store.read_mask(r.index) == 1) for r in store.frames()])
-    assert 0.1 < road < 0.5  # road covers a plausible part of the image
+    second = tmp_path / "kitti-1226x370.mcap"
+    assert f"{second}: 2 frames of 1226x370" in result.output and "2 ground-truth masks imported" in result.output
+    assert "2 rigs, one session each" in result.output
+    assert [f.source_name for f in SessionReader(second).frames(decode=False)] == ["um_000087", "um_000092"]
+    assert SessionReader(second).calibration.focal_px == pytest.approx(707.0912, abs=1e-3)
+    for path in (tmp_path / "kitti.mcap", second):
+        store = AnnotationStore.for_session(tmp_path / "ann", path)
+        road = np.mean([np.mean(store.read_mask(r.index) == 1) for r in store.frames()])
+        assert 0.1 < road < 0.5  # road covers a plausible part of the image

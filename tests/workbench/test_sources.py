@@ -281,7 +281,6 @@ def test_encoded_shape_reads_jpeg_and_png_headers():
     [
         ("count", "different numbers of images"),
         ("garbage", r"frame2\.jpg is not a JPG image"),
-        ("size", r"frame2\.jpg is 128x96, the first image is 160x96"),
         ("empty", "holds no images"),
         ("missing", "no such folder"),
     ],
@@ -292,8 +291,6 @@ def test_bad_image_folders_are_named(tmp_path, damage, message):
         (right / "frame3.jpg").unlink()
     elif damage == "garbage":
         (right / "frame2.jpg").write_bytes(b"definitely not a jpeg")
-    elif damage == "size":
-        (right / "frame2.jpg").write_bytes(cv2.imencode(".jpg", np.zeros((96, 128), np.uint8))[1].tobytes())
     elif damage == "empty":
         for path in right.iterdir():
             path.unlink()
@@ -301,6 +298,17 @@ def test_bad_image_folders_are_named(tmp_path, damage, message):
         right = tmp_path / "nowhere"
     with pytest.raises(SourceError, match=message):
         collect(open_source(f"images:{left},{right}"))
+
+
+def test_a_pair_of_another_size_is_skipped_with_a_message(tmp_path):
+    """Found: the source stopped at the first image of another size; now it skips, as import kitti does."""
+    left, right = jpeg_folders(tmp_path, n=3)
+    (right / "frame2.jpg").write_bytes(cv2.imencode(".jpg", np.zeros((96, 128), np.uint8))[1].tobytes())
+    source = open_source(f"images:{left},{right}")
+    pairs = collect(source)
+    assert [p.source_name for p in pairs] == ["frame1", "frame3"]
+    assert source.skipped == ["skipped frame2.jpg / frame2.jpg: 128x96, not the session's 160x96"]
+    assert pairs[1].left_time_ns - pairs[0].left_time_ns == round(1e9 / source.fps)  # no gap in the timing
 
 
 def test_a_size_other_than_the_images_is_refused(tmp_path):
