@@ -81,7 +81,7 @@ class Action(str, enum.Enum):
 
 
 @dataclass(frozen=True)
-class FrameOutcome:
+class AnnotatedFrame:
     """One frame's result: what was done, its status now, its strokes and free fraction."""
 
     index: int
@@ -185,12 +185,12 @@ def parse_frame_list(text: str, *, option: str) -> tuple[int, ...]:
 # --------------------------------------------------------------------------
 
 
-def run_annotate(request: AnnotateRequest) -> list[FrameOutcome]:
+def run_annotate(request: AnnotateRequest) -> list[AnnotatedFrame]:
     """Carry out `request`; everything is checked before the first mask is written.
 
     Returns
     -------
-    list of FrameOutcome
+    list of AnnotatedFrame
         One per frame processed or accepted, by increasing index.
     """
     reader = SessionReader(request.session)
@@ -286,8 +286,8 @@ class _Context:
         self.new_strokes, self.accepted, self.times = new_strokes, accepted, times
         self.annotated = annotated  # frames with a stored mask: the index read once, then this run's writes
 
-    def run(self, reader: SessionReader, selected: Sequence[int], *, log: AnnotateLog | None) -> list[FrameOutcome]:
-        outcomes: dict[int, FrameOutcome] = {}
+    def run(self, reader: SessionReader, selected: Sequence[int], *, log: AnnotateLog | None) -> list[AnnotatedFrame]:
+        outcomes: dict[int, AnnotatedFrame] = {}
         wanted = set(selected)
         images: dict[int, StereoFrame] = {}  # the last few frames read, for the previous frame's image
         if selected:
@@ -311,7 +311,7 @@ class _Context:
                 return earlier, self.store.read_mask(earlier), left
         return None
 
-    def _frame(self, frame: StereoFrame, previous, log) -> FrameOutcome:
+    def _frame(self, frame: StereoFrame, previous, log) -> AnnotatedFrame:
         """Keep, or recompute and write, one frame; a write that another run overtook is redone on its record."""
         began = time.perf_counter()
         added = self.new_strokes.get(frame.index, [])
@@ -320,7 +320,7 @@ class _Context:
         with self.store.frame_lock(frame.index):  # concurrent stroke runs on this frame take turns
             return self._frame_attempts(frame, previous, log, added, began)
 
-    def _frame_attempts(self, frame: StereoFrame, previous, log, added: list[StrokeRecord], began: float) -> FrameOutcome:
+    def _frame_attempts(self, frame: StereoFrame, previous, log, added: list[StrokeRecord], began: float) -> AnnotatedFrame:
         products = None
         for _ in range(MERGE_ATTEMPTS):
             record = self.store.get(frame.index)
@@ -366,7 +366,7 @@ class _Context:
         return propose(products.left, products.disparity, products.results, params=self.request.proposal,
                        previous=prior, previous_image=prior_image, strokes=[s.to_stroke() for s in strokes])
 
-    def _accept(self, outcomes: dict[int, FrameOutcome]) -> dict[int, FrameOutcome]:
+    def _accept(self, outcomes: dict[int, AnnotatedFrame]) -> dict[int, AnnotatedFrame]:
         """Mark the accepted frames reviewed, all in one transaction or none.
 
         Each must still be at the version this run wrote or read, and its mask
@@ -414,10 +414,10 @@ def _stored_strokes(record: FrameRecord | None) -> list[StrokeRecord]:
     return parse_strokes(list(record.strokes), where=f"the stored strokes of frame {record.index}")
 
 
-def _outcome(index: int, action: Action, record: FrameRecord, mask: np.ndarray, began: float) -> FrameOutcome:
+def _outcome(index: int, action: Action, record: FrameRecord, mask: np.ndarray, began: float) -> AnnotatedFrame:
     labelled = mask != 255
     free = float(np.count_nonzero(mask == 1) / max(1, np.count_nonzero(labelled)))
-    return FrameOutcome(index=index, action=action, status=record.status, strokes=len(record.strokes),
+    return AnnotatedFrame(index=index, action=action, status=record.status, strokes=len(record.strokes),
                         free_fraction=free, seconds=time.perf_counter() - began)
 
 
@@ -445,7 +445,7 @@ def jsonable(value: object) -> Any:
 # --------------------------------------------------------------------------
 
 
-def _print_summary(request: AnnotateRequest, outcomes: list[FrameOutcome], seconds: float) -> None:
+def _print_summary(request: AnnotateRequest, outcomes: list[AnnotatedFrame], seconds: float) -> None:
     console = Console()
     table = Table(title=f"annotate {request.session.name}")
     for column in ("frame", "done", "status", "strokes", "free %", "s"):

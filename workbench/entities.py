@@ -142,7 +142,6 @@ def metric_series(metric: str, method: str) -> str:
 # ``workbench annotate`` review recordings
 # --------------------------------------------------------------------------
 
-ANNOTATE = "/annotate"
 #: The rectified left image the mask is drawn on (JPEG).
 ANNOTATE_IMAGE = "/annotate/image"
 #: SegmentationImage of the seeds: 0 sure not free, 1 sure free, 2 probably not free, 3 probably free.

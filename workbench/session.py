@@ -76,6 +76,7 @@ __all__ = [
     "RIGHT_IMAGE_TOPIC",
     "SESSION_METADATA",
     "SESSION_START_METADATA",
+    "SOFTWARE_VERSION",
     "SOURCES_METADATA",
     "EncodedImage",
     "ImageFormat",
@@ -90,7 +91,10 @@ __all__ = [
     "SessionWriteError",
     "SessionWriter",
     "StereoFrame",
+    "duration_s",
+    "format_duration",
     "recover",
+    "software_name",
 ]
 
 LEFT_IMAGE_TOPIC = "/stereo/left/image"
@@ -112,6 +116,41 @@ _MAX_TIME_NS = 2**63 - 1
 _NOT_A_SESSION = f"expected an MCAP file with {LEFT_IMAGE_TOPIC} and {RIGHT_IMAGE_TOPIC}"
 _SESSION_ID = re.compile(r"[0-9A-Za-z_-]{1,64}")
 _CONTENT_ID_PREFIX = "content-"
+# The software field's one form, whichever command writes the session.
+SOFTWARE_VERSION = f"workbench {__version__}"
+_BARE_VERSION = re.compile(r"\d+(\.\d+)*\S*")  # "0.1.0", as imports wrote it before the one form
+
+
+def software_name(software_version: str) -> str:
+    """The software field in its one form: ``"workbench 0.1.0"``.
+
+    Files written before that form by ``import`` carry the bare version
+    (``"0.1.0"``); it is shown with the program's name. Anything else
+    (``"workbench 0.1.0"``, ``"unknown"``, another program) is kept as it is.
+    """
+    if _BARE_VERSION.fullmatch(software_version):
+        return f"workbench {software_version}"
+    return software_version
+
+
+def duration_s(frame_count: int, fps: float | None, *, first_ns: int = 0, last_ns: int = 0) -> float:
+    """A session's duration, s: its frames times the frame period (``frame_count / fps``).
+
+    The one definition that ``record`` and ``info`` print: 6 frames at
+    30 fps last 0.2 s (each frame stands for one period, the last one
+    included). Without a rate (a file without metadata) it is the capture
+    span from the first frame's time `first_ns` to the last's, `last_ns`.
+    """
+    if not frame_count:
+        return 0.0
+    if fps is not None:
+        return frame_count / fps
+    return (last_ns - first_ns) / 1e9
+
+
+def format_duration(seconds: float) -> str:
+    """A duration as ``record`` and ``info`` print it: ``"0.20 s"``."""
+    return f"{seconds:.2f} s"
 
 
 # --------------------------------------------------------------------------
@@ -217,7 +256,9 @@ class SessionInfo:
     fps : float
         Nominal frame rate, frames per second, > 0.
     software_version : str
-        Version of workbench that wrote the session.
+        The program that wrote the session, ``"workbench 0.1.0"``
+        (:data:`SOFTWARE_VERSION`); older imports wrote the bare version
+        (see :func:`software_name`).
     start_time_ns : int
         Start of the recording, ns since the Unix epoch.
     frame_count : int
@@ -236,7 +277,7 @@ class SessionInfo:
     pixel_format: str = ""
     image_shape: tuple[int, int]
     fps: float
-    software_version: str = __version__
+    software_version: str = SOFTWARE_VERSION
     start_time_ns: int
     frame_count: int = 0
     dropped_frames: int = 0
@@ -586,6 +627,18 @@ class SessionWriter:
     @property
     def dropped_frames(self) -> int:
         return self._dropped
+
+    @property
+    def bytes_written(self) -> int:
+        """Size of the session so far, bytes: the file plus the images of the open chunk.
+
+        The open chunk reaches the file only when it is closed (about once a
+        second), so the file's size alone stands still between chunks.
+        """
+        if self._file.closed:
+            done = self.path if self._closed and self.path.exists() else self.partial_path
+            return done.stat().st_size if done.exists() else 0
+        return self._file.tell() + self._chunk_bytes
 
     @property
     def closed(self) -> bool:
@@ -956,7 +1009,6 @@ class _Summary:
     chunk_indexes: list = field(default_factory=list)
     metadata: list = field(default_factory=list)  # mcap Metadata records in file order
     attachments: list = field(default_factory=list)  # mcap Attachment records
-    statistics: object = None
     summary_start: int | None = None  # where the summary section starts: the end of the data section
     metadata_offsets: list = field(default_factory=list)  # where the metadata indexes put metadata records
 
@@ -1136,14 +1188,6 @@ class SessionReader:
     def damaged_chunks(self) -> tuple[int, ...]:
         """Byte offsets of the damaged chunks the latest ``frames(skip_damaged=True)`` went around so far."""
         return tuple(skipped.offset for skipped in self._skipped)
-
-    @property
-    def source_names(self) -> dict[int, str]:
-        """Source name of every frame that has one (read from the whole file)."""
-        names: dict[int, str] = {}
-        for _, _, _, sources in self._stream():
-            names.update(sources)
-        return names
 
     # -- frames ------------------------------------------------------------------
 
@@ -1380,8 +1424,6 @@ def _read_summary(file, size: int) -> _Summary | None:
                 summary.channels[record.id] = record.topic
             elif isinstance(record, mcap_records.ChunkIndex):
                 summary.chunk_indexes.append(record)
-            elif isinstance(record, mcap_records.Statistics):
-                summary.statistics = record
             elif isinstance(record, (mcap_records.MetadataIndex, mcap_records.AttachmentIndex)):
                 if isinstance(record, mcap_records.MetadataIndex):
                     summary.metadata_offsets.append(record.offset)
