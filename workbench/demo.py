@@ -154,7 +154,9 @@ def _run(console: Console, *args: str) -> None:
     """Run one workbench command in-process, as typed on the command line."""
     from .cli import app  # the app assembles this module: import it late
 
-    console.print(f"[bold]$ workbench {shlex.join(args)}[/bold]")
+    # typer, not rich: rich wraps at the terminal's width and reads "[...]" in paths as markup, and the
+    # line is meant to be pasted back into a shell.
+    typer.secho(f"$ workbench {shlex.join(args)}", bold=True)
     with contextlib.suppress(SystemExit):
         code = typer.main.get_command(app).main(args=list(args), prog_name="workbench", standalone_mode=False)
         if code:  # guard has already printed the error
@@ -189,13 +191,14 @@ def _print_end(console: Console, output: Path, history: list[_Round]) -> None:
                       f"{entry.min_iou:.3f}", str(entry.below_target))
     console.rule("done")
     console.print(table)
-    console.print(
+    console.print(  # unwrapped and literal: its `rerun PATH` commands are for pasting
         f"Files in {output}/:\n"
-        f"  {SESSION_NAME}            the session   -> rerun {output / SESSION_NAME}  (or open it in Foxglove)\n"
+        f"  {SESSION_NAME}            the session   -> rerun {shlex.quote(str(output / SESSION_NAME))}  (or open it in Foxglove)\n"
         f"  annotations/demo/    masks (palette PNG) and index.sqlite3, every status, stroke and change\n"
-        f"  annotate.rrd         seeds and proposals        -> rerun {output / 'annotate.rrd'}\n"
+        f"  annotate.rrd         seeds and proposals        -> rerun {shlex.quote(str(output / 'annotate.rrd'))}\n"
         f"  annotate-round-N.rrd each round's clicks and corrected masks (N = 1...)\n"
         f"  strokes-N.json       the clicks of round N, as `workbench annotate --strokes` reads them\n"
-        f"  compare.rrd          the detectors against the masks -> rerun {output / 'compare.rrd'}\n"
-        f"  compare.json         the same metrics as JSON"
+        f"  compare.rrd          the detectors against the masks -> rerun {shlex.quote(str(output / 'compare.rrd'))}\n"
+        f"  compare.json         the same metrics as JSON",
+        soft_wrap=True, markup=False, highlight=False,
     )

@@ -20,7 +20,7 @@ from rich.console import Console
 from rich.table import Table
 
 from .annotations import AnnotationStore, FrameRecord, FrameStatus
-from .session import SessionReader
+from .session import SessionReader, duration_s, format_duration, software_name
 
 
 def info(
@@ -53,13 +53,9 @@ def info(
     Console().print(table)
 
 
-def _duration_s(n_frames: int, first_ns: int, last_ns: int, reader: SessionReader) -> float | None:
-    """Frames times the frame period (as record counts it): 6 frames at 30 fps last 0.2 s."""
-    if not n_frames:
-        return 0.0
-    if reader.info is not None:
-        return n_frames / reader.info.fps
-    return (last_ns - first_ns) / 1e9
+def _duration_s(n_frames: int, first_ns: int, last_ns: int, reader: SessionReader) -> float:
+    """Frames times the frame period, the rule record prints too (:func:`workbench.session.duration_s`)."""
+    return duration_s(n_frames, None if reader.info is None else reader.info.fps, first_ns=first_ns, last_ns=last_ns)
 
 
 def _annotations_json(store: AnnotationStore, records: list[FrameRecord]) -> dict[str, Any]:
@@ -94,7 +90,7 @@ def _annotation_rows(store: AnnotationStore, records: list[FrameRecord]) -> list
 def _rows(reader: SessionReader, n_frames: int, first_ns: int, last_ns: int) -> list[tuple[str, str]]:
     rows = [("frames", str(n_frames))]
     if n_frames:
-        rows.append(("duration", f"{_duration_s(n_frames, first_ns, last_ns, reader):.3f} s"))
+        rows.append(("duration", format_duration(_duration_s(n_frames, first_ns, last_ns, reader))))
     meta = reader.info
     if meta is not None:
         rows += [
@@ -104,7 +100,7 @@ def _rows(reader: SessionReader, n_frames: int, first_ns: int, last_ns: int) -> 
             ("rig", meta.rig),
             ("devices", ", ".join(meta.devices) or "-"),
             ("pixel format", meta.pixel_format or "-"),
-            ("software", meta.software_version),
+            ("software", software_name(meta.software_version)),  # older imports wrote the bare version
         ]
     rows.append(("calibration", _calibration_summary(reader)))
     if reader.complete:

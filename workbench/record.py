@@ -16,6 +16,7 @@ complete file and the command exits with 4.
 
 from __future__ import annotations
 
+import collections
 import enum
 import itertools
 import math
@@ -31,16 +32,26 @@ from rich.console import Console
 from rich.live import Live
 from rich.text import Text
 
-from . import __version__
 from ._files import check_output
 from .calibration_file import CalibrationMismatchError, check_calibration, read_calibration
 from .errors import UsageError
 from .options import parse_size
-from .session import PARTIAL_SUFFIX, ImageFormat, SessionInfo, SessionWriter, prepare_output
+from .session import (
+    SOFTWARE_VERSION,
+    ImageFormat,
+    SessionInfo,
+    SessionWriter,
+    duration_s,
+    format_duration,
+    prepare_output,
+)
 from .sources import DEFAULT_FPS, SourceError, StereoSource, open_source
 
 # Seconds between two updates of the live progress line.
 _REFRESH_S = 0.25
+# The live line's rate is measured over the frames of this many seconds: long enough to
+# smooth the jitter of single intervals, short enough to show a camera slowing down.
+_RATE_WINDOW_S = 2.0
 
 
 class OutputFormat(str, enum.Enum):
@@ -122,8 +133,13 @@ def record(
             jpeg_quality=jpeg_quality,
             overwrite=overwrite,
         )
-        tally, ended = _run(itertools.chain([first], pairs), stream, writer, limits, stop, output)
+        tally, ended = _run(itertools.chain([first], pairs), stream, writer, limits, stop)
     _summary(output, tally, stream.fps, ended)
+    skipped = getattr(stream, "skipped", [])  # pairs a source left out (an image folder's other sizes)
+    for line in skipped:
+        typer.echo(line)
+    if skipped:
+        typer.echo(f"{_plural(len(skipped), 'pair')} skipped: a session holds one image size")
     if isinstance(ended, SourceError):
         raise ended
 
@@ -132,6 +148,33 @@ def record(
 class _Limits:
     frames: int | None
     duration_ns: int | None
+
+
+class _RateWindow:
+    """Frames per second measured over the arrivals of the last `window_s` seconds.
+
+    Parameters
+    ----------
+    window_s : float
+        Span of arrival times the rate is measured over, s.
+    """
+
+    def __init__(self, window_s: float = _RATE_WINDOW_S) -> None:
+        self.window_s = float(window_s)
+        self._times: collections.deque[float] = collections.deque()
+
+    def add(self, time_s: float) -> None:
+        """Note a frame that arrived at `time_s` (monotonic seconds)."""
+        self._times.append(float(time_s))
+        # Keep two arrivals at least: a rate needs one interval, however slow the source.
+        while len(self._times) > 2 and self._times[-1] - self._times[0] > self.window_s:
+            self._times.popleft()
+
+    def fps(self) -> float | None:
+        """Intervals per second between the first and last arrival kept; None before two frames."""
+        if len(self._times) < 2 or self._times[-1] <= self._times[0]:
+            return None
+        return (len(self._times) - 1) / (self._times[-1] - self._times[0])
 
 
 @dataclass
@@ -143,6 +186,7 @@ class _Tally:
     last_ns: int | None = None
     dropped: int = 0
     started_s: float = field(default_factory=time.monotonic)
+    rate: _RateWindow = field(default_factory=_RateWindow)
 
 
 class _Stop:
@@ -179,7 +223,7 @@ def _stop_on_signals():
             signal.signal(signum, handler)
 
 
-def _run(pairs, stream: StereoSource, writer: SessionWriter, limits: _Limits, stop: _Stop, output: Path):
+def _run(pairs, stream: StereoSource, writer: SessionWriter, limits: _Limits, stop: _Stop):
     """Copy `pairs` of `stream` to `writer` until a limit, the end, a stop request or a disconnect.
 
     Returns the tally and how it ended: None (limit or end of the source), a
@@ -188,7 +232,6 @@ def _run(pairs, stream: StereoSource, writer: SessionWriter, limits: _Limits, st
     """
     tally = _Tally()
     ended: str | SourceError | None = None
-    partial = Path(str(output) + PARTIAL_SUFFIX)
     console = Console(stderr=True)
     live = Live(Text(""), console=console, refresh_per_second=4, transient=True) if console.is_terminal else None
     next_refresh_s = 0.0
@@ -206,7 +249,7 @@ def _run(pairs, stream: StereoSource, writer: SessionWriter, limits: _Limits, st
                 )
                 _count(tally, pair, stream, writer)
                 if live is not None and time.monotonic() >= next_refresh_s:
-                    live.update(_progress(tally, partial, stream.fps))
+                    live.update(_progress(tally, writer, stream.fps))
                     next_refresh_s = time.monotonic() + _REFRESH_S
                 if (limits.frames is not None and tally.frames >= limits.frames) or stop.reason is not None:
                     break
@@ -236,11 +279,13 @@ def _closing(pairs):
 
 
 def _count(tally: _Tally, pair, stream: StereoSource, writer: SessionWriter) -> None:
+    now_s = time.monotonic()
     tally.frames += 1
     if tally.first_ns is None:
         tally.first_ns = pair.left_time_ns
-        tally.started_s = time.monotonic()
+        tally.started_s = now_s
     tally.last_ns = pair.left_time_ns
+    tally.rate.add(now_s)
     _count_drops(tally, stream, writer)
 
 
@@ -252,16 +297,46 @@ def _count_drops(tally: _Tally, stream: StereoSource, writer: SessionWriter) -> 
         tally.dropped = stream.dropped
 
 
-def _progress(tally: _Tally, partial: Path, nominal_fps: float) -> Text:
-    elapsed_s = max(time.monotonic() - tally.started_s, 1e-9)
-    try:
-        size_bytes = partial.stat().st_size
-    except OSError:
-        size_bytes = 0
+def _progress(tally: _Tally, writer: SessionWriter, nominal_fps: float) -> Text:
+    # The writer's count, not the file's size: the file grows only when a chunk closes.
     return Text(
-        f"{tally.frames} pairs  {tally.frames / elapsed_s:4.1f}/{nominal_fps:g} fps  {tally.dropped} dropped  "
-        f"{_megabytes(size_bytes)}  {elapsed_s:.1f} s  Ctrl-C stops"
+        _live_line(
+            frames=tally.frames, measured_fps=tally.rate.fps(), nominal_fps=nominal_fps, dropped=tally.dropped,
+            size_bytes=writer.bytes_written, elapsed_s=time.monotonic() - tally.started_s,
+        )
     )
+
+
+def _live_line(
+    *, frames: int, measured_fps: float | None, nominal_fps: float, dropped: int, size_bytes: int, elapsed_s: float
+) -> str:
+    """The live progress line of ``record``, e.g. ``12 frames  29.8 fps (nominal 30)  0 dropped  1.2 MB  0.4 s``.
+
+    Parameters
+    ----------
+    frames : int
+        Stereo frames written so far.
+    measured_fps : float or None
+        Arrival rate over the last seconds (:class:`_RateWindow`); None, and
+        left out, until two frames have arrived.
+    nominal_fps : float
+        The source's own frame rate.
+    dropped : int
+        Frames the source dropped.
+    size_bytes : int
+        Size of the session so far.
+    elapsed_s : float
+        Seconds since the first frame.
+    """
+    rate = "" if measured_fps is None else f"{measured_fps:.1f} fps (nominal {nominal_fps:g})  "
+    return (
+        f"{_plural(frames, 'frame')}  {rate}{dropped} dropped  {_megabytes(size_bytes)}  "
+        f"{max(elapsed_s, 0.0):.1f} s  Ctrl-C stops"
+    )
+
+
+def _plural(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
 def _megabytes(size_bytes: int) -> str:
@@ -275,7 +350,7 @@ def _session_info(stream: StereoSource) -> SessionInfo:
         pixel_format=stream.pixel_format,
         image_shape=tuple(stream.image_shape),
         fps=float(stream.fps),
-        software_version=f"workbench {__version__}",
+        software_version=SOFTWARE_VERSION,
         start_time_ns=int(stream.start_time_ns),
     )
 
@@ -299,8 +374,9 @@ def _source_files(source: str) -> tuple[Path, ...]:
 
 def _summary(output: Path, tally: _Tally, fps: float, ended) -> None:
     how = "" if ended is None else f" (stopped by {ended})" if isinstance(ended, str) else " (the source stopped)"
-    span_s = 0.0 if tally.first_ns is None else (tally.last_ns - tally.first_ns) / 1e9 + 1.0 / fps
+    length = format_duration(duration_s(tally.frames, fps))  # as `workbench info` prints it
     size_bytes = output.stat().st_size if output.exists() else 0
     typer.echo(
-        f"{output}: {tally.frames} frames, {span_s:.2f} s, {tally.dropped} dropped, {_megabytes(size_bytes)}{how}"
+        f"{output}: {_plural(tally.frames, 'frame')}, {length}, {tally.dropped} dropped, "
+        f"{_megabytes(size_bytes)}{how}"
     )

@@ -23,7 +23,7 @@ from mcap_protobuf.writer import Writer as ProtobufWriter
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
 from tests.workbench.test_calibration_file import assert_same_calibration, chessboard_like, kitti_like
-from workbench import __version__, session
+from workbench import session
 from workbench._files import OutputIsInputError
 from workbench.errors import exit_code_for
 from workbench.session import (
@@ -193,7 +193,7 @@ def test_info_and_calibration_round_trip(tmp_path, calibration):
     reader = SessionReader(path)
     assert re.fullmatch("[0-9a-f]{32}", reader.session_id)  # a new random id (uuid4 hex)
     assert reader.info == dataclasses.replace(make_info(), frame_count=4, session_id=reader.session_id)
-    assert reader.info.software_version == __version__
+    assert reader.info.software_version == session.SOFTWARE_VERSION
     assert reader.calibration_rms_px == 0.42
     assert_same_calibration(reader.calibration, calibration)
 
@@ -218,7 +218,7 @@ def test_metadata_and_attachment_as_the_mcap_library_sees_them(tmp_path):
     assert metadata["session_start"]["session_id"] == session_id and re.fullmatch("[0-9a-f]{32}", session_id)
     assert metadata[SESSION_METADATA] == {
         "format_version": "1", "rig": "bench-rig", "devices": '["/dev/video0", "/dev/video2"]', "pixel_format": "MJPG",
-        "width": "160", "height": "90", "fps": "30.0", "software_version": __version__,
+        "width": "160", "height": "90", "fps": "30.0", "software_version": session.SOFTWARE_VERSION,
         "start_time_ns": str(START_NS), "frame_count": "3", "dropped_frames": "0",
     }
     assert metadata["sources"] == {"0": "frame_0000.png", "1": "frame_0001.png", "2": "frame_0002.png"}
