@@ -139,6 +139,34 @@ def find_corners(grey: np.ndarray, board: Board, *, subpix_half_window_px: int |
     return cv2.cornerSubPix(grey, corners, (half, half), (-1, -1), _SUBPIX_CRITERIA)
 
 
+def larger_board(grey: np.ndarray, board: Board) -> Board | None:
+    """A board one inner corner wider or taller than `board` that `grey` shows, or None.
+
+    ``cv2.findChessboardCorners`` also finds a part of a larger board (8x6
+    inner corners on a 9x6 board), so a wrong ``--board`` can calibrate
+    without a word; worse, the two images of a pair may then find different
+    parts of it, which shifts the baseline by a square. This looks for the
+    next larger patterns (corners only, no sub-pixel refinement).
+
+    Parameters
+    ----------
+    grey : (H, W) uint8 ndarray
+        An image in which `board` was found.
+    board : Board
+        The target as given.
+
+    Returns
+    -------
+    Board or None
+        The first of ``(cols + 1) x rows`` and ``cols x (rows + 1)`` found, with `board`'s square.
+    """
+    for cols, rows in ((board.cols + 1, board.rows), (board.cols, board.rows + 1)):
+        found, _ = cv2.findChessboardCorners(grey, (cols, rows), flags=_FIND_FLAGS)
+        if found:
+            return Board(cols, rows, board.square)
+    return None
+
+
 def _subpix_half_window(corners: np.ndarray, board: Board) -> int:
     """Half side of cornerSubPix's window: a third of the smallest corner spacing, 2 ... 11 px.
 

@@ -4,7 +4,9 @@ INPUT is a folder of left/right image pairs, paired by the number in their
 names (``left01.jpg`` with ``right01.jpg``), or a session ``.mcap`` recorded
 while the board was moved in front of the rig. In each pair the board's inner
 corners are found in both images (pairs where one image lacks the board are
-skipped, with a message naming them), each camera is calibrated on its own,
+skipped, with a message naming them, and counted: a warning says when over a
+quarter are, or when the images show a larger board than ``--board``, which
+also calibrates, on part of the board), each camera is calibrated on its own,
 then both are refined together by ``cv2.stereoCalibrate`` and the
 rectification follows from :class:`freepath.stereo.StereoCalibration`. The
 file is written with :func:`workbench.calibration_file.write_calibration`.
@@ -25,7 +27,7 @@ from rich.console import Console
 
 from freepath.stereo import StereoCalibration
 
-from ._chessboard import Board, StereoFit, calibrate_stereo, find_corners, same_order
+from ._chessboard import Board, StereoFit, calibrate_stereo, find_corners, larger_board, same_order
 from ._files import check_output
 from .calibration_file import CalibrationFileExistsError, check_calibration, write_calibration
 from .errors import UsageError, WorkbenchError
@@ -45,6 +47,10 @@ __all__ = [
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp")
 MIN_PAIRS = 3  # fewer leave the stereo fit under-determined; 10-20 varied views are advisable
 _RECOMMENDED_PAIRS = 10
+#: Above this share of rejected pairs, --board is the likelier cause than the odd view out of frame.
+_WARN_REJECTED_SHARE = 0.25
+_NAMED_REJECTED = 3  # rejected pairs named in the usage line; every one has its own "skipped" line above
+_LARGER_BOARD_CHECKS = 3  # views in which a larger board is looked for: a wrong --board shows in any of them
 
 
 class CalibrationInputError(WorkbenchError):
@@ -97,8 +103,10 @@ def calibrate(
 
     Pairs are matched by the number in their file names (left01.jpg with
     right01.jpg). Pairs where the board is not found in both images are
-    skipped with a message. Prints the RMS reprojection error, the baseline
-    and the focal lengths.
+    skipped with a message; the pairs used and rejected are counted, with a
+    warning when over a quarter are rejected or a larger board than --board
+    is seen. Prints the RMS reprojection error, the baseline and the focal
+    lengths.
     """
     target = Board(*parse_board(board), square=_checked_square(square))
     _check_output(output, overwrite=overwrite, inputs=_input_files(input_path, left_glob, right_glob))
@@ -111,6 +119,10 @@ def calibrate(
             f"board in both images; a calibration needs at least {MIN_PAIRS} ({_RECOMMENDED_PAIRS} or more "
             "advisable). Check --board (inner corners, COLSxROWS) and that the board is fully in view of both cameras"
         )
+    # Said before the fit, which may fail or take a while: a fit on the wrong board succeeds without a word.
+    typer.echo(_usage_line(found, used, target))
+    for line in _board_warnings(found, target):
+        typer.echo(line, err=True)
     fit = calibrate_stereo(
         found.left_points, found.right_points, board=target, image_shape=found.image_shape,
         fix_aspect_ratio=fix_aspect_ratio,
@@ -133,24 +145,66 @@ class _Found:
     right_points: list[np.ndarray]
     image_shape: tuple[int, int] | None
     skipped: int
+    rejected: tuple[tuple[str, str], ...] = ()  # (view, images without the board), in input order
+    larger: tuple[str, Board] | None = None  # an image showing a larger board than --board, and that board
 
 
 def _find_boards(views: Iterator[_View], board: Board) -> _Found:
-    """The board's corners in every view; a view where an image lacks it is skipped with a message."""
-    left_points, right_points, shape, skipped = [], [], None, 0
+    """The board's corners in every view; a view where an image lacks it is skipped with a message.
+
+    In the first few views with the board, a board one corner larger is looked for too
+    (:func:`workbench._chessboard.larger_board`): a --board smaller than the board still finds it.
+    """
+    left_points, right_points, shape, rejected, larger = [], [], None, [], None
     with Console(stderr=True).status("finding the chessboard...") as status:
         for view in views:
             status.update(f"finding the chessboard: {view.name}")
             shape = _checked_shape(view, shape)
             left, right = find_corners(view.left, board), find_corners(view.right, board)
             if left is None or right is None:
-                skipped += 1
                 missing = " and ".join(n for n, c in ((view.left_name, left), (view.right_name, right)) if c is None)
+                rejected.append((view.name, missing))
                 typer.echo(f"skipped {view.name}: no {board.cols}x{board.rows} board found in {missing}", err=True)
                 continue
+            if larger is None and len(left_points) < _LARGER_BOARD_CHECKS:
+                bigger = larger_board(view.left, board)
+                larger = None if bigger is None else (view.left_name, bigger)
             left_points.append(left)
             right_points.append(same_order(left, right))
-    return _Found(left_points, right_points, shape, skipped)
+    return _Found(left_points, right_points, shape, len(rejected), tuple(rejected), larger)
+
+
+def _usage_line(found: _Found, used: int, board: Board) -> str:
+    """``used N of M pairs (K rejected: ...)``, naming the first few rejected pairs and why."""
+    total = used + found.skipped
+    if not found.rejected:
+        return f"used {used} of {total} pairs (0 rejected)"
+    pattern = f"{board.cols}x{board.rows}"
+    named = "; ".join(f"{view}, no {pattern} board in {missing}" for view, missing in found.rejected[:_NAMED_REJECTED])
+    more = len(found.rejected) - _NAMED_REJECTED
+    tail = f"; and {more} more" if more > 0 else ""
+    return f"used {used} of {total} pairs ({found.skipped} rejected: {named}{tail})"
+
+
+def _board_warnings(found: _Found, board: Board) -> list[str]:
+    """``warning:`` lines when --board looks wrong: over a quarter of the pairs rejected, or a larger board seen."""
+    lines = []
+    given = f"--board {board.cols}x{board.rows}"
+    total = len(found.left_points) + found.skipped
+    if total and found.skipped > _WARN_REJECTED_SHARE * total:
+        lines.append(
+            f"warning: {found.skipped} of {total} pairs ({100 * found.skipped / total:.0f} %) were rejected, more than "
+            f"a quarter: check {given} (the inner corners, where four squares meet, COLSxROWS: a board of 10x7 "
+            "squares is 9x6) and that the whole board is in view of both cameras"
+        )
+    if found.larger is not None:
+        name, bigger = found.larger
+        lines.append(
+            f"warning: {name} shows a board of at least {bigger.cols}x{bigger.rows} inner corners, larger than "
+            f"{given}: only a part of it was used, and the two images of a pair may use different parts (a baseline "
+            f"off by a square); pass the board's inner corners, COLSxROWS, e.g. --board {bigger.cols}x{bigger.rows}"
+        )
+    return lines
 
 
 # --------------------------------------------------------------------------

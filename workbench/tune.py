@@ -26,18 +26,21 @@ smoothing): the training frames are not consecutive. See docs/tune.md.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
 import math
+import sys
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import typer
 from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
 import freepath
@@ -47,7 +50,7 @@ from freepath.stereo import Matcher, StereoParams, rectification_maps
 
 from ._files import check_output
 from .annotations import AnnotationStore
-from .compare import TRUTH_STATUSES, NoAnnotationsError
+from .compare import TRUTH_STATUSES, NoAnnotationsError, no_ground_truth_message
 from .detect import METHOD_SETTINGS, Pipeline, RigParams, calibration_rig_params, grey_image, session_calibration
 from .errors import UsageError, WorkbenchError
 from .options import (
@@ -191,6 +194,30 @@ def score(name: str, settings: object, frames: Sequence[TuningFrame], objective:
 
 
 @dataclass(frozen=True)
+class RoundReport:
+    """What one round of coordinate descent did.
+
+    Attributes
+    ----------
+    round : int
+        1 for the first round.
+    before, after : float
+        The objective on the training frames at the start and at the end of the round (NaN: no value).
+    changed : dict
+        ``{field: (value before the round, value after)}`` of the fields the round changed; empty when
+        it changed nothing (the descent has converged).
+    evaluations : int
+        Settings scored in the round.
+    """
+
+    round: int
+    before: float
+    after: float
+    changed: dict[str, tuple[object, object]]
+    evaluations: int
+
+
+@dataclass(frozen=True)
 class MethodTuning:
     """The outcome of tuning one method.
 
@@ -233,6 +260,8 @@ def coordinate_descent(
     *,
     minimise: bool,
     max_rounds: int,
+    on_round: Callable[[RoundReport], None] | None = None,
+    on_candidate: Callable[[], None] | None = None,
 ) -> tuple[object, float, int, int]:
     """Tune `start`'s fields in `space` one at a time over their grids, round after round.
 
@@ -247,6 +276,11 @@ def coordinate_descent(
         Lower is better (MSE) or higher is (PACC).
     max_rounds : int
         Stop after this many rounds even if the last changed something.
+    on_round : callable, optional
+        Called with a :class:`RoundReport` at the end of every round.
+    on_candidate : callable, optional
+        Called once per grid value of every round, scored or skipped (the current value, a value the
+        settings refuse), so that a progress bar over ``rounds x sum(grid sizes)`` moves evenly.
 
     Returns
     -------
@@ -264,13 +298,19 @@ def coordinate_descent(
         value = evaluate(settings)
         return sign * value if math.isfinite(value) else math.inf
 
+    def objective(c: float) -> float:
+        return sign * c if math.isfinite(c) else math.nan
+
     hints = {t.field: _field_kind(type(start), t.field) for t in space}
     best, best_cost, evaluations, rounds = start, cost(start), 1, 0
     while rounds < max_rounds:
         rounds += 1
         improved = False
+        round_start, round_cost, round_evaluations = best, best_cost, evaluations
         for tunable in space:
             for value in tunable.grid(hints[tunable.field]):
+                if on_candidate is not None:
+                    on_candidate()
                 if value == getattr(best, tunable.field):
                     continue
                 try:
@@ -281,9 +321,16 @@ def coordinate_descent(
                 evaluations += 1
                 if candidate_cost < best_cost:
                     best, best_cost, improved = candidate, candidate_cost, True
+        if on_round is not None:
+            changed = {
+                t.field: (getattr(round_start, t.field), getattr(best, t.field))
+                for t in space
+                if getattr(round_start, t.field) != getattr(best, t.field)
+            }
+            on_round(RoundReport(rounds, objective(round_cost), objective(best_cost), changed, evaluations - round_evaluations))
         if not improved:
             break
-    return best, sign * best_cost if math.isfinite(best_cost) else math.nan, rounds, evaluations
+    return best, objective(best_cost), rounds, evaluations
 
 
 def tune_method(
@@ -294,15 +341,28 @@ def tune_method(
     *,
     objective: Objective,
     max_rounds: int,
+    on_round: Callable[[RoundReport], None] | None = None,
+    on_candidate: Callable[[], None] | None = None,
 ) -> MethodTuning:
-    """Coordinate descent of method `name` from `start` on `train`, evaluated on `held` before and after."""
-    evaluate = lambda settings: score(name, settings, train, objective)  # noqa: E731
+    """Coordinate descent of method `name` from `start` on `train`, evaluated on `held` before and after.
+
+    `on_round` and `on_candidate` are passed to :func:`coordinate_descent` (a line per round, a progress bar).
+    """
+    train_before: list[float] = []
+
+    def evaluate(settings: object) -> float:
+        value = score(name, settings, train, objective)
+        if settings is start and not train_before:
+            train_before.append(value)  # the descent scores the start first: not scored again for the report
+        return value
+
     best, train_after, rounds, evaluations = coordinate_descent(
-        start, SEARCH_SPACE[name], evaluate, minimise=objective is Objective.MSE, max_rounds=max_rounds
+        start, SEARCH_SPACE[name], evaluate, minimise=objective is Objective.MSE, max_rounds=max_rounds,
+        on_round=on_round, on_candidate=on_candidate,
     )
     return MethodTuning(
         method=name, before=start, after=best,
-        train_before=evaluate(start), train_after=train_after,
+        train_before=train_before[0] if train_before else evaluate(start), train_after=train_after,
         held_before=score(name, start, held, objective), held_after=score(name, best, held, objective),
         rounds=rounds, evaluations=evaluations,
     )
@@ -349,7 +409,9 @@ def tune(
     frames; each method's tunable settings are improved one at a time on the
     training frames until a round changes nothing; the objective on the
     held-apart frames is reported before and after, and the settings are
-    written to OUTPUT for `--params`. See docs/tune.md.
+    written to OUTPUT for `--params`. A line per round says what it changed;
+    a progress bar on stderr (in a terminal) counts the detector runs. See
+    docs/tune.md.
     """
     names = _tunable_methods(methods)
     check_camera_height(camera_height_m)
@@ -368,20 +430,19 @@ def tune(
     store = AnnotationStore.for_session(annotations, session)
     indices = [record.index for record in store.frames() if record.status in TRUTH_STATUSES]
     if not indices:
-        wanted = ", ".join(s.value for s in TRUTH_STATUSES)
-        raise NoAnnotationsError(
-            f"no ground truth for {session} in {store.folder} (frames with status {wanted}); make it with "
-            f"`workbench annotate {session}` or `workbench import kitti DATASET -o {session} --annotations {annotations}`"
-        )
+        raise NoAnnotationsError(no_ground_truth_message(session, store, TRUTH_STATUSES))
     train_indices, held_indices = split_frames(indices, holdout=holdout, seed=seed)
     began = time.perf_counter()
-    frames = _load_frames(reader, store, calib, rig, indices, StereoParams(matcher=matcher, num_disparities=num_disparities))
-    train = [frames[i] for i in train_indices]
-    held = [frames[i] for i in held_indices]
-    outcomes = [
-        tune_method(name, rig.for_method(name), train, held, objective=objective, max_rounds=max_rounds)
-        for name in names
-    ]
+    stereo = StereoParams(matcher=matcher, num_disparities=num_disparities)
+    with _progress() as bar:
+        frames = _load_frames(reader, store, calib, rig, indices, stereo, bar=bar)
+        train = [frames[i] for i in train_indices]
+        held = [frames[i] for i in held_indices]
+        outcomes = [
+            _tune_with_progress(name, rig.for_method(name), train, held, objective=objective, max_rounds=max_rounds,
+                                bar=bar)
+            for name in names
+        ]
     tuned = ParamsFile(methods=_overrides(rig, outcomes, start), source=str(output))
     write_params_file(output, tuned, overwrite=overwrite)
     _print_report(outcomes, objective, train_indices, held_indices)
@@ -399,10 +460,13 @@ def _tunable_methods(text: str) -> tuple[str, ...]:
     return names
 
 
-def _load_frames(reader, store, calib, rig: RigParams, indices, stereo: StereoParams) -> dict[int, TuningFrame]:
-    """Each annotated frame's disparity (computed once), grey image and labels."""
+def _load_frames(
+    reader, store, calib, rig: RigParams, indices, stereo: StereoParams, *, bar: _Bar | None = None
+) -> dict[int, TuningFrame]:
+    """Each annotated frame's disparity (computed once), grey image and labels; `bar` counts the frames."""
     pipeline = Pipeline(maps=rectification_maps(calib), stereo=stereo, methods=(), params=rig, apply_denoise=False)
     wanted, frames = set(indices), {}
+    task = None if bar is None else bar.progress.add_task("disparity of the annotated frames", total=len(wanted))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FreepathWarning)
         for frame in reader.frames(start=min(indices), stop=max(indices) + 1):
@@ -413,10 +477,72 @@ def _load_frames(reader, store, calib, rig: RigParams, indices, stereo: StereoPa
             if labels.shape != products.disparity.shape:
                 raise UsageError("--annotations", f"masks of the session's frame size {products.disparity.shape}", labels.shape)
             frames[frame.index] = TuningFrame(frame.index, products.disparity, grey_image(products.left), labels)
+            if bar is not None:
+                bar.progress.advance(task)
+    if bar is not None:
+        bar.progress.remove_task(task)
     missing = sorted(wanted - set(frames))
     if missing:
         raise NoAnnotationsError(f"{store.folder} has ground truth of frame {missing[0]}, which {reader.path} does not have")
     return frames
+
+
+class _Bar:
+    """A rich progress bar on stderr (silent when stderr is not a terminal), and lines printed beside it."""
+
+    def __init__(self, progress: Progress) -> None:
+        self.progress = progress
+        self._live = progress.console.is_terminal
+
+    def line(self, text: str) -> None:
+        """`text` on stdout; above the bar when it is shown and stdout is the same terminal (no torn bar)."""
+        if self._live and sys.stdout.isatty():
+            self.progress.console.print(text, markup=False, highlight=False, soft_wrap=True)
+        else:
+            typer.echo(text)
+
+
+@contextlib.contextmanager
+def _progress() -> Iterator[_Bar]:
+    """As ``workbench detect``'s bar; stdout is not redirected through it, so that lines stay on stdout."""
+    console = Console(stderr=True)
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=console, disable=not console.is_terminal, transient=True,
+                  redirect_stdout=False) as progress:
+        yield _Bar(progress)
+
+
+def _tune_with_progress(
+    name: str, start: object, train: Sequence[TuningFrame], held: Sequence[TuningFrame], *,
+    objective: Objective, max_rounds: int, bar: _Bar,
+) -> MethodTuning:
+    """:func:`tune_method` with a progress bar over its detector runs and a line per round.
+
+    The bar counts training frames x grid values x rounds, up to ``--max-rounds`` (the descent's
+    worst case; it is removed when a round changes nothing, short of its end).
+    """
+    per_round = sum(len(t.grid(_field_kind(type(start), t.field))) for t in SEARCH_SPACE[name])
+    total = len(train) * per_round * max_rounds
+    task = bar.progress.add_task(f"tuning {name}, round 1 of at most {max_rounds}", total=total)
+
+    def report(done: RoundReport) -> None:
+        if done.changed:
+            changes = ", ".join(f"{k} {_short(a)} -> {_short(b)}" for k, (a, b) in done.changed.items())
+            what = f"changed {changes}" + ("; stopped at --max-rounds" if done.round == max_rounds else "")
+        else:
+            what = "nothing changed: converged"
+        bar.line(
+            f"{name} round {done.round}: training {objective.value} {done.before:.4f} -> {done.after:.4f}; "
+            f"{what} ({done.evaluations} setting(s) tried)"
+        )
+        bar.progress.update(task, description=f"tuning {name}, round {done.round + 1} of at most {max_rounds}")
+
+    outcome = tune_method(
+        name, start, train, held, objective=objective, max_rounds=max_rounds, on_round=report,
+        on_candidate=lambda: bar.progress.advance(task, len(train)),
+    )
+    bar.progress.remove_task(task)  # done: its lines above say how it went
+    return outcome
 
 
 def _overrides(rig: RigParams, outcomes: Sequence[MethodTuning], start: Path | None) -> dict[str, dict[str, object]]:
