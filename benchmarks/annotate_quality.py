@@ -46,9 +46,9 @@ from freepath.errors import FreepathWarning  # noqa: E402
 from freepath.proposal import ProposalParams, Refiner, clicks_to_target, propose, simulated_click  # noqa: E402
 from freepath.stereo import StereoParams, plain_sgbm_disparity, rectification_maps  # noqa: E402
 from workbench import cli  # noqa: E402
-from workbench.annotations import AnnotationStore  # noqa: E402
-from workbench.detect import Pipeline, calibration_rig_params, grey_image, session_calibration  # noqa: E402
-from workbench.session import SessionReader  # noqa: E402
+from workbench.store.annotations import AnnotationStore  # noqa: E402
+from workbench.commands.detect import Pipeline, calibration_rig_params, grey_image, session_calibration  # noqa: E402
+from workbench.store.session import SessionReader  # noqa: E402
 
 METHODS = ("fuzzy", "linear", "vdisparity")
 

@@ -38,9 +38,9 @@ import freepath  # noqa: E402
 from freepath import metrics  # noqa: E402
 from freepath.stereo import StereoParams, rectification_maps  # noqa: E402
 from workbench import cli  # noqa: E402
-from workbench.annotations import AnnotationStore  # noqa: E402
-from workbench.detect import Pipeline, calibration_rig_params  # noqa: E402
-from workbench.session import SessionReader  # noqa: E402
+from workbench.store.annotations import AnnotationStore  # noqa: E402
+from workbench.commands.detect import Pipeline, calibration_rig_params  # noqa: E402
+from workbench.store.session import SessionReader  # noqa: E402
 
 HEIGHT = ("--camera-height-m", "1.65")
 runner = CliRunner()

@@ -41,8 +41,8 @@ sys.path.insert(0, str(REPO))
 
 from freepath import synthetic  # noqa: E402
 from freepath.stereo import StereoCalibration  # noqa: E402
-from workbench import entities as ent  # noqa: E402
-from workbench.session import EncodedImage, ImageFormat, SessionInfo, SessionWriter  # noqa: E402
+from workbench.viz import entities as ent  # noqa: E402
+from workbench.store.session import EncodedImage, ImageFormat, SessionInfo, SessionWriter  # noqa: E402
 
 START_NS = 1_700_000_000_000_000_000
 REAL_TIME_FPS = 30.0
@@ -91,7 +91,7 @@ def child(args: list[str]) -> None:
     import typer
     from typer.testing import CliRunner
 
-    from workbench import detect
+    from workbench.commands import detect
     from workbench.errors import guard
 
     app = typer.Typer()

@@ -29,7 +29,7 @@ import numpy as np
 
 import freepath
 from freepath import synthetic
-from freepath.ransac import detect_ransac
+from freepath.detectors.ransac import detect_ransac
 from freepath.stereo import plain_sgbm_disparity
 
 ROOT = Path(__file__).resolve().parents[1]

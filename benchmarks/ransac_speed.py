@@ -5,7 +5,7 @@ Run:  python benchmarks/ransac_speed.py [--rounds 20] [--seeds 15] [--markdown]
 Part 1 (needs scikit-learn, a benchmark extra: ``pip install scikit-learn``)
 fits the ground plane of the same points, the valid pixels of the bottom half
 of a frame's disparity (``freepath.compute_disparity``), with
-``freepath.ransac.fit_ground_plane`` and with scikit-learn's
+``freepath.detectors.ransac.fit_ground_plane`` and with scikit-learn's
 ``RANSACRegressor`` (``LinearRegression`` on (col, row), 3 points per trial,
 the same 1 px inlier tolerance, its default stop probability 0.99) at
 several ``max_trials``. The plane error is the mean ``|g_fit - g_ref|`` over
@@ -36,7 +36,7 @@ import numpy as np
 
 import freepath
 from freepath import synthetic
-from freepath.ransac import RansacParams, fit_ground_plane
+from freepath.detectors.ransac import RansacParams, fit_ground_plane
 from freepath.stereo import plain_sgbm_disparity
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -127,8 +127,8 @@ def compare_sklearn(disparity: np.ndarray, rig: synthetic.Rig | None, seeds: int
 def measure_detectors(left: np.ndarray, right: np.ndarray, rounds: int) -> dict[str, dict[str, float]]:
     """Median ms and median ratio to the same round's SGBM, per detector."""
     disparity = freepath.compute_disparity(left, right)
-    from freepath.curb import CurbParams, detect_curb
-    from freepath.ransac import detect_ransac
+    from freepath.detectors.curb import CurbParams, detect_curb
+    from freepath.detectors.ransac import detect_ransac
 
     stages = {
         "ransac": lambda: detect_ransac(disparity),

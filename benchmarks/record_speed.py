@@ -8,7 +8,7 @@ Three figures, each the median over rounds:
   camera code path: packets read with ``CAP_PROP_FORMAT = -1`` and stored
   as they are) on two 640x480 MJPG AVI files made in a temporary folder,
   end to end through the command line. Ratio = recorded seconds / wall seconds.
-* Raw frames: a :class:`~workbench.session.SessionWriter` fed 640x480 BGR
+* Raw frames: a :class:`~workbench.store.session.SessionWriter` fed 640x480 BGR
   arrays from memory, each JPEG-encoded (quality 95) by the writer, as for
   a camera that delivers pixels; the grey (synthetic) case beside it.
 * The synthetic source paced at real time (``--realtime``): how many 30 fps
@@ -34,8 +34,8 @@ from typer.testing import CliRunner
 
 from freepath import synthetic
 from workbench import cli
-from workbench.session import SessionInfo, SessionReader, SessionWriter
-from workbench.sources import open_source
+from workbench.store.session import SessionInfo, SessionReader, SessionWriter
+from workbench.capture.sources import open_source
 
 ROOT = Path(__file__).resolve().parents[1]
 KITTI = ROOT.parent / "shared" / "data" / "kitti_road_train" / "training" / "image_2"

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 from typer.testing import CliRunner
 
-from workbench.annotations import AnnotationStore
+from workbench.store.annotations import AnnotationStore
 from workbench.cli import app
 from workbench.exchange import ExportFrame, coco_document
 

@@ -15,7 +15,7 @@ grey level), each frame scored against its exact ground truth as
 of IoU, accuracy, MSE and PACC).
 
 Detectors run as ``workbench detect`` runs them: ``rig_params`` for the rig,
-through the run's :class:`workbench.detect.Tracker`.
+through the run's :class:`workbench.commands.detect.Tracker`.
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ import freepath  # noqa: E402
 from freepath import metrics, synthetic  # noqa: E402
 from freepath.stereo import StereoParams  # noqa: E402
 from freepath.temporal import TemporalParams  # noqa: E402
-from workbench.detect import Tracker, rig_params, run_detector  # noqa: E402
+from workbench.commands.detect import Tracker, rig_params, run_detector  # noqa: E402
 
 SHAPE = (240, 320)
 NUM_DISPARITIES = 64

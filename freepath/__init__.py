@@ -9,13 +9,13 @@ annotator (:mod:`.proposal`), evaluation (:mod:`.metrics`) and a synthetic
 stereo world (:mod:`.synthetic`). No file I/O happens here.
 """
 
-from .denoise import DenoiseParams, denoise_mask, remove_noise
-from .errors import FreepathError, FreepathWarning, InvalidInputError, InvalidParameterError, UnknownMethodError
-from .registry import Method, detect, get_method, method_names, register
-from .result import DetectionResult
-from .roi import RegionOfInterest
-from .stereo import StereoParams, compute_disparity
-from .units import PaperUnits
+from freepath.denoise import DenoiseParams, denoise_mask, remove_noise
+from freepath.errors import FreepathError, FreepathWarning, InvalidInputError, InvalidParameterError, UnknownMethodError
+from freepath.detectors import Method, detect, get_method, method_names, register
+from freepath.result import DetectionResult
+from freepath.roi import RegionOfInterest
+from freepath.stereo import StereoParams, compute_disparity
+from freepath.units import PaperUnits
 
 __all__ = [
     "DenoiseParams",

@@ -7,7 +7,7 @@ import warnings
 
 import numpy as np
 
-from .errors import FreepathWarning, InvalidInputError, InvalidParameterError
+from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
 
 
 def describe(array: np.ndarray) -> str:

@@ -6,9 +6,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._checks import as_disparity, check_int, check_range
-from .errors import InvalidParameterError
-from .units import PaperUnits
+from freepath._checks import as_disparity, check_int, check_range
+from freepath.errors import InvalidParameterError
+from freepath.units import PaperUnits
 
 
 @dataclass(frozen=True)

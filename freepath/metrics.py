@@ -28,8 +28,8 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from ._checks import check_int, check_range, check_same_shape, describe
-from .errors import FreepathWarning, InvalidInputError
+from freepath._checks import check_int, check_range, check_same_shape, describe
+from freepath.errors import FreepathWarning, InvalidInputError
 
 NOT_FREE: int = 0
 """Ground-truth label of a pixel that is not free path."""

@@ -38,10 +38,10 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ._checks import as_disparity, check_bool, check_int, check_range, describe
-from .errors import InvalidInputError, InvalidParameterError
-from .metrics import FREE, IGNORE, NOT_FREE
-from .result import DetectionResult
+from freepath._checks import as_disparity, check_bool, check_int, check_range, describe
+from freepath.errors import InvalidInputError, InvalidParameterError
+from freepath.metrics import FREE, IGNORE, NOT_FREE
+from freepath.result import DetectionResult
 
 __all__ = [
     "Proposal",

@@ -32,8 +32,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from ._checks import as_disparity, as_image, as_real_array, check_bool, check_int, check_range, check_same_shape, describe
-from .errors import FreepathWarning, InvalidInputError, InvalidParameterError
+from freepath._checks import as_disparity, as_image, as_real_array, check_bool, check_int, check_range, check_same_shape, describe
+from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
 
 __all__ = [
     "Matcher",

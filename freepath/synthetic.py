@@ -33,8 +33,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._checks import check_int, check_range
-from .errors import InvalidInputError, InvalidParameterError
+from freepath._checks import check_int, check_range
+from freepath.errors import InvalidInputError, InvalidParameterError
 
 __all__ = [
     "Box",

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._checks import check_range
-from .errors import InvalidInputError, InvalidParameterError
+from freepath._checks import check_range
+from freepath.errors import InvalidInputError, InvalidParameterError
 
 __all__ = ["TemporalParams", "TemporalState", "plane_change_px", "smooth_certainty"]
 

@@ -29,7 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ._checks import check_int, check_range
+from freepath._checks import check_int, check_range
 
 
 @dataclass(frozen=True)

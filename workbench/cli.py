@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import typer
 
-from . import __version__, annotate, calibrate, compare, demo, detect, importing, info, record, recover
-from . import exchange, tune
-from .errors import guard
+from workbench import __version__
+from workbench.commands import annotate, calibrate, compare, demo, detect, import_ as importing, info, record, recover
+from workbench import exchange
+from workbench.commands import tune
+from workbench.errors import guard
 
 app = typer.Typer(
     name="workbench",

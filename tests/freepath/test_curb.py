@@ -11,9 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from freepath import synthetic
-from freepath.curb import CurbParams, detect_curb, median_filter
+from freepath.detectors.curb import CurbParams, detect_curb, median_filter
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
-from freepath.ransac import RansacParams
+from freepath.detectors.ransac import RansacParams
 from freepath.roi import RegionOfInterest
 
 from .scenes import ground_with_boxes

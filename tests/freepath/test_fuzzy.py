@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
-from freepath.fuzzy import FuzzyParams, Trapezoid, detect_fuzzy
+from freepath.detectors.fuzzy import FuzzyParams, Trapezoid, detect_fuzzy
 from freepath.roi import RegionOfInterest
 from freepath.units import PaperUnits
 

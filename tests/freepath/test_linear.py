@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
-from freepath.linear import LinearParams, detect_linear
+from freepath.detectors.linear import LinearParams, detect_linear
 from freepath.roi import RegionOfInterest
 from freepath.units import PaperUnits
 

@@ -13,15 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
-from freepath.metrics import (
-    KITTI_N_THRESHOLDS,
-    METRIC_KEYS,
-    CurveAccumulator,
-    FrameMetrics,
-    curve,
-    frame_metrics,
-    summarize,
-)
+from freepath.metrics import KITTI_N_THRESHOLDS, METRIC_KEYS, CurveAccumulator, FrameMetrics, curve, frame_metrics, summarize
 from tests.conftest import data_path
 
 RATIO_KEYS = ("precision", "accuracy", "pacc", "fpr", "fnr", "iou", "f1")

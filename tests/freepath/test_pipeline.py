@@ -7,10 +7,10 @@ import pytest
 
 import freepath
 from freepath import synthetic
-from freepath.fuzzy import FuzzyParams
-from freepath.linear import LinearParams
+from freepath.detectors.fuzzy import FuzzyParams
+from freepath.detectors.linear import LinearParams
 from freepath.roi import RegionOfInterest, roi_mask
-from freepath.vdisparity import VDisparityParams
+from freepath.detectors.vdisparity import VDisparityParams
 
 SHAPE = (300, 500)  # lopsided on purpose
 NUM_DISPARITIES = 64

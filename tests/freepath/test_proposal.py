@@ -14,23 +14,11 @@ import freepath
 from freepath import synthetic
 from freepath.errors import InvalidInputError, InvalidParameterError
 from freepath.metrics import FREE, IGNORE, NOT_FREE
-from freepath.proposal import (
-    ProposalParams,
-    Refiner,
-    SeedLabel,
-    Stroke,
-    agreement,
-    clicks_to_target,
-    free_iou,
-    image_similarity,
-    propose,
-    rasterise_strokes,
-    simulated_click,
-)
+from freepath.proposal import ProposalParams, Refiner, SeedLabel, Stroke, agreement, clicks_to_target, free_iou, image_similarity, propose, rasterise_strokes, simulated_click
 from freepath.result import DetectionResult
 from freepath.roi import RegionOfInterest, roi_mask
 from freepath.units import PaperUnits
-from freepath.vdisparity import VDisparityParams
+from freepath.detectors.vdisparity import VDisparityParams
 
 SHAPE = (240, 400)  # lopsided: rows != cols
 
@@ -54,8 +42,8 @@ def detections(world_frame):
     rig, frame, disparity = world_frame
     units = PaperUnits(max_disparity_px=32.0)
     params = {
-        "fuzzy": freepath.fuzzy.FuzzyParams(units=units),
-        "linear": freepath.linear.LinearParams(units=units),
+        "fuzzy": freepath.detectors.fuzzy.FuzzyParams(units=units),
+        "linear": freepath.detectors.linear.LinearParams(units=units),
         "vdisparity": VDisparityParams.for_rig(baseline_m=rig.baseline_m, height_m=rig.height_m,
                                                pitch_rad=rig.pitch_rad, max_disparity_px=32.0),
     }

@@ -13,19 +13,7 @@ from hypothesis import strategies as st
 
 from freepath import synthetic
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
-from freepath.ransac import (
-    PairingParams,
-    Plane,
-    PlaneFit,
-    PlaneState,
-    RansacParams,
-    detect_ransac,
-    fit_ground_plane,
-    initial_state,
-    normal_cdf,
-    predict,
-    update,
-)
+from freepath.detectors.ransac import PairingParams, Plane, PlaneFit, PlaneState, RansacParams, detect_ransac, fit_ground_plane, initial_state, normal_cdf, predict, update
 from freepath.roi import RegionOfInterest
 
 from .scenes import ground_with_boxes

@@ -7,9 +7,9 @@ import pytest
 
 import freepath
 from freepath.errors import InvalidParameterError, UnknownMethodError
-from freepath.fuzzy import FuzzyParams
-from freepath.linear import LinearParams
-from freepath.registry import Method, register
+from freepath.detectors.fuzzy import FuzzyParams
+from freepath.detectors.linear import LinearParams
+from freepath.detectors import Method, register
 from freepath.result import DetectionResult
 
 from .scenes import ground_with_boxes
@@ -43,7 +43,7 @@ def test_params_of_another_method_are_refused():
 
 def test_params_reach_the_detector():
     scene = ground_with_boxes((240, 400), slope_px_per_row=0.5, horizon_row=60.0, boxes=())
-    strict = FuzzyParams(free_threshold=1.0, smooth=freepath.fuzzy.Trapezoid(-9, -8, -7, -6))
+    strict = FuzzyParams(free_threshold=1.0, smooth=freepath.detectors.fuzzy.Trapezoid(-9, -8, -7, -6))
     assert not freepath.detect("fuzzy", scene.disparity, params=strict).free.any()
 
 

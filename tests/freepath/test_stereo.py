@@ -12,18 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
-from freepath.stereo import (
-    Matcher,
-    RectificationMaps,
-    SgbmMode,
-    StereoCalibration,
-    StereoParams,
-    bad_pixel_fraction,
-    compute_disparity,
-    plain_sgbm_disparity,
-    rectification_maps,
-    rectify,
-)
+from freepath.stereo import Matcher, RectificationMaps, SgbmMode, StereoCalibration, StereoParams, bad_pixel_fraction, compute_disparity, plain_sgbm_disparity, rectification_maps, rectify
 from tests.conftest import data_path
 
 # Bad-pixel fractions (> 2 px, invalid counted wrong) measured when the

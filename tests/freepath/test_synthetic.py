@@ -13,20 +13,7 @@ from hypothesis import strategies as st
 
 from freepath.errors import InvalidInputError, InvalidParameterError
 from freepath.roi import RegionOfInterest, first_roi_row
-from freepath.synthetic import (
-    Box,
-    Camera,
-    Frame,
-    Hole,
-    Label,
-    Rig,
-    Step,
-    World,
-    default_world,
-    easy_world,
-    render,
-    walk,
-)
+from freepath.synthetic import Box, Camera, Frame, Hole, Label, Rig, Step, World, default_world, easy_world, render, walk
 
 # Lopsided (rows != cols) and small, so that axis swaps show and tests stay fast.
 SMALL = Rig(shape=(120, 200), focal_px=130.0)

@@ -15,14 +15,7 @@ from hypothesis import strategies as st
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
 from freepath.result import DetectionResult
 from freepath.roi import RegionOfInterest, first_roi_row
-from freepath.vdisparity import (
-    CertaintyShape,
-    GroundLine,
-    LineKind,
-    VDisparityParams,
-    VDisparityResult,
-    detect_vdisparity,
-)
+from freepath.detectors.vdisparity import CertaintyShape, GroundLine, LineKind, VDisparityParams, VDisparityResult, detect_vdisparity
 from tests.conftest import data_path
 
 
@@ -321,7 +314,7 @@ def test_wide_bands_still_find_the_ground():
 
 @pytest.mark.parametrize("max_px", [64.0, 1100.0])  # 1100 px at 64 bins per px: beyond uint16 codes
 def test_histogram_counts_and_rejects_negative_values(max_px):
-    from freepath.vdisparity import _histogram
+    from freepath.detectors.vdisparity import _histogram
 
     rng = np.random.default_rng(3)
     disp = rng.uniform(0.0, max_px + 5.0, (7, 11)).astype(np.float32)

@@ -28,10 +28,11 @@ from freepath.metrics import FREE, IGNORE, NOT_FREE
 from freepath.proposal import rasterise_strokes, simulated_click
 from tests.conftest import data_path
 from tests.workbench.test_detect import rig_calibration
-from workbench import cli, entities as ent
-from workbench.annotations import AnnotationStore, FrameRecord, FrameStatus
-from workbench.session import SessionInfo, SessionReader, SessionWriter
-from workbench.strokes import StrokeRecord, parse_strokes
+from workbench import cli
+from workbench.viz import entities as ent
+from workbench.store.annotations import AnnotationStore, FrameRecord, FrameStatus
+from workbench.store.session import SessionInfo, SessionReader, SessionWriter
+from workbench.store.strokes import StrokeRecord, parse_strokes
 
 SHAPE = (96, 160)  # rows, cols: small and lopsided, so that a swapped x and y shows
 N_FRAMES = 4

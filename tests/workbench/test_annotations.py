@@ -18,21 +18,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 from PIL import Image
 
-from workbench.annotations import (
-    FREE,
-    IGNORE,
-    NOT_FREE,
-    AnnotationConflictError,
-    AnnotationPathError,
-    AnnotationStore,
-    FrameNotFoundError,
-    FrameStatus,
-    InvalidAnnotationError,
-    ManifestError,
-    MaskFileError,
-    MaskKind,
-    session_stem,
-)
+from workbench.store.annotations import FREE, IGNORE, NOT_FREE, AnnotationConflictError, AnnotationPathError, AnnotationStore, FrameNotFoundError, FrameStatus, InvalidAnnotationError, ManifestError, MaskFileError, MaskKind, session_stem
 from workbench.errors import WorkbenchError, exit_code_for
 
 

@@ -12,11 +12,11 @@ import typer
 from typer.testing import CliRunner
 
 from tests.conftest import data_path
-from workbench._chessboard import Board, calibrate_mono, find_corners, same_order
-from workbench.calibrate import CalibrationInputError, calibrate, find_image_pairs, parse_board
-from workbench.calibration_file import read_calibration
+from workbench.capture.chessboard import Board, calibrate_mono, find_corners, same_order
+from workbench.commands.calibrate import CalibrationInputError, calibrate, find_image_pairs, parse_board
+from workbench.store.calibration_file import read_calibration
 from workbench.errors import UsageError, guard
-from workbench.session import EncodedImage, ImageFormat, SessionInfo, SessionWriter
+from workbench.store.session import EncodedImage, ImageFormat, SessionInfo, SessionWriter
 
 SQUARE_M = 0.025
 SAMPLE = "opencv_stereo_chessboard"

@@ -9,16 +9,7 @@ import pytest
 from freepath.errors import InvalidInputError
 from freepath.stereo import StereoCalibration
 from tests.conftest import data_path
-from workbench.calibration_file import (
-    CalibrationFile,
-    CalibrationFileError,
-    CalibrationFileExistsError,
-    calibration_from_projections,
-    calibration_from_yaml,
-    calibration_to_yaml,
-    read_calibration,
-    write_calibration,
-)
+from workbench.store.calibration_file import CalibrationFile, CalibrationFileError, CalibrationFileExistsError, calibration_from_projections, calibration_from_yaml, calibration_to_yaml, read_calibration, write_calibration
 
 KEYS = ("K1", "D1", "K2", "D2", "R", "T", "R1", "R2", "P1", "P2", "Q")
 

@@ -9,10 +9,10 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from workbench.annotations import AnnotationStore, FrameStatus
+from workbench.store.annotations import AnnotationStore, FrameStatus
 from workbench.cli import app
 from workbench.errors import UsageError, guard
-from workbench.options import parse_methods, parse_size
+from workbench.commands._options import parse_methods, parse_size
 
 runner = CliRunner()
 

@@ -18,12 +18,13 @@ from freepath import metrics, synthetic
 from freepath.stereo import StereoParams, rectification_maps, rectify
 from tests.conftest import data_path
 from tests.workbench.test_detect import rig_calibration
-from workbench import cli, entities as ent
-from workbench.annotations import AnnotationStore, FrameStatus
-from workbench.compare import CSV_FIELDS, _Task, _chunks
-from workbench.detect import calibration_rig_params
-from workbench.rerun_log import ErrorClass
-from workbench.session import SessionInfo, SessionReader, SessionWriter
+from workbench import cli
+from workbench.viz import entities as ent
+from workbench.store.annotations import AnnotationStore, FrameStatus
+from workbench.commands.compare import CSV_FIELDS, _Task, _chunks
+from workbench.commands.detect import calibration_rig_params
+from workbench.viz.rerun_log import ErrorClass
+from workbench.store.session import SessionInfo, SessionReader, SessionWriter
 
 SHAPE = (240, 320)
 N_FRAMES = 3
@@ -308,7 +309,7 @@ def test_kitti_training_frames_give_plausible_metrics(tmp_path):
 
 
 def test_ransac_and_curb_are_compared_tracked_in_order_whatever_the_workers(world, tmp_path):
-    from freepath.ransac import detect_ransac
+    from freepath.detectors.ransac import detect_ransac
 
     folder, labels = world
     documents = {}

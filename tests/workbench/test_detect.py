@@ -14,21 +14,23 @@ import pytest
 from typer.testing import CliRunner
 
 import freepath
-from freepath import registry, synthetic
+from freepath import detectors as registry, synthetic
 from freepath.errors import InvalidInputError
-from freepath.curb import CurbParams
-from freepath.fuzzy import FuzzyParams
-from freepath.ransac import RansacParams
-from freepath.linear import LinearParams
+from freepath.detectors.curb import CurbParams
+from freepath.detectors.fuzzy import FuzzyParams
+from freepath.detectors.ransac import RansacParams
+from freepath.detectors.linear import LinearParams
 from freepath.result import DetectionResult
 from freepath.stereo import StereoCalibration, rectification_maps
-from freepath.vdisparity import VDisparityParams
+from freepath.detectors.vdisparity import VDisparityParams
 from tests.conftest import data_path
-from workbench import cli, detect as detect_module, entities as ent
-from workbench.calibration_file import write_calibration
+from workbench import cli
+from workbench.commands import detect as detect_module
+from workbench.viz import entities as ent
+from workbench.store.calibration_file import write_calibration
 from workbench.errors import UsageError
-from workbench.rerun_log import CERTAINTY_SCALE, DISPARITY_SCALE, FreeClass, KeptClass, LineClass
-from workbench.session import SessionInfo, SessionReader, SessionWriter
+from workbench.viz.rerun_log import CERTAINTY_SCALE, DISPARITY_SCALE, FreeClass, KeptClass, LineClass
+from workbench.store.session import SessionInfo, SessionReader, SessionWriter
 
 SHAPE = (240, 320)
 N_FRAMES = 6
@@ -551,7 +553,7 @@ def test_rerun_verifies_the_ransac_and_curb_recording(seed_recorded):
 
 
 def test_the_logged_plane_departure_and_edges_are_the_detectors(seed_recorded, session):
-    from workbench.rerun_log import DepartureClass, departure_classes
+    from workbench.viz.rerun_log import DepartureClass, departure_classes
 
     contents = seed_recorded["tracked"]
     products, params = _seed_products(session, tracker=detect_module.Tracker())
@@ -570,7 +572,7 @@ def test_the_logged_plane_departure_and_edges_are_the_detectors(seed_recorded, s
 
 
 def test_tracking_passes_each_frame_s_plane_state_to_the_next(seed_recorded, session):
-    from freepath.ransac import detect_ransac
+    from freepath.detectors.ransac import detect_ransac
 
     tracked, untracked = seed_recorded["tracked"], seed_recorded["untracked"]
     products, params = _seed_products(session, tracker=None)
@@ -631,7 +633,7 @@ def test_a_temporal_weight_outside_0_1_is_refused(session, tmp_path, alpha):
 def test_temporal_smoothing_restarts_when_the_plane_jumps(session, monkeypatch):
     import dataclasses
 
-    from freepath.ransac import Plane, detect_ransac
+    from freepath.detectors.ransac import Plane, detect_ransac
     from freepath.temporal import TemporalParams
 
     products, params = _seed_products(session, tracker=None)

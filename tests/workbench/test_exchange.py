@@ -17,26 +17,11 @@ from PIL import Image
 from typer.testing import CliRunner
 
 from freepath.stereo import StereoCalibration, rectification_maps, rectify
-from workbench.annotations import FREE, IGNORE, NOT_FREE, AnnotationStore, FrameStatus
+from workbench.store.annotations import FREE, IGNORE, NOT_FREE, AnnotationStore, FrameStatus
 from workbench.cli import app
 from workbench.errors import WorkbenchError
-from workbench.exchange import (
-    ExchangeFormatError,
-    ExportFrame,
-    ImportConflictError,
-    coco_document,
-    cvat_archive,
-    decode_rle,
-    encode_rle,
-    import_frames,
-    read_coco,
-    read_cvat,
-    rle_counts,
-    rle_counts_from_string,
-    rle_counts_to_string,
-    voc_instance_color,
-)
-from workbench.session import ImageFormat, SessionInfo, SessionReader, SessionWriter
+from workbench.exchange import ExchangeFormatError, ExportFrame, ImportConflictError, coco_document, cvat_archive, decode_rle, encode_rle, import_frames, read_coco, read_cvat, rle_counts, rle_counts_from_string, rle_counts_to_string, voc_instance_color
+from workbench.store.session import ImageFormat, SessionInfo, SessionReader, SessionWriter
 
 SHAPE = (12, 20)  # rows, cols: lopsided, so a transposed mask cannot pass
 INDICES = (0, 1, 2, 5)  # a gap: images map to frame indices, not positions

@@ -10,9 +10,9 @@ from mcap.reader import make_reader
 from typer.testing import CliRunner
 
 from tests.conftest import data_path
-from workbench.annotations import AnnotationStore, FrameStatus
+from workbench.store.annotations import AnnotationStore, FrameStatus
 from workbench.cli import app
-from workbench.session import SessionReader
+from workbench.store.session import SessionReader
 
 from .kitti_layout import make_kitti
 

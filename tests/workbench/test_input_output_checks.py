@@ -23,20 +23,13 @@ from freepath.stereo import StereoCalibration
 from tests.conftest import data_path
 from tests.workbench.test_compare import COMMON, SHAPE, write_session
 from tests.workbench.test_detect import rig_calibration
-from workbench import cli, rerun_log
-from workbench._files import STORE_MARKERS
-from workbench.calibration_file import (
-    MAX_DISTORTION,
-    CalibrationFileError,
-    calibration_from_projections,
-    calibration_from_yaml,
-    calibration_to_yaml,
-    check_calibration,
-    read_calibration,
-)
+from workbench import cli
+from workbench.viz import rerun_log
+from workbench.store.files import STORE_MARKERS
+from workbench.store.calibration_file import MAX_DISTORTION, CalibrationFileError, calibration_from_projections, calibration_from_yaml, calibration_to_yaml, check_calibration, read_calibration
 from workbench.errors import exit_code_for
-from workbench.rerun_log import RecordingWriteError, recording_file, set_frame
-from workbench.session import SessionInfo, SessionWriter
+from workbench.viz.rerun_log import RecordingWriteError, recording_file, set_frame
+from workbench.store.session import SessionInfo, SessionWriter
 
 runner = CliRunner()
 KEYS = ("K1", "D1", "K2", "D2", "R", "T", "R1", "R2", "P1", "P2", "Q")

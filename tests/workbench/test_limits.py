@@ -26,24 +26,17 @@ from hypothesis import strategies as st
 from PIL import Image
 from typer.testing import CliRunner
 
-from workbench import limits
-from workbench._files import (
-    JsonInputError,
-    OutputIsInputError,
-    _nesting_depth,
-    check_output,
-    json_array_count,
-    parse_json,
-)
-from workbench.annotations import FREE, IGNORE, NOT_FREE, AnnotationStore, FrameStatus
+from workbench.store import limits
+from workbench.store.files import JsonInputError, OutputIsInputError, _nesting_depth, check_output, json_array_count, parse_json
+from workbench.store.annotations import FREE, IGNORE, NOT_FREE, AnnotationStore, FrameStatus
 from workbench.cli import app
 from workbench.errors import WorkbenchError
 from workbench.exchange import ExchangeFormatError, ExportFrame, cvat_archive, decode_rle, read_coco, read_cvat
-from workbench.limits import LimitExceededError, check_image_bytes, check_pixels, image_header_size
-from workbench.options import parse_size
-from workbench.params_file import ParamsFileError, read_params_file
-from workbench.session import ImageFormat, SessionInfo, SessionWriter
-from workbench.strokes import StrokesError, StrokesLimitError, parse_strokes, read_strokes
+from workbench.store.limits import LimitExceededError, check_image_bytes, check_pixels, image_header_size
+from workbench.commands._options import parse_size
+from workbench.store.params_file import ParamsFileError, read_params_file
+from workbench.store.session import ImageFormat, SessionInfo, SessionWriter
+from workbench.store.strokes import StrokesError, StrokesLimitError, parse_strokes, read_strokes
 
 from .kitti_layout import make_kitti
 

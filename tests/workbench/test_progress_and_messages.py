@@ -17,10 +17,11 @@ from typer.testing import CliRunner
 
 from tests.conftest import data_path
 from tests.workbench.test_compare import COMMON, write_session
-from workbench import cli, tune
-from workbench._chessboard import Board, larger_board
-from workbench.calibration_file import read_calibration
-from workbench.tune import RoundReport, Tunable, coordinate_descent
+from workbench import cli
+from workbench.commands import tune
+from workbench.capture.chessboard import Board, larger_board
+from workbench.store.calibration_file import read_calibration
+from workbench.commands.tune import RoundReport, Tunable, coordinate_descent
 
 runner = CliRunner()
 

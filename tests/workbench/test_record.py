@@ -17,10 +17,11 @@ from typer.testing import CliRunner
 from freepath import synthetic
 from freepath.stereo import StereoCalibration
 from tests.workbench.test_sources import SHAPE, avi_packets, jpeg_folders, mjpg_pair, textures, write_mjpg
-from workbench import cli, record as record_module
-from workbench.calibration_file import write_calibration
-from workbench.session import PARTIAL_SUFFIX, SessionReader, recover
-from workbench.sources import SourcePair, StereoSource
+from workbench import cli
+from workbench.commands import record as record_module
+from workbench.store.calibration_file import write_calibration
+from workbench.store.session import PARTIAL_SUFFIX, SessionReader, recover
+from workbench.capture.sources import SourcePair, StereoSource
 
 REPO = Path(__file__).resolve().parents[2]
 

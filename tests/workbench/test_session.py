@@ -23,29 +23,10 @@ from mcap_protobuf.writer import Writer as ProtobufWriter
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
 from tests.workbench.test_calibration_file import assert_same_calibration, chessboard_like, kitti_like
-from workbench import session
-from workbench._files import OutputIsInputError
+from workbench.store import session
+from workbench.store.files import OutputIsInputError
 from workbench.errors import exit_code_for
-from workbench.session import (
-    CALIBRATION_ATTACHMENT,
-    LEFT_CALIBRATION_TOPIC,
-    LEFT_IMAGE_TOPIC,
-    PARTIAL_SUFFIX,
-    RIGHT_CALIBRATION_TOPIC,
-    RIGHT_IMAGE_TOPIC,
-    SESSION_METADATA,
-    EncodedImage,
-    ImageFormat,
-    NotASessionError,
-    NothingToRecoverError,
-    SessionExistsError,
-    SessionFormatError,
-    SessionInfo,
-    SessionReader,
-    SessionWriteError,
-    SessionWriter,
-    recover,
-)
+from workbench.store.session import CALIBRATION_ATTACHMENT, LEFT_CALIBRATION_TOPIC, LEFT_IMAGE_TOPIC, PARTIAL_SUFFIX, RIGHT_CALIBRATION_TOPIC, RIGHT_IMAGE_TOPIC, SESSION_METADATA, EncodedImage, ImageFormat, NotASessionError, NothingToRecoverError, SessionExistsError, SessionFormatError, SessionInfo, SessionReader, SessionWriteError, SessionWriter, recover
 
 SHAPE = (90, 160)  # lopsided: rows != cols catches swapped axes
 START_NS = 1_700_000_000_000_000_000
@@ -223,7 +204,7 @@ def test_metadata_and_attachment_as_the_mcap_library_sees_them(tmp_path):
     }
     assert metadata["sources"] == {"0": "frame_0000.png", "1": "frame_0001.png", "2": "frame_0002.png"}
     assert [(a.name, a.media_type) for a in attachments] == [(CALIBRATION_ATTACHMENT, "application/x-yaml")]
-    from workbench.calibration_file import calibration_to_yaml
+    from workbench.store.calibration_file import calibration_to_yaml
 
     assert attachments[0].data.decode() == calibration_to_yaml(calibration, rms_px=0.5)
 

@@ -8,7 +8,7 @@ from mcap.reader import make_reader
 from typer.testing import CliRunner
 
 from workbench.cli import app
-from workbench.session import SESSION_METADATA, SESSION_START_METADATA, SessionReader
+from workbench.store.session import SESSION_METADATA, SESSION_START_METADATA, SessionReader
 
 from .kitti_layout import make_kitti
 

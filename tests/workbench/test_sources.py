@@ -11,17 +11,10 @@ import numpy as np
 import pytest
 
 from freepath import synthetic
-from workbench import sources
+from workbench.capture import sources
 from workbench.errors import UsageError
-from workbench.session import EncodedImage, ImageFormat
-from workbench.sources import (
-    CaptureSource,
-    SideBySideSource,
-    SourceDisconnected,
-    SourceError,
-    SyntheticSource,
-    open_source,
-)
+from workbench.store.session import EncodedImage, ImageFormat
+from workbench.capture.sources import CaptureSource, SideBySideSource, SourceDisconnected, SourceError, SyntheticSource, open_source
 
 SHAPE = (96, 160)  # rows, cols: lopsided on purpose, so that a swapped axis shows
 
@@ -334,7 +327,7 @@ def test_synthetic_gives_the_walk_of_freepath():
 
 
 class _FakeClock:
-    """Stands in for the ``time`` module in workbench.sources: sleeping advances it, nothing else does."""
+    """Stands in for the ``time`` module in workbench.capture.sources: sleeping advances it, nothing else does."""
 
     def __init__(self, now_ns: int) -> None:
         self.now_ns = now_ns

@@ -24,18 +24,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from workbench import annotations as store_module
-from workbench.annotations import (
-    AnnotationConflictError,
-    AnnotationPathError,
-    AnnotationStore,
-    FrameStatus,
-    ManifestError,
-    MaskFileError,
-    MaskKind,
-    SessionMismatchError,
-    StaleRecordError,
-)
+from workbench.store import annotations as store_module
+from workbench.store.annotations import AnnotationConflictError, AnnotationPathError, AnnotationStore, FrameStatus, ManifestError, MaskFileError, MaskKind, SessionMismatchError, StaleRecordError
 from workbench.cli import app
 
 V1_STORE = Path(__file__).parent / "data" / "store_v1"
@@ -537,7 +527,7 @@ def test_an_import_that_lands_while_annotate_runs_is_not_replaced(tmp_path, monk
     session, root, common = _annotated(tmp_path, runner)
     store = AnnotationStore.for_session(root, session)
     imported = _mask(5, (96, 128))
-    from workbench import detect as detect_module
+    from workbench.commands import detect as detect_module
 
     original = detect_module.Pipeline.process
 

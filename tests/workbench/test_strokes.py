@@ -1,4 +1,4 @@
-"""``workbench.strokes``: parsing strokes JSON, the (x, y) -> (row, col) swap, fitting the session, messages."""
+"""``workbench.store.strokes``: parsing strokes JSON, the (x, y) -> (row, col) swap, fitting the session, messages."""
 
 from __future__ import annotations
 
@@ -10,15 +10,7 @@ from hypothesis import given, settings, strategies as st
 
 from freepath.metrics import FREE, NOT_FREE
 from freepath.proposal import Stroke
-from workbench.strokes import (
-    DEFAULT_RADIUS_PX,
-    StrokeRecord,
-    StrokesError,
-    check_strokes_fit,
-    parse_strokes,
-    read_strokes,
-    write_strokes_json,
-)
+from workbench.store.strokes import DEFAULT_RADIUS_PX, StrokeRecord, StrokesError, check_strokes_fit, parse_strokes, read_strokes, write_strokes_json
 
 SHAPE = (96, 160)  # rows, cols: lopsided, so that a swapped x and y shows
 FRAMES = {0: 10, 1: 20, 2: 30, 3: 40}

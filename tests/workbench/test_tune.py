@@ -13,10 +13,10 @@ from typer.testing import CliRunner
 
 from tests.workbench.test_compare import COMMON, HEIGHT_M, NUM_DISPARITIES, write_session
 from workbench import cli
-from workbench.detect import METHOD_SETTINGS, calibration_rig_params
-from workbench.params_file import load_params, tunable_fields
-from workbench.session import SessionReader
-from workbench.tune import SEARCH_SPACE, Objective, TooFewFramesError, Tunable, coordinate_descent, split_frames
+from workbench.commands.detect import METHOD_SETTINGS, calibration_rig_params
+from workbench.store.params_file import load_params, tunable_fields
+from workbench.store.session import SessionReader
+from workbench.commands.tune import SEARCH_SPACE, Objective, TooFewFramesError, Tunable, coordinate_descent, split_frames
 
 runner = CliRunner()
 N_FRAMES = 6
@@ -49,7 +49,7 @@ def _held_apart_pacc(walk: Path, params_path: Path) -> float:
     import freepath
     from freepath import metrics
     from freepath.stereo import StereoParams, rectification_maps, rectify
-    from workbench.annotations import AnnotationStore
+    from workbench.store.annotations import AnnotationStore
 
     reader = SessionReader(walk / "walk.mcap")
     rig = load_params(params_path, calibration_rig_params(reader.calibration, height_m=HEIGHT_M, num_disparities=NUM_DISPARITIES))

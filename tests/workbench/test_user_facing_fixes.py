@@ -15,19 +15,11 @@ from typer.testing import CliRunner
 
 from tests.workbench.kitti_layout import make_kitti
 from tests.workbench.test_sources import SHAPE
-from workbench import __version__, record as record_module
+from workbench import __version__
+from workbench.commands import record as record_module
 from workbench.cli import app
-from workbench.session import (
-    PARTIAL_SUFFIX,
-    SOFTWARE_VERSION,
-    SessionInfo,
-    SessionReader,
-    SessionWriter,
-    duration_s,
-    format_duration,
-    software_name,
-)
-from workbench.sources import SourcePair, StereoSource
+from workbench.store.session import PARTIAL_SUFFIX, SOFTWARE_VERSION, SessionInfo, SessionReader, SessionWriter, duration_s, format_duration, software_name
+from workbench.capture.sources import SourcePair, StereoSource
 
 runner = CliRunner()
 PROMPT = "$ workbench "

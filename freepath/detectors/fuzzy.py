@@ -1,0 +1,450 @@
+"""Fuzzy free-path detection by least-squares plane fits (Ortigosa & Morillas 2014)."""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from freepath._checks import as_disparity, check_disparity, check_range, warn_no_valid
+from freepath.errors import InvalidParameterError
+from freepath.result import DetectionResult
+from freepath.roi import RegionOfInterest, first_roi_row
+from freepath.units import PaperUnits
+
+
+@dataclass(frozen=True)
+class Trapezoid:
+    """Trapezoidal membership function, eq. (4) of the paper.
+
+    ``mu(x)`` is 0 up to `g1`, rises linearly to 1 at `g2`, stays 1 up to
+    `g3`, falls linearly to 0 at `g4` and is 0 beyond. ``g1 == g2`` (or
+    ``g3 == g4``) makes that side a step.
+    """
+
+    g1: float
+    g2: float
+    g3: float
+    g4: float
+
+    def __post_init__(self) -> None:
+        for name in ("g1", "g2", "g3", "g4"):
+            check_range(name, getattr(self, name))
+        if not self.g1 <= self.g2 <= self.g3 <= self.g4:
+            raise InvalidParameterError(
+                "Trapezoid", "g1 <= g2 <= g3 <= g4", (self.g1, self.g2, self.g3, self.g4)
+            )
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            rise = np.where(self.g2 > self.g1, (x - self.g1) / (self.g2 - self.g1), (x > self.g1) * 1.0)
+            fall = np.where(self.g4 > self.g3, (self.g4 - x) / (self.g4 - self.g3), (x <= self.g4) * 1.0)
+        mu = np.clip(np.minimum(rise, fall), 0.0, 1.0)
+        return np.where(np.isnan(x), 0.0, mu)
+
+
+@dataclass(frozen=True)
+class FuzzyParams:
+    """Settings of the fuzzy detector; defaults are the paper's (section 5.1).
+
+    Lengths are in pixels of the paper's 240-row maps, gradients in grey
+    levels per paper pixel with the row axis pointing up; `units` converts
+    them for maps of any size (see :mod:`freepath.units`).
+
+    Parameters
+    ----------
+    block_paper_px : int
+        Side of the disjoint blocks that receive one certainty (paper: 10).
+    window_paper_px : int
+        Side of the window fitted around each block (paper: 30).
+    sigma_paper_px : float
+        Standard deviation of the Gaussian fall-off of the weights outside the
+        block. The weights are 1 over the block (paper); the fall-off is shown
+        only in the paper's Fig. 3, so 5 is our choice (weight 0.14 at the
+        window's edge).
+    large, medium : Trapezoid
+        Memberships of the coefficient of determination I(k).
+    smooth, very_smooth : Trapezoid
+        Memberships of the row gradient a1 (grey levels per paper row, up).
+    small, very_small : Trapezoid
+        Memberships of the column gradient a2 (grey levels per paper column).
+    roi : RegionOfInterest
+        Rows processed (paper: the bottom quarter).
+    min_valid_weight : float
+        Fraction of a window's weight that must fall on valid disparity for a
+        fit; blocks with less get certainty 0 and NaN fits (our choice).
+    free_threshold : float
+        Certainty at or above which a pixel is called free.
+    units : PaperUnits
+        Conversion between pixels and the paper's units.
+    """
+
+    block_paper_px: int = 10
+    window_paper_px: int = 30
+    sigma_paper_px: float = 5.0
+    large: Trapezoid = Trapezoid(0.0, 0.6, 1.0, 1.0)
+    medium: Trapezoid = Trapezoid(0.0, 0.3, 0.9, 1.0)
+    smooth: Trapezoid = Trapezoid(-5.5, -4.0, -0.4, 0.0)
+    very_smooth: Trapezoid = Trapezoid(-3.5, -3.0, -0.2, 0.0)
+    small: Trapezoid = Trapezoid(-1.1, -0.6, 0.6, 1.1)
+    very_small: Trapezoid = Trapezoid(-0.8, -0.3, 0.3, 0.8)
+    roi: RegionOfInterest = RegionOfInterest.BOTTOM_QUARTER
+    min_valid_weight: float = 0.2
+    free_threshold: float = 0.5
+    units: PaperUnits = field(default_factory=PaperUnits)
+
+    def __post_init__(self) -> None:
+        check_range("block_paper_px", self.block_paper_px, 1)
+        check_range("window_paper_px", self.window_paper_px, self.block_paper_px)
+        check_range("sigma_paper_px", self.sigma_paper_px, 0.0, low_open=True)
+        check_range("min_valid_weight", self.min_valid_weight, 0.0, 1.0)
+        check_range("free_threshold", self.free_threshold, 0.0, 1.0)
+        for name in ("large", "medium", "smooth", "very_smooth", "small", "very_small"):
+            if not isinstance(getattr(self, name), Trapezoid):
+                raise InvalidParameterError(name, "a Trapezoid", getattr(self, name))
+        if not isinstance(self.roi, RegionOfInterest):
+            raise InvalidParameterError("roi", f"one of {[r.value for r in RegionOfInterest]}", self.roi)
+        if not isinstance(self.units, PaperUnits):
+            raise InvalidParameterError("units", "a PaperUnits instance", self.units)
+
+
+@dataclass(frozen=True)
+class PlaneFits:
+    """Per-block plane fits, all (n_block_rows, n_block_cols) float32; NaN = no fit.
+
+    Attributes
+    ----------
+    a0 : grey levels, the fitted disparity at the block's centre.
+    a1 : grey levels per paper row, row axis up (the paper's a_1k).
+    a2 : grey levels per paper column (the paper's a_2k).
+    r2 : coefficient of determination I(k), in [0, 1].
+    row_edges : (n_block_rows + 1,) int ndarray, pixel rows where blocks start
+        and end (clipped to the map).
+    col_edges : (n_block_cols + 1,) int ndarray, pixel columns likewise.
+    """
+
+    a0: np.ndarray
+    a1: np.ndarray
+    a2: np.ndarray
+    r2: np.ndarray
+    row_edges: np.ndarray
+    col_edges: np.ndarray
+
+
+@dataclass(frozen=True)
+class Memberships:
+    """The six membership degrees per block, (n_block_rows, n_block_cols) float32."""
+
+    large: np.ndarray
+    medium: np.ndarray
+    smooth: np.ndarray
+    very_smooth: np.ndarray
+    small: np.ndarray
+    very_small: np.ndarray
+
+
+@dataclass(frozen=True, kw_only=True)
+class FuzzyResult(DetectionResult):
+    """Result of :func:`detect_fuzzy`: certainty plus the per-block fits and memberships."""
+
+    fits: PlaneFits
+    memberships: Memberships
+    block_certainty: np.ndarray
+
+
+def detect_fuzzy(disparity, *, params: FuzzyParams | None = None) -> FuzzyResult:
+    """Certainty of free path from weighted plane fits to disparity blocks.
+
+    Parameters
+    ----------
+    disparity : (H, W) float ndarray, pixels; NaN = invalid
+        Disparity map; at least one block of rows and columns. Negative and
+        non-finite values count as invalid and take no part in the fits.
+    params : FuzzyParams, optional
+        Settings; the paper's defaults when omitted.
+
+    Returns
+    -------
+    FuzzyResult
+        ``certainty`` (H, W) float32 in [0, 1], constant over each block and
+        0 outside the region of interest; ``free`` = certainty >=
+        free_threshold; ``fits`` and ``memberships`` per block.
+
+    Notes
+    -----
+    Each block ``k`` of ``b x b`` pixels is fitted over the ``w x w`` window
+    around it by weighted least squares to the plane (eq. 2)
+
+    .. math:: \\hat D(i, j) = a_{0k} + a_{1k} i + a_{2k} j
+
+    with ``i`` the row (up) and ``j`` the column in paper units, ``D`` in grey
+    levels, and weights ``W(i, j) = w_r(i) w_c(j)``, 1 over the block and
+    ``exp(-t^2 / 2 sigma^2)`` at a distance ``t`` outside it. The coefficient
+    of determination (eq. 3, weighted like the fit) is
+
+    .. math:: I(k) = \\frac{\\sum W (\\hat D - \\bar D)^2}{\\sum W (D - \\bar D)^2},
+
+    set to 0 where the window's disparity has no variance (a fronto-parallel
+    surface, which the gradient memberships reject anyway). Fuzzy Rule 1 with
+    the product t-norm and the probabilistic-sum t-conorm gives
+
+    .. math:: c = 1 - (1 - L\\,S\\,Sm)(1 - M\\,S\\,VSm)(1 - M\\,VS\\,Sm)
+
+    with L, M the memberships *large*, *medium* of I(k); S, VS *smooth*,
+    *very smooth* of a1; Sm, VSm *small*, *very small* of a2.
+
+    References
+    ----------
+    N. Ortigosa, S. Morillas, "Fuzzy Free Path Detection from Disparity Maps by
+    Using Least-Squares Fitting to a Plane", J. Intell. Robot. Syst. 75(2):
+    313-330, 2014, section 4 and Algorithm 1.
+    """
+    params = FuzzyParams() if params is None else params
+    shape = check_disparity(disparity).shape
+    block = params.units.length_px(params.block_paper_px, shape[0])
+    check_disparity(disparity, min_shape=(block, block))
+    geometry = _BlockGeometry.build(shape, params)
+    # Rows no window reaches are neither read nor copied.
+    top = max(0, geometry.first_row - geometry.margin_px)
+    disp = as_disparity(disparity, first_row=top)
+    fits = _fit_planes(disp, geometry, params, top)
+    memberships = _memberships(fits, params)
+    block_certainty = _fuzzy_rule(memberships)
+    certainty = _expand(block_certainty, geometry, shape)
+    if not np.isfinite(fits.r2).any():
+        warn_no_valid("fuzzy")
+    return FuzzyResult(
+        method="fuzzy",
+        certainty=certainty,
+        free=certainty >= params.free_threshold,
+        roi=geometry.roi_mask(shape),
+        fits=fits,
+        memberships=memberships,
+        block_certainty=block_certainty,
+    )
+
+
+@dataclass(frozen=True)
+class _BlockGeometry:
+    """Where the blocks and their windows lie, in pixels."""
+
+    block_px: int
+    margin_px: int
+    sigma_px: float
+    first_row: int  # top of the first block row (blocks are aligned to the bottom edge)
+    roi_row: int  # first row of the region of interest
+    n_block_rows: int
+    n_block_cols: int
+
+    @classmethod
+    def build(cls, shape: tuple[int, int], params: FuzzyParams) -> _BlockGeometry:
+        n_rows, n_cols = shape
+        units = params.units
+        block = units.length_px(params.block_paper_px, n_rows)
+        margin = max(0, int(round((params.window_paper_px - params.block_paper_px) / 2 * units.scale(n_rows))))
+        roi_row = first_roi_row(n_rows, params.roi)
+        n_block_rows = -(-(n_rows - roi_row) // block)
+        return cls(
+            block_px=block,
+            margin_px=margin,
+            sigma_px=params.sigma_paper_px * units.scale(n_rows),
+            first_row=n_rows - n_block_rows * block,
+            roi_row=roi_row,
+            n_block_rows=n_block_rows,
+            n_block_cols=-(-n_cols // block),
+        )
+
+    def edges(self, n_rows: int, n_cols: int) -> tuple[np.ndarray, np.ndarray]:
+        rows = np.clip(self.first_row + self.block_px * np.arange(self.n_block_rows + 1), self.roi_row, n_rows)
+        cols = np.clip(self.block_px * np.arange(self.n_block_cols + 1), 0, n_cols)
+        return rows, cols
+
+    def roi_mask(self, shape: tuple[int, int]) -> np.ndarray:
+        mask = np.zeros(shape, dtype=bool)
+        mask[self.roi_row:] = True
+        return mask
+
+    def profiles(self) -> np.ndarray:
+        """(3, L) weight profiles w, w*t, w*t^2 along one axis, t from the block centre."""
+        b, m = self.block_px, self.margin_px
+        offset = np.arange(-m, b + m, dtype=np.float64)
+        outside = np.maximum(np.maximum(-offset, offset - (b - 1)), 0.0)
+        weight = np.exp(-0.5 * (outside / self.sigma_px) ** 2)
+        centred = offset - (b - 1) / 2.0
+        return np.stack([weight, weight * centred, weight * centred**2])
+
+
+@functools.lru_cache(maxsize=32)
+def _window_matrix(geometry: _BlockGeometry, start: int, n_windows: int, size: int) -> np.ndarray:
+    """(3 * n_windows, size) matrix whose rows weigh one axis of each block's window.
+
+    Row ``p * n_windows + k`` holds profile ``p`` (w, w*t, w*t^2) of block
+    ``k``, placed from pixel ``start + k * b - margin``; pixels outside the map
+    are dropped, so they weigh nothing.
+    """
+    index, inside = _window_index(geometry, start, n_windows, size)
+    prof = geometry.profiles()  # (3, L)
+    matrix = np.zeros((3, n_windows, size), dtype=np.float32)
+    window, offset = np.nonzero(inside)
+    matrix[:, window, index[window, offset]] = prof[:, offset]
+    matrix = matrix.reshape(3 * n_windows, size)
+    matrix.flags.writeable = False  # cached and shared between calls
+    return matrix
+
+
+def _window_moments(disp: np.ndarray, geometry: _BlockGeometry, top: int, offset_px: float) -> np.ndarray:
+    """Weighted moments per block: (3 data, 3 row powers, 3 column powers, n_br, n_bc).
+
+    Data are the validity mask, D*mask and D^2*mask, with D measured from
+    `offset_px` so that float32 keeps the sums exact enough; powers 0, 1, 2 of the
+    centred row and column coordinates. The weights are separable: rows are
+    weighed by one product with a banded matrix, columns by
+    :func:`_column_moments`.
+    """
+    n_sub_rows, n_cols = disp.shape  # disp holds the map's rows from `top` on
+    valid = np.isfinite(disp)
+    nbr = geometry.n_block_rows
+    row_w = _window_matrix(geometry, geometry.first_row - top, nbr, n_sub_rows)
+    data = np.empty((n_sub_rows, 3 * n_cols), dtype=np.float32)  # [mask | D | D^2], float32 halves the traffic
+    mask, d, d2 = data[:, :n_cols], data[:, n_cols : 2 * n_cols], data[:, 2 * n_cols :]
+    np.copyto(mask, valid)
+    np.subtract(disp, np.float32(offset_px), out=d)
+    np.copyto(d, 0.0, where=~valid)
+    np.multiply(d, d, out=d2)
+    # cv2.gemm, not numpy's matmul: multi-threaded BLAS on small products is
+    # ~100x slower on a busy machine.
+    by_rows = cv2.gemm(row_w, data, 1.0, None, 0.0)  # (3 powers x nbr, 3 data x W)
+    by_rows = by_rows.reshape(3, nbr, 3, n_cols).transpose(2, 0, 1, 3)  # (data, power, nbr, W)
+    return _column_moments(by_rows, geometry)
+
+
+def _column_moments(by_rows: np.ndarray, geometry: _BlockGeometry) -> np.ndarray:
+    """Weigh each block's window of columns by the 3 column profiles: (..., W) -> (..., 3, nbr, nbc).
+
+    A window reaches ``n = ceil(margin / b)`` blocks either side, so with the
+    columns cut into blocks of ``b`` the profile falls into ``2n + 1``
+    segments, segment ``s`` weighing block ``k - n + s``. One product of all
+    blocks with all segments, then 2n + 1 shifted sums, gives every window
+    without copying a column twice.
+    """
+    lead = by_rows.shape[:-1]  # (data, row power, nbr)
+    n_cols = by_rows.shape[-1]
+    b, nbc = geometry.block_px, geometry.n_block_cols
+    n = -(-geometry.margin_px // b)
+    padded = np.zeros((*lead, (nbc + 2 * n) * b), dtype=np.float32)
+    padded[..., n * b : n * b + n_cols] = by_rows  # columns past the map weigh nothing
+    segments = _segment_matrix(geometry, n)  # (b, (2n + 1) * 3)
+    products = cv2.gemm(padded.reshape(-1, b), segments, 1.0, None, 0.0)
+    products = products.reshape(*lead, nbc + 2 * n, 2 * n + 1, 3)
+    out = sum(products[..., s : s + nbc, s, :] for s in range(2 * n + 1))  # 2n + 1 terms, not pixels
+    return np.moveaxis(out, -1, -3).astype(np.float64)  # (data, row power, column power, nbr, nbc)
+
+
+@functools.lru_cache(maxsize=32)
+def _segment_matrix(geometry: _BlockGeometry, n: int) -> np.ndarray:
+    """(b, (2n + 1) * 3) float32: the column profiles cut into 2n + 1 block-long segments."""
+    b, m = geometry.block_px, geometry.margin_px
+    extended = np.zeros((3, (2 * n + 1) * b))
+    extended[:, n * b - m : n * b + b + m] = geometry.profiles()
+    segments = extended.reshape(3, 2 * n + 1, b).transpose(2, 1, 0).reshape(b, -1)
+    matrix = np.ascontiguousarray(segments, dtype=np.float32)
+    matrix.flags.writeable = False  # cached and shared between calls
+    return matrix
+
+
+@functools.lru_cache(maxsize=32)
+def _window_index(geometry: _BlockGeometry, start: int, n_windows: int, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n_windows, L) pixel index of each block's window along one axis, and whether it is inside."""
+    b, m = geometry.block_px, geometry.margin_px
+    index = start - m + b * np.arange(n_windows)[:, None] + np.arange(b + 2 * m)[None, :]
+    inside = (index >= 0) & (index < size)
+    index = np.clip(index, 0, size - 1)
+    index.flags.writeable = inside.flags.writeable = False  # cached and shared between calls
+    return index, inside
+
+
+def _fit_planes(disp: np.ndarray, geometry: _BlockGeometry, params: FuzzyParams, top: int) -> PlaneFits:
+    """Weighted least-squares plane per block and its coefficient of determination.
+
+    `disp` holds the map's rows from `top` on.
+    """
+    n_valid = np.count_nonzero(np.isfinite(disp))
+    offset_px = float(np.nansum(disp, dtype=np.float64) / n_valid) if n_valid else 0.0
+    mom = _window_moments(disp, geometry, top, offset_px)
+    m, dm, d2 = mom[0], mom[1], mom[2]
+    full_weight = geometry.profiles()[0].sum() ** 2
+    beta, det = _solve_symmetric3(m[0, 0], m[1, 0], m[0, 1], m[2, 0], m[1, 1], m[0, 2], dm[0, 0], dm[1, 0], dm[0, 1])
+    ok = (m[0, 0] >= params.min_valid_weight * full_weight) & (np.abs(det) > 1e-9 * np.maximum(m[0, 0], 1.0) ** 3)
+    beta[~ok] = 0.0
+    rhs = np.stack([dm[0, 0], dm[1, 0], dm[0, 1]], -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mean_term = dm[0, 0] ** 2 / m[0, 0]
+        ss_tot = d2[0, 0] - mean_term
+        ss_reg = np.einsum("...k,...k->...", beta, rhs) - mean_term
+        # Below float32's resolution of the sums, the window has no variance.
+        r2 = np.where(ss_tot > 1e-6 * np.maximum(d2[0, 0], 1e-12), ss_reg / ss_tot, 0.0)
+    r2 = np.clip(r2, 0.0, 1.0)
+    beta[..., 0] += offset_px
+    return _paper_fits(beta, r2, ok, (disp.shape[0] + top, disp.shape[1]), geometry, params.units)
+
+
+def _solve_symmetric3(a, b, c, d, e, f, r0, r1, r2):
+    """Solve [[a, b, c], [b, d, e], [c, e, f]] x = r for every block, by the adjugate.
+
+    Returns x (..., 3) and the determinant; x is inf or NaN where it is 0.
+    """
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.stack(
+            [c00 * r0 + c01 * r1 + c02 * r2, c01 * r0 + c11 * r1 + c12 * r2, c02 * r0 + c12 * r1 + c22 * r2], -1
+        ) / det[..., None]
+    return x, det
+
+
+def _paper_fits(beta, r2, ok, shape, geometry: _BlockGeometry, units: PaperUnits) -> PlaneFits:
+    """Convert pixel-unit plane coefficients to the paper's units (row axis up)."""
+    n_rows = shape[0]
+    nan = np.float32(np.nan)
+    a0 = np.where(ok, units.grey_per_px * beta[..., 0], nan).astype(np.float32)
+    a1 = np.where(ok, -units.gradient_to_paper(beta[..., 1], n_rows), nan).astype(np.float32)
+    a2 = np.where(ok, units.gradient_to_paper(beta[..., 2], n_rows), nan).astype(np.float32)
+    row_edges, col_edges = geometry.edges(*shape)
+    return PlaneFits(a0, a1, a2, np.where(ok, r2, nan).astype(np.float32), row_edges, col_edges)
+
+
+def _memberships(fits: PlaneFits, params: FuzzyParams) -> Memberships:
+    def mu(fn: Trapezoid, x: np.ndarray) -> np.ndarray:
+        return fn(x).astype(np.float32)
+
+    return Memberships(
+        large=mu(params.large, fits.r2),
+        medium=mu(params.medium, fits.r2),
+        smooth=mu(params.smooth, fits.a1),
+        very_smooth=mu(params.very_smooth, fits.a1),
+        small=mu(params.small, fits.a2),
+        very_small=mu(params.very_small, fits.a2),
+    )
+
+
+def _fuzzy_rule(mu: Memberships) -> np.ndarray:
+    """Fuzzy Rule 1: product t-norm, probabilistic-sum t-conorm."""
+    rule1 = mu.large * mu.smooth * mu.small
+    rule2 = mu.medium * mu.smooth * mu.very_small
+    rule3 = mu.medium * mu.very_smooth * mu.small
+    return (1.0 - (1.0 - rule1) * (1.0 - rule2) * (1.0 - rule3)).astype(np.float32)
+
+
+def _expand(block_certainty: np.ndarray, geometry: _BlockGeometry, shape: tuple[int, int]) -> np.ndarray:
+    """Block certainties at full resolution; 0 outside the region of interest."""
+    b = geometry.block_px
+    tiles = np.repeat(np.repeat(block_certainty, b, axis=0), b, axis=1)
+    certainty = np.zeros(shape, dtype=np.float32)
+    top = geometry.first_row
+    clipped = tiles[max(0, geometry.roi_row - top):, : shape[1]]
+    certainty[geometry.roi_row:] = clipped[: shape[0] - geometry.roi_row]
+    return certainty

@@ -1,0 +1,1234 @@
+"""Ground plane by RANSAC with Kalman tracking, obstacles by departure from it (Se & Brady).
+
+Each frame the ground plane ``d = a col + b row + c`` of the disparity map is
+fitted by RANSAC under an orientation prior that keeps walls out; a Kalman
+filter tracks ``(a, b, c)`` across frames (the paper's dynamic ground plane
+recalibration); pixels whose disparity departs from the plane by more than a
+threshold are obstacles, single-pixel obstacles are discarded, and the
+detection and false-alarm probabilities of the paper's normal model are
+exposed, the latter as the certainty. Optionally the obstacles' side edges
+are paired into objects (the paper's section 5).
+
+Units: everything is in disparity pixels of the map processed, as in the
+paper; no conversion to grey levels (:mod:`.units`) is involved.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from freepath._checks import as_disparity, as_image, as_real_array, check_int, check_range, check_same_shape
+from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
+from freepath.result import DetectionResult
+from freepath.roi import RegionOfInterest, first_roi_row, roi_mask
+
+__all__ = [
+    "PairedObject",
+    "PairingParams",
+    "Plane",
+    "PlaneFit",
+    "PlaneState",
+    "RansacParams",
+    "RansacResult",
+    "detect_ransac",
+    "fit_ground_plane",
+    "initial_state",
+    "normal_cdf",
+    "predict",
+    "update",
+]
+
+
+# ------------------------------------------------------------------ settings
+
+
+@dataclass(frozen=True)
+class PairingParams:
+    """Settings of the pairing of obstacle edges into objects (paper, section 5).
+
+    The weights are the paper's (section 5.3), for its 128 x 128 images:
+    lengths and disparities are converted to that scale with ``s = 128 / H``
+    (``reference_rows``) before scoring, intensities are grey levels.
+
+    Parameters
+    ----------
+    k1 : float
+        Weight of the disparity factor ``k1 |d1 - d2|`` (100).
+    k2, k3 : float
+        Position factor along the columns ``k2 / |u1 - u2| + k3 |u1 - u2|``
+        (500, 10).
+    k4 : float
+        Position factor along the rows ``k4 |v1 - v2|`` between the edges'
+        midpoints (10).
+    k5 : float
+        Length factor ``k5 |l1 - l2|`` (10).
+    k6 : float
+        Intensity factor ``k6 (|I_l1 - I_r2| + |I_r1 - I_l2|)`` (1), the left
+        image's two terms counted twice since only the left image is given.
+    k7 : float
+        Background factor ``k7 / |G - I_av|`` (5000).
+    threshold : float
+        ``t``: pairs scoring above it are not declared (1000).
+    min_edge_rows : int
+        Edge strings shorter than this, in rows of the paper's images, are
+        not paired (3; our choice).
+    max_edges : int
+        Only the longest this many edge strings are scored (200; our choice,
+        bounds the pairwise score matrix).
+    side_offset_px : int
+        The intensities left and right of an edge are read this many pixels
+        to either side (2; our choice).
+    reference_rows : int
+        Rows of the paper's images (128).
+    """
+
+    k1: float = 100.0
+    k2: float = 500.0
+    k3: float = 10.0
+    k4: float = 10.0
+    k5: float = 10.0
+    k6: float = 1.0
+    k7: float = 5000.0
+    threshold: float = 1000.0
+    min_edge_rows: int = 3
+    max_edges: int = 200
+    side_offset_px: int = 2
+    reference_rows: int = 128
+
+    def __post_init__(self) -> None:
+        for name in ("k1", "k2", "k3", "k4", "k5", "k6", "k7"):
+            check_range(name, getattr(self, name), 0.0, math.inf, high_open=True)
+        check_range("threshold", self.threshold, 0.0, math.inf, low_open=True, high_open=True)
+        check_int("min_edge_rows", self.min_edge_rows, 1)
+        check_int("max_edges", self.max_edges, 2)
+        check_int("side_offset_px", self.side_offset_px, 1)
+        check_int("reference_rows", self.reference_rows, 1)
+
+
+@dataclass(frozen=True)
+class RansacParams:
+    """Settings of the ransac detector.
+
+    The paper gives the obstacle threshold, the unit measurement variance and
+    the pairing weights; the other defaults are our choices, stated below.
+    All disparities are in pixels of the map processed.
+
+    Parameters
+    ----------
+    threshold_px : float
+        A pixel is an obstacle where ``|d - (a col + b row + c)|`` exceeds
+        this (paper: 1.7 px, a 10 cm object at 5 m on its 128 x 128 rig; see
+        :meth:`for_rig` for the same object on another rig).
+    iterations : int
+        RANSAC hypotheses drawn per frame (200: a 29 % inlier share is found
+        with probability 0.99).
+    inlier_tolerance_px : float
+        A point supports a hypothesis when its residual is at most this (1.0,
+        the paper's assumed measurement standard deviation).
+    max_points : int
+        Valid points, drawn at random, that score the hypotheses (1000).
+    refit_points : int
+        Valid points, drawn at random, for the least-squares refit on the
+        inliers of the best hypothesis (5000).
+    sample_rows_frac : (float, float)
+        First and last fraction of the rows that the points are drawn from
+        ((0.5, 1.0): the bottom half, where the ground is).
+    seed : int or None
+        Seed of the random generator when none is passed (0: reproducible
+        through the registry); None = fresh entropy.
+    min_row_gradient_px : float
+        Orientation prior: an admissible ground has ``b`` (px per row) at
+        least this (0.02). A flat ground has ``b = baseline cos(pitch) /
+        height``: 0.078 on the synthetic rig, 0.33 on KITTI, 0.04 for a 6 cm
+        baseline at 1.5 m; a wall facing the camera has ``b <= 0``.
+    max_tilt_deg : float
+        Orientation prior: the disparity gradient ``(b, a)`` must lie within
+        this angle of the downward row axis, ``|a| <= b tan(max_tilt)`` (15
+        degrees, three times the paper's 5 degree rotations of a walk); a wall
+        beside the path has ``|a| >> b``.
+    disparity_sigma_px : float or None
+        Standard deviation of the measured disparity in the normal model; None
+        (our default) = the residual standard deviation of this frame's fit,
+        the paper assumes 1.0.
+    coordinate_sigma_px : float
+        Standard deviation of the image coordinates in the plane's uncertainty
+        (paper: unit variance).
+    obstacle_height_m, camera_height_m : float
+        The obstacle whose detection probability ``p_detection`` maps: its
+        height over the camera height, ``S / H`` (0.10 m, the paper's
+        example, over 1.5 m, the synthetic rig's height; only the ratio
+        counts).
+    process_a_px_per_col, process_b_px_per_row, process_c_px : float
+        Kalman process noise: standard deviation of the change of a, b and c
+        from one frame to the next (0.001, 0.002, 1.0: about three times a
+        walk's bob, nod and sway at 30 fps on the synthetic rig).
+    effective_points : int
+        The inliers' errors are correlated (matching windows, smooth surface
+        texture), so the refit's covariance ``s^2 (X^T X)^-1`` over ``n``
+        points is scaled by ``n / min(n, effective_points)`` to serve as the
+        measurement covariance (100).
+    gate_chi2 : float
+        A measurement whose innovation has a squared Mahalanobis distance
+        above this is implausible (16.27, chi-square with 3 degrees of
+        freedom at 0.999).
+    max_misses : int
+        After this many implausible measurements in a row the track is reset
+        to the measurement (3); before that they are ignored.
+    roi : RegionOfInterest
+        Rows classified (the whole image); the plane is fitted on
+        `sample_rows_frac` whatever the roi.
+    pairing : PairingParams or None
+        Pair obstacle edges into objects (section 5); None (default) = not.
+    """
+
+    threshold_px: float = 1.7
+    iterations: int = 200
+    inlier_tolerance_px: float = 1.0
+    max_points: int = 1000
+    refit_points: int = 5000
+    sample_rows_frac: tuple[float, float] = (0.5, 1.0)
+    seed: int | None = 0
+    min_row_gradient_px: float = 0.02
+    max_tilt_deg: float = 15.0
+    disparity_sigma_px: float | None = None
+    coordinate_sigma_px: float = 1.0
+    obstacle_height_m: float = 0.10
+    camera_height_m: float = 1.5
+    process_a_px_per_col: float = 0.001
+    process_b_px_per_row: float = 0.002
+    process_c_px: float = 1.0
+    effective_points: int = 100
+    gate_chi2: float = 16.27
+    max_misses: int = 3
+    roi: RegionOfInterest = RegionOfInterest.WHOLE_IMAGE
+    pairing: PairingParams | None = None
+
+    def __post_init__(self) -> None:
+        check_range("threshold_px", self.threshold_px, 0.0, math.inf, low_open=True, high_open=True)
+        check_int("iterations", self.iterations, 1, 100_000)
+        check_range("inlier_tolerance_px", self.inlier_tolerance_px, 0.0, math.inf, low_open=True, high_open=True)
+        check_int("max_points", self.max_points, 3, 1_000_000)
+        check_int("refit_points", self.refit_points, 3)
+        rows = self.sample_rows_frac
+        ok = isinstance(rows, (tuple, list)) and len(rows) == 2
+        ok = ok and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in rows)
+        if not ok or not 0.0 <= rows[0] < rows[1] <= 1.0:
+            raise InvalidParameterError("sample_rows_frac", "(first, last) fractions with 0 <= first < last <= 1", rows)
+        object.__setattr__(self, "sample_rows_frac", (float(rows[0]), float(rows[1])))
+        if self.seed is not None:
+            check_int("seed", self.seed, 0)
+        check_range("min_row_gradient_px", self.min_row_gradient_px, 0.0, math.inf, low_open=True, high_open=True)
+        check_range("max_tilt_deg", self.max_tilt_deg, 0.0, 90.0, high_open=True)
+        if self.disparity_sigma_px is not None:
+            check_range("disparity_sigma_px", self.disparity_sigma_px, 0.0, math.inf, high_open=True)
+        check_range("coordinate_sigma_px", self.coordinate_sigma_px, 0.0, math.inf, high_open=True)
+        check_range("camera_height_m", self.camera_height_m, 0.0, math.inf, low_open=True, high_open=True)
+        check_range("obstacle_height_m", self.obstacle_height_m, 0.0, self.camera_height_m, low_open=True, high_open=True)
+        for name in ("process_a_px_per_col", "process_b_px_per_row", "process_c_px"):
+            check_range(name, getattr(self, name), 0.0, math.inf, low_open=True, high_open=True)
+        check_int("effective_points", self.effective_points, 3)
+        check_range("gate_chi2", self.gate_chi2, 0.0, math.inf, low_open=True)
+        check_int("max_misses", self.max_misses, 1)
+        if not isinstance(self.roi, RegionOfInterest):
+            raise InvalidParameterError("roi", f"one of {[r.value for r in RegionOfInterest]}", self.roi)
+        if self.pairing is not None and not isinstance(self.pairing, PairingParams):
+            raise InvalidParameterError("pairing", "a PairingParams or None", self.pairing)
+
+    @classmethod
+    def for_rig(
+        cls,
+        *,
+        focal_px: float,
+        baseline_m: float,
+        height_m: float,
+        obstacle_m: float = 0.10,
+        distance_m: float = 5.0,
+        **overrides,
+    ) -> RansacParams:
+        """Settings for a rig: the paper's obstacle (10 cm at 5 m) in its pixels.
+
+        An obstacle ``S`` high at distance ``Y`` departs from the ground
+        behind it by ``f B S / (Y H)`` pixels (paper, eq. 2), which sets
+        `threshold_px`; `inlier_tolerance_px` keeps its ratio to it (1 / 1.7),
+        `camera_height_m` and `obstacle_height_m` follow, and
+        `min_row_gradient_px` is a quarter of the flat ground's ``B / H``.
+        Any other field can be given in `overrides`.
+        """
+        for name, value in (("focal_px", focal_px), ("baseline_m", baseline_m), ("height_m", height_m), ("distance_m", distance_m)):
+            check_range(name, value, 0.0, math.inf, low_open=True, high_open=True)
+        check_range("obstacle_m", obstacle_m, 0.0, height_m, low_open=True, high_open=True)
+        threshold = focal_px * baseline_m * obstacle_m / (distance_m * height_m)
+        overrides.setdefault("threshold_px", threshold)
+        overrides.setdefault("inlier_tolerance_px", threshold / 1.7)
+        overrides.setdefault("camera_height_m", height_m)
+        overrides.setdefault("obstacle_height_m", obstacle_m)
+        overrides.setdefault("min_row_gradient_px", 0.25 * baseline_m / height_m)
+        return cls(**overrides)
+
+
+# ------------------------------------------------------------------- results
+
+
+class Plane(NamedTuple):
+    """The plane ``d = a col + b row + c`` in disparity pixels.
+
+    `a` in px per column, `b` in px per row (row index growing downwards),
+    `c` in px at pixel (row 0, col 0).
+    """
+
+    a: float
+    b: float
+    c: float
+
+    def __call__(self, row, col) -> np.ndarray:
+        """Plane disparity (float64, px) at pixel (row, col), broadcast together."""
+        return self.a * np.asarray(col, dtype=np.float64) + self.b * np.asarray(row, dtype=np.float64) + self.c
+
+
+@dataclass(frozen=True, eq=False)
+class PlaneFit:
+    """One frame's robust plane fit (:func:`fit_ground_plane`).
+
+    Attributes
+    ----------
+    plane : Plane
+        The least-squares refit on the inliers; NaN coefficients when not
+        `found`.
+    covariance : (3, 3) float64 ndarray
+        Covariance of (a, b, c) from the refit, ``s^2 (X^T X)^-1`` with ``X``
+        the inliers' ``(col, row, 1)`` and ``s`` the residual standard
+        deviation; NaN when not found.
+    residual_std_px : float
+        ``s``, over the refit's inliers (NaN when not found).
+    n_inliers : int
+        Refit points within ``inlier_tolerance_px`` of the refit plane.
+    points : (n, 3) float32 ndarray
+        The refit points as (row, col, disparity px).
+    inliers : (n,) bool ndarray
+        Which of `points` are inliers of the refit plane.
+    found : bool
+        Whether an admissible plane was found.
+    """
+
+    plane: Plane
+    covariance: np.ndarray
+    residual_std_px: float
+    n_inliers: int
+    points: np.ndarray
+    inliers: np.ndarray
+    found: bool
+
+    def __post_init__(self) -> None:
+        for name in ("covariance", "points", "inliers"):
+            array = np.array(getattr(self, name))  # a copy: the caller's arrays stay writable
+            array.setflags(write=False)
+            object.__setattr__(self, name, array)
+
+    @property
+    def n_points(self) -> int:
+        """Number of refit points."""
+        return len(self.points)
+
+
+@dataclass(frozen=True, eq=False)
+class PlaneState:
+    """Kalman state of the tracked plane.
+
+    Attributes
+    ----------
+    mean : (3,) float64 ndarray
+        (a, b, c) as in :class:`Plane`.
+    covariance : (3, 3) float64 ndarray
+        Its covariance (symmetric, positive semi-definite).
+    misses : int
+        Consecutive measurements rejected by the gate so far.
+    """
+
+    mean: np.ndarray
+    covariance: np.ndarray
+    misses: int = 0
+
+    def __post_init__(self) -> None:
+        mean = as_real_array("state.mean", self.mean, (3,))
+        covariance = as_real_array("state.covariance", self.covariance, (3, 3))
+        check_int("misses", self.misses, 0)
+        object.__setattr__(self, "mean", mean)
+        object.__setattr__(self, "covariance", 0.5 * (covariance + covariance.T))
+        self.covariance.setflags(write=False)
+
+    @property
+    def plane(self) -> Plane:
+        """The mean as a :class:`Plane`."""
+        return Plane(*(float(v) for v in self.mean))
+
+
+class PairedObject(NamedTuple):
+    """Two obstacle edges paired as the sides of one object (section 5).
+
+    Pixel rows and columns of the left image; the side columns are the
+    edges' mean columns, the rows span both edges.
+    """
+
+    left_col: float
+    right_col: float
+    top_row: int
+    bottom_row: int
+    disparity_px: float
+    score: float
+
+
+@dataclass(frozen=True, kw_only=True)
+class RansacResult(DetectionResult):
+    """Result of :func:`detect_ransac`.
+
+    Attributes
+    ----------
+    plane : Plane
+        The plane used: the tracked state's mean after this frame (this
+        frame's fit without tracking); NaN when there is none.
+    fit : PlaneFit
+        This frame's fit.
+    state : PlaneState or None
+        The tracked state after this frame, to pass to the next frame.
+    departure : (H, W) float32 ndarray, pixels; NaN = invalid
+        Measured disparity minus the plane's.
+    p_detection : (H, W) float32 ndarray; NaN above the horizon and outside the roi
+        Probability that an obstacle of ``obstacle_height_m / camera_height_m``
+        standing at this pixel is detected (eq. 3).
+    p_false_alarm : (H, W) float32 ndarray; NaN where not classified
+        Probability that this pixel is reported an obstacle, single-pixel
+        obstacles excluded (section 3); NaN on invalid pixels, above the
+        horizon and outside the roi.
+    objects : tuple of PairedObject or None
+        Paired obstacle edges when ``params.pairing`` is set, else None.
+    """
+
+    method: str = "ransac"
+    plane: Plane
+    fit: PlaneFit
+    state: PlaneState | None
+    departure: np.ndarray
+    p_detection: np.ndarray
+    p_false_alarm: np.ndarray
+    objects: tuple[PairedObject, ...] | None
+
+
+# --------------------------------------------------------------- plane fit
+
+
+def fit_ground_plane(
+    disparity,
+    *,
+    params: RansacParams | None = None,
+    rng=None,
+    guess: Plane | None = None,
+) -> PlaneFit:
+    """Fit the ground plane ``d = a col + b row + c`` by RANSAC under an orientation prior.
+
+    Parameters
+    ----------
+    disparity : (H, W) float ndarray, pixels; NaN = invalid
+        Disparity map, at least 2 x 2. Negative and non-finite values count
+        as invalid.
+    params : RansacParams, optional
+        Settings; the defaults when omitted.
+    rng : None, int or numpy.random.Generator
+        Source of the random draws; None = ``params.seed``.
+    guess : Plane, optional
+        A plane scored alongside the random hypotheses (the tracked
+        prediction), as the paper's recalibration reuses the previous frame's
+        plane.
+
+    Returns
+    -------
+    PlaneFit
+        With ``found = False`` (and a FreepathWarning) when the sampled rows
+        hold fewer than 3 valid points or no admissible hypothesis.
+
+    Notes
+    -----
+    Up to `refit_points` valid pixels are drawn at random from the rows of
+    `sample_rows_frac`, the first `max_points` of them score the
+    hypotheses. All `iterations` triples are drawn at once; the plane
+    through each is the cross product of two of its edges in (col, row, d).
+    A hypothesis is admissible when ``b >= min_row_gradient_px`` and ``|a|
+    <= b tan(max_tilt_deg)`` (the orientation prior: the ground's disparity
+    grows down the image, a wall's does not); each admissible one is scored
+    by its number of points within ``inlier_tolerance_px``, all at once with
+    one (K, 4) x (4, M) product. The best is refitted twice by least
+    squares on the inliers among the refit points; a refit that leaves the
+    admissible set (a hypothesis grazing a wall gathers the wall's points)
+    is dropped for the next best hypothesis, up to 5.
+
+    References
+    ----------
+    S. Se, M. Brady, "Stereo Vision-based Obstacle Detection for Partially
+    Sighted People", sections 2 and 4.3; M. A. Fischler, R. C.
+    Bolles, "Random sample consensus", Commun. ACM 24, 1981.
+    """
+    params = _check_params(params)
+    disp = as_disparity(disparity, min_shape=(2, 2))
+    generator = np.random.default_rng(params.seed if rng is None else rng)
+    if guess is not None:
+        guess = Plane(*(float(v) for v in as_real_array("guess", guess, (3,))))
+    return _fit(disp, params, generator, guess)
+
+
+def _fit(disp: np.ndarray, params: RansacParams, rng: np.random.Generator, guess: Plane | None) -> PlaneFit:
+    points = _sample_points(disp, params, rng)
+    if len(points) < 3:
+        return _not_found(points, "ransac: fewer than 3 valid disparities in the sampled rows; no ground plane")
+    hypotheses = _hypotheses(points[: params.max_points], params.iterations, rng)
+    if guess is not None:
+        hypotheses = np.concatenate([np.array([guess], dtype=np.float64), hypotheses])
+    hypotheses = hypotheses[_admissible(hypotheses, params)]
+    if len(hypotheses) == 0:
+        return _not_found(points, "ransac: no admissible ground plane (orientation prior); no ground plane")
+    support = _support(hypotheses, points[: params.max_points], params.inlier_tolerance_px)
+    # The refit must obey the prior too: a hypothesis grazing a wall can gather the wall's points.
+    for best in np.argsort(-support, kind="stable")[:_REFIT_CANDIDATES]:
+        refit = _refit(Plane(*hypotheses[best]), points, params)
+        if refit is not None and _admissible(np.array([refit.plane]), params)[0]:
+            return refit
+    return _not_found(points, "ransac: no admissible ground plane after the refit (orientation prior); no ground plane")
+
+
+_REFIT_CANDIDATES = 5  # best-supported hypotheses tried in turn
+
+
+def _refit(plane: Plane, points: np.ndarray, params: RansacParams) -> PlaneFit | None:
+    """Least squares on the inliers of `plane`, then once more on the refit's; None when degenerate."""
+    refit = None
+    for _ in range(2):
+        inliers = _inliers(plane, points, params.inlier_tolerance_px)
+        result = _least_squares(points[inliers]) if np.count_nonzero(inliers) >= 3 else None
+        if result is None:
+            break
+        refit = result
+        plane = refit[0]
+    if refit is None:
+        return None
+    plane, covariance, sigma = refit
+    inliers = _inliers(plane, points, params.inlier_tolerance_px)
+    return PlaneFit(plane, covariance, sigma, int(np.count_nonzero(inliers)), points, inliers, True)
+
+
+def _sample_points(disp: np.ndarray, params: RansacParams, rng: np.random.Generator) -> np.ndarray:
+    """Up to `refit_points` random valid pixels of the sampled rows as (n, 3) float32 (row, col, d).
+
+    Pixels are drawn with replacement (a repeated pixel only weighs twice in
+    the refit); a map with few valid pixels in the rows has them listed.
+    """
+    n_rows, n_cols = disp.shape
+    first = min(int(params.sample_rows_frac[0] * n_rows), n_rows - 1)
+    last = max(first + 1, int(round(params.sample_rows_frac[1] * n_rows)))
+    region = disp[first:last].ravel()
+    wanted = params.refit_points
+    index = rng.integers(0, region.size, size=2 * wanted)
+    index = index[np.isfinite(region[index])]
+    if len(index) < wanted // 2:
+        listed = np.flatnonzero(np.isfinite(region))
+        index = listed[rng.integers(0, len(listed), size=wanted)] if len(listed) > wanted else rng.permutation(listed)
+    index = index[:wanted]
+    points = np.empty((len(index), 3), dtype=np.float32)
+    rows, cols = np.divmod(index, n_cols)
+    points[:, 0] = rows + first
+    points[:, 1] = cols
+    points[:, 2] = region[index]
+    return points
+
+
+def _hypotheses(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """(K, 3) float64 planes (a, b, c) through `n` random triples; degenerate triples dropped."""
+    triples = rng.integers(0, len(points), size=(n, 3))
+    p = points.astype(np.float64)[triples]  # (n, 3 points, (row, col, d))
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    # Normal (n_col, n_row, n_d) of the triangle in (col, row, d); n_d is twice its image area.
+    n_col = e1[:, 0] * e2[:, 2] - e1[:, 2] * e2[:, 0]
+    n_row = e1[:, 2] * e2[:, 1] - e1[:, 1] * e2[:, 2]
+    n_d = e1[:, 1] * e2[:, 0] - e1[:, 0] * e2[:, 1]
+    keep = np.abs(n_d) >= 1.0  # at least half a square pixel of image area
+    a, b = -n_col[keep] / n_d[keep], -n_row[keep] / n_d[keep]
+    first = p[keep, 0]
+    c = first[:, 2] - a * first[:, 1] - b * first[:, 0]
+    return np.stack([a, b, c], axis=1)
+
+
+def _admissible(hypotheses: np.ndarray, params: RansacParams) -> np.ndarray:
+    """The orientation prior: the disparity gradient points down the image, steeply enough."""
+    a, b = hypotheses[:, 0], hypotheses[:, 1]
+    tilt = math.tan(math.radians(params.max_tilt_deg))
+    return np.isfinite(hypotheses).all(axis=1) & (b >= params.min_row_gradient_px) & (np.abs(a) <= b * tilt)
+
+
+def _support(hypotheses: np.ndarray, points: np.ndarray, tolerance: float) -> np.ndarray:
+    """(K,) number of `points` within `tolerance` of each hypothesis: one (K, 4) x (4, M) product.
+
+    Coordinates are centred on the points' mean so that float32 keeps the
+    residuals exact to well below a pixel.
+    """
+    centre = points.mean(axis=0, dtype=np.float64)
+    h = np.empty((len(hypotheses), 4), dtype=np.float32)
+    h[:, 0] = hypotheses[:, 0]
+    h[:, 1] = hypotheses[:, 1]
+    h[:, 2] = hypotheses[:, 2] + hypotheses[:, 0] * centre[1] + hypotheses[:, 1] * centre[0] - centre[2]
+    h[:, 3] = -1.0
+    x = np.empty((4, len(points)), dtype=np.float32)
+    x[0] = points[:, 1] - centre[1]
+    x[1] = points[:, 0] - centre[0]
+    x[2] = 1.0
+    x[3] = points[:, 2] - centre[2]
+    residual = cv2.gemm(h, x, 1.0, None, 0.0)  # cv2.gemm: no BLAS threading overhead on this thin product
+    return np.count_nonzero(np.abs(residual) <= tolerance, axis=1)
+
+
+def _inliers(plane: Plane, points: np.ndarray, tolerance: float) -> np.ndarray:
+    residual = points[:, 2] - plane(points[:, 0], points[:, 1])
+    return np.abs(residual) <= tolerance
+
+
+def _least_squares(points: np.ndarray) -> tuple[Plane, np.ndarray, float] | None:
+    """Least-squares plane, covariance of (a, b, c) and residual std; None when degenerate.
+
+    Solved in coordinates centred on the points' mean, then moved to the
+    origin: ``c = c' - a col_mean - b row_mean``, ``Cov = J Cov' J^T``.
+    """
+    p = points.astype(np.float64)
+    mean = p.mean(axis=0)
+    row, col, d = (p - mean).T
+    # Element-wise sums, not dot products: BLAS threading makes those slow on a loaded machine.
+    s_cc, s_cr, s_rr = np.sum(col * col), np.sum(col * row), np.sum(row * row)
+    normal = np.array([[s_cc, s_cr, 0.0], [s_cr, s_rr, 0.0], [0.0, 0.0, float(len(p))]])
+    rhs = np.array([np.sum(col * d), np.sum(row * d), 0.0])
+    det = normal[0, 0] * normal[1, 1] - normal[0, 1] ** 2
+    if not det > 1e-9 * max(normal[0, 0] * normal[1, 1], 1e-12):
+        return None
+    inverse = np.linalg.inv(normal)
+    a, b, c_centred = inverse @ rhs
+    residual = d - a * col - b * row - c_centred
+    dof = max(1, len(p) - 3)
+    sigma = math.sqrt(float(np.sum(residual * residual)) / dof)
+    jacobian = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-mean[1], -mean[0], 1.0]])
+    covariance = jacobian @ (sigma**2 * inverse) @ jacobian.T
+    c = c_centred + mean[2] - a * mean[1] - b * mean[0]
+    return Plane(float(a), float(b), float(c)), covariance, sigma
+
+
+def _not_found(points: np.ndarray, message: str) -> PlaneFit:
+    warnings.warn(message, FreepathWarning, stacklevel=4)
+    nan = math.nan
+    return PlaneFit(Plane(nan, nan, nan), np.full((3, 3), nan), nan, 0, points, np.zeros(len(points), bool), False)
+
+
+# ------------------------------------------------------------------ tracking
+
+
+def initial_state(measurement: PlaneFit, params: RansacParams | None = None) -> PlaneState:
+    """A track started from `measurement`: its plane, its measurement covariance."""
+    params = _check_params(params)
+    _check_fit(measurement, found=True)
+    return PlaneState(np.array(measurement.plane, dtype=np.float64), _measurement_covariance(measurement, params))
+
+
+def predict(state: PlaneState, params: RansacParams | None = None) -> PlaneState:
+    """Kalman prediction one frame ahead: a random walk, ``P' = P + Q``.
+
+    ``Q = diag(process_a_px_per_col, process_b_px_per_row, process_c_px)^2``.
+    """
+    params = _check_params(params)
+    if not isinstance(state, PlaneState):
+        raise InvalidInputError("state", "a PlaneState", type(state).__name__)
+    return PlaneState(state.mean, state.covariance + _process_noise(params), state.misses)
+
+
+def update(state: PlaneState, measurement: PlaneFit, params: RansacParams | None = None) -> PlaneState:
+    """Kalman update of the predicted `state` with this frame's fit, behind a Mahalanobis gate.
+
+    Parameters
+    ----------
+    state : PlaneState
+        The prediction for this frame (:func:`predict`).
+    measurement : PlaneFit
+        This frame's fit; one that was not found leaves `state` unchanged.
+    params : RansacParams, optional
+        Gate, misses and measurement-noise settings.
+
+    Returns
+    -------
+    PlaneState
+
+    Notes
+    -----
+    With measurement ``z = (a, b, c)`` of covariance ``R`` (the refit's
+    covariance scaled by ``n / min(n, effective_points)``), innovation ``v =
+    z - x`` and ``S = P + R``: when ``v^T S^-1 v <= gate_chi2`` the usual
+    update ``K = P S^-1``, ``x += K v``, ``P = (I - K) P (I - K)^T + K R K^T``
+    (Joseph form) applies and `misses` returns to 0. Otherwise the
+    measurement is implausible for the motion model (a wrong fit, or the
+    plane jumped, e.g. onto a new surface): it is ignored and `misses`
+    grows; at `max_misses` in a row the track is reset to the measurement.
+    """
+    params = _check_params(params)
+    if not isinstance(state, PlaneState):
+        raise InvalidInputError("state", "a PlaneState", type(state).__name__)
+    _check_fit(measurement, found=False)
+    if not measurement.found:
+        return state
+    z = np.array(measurement.plane, dtype=np.float64)
+    r = _measurement_covariance(measurement, params)
+    innovation = z - state.mean
+    s = state.covariance + r
+    try:
+        distance2 = float(innovation @ np.linalg.solve(s, innovation))
+    except np.linalg.LinAlgError:
+        distance2 = math.inf
+    if not distance2 <= params.gate_chi2:
+        if state.misses + 1 >= params.max_misses:
+            return PlaneState(z, r, 0)
+        return PlaneState(state.mean, state.covariance, state.misses + 1)
+    gain = np.linalg.solve(s, state.covariance).T  # P S^-1, both symmetric
+    keep = np.eye(3) - gain
+    covariance = keep @ state.covariance @ keep.T + gain @ r @ gain.T
+    return PlaneState(state.mean + gain @ innovation, covariance, 0)
+
+
+def _process_noise(params: RansacParams) -> np.ndarray:
+    return np.diag([params.process_a_px_per_col**2, params.process_b_px_per_row**2, params.process_c_px**2])
+
+
+def _measurement_covariance(fit: PlaneFit, params: RansacParams) -> np.ndarray:
+    n = max(fit.n_inliers, 1)
+    return fit.covariance * (n / min(n, params.effective_points))
+
+
+# ------------------------------------------------------------------ detector
+
+
+def detect_ransac(
+    disparity,
+    *,
+    params: RansacParams | None = None,
+    state: PlaneState | None = None,
+    rng=None,
+    image=None,
+) -> RansacResult:
+    """Free path where disparity stays within a threshold of the tracked RANSAC ground plane.
+
+    Parameters
+    ----------
+    disparity : (H, W) float ndarray, pixels; NaN = invalid
+        Disparity map, at least 2 x 2. Negative and non-finite values count
+        as invalid and are not free.
+    params : RansacParams, optional
+        Settings; the defaults when omitted.
+    state : PlaneState, optional
+        The track after the previous frame (``result.state``); None starts a
+        new track from this frame's fit.
+    rng : None, int or numpy.random.Generator
+        Source of RANSAC's draws; None = ``params.seed``.
+    image : (H, W) or (H, W, 3) ndarray, optional
+        The left image; only the object pairing reads it (intensity factors).
+
+    Returns
+    -------
+    RansacResult
+        ``certainty`` in [0, 1], 0 on invalid pixels, above the plane's
+        horizon and outside the roi; ``free`` where the pixel is valid, below
+        the horizon, in the roi and not an obstacle; the plane, fit, state,
+        departure and probability maps. Without any plane (no fit, no track)
+        a FreepathWarning is issued and nothing is free.
+
+    Notes
+    -----
+    With the plane ``g = a col + b row + c`` and departure ``r = d - g``, a
+    pixel is an obstacle when ``|r| > t`` (``t = threshold_px``) and it or
+    its upper or lower neighbour is one too (single-pixel obstacles along
+    the column are discarded, the paper's vertical edge strings). The normal
+    model of eq. 3 has, per pixel,
+
+    .. math:: \\sigma^2 = \\sigma_d^2 + x^T \\Sigma x + \\sigma_u^2 (a^2 + b^2),
+              \\qquad x = (col, row, 1)
+
+    (``sigma_d`` the measurement noise, ``Sigma`` the plane's covariance,
+    ``sigma_u`` the coordinate noise). The probability that the pixel is
+    reported an obstacle is ``P = P(|Δ| > t)``, ``Δ ~ N(r, σ²)``; excluding
+    single-pixel obstacles (section 3) ``P_FA = P_i - (1 - P_{i-1}) P_i (1 -
+    P_{i+1})`` with the vertical neighbours, and ``certainty = 1 - P_FA``.
+    An obstacle of relative height ``s = S / H`` standing at the pixel
+    departs by ``μ = g s / (1 - s)`` (eq. 2) and is detected with ``p_det =
+    P(Δ > t)``, ``Δ ~ N(μ, σ²)`` (eq. 3). ``Φ`` is evaluated with the
+    logistic approximation of Bowling et al. (2009), absolute error below
+    1.5e-4. ``1 / σ`` and ``p_det``, smooth in (row, col), are exact on a
+    grid of nodes and bilinear in between (adding at most 2e-5).
+
+    References
+    ----------
+    S. Se, M. Brady, "Stereo Vision-based Obstacle Detection for Partially
+    Sighted People", sections 2 to 5.
+    """
+    params = _check_params(params)
+    disp = as_disparity(disparity, min_shape=(2, 2))
+    grey = None
+    if image is not None and params.pairing is not None:  # only the pairing reads it
+        grey = as_image(image)
+        check_same_shape(disp, grey, names=("disparity", "image"))
+    elif image is not None:
+        check_same_shape(disp, np.asarray(image), names=("disparity", "image"))
+    if state is not None and not isinstance(state, PlaneState):
+        raise InvalidInputError("state", "a PlaneState or None", type(state).__name__)
+    generator = np.random.default_rng(params.seed if rng is None else rng)
+    prior = None if state is None else predict(state, params)
+    fit = _fit(disp, params, generator, None if prior is None else prior.plane)
+    if prior is not None:
+        posterior = update(prior, fit, params)
+    else:
+        posterior = initial_state(fit, params) if fit.found else None
+    if posterior is None:
+        return _empty_result(disp, params, fit)
+    maps = _classify(disp, posterior.plane, posterior.covariance, fit, params)
+    objects = None
+    if params.pairing is not None:
+        objects = _pair_objects(maps.obstacle, disp, grey, params.pairing)
+    return RansacResult(
+        certainty=maps.certainty,
+        free=maps.free,
+        roi=roi_mask(disp.shape, params.roi),
+        plane=posterior.plane,
+        fit=fit,
+        state=posterior,
+        departure=maps.departure,
+        p_detection=maps.p_detection,
+        p_false_alarm=maps.p_false_alarm,
+        objects=objects,
+    )
+
+
+def _empty_result(disp: np.ndarray, params: RansacParams, fit: PlaneFit) -> RansacResult:
+    """Nothing free: the fit has already warned."""
+    nan_map = np.full(disp.shape, np.nan, dtype=np.float32)
+    return RansacResult(
+        certainty=np.zeros(disp.shape, dtype=np.float32),
+        free=np.zeros(disp.shape, dtype=bool),
+        roi=roi_mask(disp.shape, params.roi),
+        plane=Plane(math.nan, math.nan, math.nan),
+        fit=fit,
+        state=None,
+        departure=nan_map,
+        p_detection=nan_map.copy(),
+        p_false_alarm=nan_map.copy(),
+        objects=None if params.pairing is None else (),
+    )
+
+
+class _Maps(NamedTuple):
+    departure: np.ndarray
+    certainty: np.ndarray
+    free: np.ndarray
+    obstacle: np.ndarray
+    p_detection: np.ndarray
+    p_false_alarm: np.ndarray
+
+
+def _classify(disp: np.ndarray, plane: Plane, covariance: np.ndarray, fit: PlaneFit, params: RansacParams) -> _Maps:
+    """Departure everywhere; obstacles, probabilities and certainty from the first row that can be ground.
+
+    Masks are applied by multiplication and table look-ups: NumPy's masked
+    copies are several times slower than a full pass. The maps are carved
+    from one block (:func:`_carve`).
+    """
+    n_rows, n_cols = disp.shape
+    shape = (n_rows, n_cols)
+    departure, certainty, p_detection, p_false_alarm, free, obstacle = _carve([(shape, np.float32)] * 4 + [(shape, bool)] * 2)
+    ground_row = np.float32(plane.b) * np.arange(n_rows, dtype=np.float32)[:, None] + np.float32(plane.c)
+    ground_col = np.float32(plane.a) * np.arange(n_cols, dtype=np.float32)[None, :]
+    np.subtract(disp, ground_col, out=departure)
+    departure -= ground_row
+    top = max(first_roi_row(n_rows, params.roi), _horizon_top(plane, n_rows, n_cols))
+    maps = _Maps(departure, certainty, free, obstacle, p_detection, p_false_alarm)
+    for array, value in zip(maps[1:], (0.0, False, False, np.nan, np.nan)):
+        array[:top] = value
+    if top < n_rows:
+        _classify_rows(maps, plane, covariance, fit, params, top)
+    return maps
+
+
+def _carve(specs: list[tuple[tuple[int, ...], type]]) -> list[np.ndarray]:
+    """C-contiguous arrays of the given (shape, dtype) carved from one allocation of at least 4 MiB.
+
+    NumPy asks the kernel to back allocations of 4 MiB and more with huge
+    pages: a fresh full-size map then costs one page fault per 2 MiB
+    instead of one per 4 KiB (up to 0.5 ms per fresh map otherwise).
+    """
+    sizes = [math.prod(shape) * np.dtype(dtype).itemsize for shape, dtype in specs]
+    offsets = np.concatenate([[0], np.cumsum([-(-n // 64) * 64 for n in sizes])])  # 64-byte aligned
+    buffer = np.empty(max(int(offsets[-1]), _HUGE_BLOCK_BYTES), dtype=np.uint8)
+    return [buffer[o : o + n].view(dtype).reshape(shape) for (shape, dtype), o, n in zip(specs, offsets, sizes)]
+
+
+_HUGE_BLOCK_BYTES = 1 << 22  # NumPy's threshold for huge pages
+
+
+class _Scratch(NamedTuple):
+    """Work maps of the classified rows: views of output maps not yet written (no fresh memory)."""
+
+    a: np.ndarray
+    b: np.ndarray
+    flagged: np.ndarray
+    raw: np.ndarray
+
+
+def _classify_rows(maps: _Maps, plane: Plane, covariance, fit: PlaneFit, params: RansacParams, top: int) -> None:
+    """Fill the maps' rows from `top` on.
+
+    The work maps borrow the rows of outputs written later: `certainty`
+    (|r|, then 1 - P), `p_false_alarm` (1 / σ), `p_detection` (the flag
+    probability, then |r| again) and `free` (the raw obstacle mask).
+    """
+    dep = maps.departure[top:]
+    work = _Scratch(a=maps.certainty[top:], b=maps.p_false_alarm[top:], flagged=maps.p_detection[top:], raw=maps.free[top:])
+    sigma_d = fit.residual_std_px if params.disparity_sigma_px is None else params.disparity_sigma_px
+    if not math.isfinite(sigma_d):  # a track without this frame's fit: the paper's assumption
+        sigma_d = 1.0
+    grid = _SigmaGrid(plane, covariance, sigma_d, params.coordinate_sigma_px, maps.departure.shape, top)
+    kept = np.isfinite(dep)
+    band, below = _below_horizon(plane, maps.departure.shape, top)
+    kept[band] &= below
+    inv_sigma = grid.spread(grid.nodes, grid.row_step, grid.col_step, out=work.b)
+    flagged = _flag_probability(dep, inv_sigma, params.threshold_px, work)
+    p_fa = _exclude_single_pixels(flagged, out=maps.p_false_alarm[top:], scratch=work.a)
+    certainty = np.subtract(np.float32(1.0), p_fa, out=maps.certainty[top:])
+    certainty *= kept
+    p_fa += _nan_unless(kept, out=work.flagged)
+    obstacle = _obstacles(dep, params.threshold_px, out=maps.obstacle[top:], scratch=work)
+    np.greater(kept, obstacle, out=maps.free[top:])  # kept and not an obstacle
+    p_det = _detection_probability(plane, grid, params, out=maps.p_detection[top:])
+    p_det[band] += _nan_unless(below)
+
+
+_NAN_UNLESS = np.zeros((1, 256), dtype=np.float32)
+_NAN_UNLESS[0, 0] = np.nan
+
+
+def _nan_unless(mask: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
+    """float32 0 where `mask`, NaN elsewhere (one table look-up, to be added), into `out` when given."""
+    if mask.size == 0:
+        return np.zeros(mask.shape, dtype=np.float32)
+    return cv2.LUT(np.ascontiguousarray(mask).view(np.uint8), _NAN_UNLESS, dst=out)
+
+
+def _horizon_top(plane: Plane, n_rows: int, n_cols: int) -> int:
+    """First row where the plane's disparity can be positive (``b > 0`` by the prior)."""
+    if not plane.b > 0:
+        return n_rows
+    rows = [(-plane.c - plane.a * col) / plane.b for col in (0.0, n_cols - 1.0)]
+    return int(np.clip(math.floor(min(rows)), 0, n_rows))
+
+
+def _below_horizon(plane: Plane, shape, top: int) -> tuple[slice, np.ndarray]:
+    """The rows (from `top`) where ``g > 0`` fails somewhere, and ``g > 0`` on them (bool).
+
+    ``g`` is linear, so only a band of rows below `top` is mixed; below it
+    ``g > 0`` everywhere.
+    """
+    n_rows, n_cols = shape
+    last_mixed = max((-plane.c - plane.a * col) / plane.b for col in (0.0, n_cols - 1.0))
+    stop = int(np.clip(math.floor(last_mixed) + 1, top, n_rows))
+    rows = np.arange(top, stop, dtype=np.float32)[:, None]
+    ground = np.float32(plane.b) * rows + np.float32(plane.c) + np.float32(plane.a) * np.arange(n_cols, dtype=np.float32)
+    return slice(0, stop - top), ground > 0
+
+
+class _SigmaGrid:
+    """``1 / σ`` of the normal model, exact on a grid of nodes, bilinear in between.
+
+    ``σ^2 = σ_d^2 + x^T Σ x + σ_u^2 (a^2 + b^2)`` is a quadratic in (row,
+    col) that varies by a few percent over a map; its inverse is evaluated
+    at every `row_step`-th row from `top` and every `col_step`-th column
+    (nodes beyond the map included) and interpolated by ``cv2.warpAffine``,
+    whose 1/32 px sub-steps hold the node spacing exactly.
+    """
+
+    row_step = 8
+    col_step = 16
+
+    def __init__(self, plane: Plane, covariance, sigma_d: float, sigma_u: float, shape, top: int) -> None:
+        self.shape = (shape[0] - top, shape[1])
+        self.top = top
+        self._cov = np.asarray(covariance, dtype=np.float64)
+        self._base = sigma_d**2 + sigma_u**2 * (plane.a**2 + plane.b**2)
+        self.nodes = self.at(self.node_rows(self.row_step), self.node_cols(self.col_step))
+        self.high = float(self.nodes.max())  # bilinear stays within the nodes' range
+
+    def node_rows(self, step: int) -> np.ndarray:
+        return self.top + step * np.arange(-(-(self.shape[0] - 1) // step) + 1, dtype=np.float64)
+
+    def node_cols(self, step: int) -> np.ndarray:
+        return step * np.arange(-(-(self.shape[1] - 1) // step) + 1, dtype=np.float64)
+
+    def at(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """(len(rows), len(cols)) float64 ``1 / σ`` at those rows and columns, exactly."""
+        cov = self._cov
+        r, c = rows[:, None], cols[None, :]
+        variance = (cov[1, 1] * r + 2 * cov[1, 2]) * r + cov[2, 2] + self._base + (cov[0, 0] * c + 2 * cov[0, 2] + 2 * cov[0, 1] * r) * c
+        return 1.0 / np.sqrt(np.maximum(variance, max(self._base, 1e-12)))  # x^T Σ x >= 0, whatever the rounding
+
+    def spread(self, nodes: np.ndarray, row_step: int, col_step: int, *, out: np.ndarray | None = None) -> np.ndarray:
+        """(H - top, W) float32 bilinear interpolation of values at nodes of that spacing, into `out` when given."""
+        warp = np.float32([[1.0 / col_step, 0.0, 0.0], [0.0, 1.0 / row_step, 0.0]])
+        size = (self.shape[1], self.shape[0])
+        src = np.ascontiguousarray(nodes, dtype=np.float32)
+        flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+        return cv2.warpAffine(src, warp, size, dst=out, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _detection_probability(plane: Plane, grid: _SigmaGrid, params: RansacParams, *, out: np.ndarray) -> np.ndarray:
+    """``p_det = Φ((g s / (1 - s) - t) / σ)`` (eq. 2, 3): exact on nodes, bilinear between.
+
+    The nodes' spacing keeps the change of the argument between two nodes
+    under 0.026, so that interpolation errs by less than ``0.026^2 / 8
+    max|Φ''|``, 2e-5.
+    """
+    ratio = params.obstacle_height_m / params.camera_height_m
+    scale = 2.0 * ratio / (1.0 - ratio) * grid.high  # 2: margin for the change of σ along a row
+    row_step, col_step = (_node_step(_DETECTION_ARGUMENT_STEP / (abs(v) * scale + 1e-12)) for v in (plane.b, plane.a))
+    rows, cols = grid.node_rows(row_step), grid.node_cols(col_step)
+    ground = plane.a * cols[None, :] + plane.b * rows[:, None] + plane.c
+    z = (ground * (ratio / (1.0 - ratio)) - params.threshold_px) * grid.at(rows, cols)
+    return grid.spread(normal_cdf(z.astype(np.float32)), row_step, col_step, out=out)
+
+
+_DETECTION_ARGUMENT_STEP = 0.026
+
+
+def _node_step(limit: float) -> int:
+    """The largest power of 2 up to 32 that is at most `limit` (1 at least)."""
+    return 1 << int(np.clip(math.floor(math.log2(max(limit, 1.0))), 0, 5))
+
+
+def _flag_probability(departure: np.ndarray, inv_sigma: np.ndarray, threshold: float, work: _Scratch) -> np.ndarray:
+    """``P(|Δ| > t)`` for ``Δ ~ N(r, σ²)``: ``2 - Φ((t - |r|)/σ) - Φ((t + |r|)/σ)``; 0 where r is NaN.
+
+    Into ``work.flagged``; ``work.a`` is overwritten.
+    """
+    magnitude = np.abs(departure, out=work.a)
+    t = np.float32(threshold)
+    near = np.subtract(t, magnitude, out=work.flagged)
+    near *= inv_sigma
+    normal_cdf(near, out=near)
+    far = np.add(magnitude, t, out=magnitude)
+    far *= inv_sigma
+    normal_cdf(far, out=far)
+    near += far
+    flagged = np.subtract(np.float32(2.0), near, out=near)
+    return np.fmax(flagged, np.float32(0.0), out=flagged)  # fmax turns NaN (invalid: never reported) into 0
+
+
+def _exclude_single_pixels(flagged: np.ndarray, *, out: np.ndarray, scratch: np.ndarray) -> np.ndarray:
+    """``P_i - (1 - P_{i-1}) P_i (1 - P_{i+1})`` down each column into `out`; outside the map counts as 0.
+
+    `scratch` (float32, the shape of `flagged`) is overwritten.
+    """
+    clear = np.subtract(np.float32(1.0), flagged, out=scratch)
+    out[0] = 1.0
+    out[1:] = clear[:-1]
+    out[:-1] *= clear[1:]
+    np.subtract(np.float32(1.0), out, out=out)
+    out *= flagged
+    return out
+
+
+def _obstacles(departure: np.ndarray, threshold: float, *, out: np.ndarray, scratch: _Scratch) -> np.ndarray:
+    """``|r| > t`` with single pixels along the column discarded, into `out` (the crisp counterpart of P_FA).
+
+    ``scratch.flagged`` and ``scratch.raw`` are overwritten.
+    """
+    raw = np.greater(np.abs(departure, out=scratch.flagged), np.float32(threshold), out=scratch.raw)  # NaN compares False
+    out[0] = False
+    out[1:] = raw[:-1]
+    out[:-1] |= raw[1:]
+    out &= raw
+    return out
+
+
+_CDF_CUBIC = np.float32(-0.07056)
+_CDF_LINEAR = np.float32(-1.5976)
+
+
+def normal_cdf(z, *, out: np.ndarray | None = None) -> np.ndarray:
+    """Standard normal CDF ``Φ(z)`` in float32, absolute error below 1.5e-4; NaN stays NaN.
+
+    ``Φ(z) ≈ 1 / (1 + exp(-(0.07056 z^3 + 1.5976 z)))`` (S. R. Bowling, M. T.
+    Khasawneh, S. Kaewkuekool, B. R. Cho, "A logistic approximation to the
+    cumulative normal distribution", J. Industrial Engineering and
+    Management 2(1), 2009). `out` (float32, the shape of `z`, may be `z`
+    itself) receives the result; a new array otherwise.
+    """
+    z = np.asarray(z, dtype=np.float32)
+    y = np.multiply(z, z) if out is None or out is z else np.multiply(z, z, out=out)
+    y *= _CDF_CUBIC
+    y += _CDF_LINEAR
+    y *= z
+    # exp stays a normal float32: subnormal results are 20 times slower and change Φ by < 1e-26.
+    np.clip(y, np.float32(-60.0), np.float32(60.0), out=y)
+    if y.ndim == 2 and y.flags.c_contiguous:
+        cv2.exp(y, y)  # twice as fast as np.exp
+    else:
+        np.exp(y, out=y)
+    y += np.float32(1.0)
+    return np.divide(np.float32(1.0), y, out=y if out is None else out)
+
+
+# ------------------------------------------------------------------- objects
+
+
+class _Edges(NamedTuple):
+    """Obstacle side edge strings, each (n,): side (-1 left, +1 right), mean col, row span, mean disparity."""
+
+    side: np.ndarray
+    col: np.ndarray
+    top: np.ndarray
+    bottom: np.ndarray
+    disparity: np.ndarray
+    left_grey: np.ndarray
+    right_grey: np.ndarray
+
+
+def _pair_objects(obstacle: np.ndarray, disp: np.ndarray, grey: np.ndarray | None, params: PairingParams) -> tuple[PairedObject, ...]:
+    """Pair the obstacles' left and right side edges by mutual admiration (section 5.1)."""
+    edges = _edge_strings(obstacle, disp, grey, params)
+    if len(edges.col) < 2:
+        return ()
+    score = _pair_scores(edges, grey, obstacle.shape[0], params)
+    return _mutual_admiration(edges, score, params.threshold)
+
+
+def _edge_strings(obstacle: np.ndarray, disp: np.ndarray, grey: np.ndarray | None, params: PairingParams) -> _Edges:
+    """Connected strings of the obstacle mask's left and right boundary pixels, longest first."""
+    n_rows, n_cols = obstacle.shape
+    scale = params.reference_rows / n_rows
+    inside = np.zeros((n_rows, n_cols + 2), dtype=bool)
+    inside[:, 1:-1] = obstacle
+    strings = []
+    for side, boundary in ((-1, inside[:, 1:-1] & ~inside[:, :-2]), (1, inside[:, 1:-1] & ~inside[:, 2:])):
+        count, labels, stats, _ = cv2.connectedComponentsWithStats(boundary.view(np.uint8), connectivity=8)
+        keep = np.flatnonzero(stats[1:, cv2.CC_STAT_HEIGHT] * scale >= params.min_edge_rows) + 1
+        if len(keep) == 0:
+            continue
+        rows, cols = np.nonzero(labels)
+        label = labels[rows, cols]
+        weight = np.bincount(label, minlength=count).astype(np.float64)
+        mean_col = np.bincount(label, cols, minlength=count) / np.maximum(weight, 1)
+        mean_disp = np.bincount(label, np.nan_to_num(disp[rows, cols]), minlength=count) / np.maximum(weight, 1)
+        grey_l, grey_r = _side_intensities(grey, rows, cols, label, count, weight, params.side_offset_px)
+        top = stats[:, cv2.CC_STAT_TOP]
+        bottom = top + stats[:, cv2.CC_STAT_HEIGHT] - 1
+        strings.append(
+            np.stack([np.full(len(keep), side), mean_col[keep], top[keep], bottom[keep], mean_disp[keep], grey_l[keep], grey_r[keep]], 1)
+        )
+    if not strings:
+        return _Edges(*(np.zeros(0) for _ in range(7)))
+    table = np.concatenate(strings)
+    order = np.argsort(-(table[:, 3] - table[:, 2]), kind="stable")[: params.max_edges]
+    return _Edges(*table[order].T)
+
+
+def _side_intensities(grey, rows, cols, label, count, weight, offset):
+    """Mean grey level `offset` px left and right of each string's pixels (zeros without an image)."""
+    if grey is None:
+        return np.zeros(count), np.zeros(count)
+    n_cols = grey.shape[1]
+    left = grey[rows, np.clip(cols - offset, 0, n_cols - 1)].astype(np.float64)
+    right = grey[rows, np.clip(cols + offset, 0, n_cols - 1)].astype(np.float64)
+    w = np.maximum(weight, 1)
+    return np.bincount(label, left, minlength=count) / w, np.bincount(label, right, minlength=count) / w
+
+
+def _pair_scores(edges: _Edges, grey: np.ndarray | None, n_rows: int, params: PairingParams) -> np.ndarray:
+    """(n, n) pair scores (section 5.2), inf where edge j is not a right side right of left side i.
+
+    Positions, lengths and disparities in the paper's 128-row scale; the
+    intensity factors only with an image.
+    """
+    s = params.reference_rows / n_rows
+    col, disp = edges.col * s, edges.disparity * s
+    mid = 0.5 * (edges.top + edges.bottom) * s
+    length = (edges.bottom - edges.top + 1) * s
+    du = np.abs(col[:, None] - col[None, :])
+    with np.errstate(divide="ignore"):
+        score = params.k1 * np.abs(disp[:, None] - disp[None, :])
+        score += params.k2 / du + params.k3 * du
+    score += params.k4 * np.abs(mid[:, None] - mid[None, :]) + params.k5 * np.abs(length[:, None] - length[None, :])
+    if grey is not None:
+        cross = np.abs(edges.left_grey[:, None] - edges.right_grey[None, :])
+        score += params.k6 * 2.0 * (cross + cross.T)
+        score += _background_factor(edges, grey, params.k7)
+    order = (edges.side[:, None] < 0) & (edges.side[None, :] > 0) & (edges.col[:, None] < edges.col[None, :])
+    pair = order | order.T
+    return np.where(pair, score, np.inf)
+
+
+def _background_factor(edges: _Edges, grey: np.ndarray, k7: float) -> np.ndarray:
+    """``k7 / |G - I_av|`` with ``I_av`` the mean of a 3 x 3 patch midway between the two edges."""
+    n_rows, n_cols = grey.shape
+    patch = cv2.blur(grey.astype(np.float32), (3, 3), borderType=cv2.BORDER_REPLICATE)
+    mid_row = np.clip(np.rint(0.25 * (edges.top[:, None] + edges.bottom[:, None] + edges.top[None, :] + edges.bottom[None, :])), 0, n_rows - 1)
+    mid_col = np.clip(np.rint(0.5 * (edges.col[:, None] + edges.col[None, :])), 0, n_cols - 1)
+    contrast = np.abs(float(grey.mean()) - patch[mid_row.astype(np.intp), mid_col.astype(np.intp)])
+    with np.errstate(divide="ignore"):
+        return k7 / contrast
+
+
+def _mutual_admiration(edges: _Edges, score: np.ndarray, threshold: float) -> tuple[PairedObject, ...]:
+    """Pairs that choose each other as their lowest score below `threshold`, repeated until none is left."""
+    score = np.where(score <= threshold, score, np.inf)
+    alive = np.ones(len(score), dtype=bool)
+    objects = []
+    index = np.arange(len(score))
+    while True:
+        masked = np.where(alive[:, None] & alive[None, :], score, np.inf)
+        choice = np.argmin(masked, axis=1)
+        mutual = alive & np.isfinite(masked[index, choice]) & (choice[choice] == index) & (index < choice)
+        if not mutual.any():
+            break
+        for i in np.flatnonzero(mutual):  # a handful of objects
+            j = choice[i]
+            left, right = (i, j) if edges.col[i] < edges.col[j] else (j, i)
+            objects.append(
+                PairedObject(
+                    left_col=float(edges.col[left]),
+                    right_col=float(edges.col[right]),
+                    top_row=int(min(edges.top[i], edges.top[j])),
+                    bottom_row=int(max(edges.bottom[i], edges.bottom[j])),
+                    disparity_px=float(0.5 * (edges.disparity[i] + edges.disparity[j])),
+                    score=float(score[i, j]),
+                )
+            )
+            alive[[i, j]] = False
+    return tuple(objects)
+
+
+# --------------------------------------------------------------------- checks
+
+
+def _check_params(params) -> RansacParams:
+    if params is None:
+        return _DEFAULT_PARAMS
+    if not isinstance(params, RansacParams):
+        raise InvalidParameterError("params", "a RansacParams or None", type(params).__name__)
+    return params
+
+
+def _check_fit(measurement, *, found: bool) -> None:
+    if not isinstance(measurement, PlaneFit):
+        raise InvalidInputError("measurement", "a PlaneFit", type(measurement).__name__)
+    if found and not measurement.found:
+        raise InvalidInputError("measurement", "a PlaneFit that found a plane", "found=False")
+
+
+_DEFAULT_PARAMS = RansacParams()

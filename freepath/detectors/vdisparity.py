@@ -1,0 +1,925 @@
+"""Free path from the ground profile of the v-disparity image (Labayrade et al. 2002).
+
+The v-disparity image counts, for every image row, how many pixels of that
+row have each disparity. A planar road shows up in it as an oblique line (its
+disparity grows towards the bottom of the image), an upright obstacle as a
+near-vertical line (constant disparity over the rows it covers). The lines are
+found as the paper on vision/sonar fusion (section 3.3) describes: binarise,
+Canny edges, Hough transform, merge near-collinear segments; the ground
+profile is the strongest oblique line, extended piecewise by further oblique
+lines that join it (Labayrade's non-flat road). A pixel is free where its
+disparity lies within a tolerance of the ground profile at its row.
+"""
+
+from __future__ import annotations
+
+import enum
+import functools
+import math
+import warnings
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from freepath._checks import as_disparity, check_disparity, check_int, check_range, warn_no_valid
+from freepath.errors import FreepathWarning, InvalidParameterError
+from freepath.result import DetectionResult
+from freepath.roi import RegionOfInterest, first_roi_row, roi_mask
+
+
+class LineKind(enum.Enum):
+    """What a line of the v-disparity image stands for.
+
+    GROUND lines make up the ground profile; OBSTACLE lines are near-vertical
+    (constant disparity over rows: an upright surface facing the camera);
+    OTHER lines are everything else (oblique lines not joined to the ground
+    profile, lines whose disparity falls downwards, near-horizontal lines).
+    """
+
+    GROUND = "ground"
+    OBSTACLE = "obstacle"
+    OTHER = "other"
+
+
+class CertaintyShape(enum.Enum):
+    """How certainty falls off with the residual ``r = |d - g(row)|``.
+
+    Both are 1 at ``r = 0`` and exactly 0.5 at ``r = tolerance(row)``, so the
+    default free threshold of 0.5 makes `free` the tolerance test itself.
+    TRIANGULAR is ``max(0, 1 - r / (2 tol))``; GAUSSIAN is ``2 ** -(r / tol)^2``.
+    """
+
+    TRIANGULAR = "triangular"
+    GAUSSIAN = "gaussian"
+
+
+class GroundLine(NamedTuple):
+    """Ground disparity ``g(row) = slope_px_per_row * row + intercept_px``, pixels.
+
+    `row` is the image row index (0 at the top, growing downwards).
+    """
+
+    slope_px_per_row: float
+    intercept_px: float
+
+    @property
+    def horizon_row(self) -> float:
+        """The row where the line reaches zero disparity (NaN for a flat line)."""
+        if self.slope_px_per_row == 0.0:
+            return math.nan
+        return -self.intercept_px / self.slope_px_per_row
+
+    def __call__(self, rows):
+        """Ground disparity at `rows`, pixels."""
+        return self.slope_px_per_row * np.asarray(rows, dtype=np.float64) + self.intercept_px
+
+
+@dataclass(frozen=True)
+class VDisparityParams:
+    """Settings of the v-disparity detector.
+
+    The paper gives the steps but almost no numbers; every default below is
+    our choice, tuned on analytic scenes and checked on KITTI SGBM maps.
+    Lengths given as fractions of H scale with the map (a ground line spans
+    a fixed share of the rows whatever the resolution).
+
+    Parameters
+    ----------
+    max_disparity_px : float
+        Disparity range, pixels: the histogram has ``max_disparity_px *
+        bins_per_px`` columns, column ``c`` centred on ``c / bins_per_px``
+        pixels (so integer disparities fall in the middle of a bin). Disparities
+        at or above ``max_disparity_px - 0.5 / bins_per_px`` are not counted.
+        Default 128, the matcher's range (``StereoParams.num_disparities``).
+    bins_per_px : int
+        Histogram columns per disparity pixel (default 1).
+    roi : RegionOfInterest
+        Rows classified (default the whole image). The histogram is always
+        built from the whole map, since the ground line needs the far rows too.
+    min_count_frac : float
+        A cell of the histogram is kept by the binarisation when its count is
+        at least ``max(1, min_count_frac * W)`` pixels... (default 0.02: 25 of
+        the 1242 pixels of a KITTI row).
+    row_max_frac : float
+        ... and at least ``row_max_frac`` times the largest count of its row
+        (default 0.05), which trims the matcher's sparse spread around a
+        strong road line; 0.1 already drops an obstacle a twelfth of the
+        row wide standing on the road.
+    canny_low, canny_high : float
+        Hysteresis thresholds of cv2.Canny on the 0/255 binary image (50,
+        150; any pair below the step response of ~1000 behaves the same).
+    hough_rho_bins : float
+        Distance resolution of the Hough accumulator, histogram pixels (1).
+    hough_theta_deg : float
+        Angle resolution of the Hough accumulator, degrees (1).
+    hough_votes_frac : float
+        Accumulator threshold of cv2.HoughLinesP as a fraction of H (0.04;
+        at least 2 votes).
+    min_line_length_frac : float
+        Shortest segment kept by cv2.HoughLinesP, fraction of H (0.04; at
+        least 2 pixels).
+    max_line_gap_frac : float
+        Largest gap bridged by cv2.HoughLinesP, fraction of H (0.03).
+    merge_angle_tol_deg : float
+        Segments are merged when their directions in the histogram image
+        differ by at most this (3 degrees)...
+    merge_distance_tol_bins : float
+        ... and both ends of one lie within this distance of the other's line,
+        histogram pixels (2.5: the two Canny edges of a one-bin-wide line lie
+        two pixels apart). The first refit collects the counts within this
+        distance of each merged line.
+    fit_band_bins : float
+        Half-width of the band of the second, final refit, histogram pixels
+        (1.5). Narrower than the merge band so that a parallel structure next
+        to the road line (a raised sidewalk) neither shifts it nor adds to its
+        support; on the 30 KITTI frames a single wide refit found the road in
+        fewer frames (mean road recall 0.68 against 0.86).
+    obstacle_max_angle_deg : float
+        Lines within this angle of the row axis, measured with disparity in
+        pixels (``atan |d disparity / d row|``), are obstacles (5 degrees:
+        0.087 px per row; 3 degrees let slanted facades pass for ground in two
+        of the 30 KITTI frames). Ground slopes are ``baseline / camera
+        height`` px per row, 0.33 on KITTI, so rigs with a baseline below a
+        tenth of the camera height need a smaller value.
+    ground_max_angle_deg : float
+        Oblique lines steeper than this from the row axis cannot be ground
+        (60 degrees: 1.7 px per row, a baseline longer than the camera height).
+    join_tol_px : float
+        A further oblique line extends the ground profile when it meets the
+        profile's end line within this disparity at the junction (2 px)...
+    join_gap_frac : float
+        ... across a gap of at most this fraction of H rows (0.1).
+    piecewise : bool
+        Join further oblique lines into a piecewise-linear profile (True); with
+        False the profile is the single strongest ground line.
+    tolerance_px, tolerance_rel : float
+        The free test admits ``|d - g(row)| <= tolerance_px + tolerance_rel *
+        g(row)`` (1 px, 0.05). The relative part is a constant obstacle height:
+        a point ``dY`` above a flat road lies ``d dY / h`` px off the profile,
+        ``h`` the camera height, so 0.05 admits 5 % of the camera height
+        (8 cm on KITTI) at every distance; the absolute part absorbs matching
+        noise.
+    certainty_shape : CertaintyShape
+        Fall-off of certainty with the residual (TRIANGULAR).
+    free_threshold : float
+        Certainty at or above which a pixel is free, in (0, 1] (0.5, which
+        with either shape is exactly the tolerance test).
+    """
+
+    max_disparity_px: float = 128.0
+    bins_per_px: int = 1
+    roi: RegionOfInterest = RegionOfInterest.WHOLE_IMAGE
+    min_count_frac: float = 0.02
+    row_max_frac: float = 0.05
+    canny_low: float = 50.0
+    canny_high: float = 150.0
+    hough_rho_bins: float = 1.0
+    hough_theta_deg: float = 1.0
+    hough_votes_frac: float = 0.04
+    min_line_length_frac: float = 0.04
+    max_line_gap_frac: float = 0.03
+    merge_angle_tol_deg: float = 3.0
+    merge_distance_tol_bins: float = 2.5
+    fit_band_bins: float = 1.5
+    obstacle_max_angle_deg: float = 5.0
+    ground_max_angle_deg: float = 60.0
+    join_tol_px: float = 2.0
+    join_gap_frac: float = 0.1
+    piecewise: bool = True
+    tolerance_px: float = 1.0
+    tolerance_rel: float = 0.05
+    certainty_shape: CertaintyShape = CertaintyShape.TRIANGULAR
+    free_threshold: float = 0.5
+
+    def __post_init__(self) -> None:
+        check_range("max_disparity_px", self.max_disparity_px, 0.0, low_open=True)
+        check_int("bins_per_px", self.bins_per_px, 1, 64)
+        if self.n_bins < 2:
+            raise InvalidParameterError(
+                "max_disparity_px", "at least 2 histogram bins (max_disparity_px * bins_per_px >= 2)", self.max_disparity_px
+            )
+        for name in ("min_count_frac", "row_max_frac"):
+            check_range(name, getattr(self, name), 0.0, 1.0)
+        # 0 would make invalid pixels and rows outside the roi free
+        check_range("free_threshold", self.free_threshold, 0.0, 1.0, low_open=True)
+        check_range("canny_low", self.canny_low, 0.0)
+        check_range("canny_high", self.canny_high, self.canny_low)
+        check_range("hough_rho_bins", self.hough_rho_bins, 0.0, low_open=True)
+        check_range("hough_theta_deg", self.hough_theta_deg, 0.0, 90.0, low_open=True)
+        for name in ("hough_votes_frac", "min_line_length_frac", "max_line_gap_frac", "join_gap_frac"):
+            check_range(name, getattr(self, name), 0.0, 1.0)
+        check_range("merge_angle_tol_deg", self.merge_angle_tol_deg, 0.0, 90.0)
+        check_range("merge_distance_tol_bins", self.merge_distance_tol_bins, 0.0)
+        check_range("fit_band_bins", self.fit_band_bins, 0.0, low_open=True)
+        check_range("obstacle_max_angle_deg", self.obstacle_max_angle_deg, 0.0, 90.0, high_open=True)
+        check_range("ground_max_angle_deg", self.ground_max_angle_deg, self.obstacle_max_angle_deg, 90.0, low_open=True)
+        check_range("join_tol_px", self.join_tol_px, 0.0)
+        check_range("tolerance_px", self.tolerance_px, 0.0, low_open=True)
+        check_range("tolerance_rel", self.tolerance_rel, 0.0)
+        if not isinstance(self.piecewise, bool):
+            raise InvalidParameterError("piecewise", "True or False", self.piecewise)
+        if not isinstance(self.roi, RegionOfInterest):
+            raise InvalidParameterError("roi", f"one of {[r.value for r in RegionOfInterest]}", self.roi)
+        if not isinstance(self.certainty_shape, CertaintyShape):
+            allowed = f"one of {[s.value for s in CertaintyShape]}"
+            raise InvalidParameterError("certainty_shape", allowed, self.certainty_shape)
+
+    @property
+    def n_bins(self) -> int:
+        """Columns of the v-disparity image."""
+        return int(round(self.max_disparity_px * self.bins_per_px))
+
+    @classmethod
+    def for_rig(cls, *, baseline_m: float, height_m: float, pitch_rad: float = 0.0, **overrides) -> VDisparityParams:
+        """Settings whose obstacle/ground split suits a rig's expected ground slope.
+
+        A flat ground seen by a camera at `height_m` with `baseline_m`, pitched
+        down by `pitch_rad`, has ``d = (B cos(pitch) / h)(row - horizon)``: a
+        slope of ``k = B cos(pitch) / h`` px per row in the v-disparity image.
+        Small rigs (a head-mounted pair with a 6 to 12 cm baseline) have
+        ``k`` of 0.04 to 0.08, below the default 5 degree obstacle angle, so
+        their ground would be taken for an obstacle. This sets
+        ``obstacle_max_angle_deg = atan(0.27 k)``: 0.27 reproduces the default
+        5 degrees on KITTI's rig (B = 0.54 m, h = 1.65 m), where it was tuned.
+        Any other field can be given in `overrides`.
+        """
+        check_range("baseline_m", baseline_m, 0.0, low_open=True)
+        check_range("height_m", height_m, 0.0, low_open=True)
+        check_range("pitch_rad", pitch_rad, -math.pi / 2, math.pi / 2, low_open=True, high_open=True)
+        slope = baseline_m * math.cos(pitch_rad) / height_m
+        overrides.setdefault("obstacle_max_angle_deg", math.degrees(math.atan(0.27 * slope)))
+        return cls(**overrides)
+
+
+_DEFAULT_PARAMS = VDisparityParams()  # frozen, so one shared instance is safe
+
+
+@dataclass(frozen=True, kw_only=True)
+class VDisparityResult(DetectionResult):
+    """Result of :func:`detect_vdisparity`: the mask plus the v-disparity products.
+
+    Attributes
+    ----------
+    vdisparity : (H, n_bins) float32 ndarray, pixel counts
+        Row index = image row, column ``c`` = disparity ``c / bins_per_px`` px.
+    binary : (H, n_bins) bool ndarray
+        The binarised v-disparity image.
+    lines : (n, 4) float32 ndarray
+        Merged and refitted segments as ``(row0, col0, row1, col1)`` in
+        v-disparity image coordinates (row = image row, col = histogram column,
+        continuous, ``col = bins_per_px * disparity_px``), with ``row0 <= row1``.
+    line_kinds : (n,) tuple of LineKind
+    line_support : (n,) float32 ndarray, pixels
+        Pixels of the binarised histogram within ``fit_band_bins`` of each
+        line (the largest over the segments merged into it); `lines` are
+        sorted by it, largest first.
+    ground_profile : (H,) float32 ndarray, pixels; NaN = undefined
+        Expected ground disparity at each row; NaN where no ground line was
+        found or where the profile reaches zero (above the horizon).
+    ground_line : GroundLine or None
+        The strongest ground line (the one the profile starts from).
+    """
+
+    method: str = "vdisparity"
+    vdisparity: np.ndarray
+    binary: np.ndarray
+    lines: np.ndarray
+    line_kinds: tuple[LineKind, ...]
+    line_support: np.ndarray
+    ground_profile: np.ndarray
+    ground_line: GroundLine | None
+
+
+def detect_vdisparity(disparity, *, params: VDisparityParams | None = None) -> VDisparityResult:
+    """Free path where disparity follows the ground profile of the v-disparity image.
+
+    Parameters
+    ----------
+    disparity : (H, W) float ndarray, pixels; NaN = invalid
+        Disparity map. Negative and non-finite values count as invalid and
+        are neither counted in the histogram nor free; values at or above
+        ``max_disparity_px - 0.5 / bins_per_px`` are not counted either.
+    params : VDisparityParams, optional
+        Settings; the defaults documented there when omitted.
+
+    Returns
+    -------
+    VDisparityResult
+        ``certainty`` (H, W) float32 in [0, 1], 0 outside the region of
+        interest, on invalid pixels and on rows without ground profile;
+        ``free = certainty >= free_threshold``; the v-disparity image, its
+        binarisation, the lines, their kinds, the ground profile and line.
+        Without a valid pixel in the region, or without a ground line, the
+        certainty is 0 everywhere and a FreepathWarning is issued.
+
+    Notes
+    -----
+    The v-disparity image (paper's section 3.2, after Labayrade et al.) is
+
+    .. math:: V(v, c) = \\#\\{u : \\mathrm{round}(b\\,d(v, u)) = c\\}
+
+    with ``v`` the row, ``u`` the column and ``b`` bins per pixel. For a flat
+    road seen by a camera at height ``h`` with baseline ``B``, ``d = (B / h)
+    (v - v_0)`` below the horizon row ``v_0``: an oblique line. A fronto-
+    parallel obstacle at disparity ``d_o`` gives the vertical line ``c = b
+    d_o``. Cells with ``V >= max(1, f_W W)`` and ``V >= f_r max_c V(v, c)`` are
+    set; Canny edges of that binary image go to cv2.HoughLinesP; segments whose
+    angles differ by at most ``merge_angle_tol_deg`` and whose ends lie within
+    ``merge_distance_tol_bins`` of each other's line are merged (section 3.3),
+    and each merged line is refitted by weighted least squares ``c = a v + e``
+    to the binary cells within that band, then within ``fit_band_bins``
+    (weights ``V``, capped near their median so that a crossing line cannot
+    tilt the fit); a second merge joins the refitted duplicates. A line is an
+    obstacle when ``atan |a / b| <= obstacle_max_angle_deg``; the ground
+    profile ``g(v)`` starts from the oblique line with ``a > 0`` and the
+    largest support, is extended by oblique lines that meet its ends (each
+    piece then refitted over the rows it rules), and is linear between
+    junctions and beyond its ends; ``g <= 0`` is undefined.
+    With ``r = |d - g(v)|`` and ``t(v) = tolerance_px + tolerance_rel g(v)``,
+
+    .. math:: c_{tri} = \\max(0, 1 - r / 2t), \\qquad c_{gauss} = 2^{-(r/t)^2}.
+
+    References
+    ----------
+    R. Labayrade, D. Aubert, J.-P. Tarel, "Real time obstacle detection in
+    stereovision on non flat road geometry through v-disparity
+    representation", IEEE Intelligent Vehicle Symposium, 2002.
+    "Mobile Robot Obstacle Avoidance Algorithms Based on Information Fusion of
+    Vision and Sonar", sections 3.2 and 3.3 (V-disparity construction, improved
+    line fitting based on Hough detection).
+    """
+    params = _DEFAULT_PARAMS if params is None else params
+    if not isinstance(params, VDisparityParams):
+        raise InvalidParameterError("params", "a VDisparityParams or None", params)
+    disp = check_disparity(disparity)  # not copied: only read
+    vdisp = _histogram(disp, params.n_bins, params.bins_per_px) if disp.dtype == np.float32 else None
+    if vdisp is None:  # another dtype, or negative values to be made invalid
+        disp = as_disparity(disp)
+        vdisp = _histogram(disp, params.n_bins, params.bins_per_px)
+    n_rows, n_cols = disp.shape
+    top = first_roi_row(n_rows, params.roi)
+    binary = _binarise(vdisp, n_cols, params)
+    lines, kinds, support = np.zeros((0, 4), np.float32), (), np.zeros(0, np.float32)
+    profile = np.full(n_rows, np.nan, dtype=np.float32)
+    ground: GroundLine | None = None
+    if not vdisp[top:].any():
+        warn_no_valid("vdisparity")
+    else:
+        weights = _Weights.build(vdisp, binary, params)
+        lines, support = _find_lines(weights, binary, params)
+        kinds, profile, ground = _ground_profile(lines, weights, params)
+        if ground is None:
+            warnings.warn(
+                "vdisparity: no ground line in the v-disparity image; certainty is 0 everywhere",
+                FreepathWarning,
+                stacklevel=2,
+            )
+    certainty, free = _certainty(disp, profile if ground is not None else None, top, params)
+    return VDisparityResult(
+        certainty=certainty,
+        free=free,
+        roi=roi_mask(disp.shape, params.roi),
+        vdisparity=vdisp,
+        binary=binary,
+        lines=lines,
+        line_kinds=kinds,
+        line_support=support,
+        ground_profile=profile,
+        ground_line=ground,
+    )
+
+
+def _histogram(disp: np.ndarray, n_bins: int, bins_per_px: int) -> np.ndarray | None:
+    """(H, n_bins) float32 v-disparity counts, or None when `disp` holds a negative value.
+
+    `disp` is float32 with NaN or +inf = invalid: both fall in the overflow
+    column, exactly as NaN alone does after as_disparity (which turns +inf
+    into NaN). Negative values (-inf included) must be made NaN first; they
+    are found on the way (:func:`_bins`). Each pixel gets the code ``row *
+    (n_bins + 1) + floor(bins_per_px * d + 0.5)``, the extra column of each
+    row taking the invalid and out-of-range disparities, dropped afterwards.
+    The bin is taken before the row offset is added, so the counts are
+    exact. The codes are counted in blocks of rows, so that the temporaries
+    stay small (full-size ones cost fresh memory pages on every call), by
+    cv2.calcHist on uint16 (:func:`_count_rows`); by np.bincount over the
+    whole map when a single row's codes do not fit in uint16.
+    """
+    n_rows, n_cols = disp.shape
+    stride = n_bins + 1
+    if stride > _UINT16_CODES:
+        code = _bins(disp, n_bins, bins_per_px, np.empty(disp.shape, np.float32))
+        if code is None:
+            return None
+        index = code.astype(np.intp)  # truncation = floor, codes are >= 0
+        index += (np.arange(n_rows) * stride)[:, None]
+        counts = np.bincount(index.ravel(), minlength=n_rows * stride).astype(np.float32)
+        return np.ascontiguousarray(counts.reshape(n_rows, stride)[:, :n_bins])
+    counts = np.empty((n_rows, n_bins), np.float32)
+    block_rows = max(1, min(_BLOCK_PX // n_cols, _UINT16_CODES // stride))
+    code = np.empty((min(block_rows, n_rows), n_cols), np.float32)
+    index = np.empty(code.shape, np.uint16)
+    for top in range(0, n_rows, block_rows):
+        part = disp[top : top + block_rows]
+        block = _bins(part, n_bins, bins_per_px, code[: len(part)])
+        if block is None:
+            return None
+        counts[top : top + len(part)] = _count_rows(block, stride, index[: len(part)])[:, :n_bins]
+    return counts
+
+
+_UINT16_CODES = 65536
+_BLOCK_PX = 1 << 17  # pixels per block of _histogram: 0.5 MB of float32 codes
+
+
+def _bins(disp: np.ndarray, n_bins: int, bins_per_px: int, out: np.ndarray) -> np.ndarray | None:
+    """``min(bins_per_px d + 0.5, n_bins)`` in `out` (float32; NaN gives n_bins), or None if some d < 0.
+
+    ``fmin(b d, n_bins - 0.5) + 0.5`` is ``fmin(b d + 0.5, n_bins)`` in
+    float32, and fmin maps NaN to its bound, so that no NaN is left to hide
+    a negative value from the minimum.
+    """
+    if bins_per_px != 1:
+        np.multiply(disp, np.float32(bins_per_px), out=out)
+        np.fmin(out, np.float32(n_bins - 0.5), out=out)
+    else:
+        np.fmin(disp, np.float32(n_bins - 0.5), out=out)
+    if out.min() < 0:
+        return None
+    out += np.float32(0.5)
+    return out
+
+
+def _count_rows(code: np.ndarray, stride: int, index: np.ndarray) -> np.ndarray:
+    """(h, stride) float32 counts, per row of the (h, W) `code`, of ``floor(code)``; `index` is scratch.
+
+    cv2.calcHist gets the codes transposed, so that consecutive increments
+    hit different rows' bins: in row order most neighbours share a bin and
+    each increment waits for the previous one (two to three times slower).
+    """
+    n_rows = len(code)
+    np.copyto(index, code, casting="unsafe")  # truncation = floor, codes are >= 0
+    index += _row_offsets(n_rows, stride)
+    size = n_rows * stride
+    return cv2.calcHist([cv2.transpose(index)], [0], None, [size], [0, size]).reshape(n_rows, stride)
+
+
+@functools.lru_cache(maxsize=32)
+def _row_offsets(n_rows: int, stride: int) -> np.ndarray:
+    """(n_rows, 1) uint16 code offsets ``row * stride``."""
+    offsets = (np.arange(n_rows) * stride).astype(np.uint16)[:, None]
+    offsets.flags.writeable = False  # cached and shared between calls
+    return offsets
+
+
+def _binarise(vdisp: np.ndarray, n_cols: int, params: VDisparityParams) -> np.ndarray:
+    """Cells with enough pixels, absolutely and relative to their row's peak."""
+    floor = max(1.0, params.min_count_frac * n_cols)
+    row_peak = cv2.transpose(vdisp).max(axis=0)  # a column reduction, much faster than along the rows
+    return vdisp >= np.maximum(params.row_max_frac * row_peak, floor)[:, None]
+
+
+class _Weights(NamedTuple):
+    """The v-disparity image masked by the binary image, float64, in a frame of zeros.
+
+    ``framed[frame + row, frame + col]`` is the count of cell ``(row, col)``
+    when it is set in the binary image, 0 otherwise and on the `frame` cells
+    around the image, so that the band fits read cells beyond the image
+    as 0 instead of testing the bounds.
+    """
+
+    framed: np.ndarray
+    frame: int
+
+    @classmethod
+    def build(cls, vdisp: np.ndarray, binary: np.ndarray, params: VDisparityParams) -> _Weights:
+        # wide enough for every band of the fits (see _band_cells)
+        frame = 2 * _band_span(max(params.merge_distance_tol_bins, params.fit_band_bins)) + 1
+        n_rows, n_bins = vdisp.shape
+        framed = np.zeros((n_rows + 2 * frame, n_bins + 2 * frame))
+        np.copyto(framed[frame:-frame, frame:-frame], vdisp, where=binary)
+        return cls(framed, frame)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(H, n_bins) of the v-disparity image."""
+        return self.framed.shape[0] - 2 * self.frame, self.framed.shape[1] - 2 * self.frame
+
+
+def _find_lines(weights: _Weights, binary: np.ndarray, params: VDisparityParams) -> tuple[np.ndarray, np.ndarray]:
+    """Canny + HoughLinesP on the binary image, then merge, refit, merge.
+
+    The second merge joins lines the first left apart because Hough's
+    quantised angles put them just outside the tolerances; a merged line keeps
+    the largest support of its members. Returns (n, 4) float32 lines sorted by
+    support and their (n,) float32 support. `weights` is the v-disparity
+    image masked by `binary`.
+    """
+    n_rows = binary.shape[0]
+    edges = cv2.Canny(binary.view(np.uint8) * np.uint8(255), params.canny_low, params.canny_high)
+    found = cv2.HoughLinesP(
+        edges,
+        rho=params.hough_rho_bins,
+        theta=math.radians(params.hough_theta_deg),
+        threshold=max(2, int(round(params.hough_votes_frac * n_rows))),
+        minLineLength=max(2.0, params.min_line_length_frac * n_rows),
+        maxLineGap=params.max_line_gap_frac * n_rows,
+    )
+    if found is None or found.size == 0:
+        return np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
+    segments = found.reshape(-1, 4)[:, [1, 0, 3, 2]].astype(np.float64)  # (row0, col0, row1, col1)
+    segments, _ = _merge(segments, params, np.hypot(segments[:, 2] - segments[:, 0], segments[:, 3] - segments[:, 1]))
+    segments, support = _refit(segments, weights, params.merge_distance_tol_bins)
+    segments, support = _refit(segments, weights, params.fit_band_bins)
+    keep = support > 0
+    if not keep.any():
+        return np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
+    lines, labels = _merge(segments[keep], params, support[keep])
+    merged_support = np.zeros(len(lines))
+    np.maximum.at(merged_support, labels, support[keep])
+    order = np.argsort(-merged_support, kind="stable")
+    return lines[order].astype(np.float32), merged_support[order].astype(np.float32)
+
+
+_SWAP = [1, 0, 3, 2]  # (row0, col0, row1, col1) <-> (col0, row0, col1, row1)
+
+
+def _orient(segments: np.ndarray) -> np.ndarray:
+    """Segments with row0 <= row1 (and col0 <= col1 for horizontal ones)."""
+    flip = (segments[:, 2] < segments[:, 0]) | ((segments[:, 2] == segments[:, 0]) & (segments[:, 3] < segments[:, 1]))
+    return np.where(flip[:, None], segments[:, [2, 3, 0, 1]], segments)
+
+
+def _merge(segments: np.ndarray, params: VDisparityParams, priority: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Greedy merge of near-collinear segments, highest `priority` first (section 3.3).
+
+    Segment j joins seed i when their directions differ by at most
+    ``merge_angle_tol_deg`` and both ends of j lie within
+    ``merge_distance_tol_bins`` of the line of i. The pairwise test is
+    vectorised (:func:`_close_pairs`), the greedy choice of seeds runs on bit
+    masks. A merged line keeps its seed's direction, passes through the
+    length-weighted centre of its members' ends and spans their projections.
+    Returns the merged lines and the label of each input segment.
+    """
+    seg = _orient(segments)
+    delta = seg[:, 2:] - seg[:, :2]
+    length = np.hypot(delta[:, 0], delta[:, 1])
+    unit = delta / np.maximum(length, 1e-9)[:, None]
+    ends = np.concatenate([seg[:, :2], seg[:, 2:]])  # (2n, 2): the starts, then the ends
+    close = _close_pairs(ends, delta, unit, params)
+    seeds = _seeds(close, np.argsort(-priority, kind="stable"))
+    # a segment belongs to the first seed (in priority order) it is close to
+    labels = np.argmax(close[seeds], axis=0)
+    n_groups = len(seeds)
+    label2 = np.concatenate([labels, labels])
+    w2 = np.concatenate([length, length]) + 1e-9
+    total = np.bincount(label2, w2, n_groups)
+    centre = np.stack([np.bincount(label2, w2 * ends[:, k], n_groups) for k in (0, 1)], axis=1) / total[:, None]
+    direction = unit[seeds]
+    rel = ends - centre[label2]
+    dir2 = direction[label2]
+    t = rel[:, 0] * dir2[:, 0] + rel[:, 1] * dir2[:, 1]
+    t_min, t_max = np.full(n_groups, np.inf), np.full(n_groups, -np.inf)
+    np.minimum.at(t_min, label2, t)
+    np.maximum.at(t_max, label2, t)
+    merged = np.concatenate([centre + t_min[:, None] * direction, centre + t_max[:, None] * direction], axis=1)
+    return _orient(merged), labels
+
+
+def _close_pairs(ends: np.ndarray, delta: np.ndarray, unit: np.ndarray, params: VDisparityParams) -> np.ndarray:
+    """(n, n) bool: segment j may join segment i (row i), the diagonal set.
+
+    `ends` (2n, 2) holds the segments' starts then their ends, `delta` and
+    `unit` (n, 2) their direction, unnormalised and normalised.
+    """
+    n = len(delta)
+    angle = np.degrees(np.arctan2(delta[:, 1], delta[:, 0]))
+    diff = np.abs(angle[:, None] - angle[None, :])  # in [0, 360]
+    # diff % 180, exactly (diff - 180 is exact there), without the slow fmod;
+    # 360 becomes 180 instead of 0, which the min below treats alike
+    diff = np.where(diff >= 180.0, diff - 180.0, diff)
+    parallel = np.minimum(diff, 180.0 - diff) <= params.merge_angle_tol_deg
+    # distance of both ends of j to the line of i: (end_j - start_i) . normal_i
+    normal_row, normal_col = -unit[:, 1:2], unit[:, 0:1]
+    start_row, start_col = ends[:n, 0:1], ends[:n, 1:2]
+    dist = np.abs((ends[:, 0] - start_row) * normal_row + (ends[:, 1] - start_col) * normal_col)
+    close = parallel & (np.maximum(dist[:, :n], dist[:, n:]) <= params.merge_distance_tol_bins)
+    np.fill_diagonal(close, True)
+    return close
+
+
+def _seeds(close: np.ndarray, order: np.ndarray) -> list[int]:
+    """Seeds of the greedy merge: in `order`, every segment not close to an earlier seed.
+
+    Each row of `close` becomes a Python int bit mask, so the loop over the
+    segments costs a few bit operations each.
+    """
+    packed = np.packbits(close, axis=1, bitorder="little")
+    row_bytes = packed.shape[1]
+    rows = packed.tobytes()
+    covered, seeds = 0, []
+    for seed in order.tolist():
+        if not (covered >> seed) & 1:
+            seeds.append(seed)
+            covered |= int.from_bytes(rows[seed * row_bytes : (seed + 1) * row_bytes], "little")
+    return seeds
+
+
+def _refit(segments: np.ndarray, weights: _Weights, band: float) -> tuple[np.ndarray, np.ndarray]:
+    """Refit every line by weighted least squares to the counts in its band.
+
+    Lines with at most three columns per row are fitted as ``col = a row + e``
+    over their rows; flatter ones as ``row = a col + e`` over their columns
+    (the transposed problem). Returns the refitted segments, trimmed to the
+    rows (columns) with support, and the support (sum of counts in the band;
+    0 when the band is empty, and the segment is then returned unchanged).
+    """
+    steep = np.abs(segments[:, 3] - segments[:, 1]) <= 3.0 * np.abs(segments[:, 2] - segments[:, 0])
+    if steep.all():  # the usual case: no segment to transpose
+        fitted, support = _band_fit(weights, segments, band, transposed=~steep)
+        return _orient(fitted), support
+    flat = ~steep[:, None]
+    local = np.where(flat, _orient(segments[:, _SWAP]), segments)
+    fitted, support = _band_fit(weights, local, band, transposed=~steep)
+    return _orient(np.where(flat, fitted[:, _SWAP], fitted)), support
+
+
+def _band_fit(
+    weights: _Weights, segments: np.ndarray, band: float, *, transposed: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Fit ``col = a row + e`` of each segment to ``weights`` within ``|col - a row - e| <= band``.
+
+    All segments at once (see :func:`_band_cells`); a `transposed` segment
+    is given and fitted as ``(col0, row0, col1, row1)``, i.e. on the
+    transposed image. Weights are capped at about the median positive count
+    of their band (capped twice at the mean), so that a crossing line (the
+    road at an obstacle's foot, many pixels per cell) cannot tilt the fit.
+    Returns the refitted segments, trimmed to the rows with support, and the
+    uncapped support; a segment with an empty band is returned unchanged
+    with support 0.
+    """
+    n = len(segments)
+    if n == 0:
+        return segments.copy(), np.zeros(0)
+    line, first, rows, cols, w, slope, intercept = _band_cells(weights, segments, band, transposed)
+    support = np.bincount(line, _cell_sums(w), n)
+    # cells with a count per band row: bools summed as bytes, 3 times faster than count_nonzero
+    positive = (w > 0).view(np.uint8).sum(0, dtype=np.uint8 if len(w) < 256 else np.intp)
+    positive = np.maximum(np.bincount(line, positive, n), 1)
+    capped = np.minimum(w, (support / positive)[line])
+    capped = np.minimum(w, (np.bincount(line, _cell_sums(capped), n) / positive)[line], out=capped)
+    row_w = _cell_sums(capped)
+    # summed over (N, S) rows like the other sums (einsum's order depends on the layout)
+    wc = np.einsum("ij,ij->i", np.ascontiguousarray(capped.T), np.ascontiguousarray(cols.T))
+    moments = (row_w, row_w * rows, wc, row_w * rows * rows, rows * wc)
+    s_w, s_r, s_c, s_rr, s_rc = (np.bincount(line, v, n) for v in moments)
+    ok = s_w > 0
+    s_w = np.where(ok, s_w, 1.0)
+    var = s_rr - s_r * s_r / s_w
+    fitted = ok & (var > 1e-9 * s_w)
+    slope = np.where(fitted, (s_rc - s_r * s_c / s_w) / np.where(fitted, var, 1.0), slope)
+    intercept = np.where(ok, (s_c - slope * s_r) / s_w, intercept)
+    # first and last supported row of each segment (rows are laid out per segment)
+    supported = row_w > 0
+    lo = np.minimum.reduceat(np.where(supported, rows, np.iinfo(np.intp).max), first)
+    hi = np.maximum.reduceat(np.where(supported, rows, -1), first)
+    ends = np.array([lo, hi], dtype=np.float64)
+    cols_at_ends = slope * ends + intercept
+    out = np.where(ok[:, None], np.stack([ends[0], cols_at_ends[0], ends[1], cols_at_ends[1]], axis=1), segments)
+    return out, np.where(ok, support, 0.0)
+
+
+def _cell_sums(cells: np.ndarray) -> np.ndarray:
+    """(N,) sums of the (S, N) cells of each band row, summed as the rows of an (N, S) array would be.
+
+    NumPy sums fewer than 8 numbers one after the other, which is what the
+    (much faster) sum over the first axis of the (S, N) layout does; from 8
+    on it sums pairwise, so wide bands are summed in the (N, S) layout. The
+    sums (hence the fits) do not depend on the layout to the last bit.
+    Segment sums use np.bincount, which adds in order too.
+    """
+    if len(cells) < 8:
+        return cells.sum(0)
+    return np.ascontiguousarray(cells.T).sum(1)
+
+
+def _band_cells(weights: _Weights, segments: np.ndarray, band: float, transposed: np.ndarray):
+    """The cells of every segment's band, laid end to end.
+
+    Returns ``line`` (N,) the segment of each band row, ``first`` (n,) where
+    each segment's rows start, ``rows`` (N,), ``cols`` (S, N) float and the
+    weights ``w`` (S, N) of the cells (0 outside the band or the image), plus
+    the segments' slope and intercept (col per row). For a `transposed`
+    segment rows are image columns and columns image rows.
+    """
+    n_rows, n_bins = weights.shape
+    frame, width = weights.frame, weights.framed.shape[1]
+    # rows and columns of a segment's image, steps along them in the flat framed image:
+    # the same for all segments unless some are transposed
+    geometry = np.array([[n_rows, n_bins, width, 1], [n_bins, n_rows, 1, width]])
+    mixed = transposed.any()
+    n_along, n_across, step_along, step_across = geometry[transposed.astype(np.intp)].T if mixed else geometry[0]
+    r0, r1 = np.minimum(np.maximum([np.floor(segments[:, 0]), np.ceil(segments[:, 2])], 0), n_along - 1).astype(np.intp)
+    d_row = segments[:, 2] - segments[:, 0]
+    down = d_row > 0
+    slope = np.where(down, (segments[:, 3] - segments[:, 1]) / np.where(down, d_row, 1.0), 0.0)
+    intercept = segments[:, 1] - slope * segments[:, 0]
+    count = r1 - r0 + 1
+    line = np.repeat(np.arange(len(segments)), count)
+    first = np.cumsum(count) - count
+    rows = np.arange(line.size) - (first - r0)[line]
+    centre = slope[line] * rows + intercept[line]
+    nearest = np.rint(centre)  # within 0.5 of centre
+    span = _band_span(band)
+    cols = nearest + _band_offsets(span, np.float64)
+    distance = np.subtract(cols, centre)
+    np.abs(distance, out=distance)  # in place: fewer fresh (S, N) temporaries
+    inside = distance <= band
+    # A band centred beyond the image by more than its span reads only the
+    # frame (2 span + 1 wide), wherever it lies: clip its centre to there.
+    if mixed:
+        n_across, step_along, step_across = n_across[line], step_along[line], step_across[line]
+    nearest = np.minimum(np.maximum(nearest, -span - 1), n_across + span).astype(np.intp)
+    centre_index = (rows + frame) * step_along + (nearest + frame) * step_across
+    index = centre_index + _band_offsets(span, np.intp) * step_across
+    w = np.take(weights.framed.ravel(), index)
+    np.multiply(w, inside, out=w)  # counts are >= 0: the same as np.where(inside, w, 0), twice as fast
+    return line, first, rows, cols, w, slope, intercept
+
+
+def _band_span(band: float) -> int:
+    """Half-width ``s = ceil(band + 0.5)`` of the columns that may lie within `band` of a centre."""
+    return int(math.ceil(band + 0.5))
+
+
+@functools.lru_cache(maxsize=8)
+def _band_offsets(span: int, dtype: type) -> np.ndarray:
+    """(2 span + 1, 1) column offsets ``-span .. span`` around a band's centre."""
+    offsets = np.arange(-span, span + 1, dtype=dtype)[:, None]
+    offsets.flags.writeable = False  # cached and shared between calls
+    return offsets
+
+
+def _ground_profile(lines: np.ndarray, weights: _Weights, params: VDisparityParams):
+    """Kinds of the lines, the (H,) ground profile in px and the main ground line.
+
+    Candidates are oblique lines whose disparity grows downwards; the profile
+    starts from the one with most support (lines come sorted by support).
+    With several ground lines each is refitted over the rows where it rules
+    the profile, so that the neighbouring piece does not tilt it; `lines` is
+    updated in place with the refitted ground lines.
+    """
+    n_rows, bpp = weights.shape[0], params.bins_per_px
+    d_row = lines[:, 2] - lines[:, 0]
+    d_px = (lines[:, 3] - lines[:, 1]) / bpp
+    angle = np.degrees(np.arctan2(np.abs(d_px), d_row))  # from the row axis; 90 for horizontal
+    obstacle = angle <= params.obstacle_max_angle_deg
+    candidate = ~obstacle & (d_px > 0) & (d_row > 0) & (angle <= params.ground_max_angle_deg)
+    kinds = [LineKind.OBSTACLE if o else LineKind.OTHER for o in obstacle]
+    profile = np.full(n_rows, np.nan, dtype=np.float32)
+    if not candidate.any():
+        return tuple(kinds), profile, None
+    # (row0, row1, slope px/row, intercept px) of each line
+    slope = d_px / np.where(d_row > 0, d_row, 1.0)
+    intercept = lines[:, 1] / bpp - slope * lines[:, 0]
+    geometry = np.stack([lines[:, 0], lines[:, 2], slope, intercept], axis=1).astype(np.float64)
+    main = int(np.flatnonzero(candidate)[0])
+    chain = _chain(geometry, candidate, main, n_rows, params) if params.piecewise else [main]
+    chain = sorted(chain, key=lambda k: geometry[k, 0])
+    for k in chain:
+        kinds[k] = LineKind.GROUND
+    if len(chain) > 1:
+        geometry[chain] = _refit_pieces(geometry[chain], weights, params)
+    ends = lines[chain][:, [0, 2]]
+    a, e = geometry[chain, 2:3], geometry[chain, 3:4]
+    cols = (a * ends + e) * bpp
+    lines[chain] = np.stack([ends[:, 0], cols[:, 0], ends[:, 1], cols[:, 1]], axis=1)
+    profile[:] = _profile_from_pieces(geometry[chain], _spans(geometry[chain]), n_rows)
+    profile[~(profile > 0)] = np.nan
+    return tuple(kinds), profile, GroundLine(float(geometry[main, 2]), float(geometry[main, 3]))
+
+
+def _refit_pieces(pieces: np.ndarray, weights: _Weights, params: VDisparityParams) -> np.ndarray:
+    """Ground pieces (row0, row1, slope px/row, intercept px) refitted over their spans."""
+    spans = _spans(pieces)
+    bpp = params.bins_per_px
+    ok = spans[:, 1] - spans[:, 0] >= 3.0
+    if not ok.any():
+        return pieces
+    cols = (pieces[:, 2:3] * spans + pieces[:, 3:4]) * bpp
+    segments = np.stack([spans[:, 0], cols[:, 0], spans[:, 1], cols[:, 1]], axis=1)[ok]
+    fitted, support = _band_fit(weights, segments, params.fit_band_bins, transposed=np.zeros(len(segments), bool))
+    out = pieces.copy()
+    good = (support > 0) & (fitted[:, 2] > fitted[:, 0])
+    slope = (fitted[:, 3] - fitted[:, 1]) / np.where(good, fitted[:, 2] - fitted[:, 0], 1.0) / bpp
+    index = np.flatnonzero(ok)[good]
+    out[index, 2] = slope[good]
+    out[index, 3] = fitted[good, 1] / bpp - slope[good] * fitted[good, 0]
+    return out
+
+
+def _chain(geometry: np.ndarray, candidate: np.ndarray, main: int, n_rows: int, params: VDisparityParams) -> list[int]:
+    """Ground lines joined to `main` above and below (Labayrade's non-flat road).
+
+    A candidate joins at the top (bottom) end of the chain when its middle row
+    lies above (below) the chain, the gap is at most ``join_gap_frac * H``
+    rows and at the junction the two lines are within ``join_tol_px``.
+    """
+    chain = [main]
+    max_gap = params.join_gap_frac * n_rows
+    pieces = geometry.tolist()  # Python floats: the same arithmetic, without NumPy scalars
+    candidates = np.flatnonzero(candidate).tolist()  # by support, strongest first
+    added = True
+    while added:
+        added = False
+        top = min(chain, key=lambda k: pieces[k][0])
+        bottom = max(chain, key=lambda k: pieces[k][1])
+        for k in candidates:
+            if k in chain:
+                continue
+            r0, r1, a, e = pieces[k]
+            middle = 0.5 * (r0 + r1)
+            for end, above in ((top, True), (bottom, False)):
+                er0, er1, ea, ee = pieces[end]
+                if above and not (middle < er0 and er0 - r1 <= max_gap):
+                    continue
+                if not above and not (middle > er1 and r0 - er1 <= max_gap):
+                    continue
+                junction = 0.5 * (er0 + r1) if above else 0.5 * (er1 + r0)
+                if abs((a - ea) * junction + (e - ee)) <= params.join_tol_px:
+                    chain.append(k)
+                    added = True
+                    break
+            if added:
+                break
+    return chain
+
+
+def _spans(pieces: np.ndarray) -> np.ndarray:
+    """(m, 2) rows from which to which each ground piece (sorted top to bottom) rules the profile.
+
+    Adjacent pieces meet at their intersection when it lies between the
+    upper piece's start and the lower piece's end; otherwise the upper piece
+    rules to its end and the lower from its start, bridged linearly.
+    """
+    spans = pieces[:, :2].copy()
+    for i in range(len(pieces) - 1):
+        upper, lower = pieces[i], pieces[i + 1]
+        crossing = math.nan
+        if upper[2] != lower[2]:
+            crossing = (lower[3] - upper[3]) / (upper[2] - lower[2])
+        if spans[i, 0] < crossing < lower[1]:
+            spans[i, 1] = spans[i + 1, 0] = crossing
+        else:
+            spans[i, 1] = max(upper[1], spans[i, 0])
+            spans[i + 1, 0] = max(lower[0], spans[i, 1])
+    spans[-1, 1] = max(spans[-1, 1], spans[-1, 0])
+    return spans
+
+
+def _profile_from_pieces(pieces: np.ndarray, spans: np.ndarray, n_rows: int) -> np.ndarray:
+    """(H,) piecewise-linear profile: each piece over its span, linear between, extrapolated beyond."""
+    rows = np.arange(n_rows, dtype=np.float64)
+    knots_r = spans.ravel()
+    knots_g = (pieces[:, 2:3] * spans + pieces[:, 3:4]).ravel()
+    keep = np.concatenate([[True], np.diff(knots_r) > 0])  # np.interp needs increasing rows
+    profile = np.interp(rows, knots_r[keep], knots_g[keep])
+    first, last = pieces[0], pieces[-1]
+    before, after = rows < knots_r[0], rows > knots_r[-1]
+    profile[before] = first[2] * rows[before] + first[3]
+    profile[after] = last[2] * rows[after] + last[3]
+    return profile
+
+
+def _certainty(disp: np.ndarray, profile: np.ndarray | None, top: int, params: VDisparityParams):
+    """(H, W) float32 certainty and (H, W) bool free; only the roi rows where the profile is defined are computed.
+
+    With `profile` None (no ground line) both are 0 everywhere. The rows
+    computed are written in place, without temporaries. `disp` may hold
+    +inf as well as NaN (a float32 map is read uncopied): both give
+    certainty 0, as do the NaN of undefined profile rows.
+    """
+    defined = np.flatnonzero(np.isfinite(profile[top:])) if profile is not None else ()
+    if len(defined) == 0:
+        return np.zeros(disp.shape, dtype=np.float32), np.zeros(disp.shape, dtype=bool)
+    start = top + int(defined[0])
+    certainty, free = np.empty(disp.shape, dtype=np.float32), np.empty(disp.shape, dtype=bool)
+    certainty[:start], free[:start] = 0.0, False
+    g = profile[start:, None]
+    twice_tol = np.float32(2.0 * params.tolerance_px) + np.float32(2.0 * params.tolerance_rel) * g
+    # NaN residuals become 0 through fmax, infinite ones through 1 - inf (or 2 ** -inf)
+    block = certainty[start:]
+    np.subtract(disp[start:], g, out=block)
+    np.abs(block, out=block)
+    block /= twice_tol  # a division, so that r == tol gives exactly 0.5
+    if params.certainty_shape is CertaintyShape.TRIANGULAR:
+        np.subtract(np.float32(1.0), block, out=block)
+    else:
+        np.square(block, out=block)
+        block *= np.float32(-4.0)
+        np.exp2(block, out=block)  # 2 ** -(r / tol)^2
+    np.fmax(block, np.float32(0.0), out=block)
+    # rows above start have certainty 0, below any threshold in (0, 1]
+    np.greater_equal(block, np.float32(params.free_threshold), out=free[start:])
+    return certainty, free

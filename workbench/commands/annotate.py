@@ -1,0 +1,455 @@
+"""``workbench annotate``: free-path ground truth proposed by the detectors, corrected by strokes.
+
+Per selected frame: the detect pipeline (rectification, disparity, each
+detector), then :func:`freepath.proposal.propose` seeded by the detectors'
+agreement, the previous frame's mask and the frame's strokes, refined on the
+rectified image. The mask and its record (status, methods, settings,
+strokes, history) go to the annotation store (:mod:`workbench.store.annotations`).
+
+Who decided what:
+
+* a new mask without strokes is ``proposed``; with strokes it is ``edited``;
+* ``--accept`` marks frames ``reviewed`` (a person looked and agreed);
+* an ``edited``, ``reviewed`` or ``imported`` frame is kept as it is unless
+  strokes are added to it (then it is recomputed from all its strokes and
+  becomes ``edited``) or ``--force`` is given. A mask made outside annotate
+  (imported ground truth, a mask corrected in CVAT) cannot be rebuilt from
+  strokes, so adding strokes to it needs ``--force`` too.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+import time
+import warnings
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from freepath.errors import FreepathWarning
+from freepath.proposal import ProposalParams, Refiner, propose
+from freepath.stereo import Matcher, StereoParams, rectification_maps, rectify
+
+from workbench.store.annotations import PROTECTED_STATUSES, AnnotationConflictError, AnnotationStore, FrameRecord, FrameStatus, MaskKind, StaleRecordError, write_conflict
+from workbench.commands.detect import Pipeline, calibration_rig_params, session_calibration
+from workbench.errors import UsageError, WorkbenchError
+from workbench.commands._options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, PARAMS_OPTION, check_camera_height, parse_methods
+from workbench.store.params_file import load_params
+from workbench.commands._progress import progress_bar
+from workbench.viz.rerun_log import AnnotateLog, check_recording_path, recording_file
+from workbench.store.session import SessionReader, StereoFrame
+from workbench.store.strokes import StrokeRecord, check_strokes_fit, parse_strokes, read_strokes
+
+DEFAULT_METHODS = "fuzzy,linear,vdisparity"
+#: The previous frame's mask seeds a frame only when it is at most this many frames back.
+PREVIOUS_MAX_GAP = 3
+#: How often a frame changed by another run meanwhile is recomputed with the strokes merged before giving up.
+MERGE_ATTEMPTS = 8
+
+
+class AnnotateError(WorkbenchError):
+    """A request ``workbench annotate`` cannot carry out as asked."""
+
+    exit_code = 1
+
+
+class Action(str, enum.Enum):
+    """What annotate did with a frame."""
+
+    PROPOSED = "proposed"  # a new proposal, no strokes
+    EDITED = "edited"  # recomputed from its strokes
+    KEPT = "kept"  # a person's or imported mask, left as it was
+    ACCEPTED = "accepted"  # its mask left as it was, marked reviewed
+
+
+@dataclass(frozen=True)
+class AnnotatedFrame:
+    """One frame's result: what was done, its status now, its strokes and free fraction."""
+
+    index: int
+    action: Action
+    status: FrameStatus
+    strokes: int
+    free_fraction: float
+    seconds: float
+
+
+@dataclass(frozen=True)
+class AnnotateRequest:
+    """Everything an annotate run needs (the command's options, checked)."""
+
+    session: Path
+    annotations: Path
+    methods: tuple[str, ...]
+    frames: tuple[int, ...] | None = None  # None: see `every` / the strokes
+    every: int | None = None
+    strokes: tuple[StrokeRecord, ...] = ()
+    accept: tuple[int, ...] | str = ()  # frame indices, or "all"
+    report: Path | None = None
+    force: bool = False
+    overwrite: bool = False
+    proposal: ProposalParams = ProposalParams()
+    matcher: Matcher = Matcher.SGBM
+    num_disparities: int = 128
+    camera_height_m: float = CAMERA_HEIGHT_OPTION.default
+    calibration: Path | None = None
+    params: Path | None = None  # --params: detector settings file over the rig's
+
+
+# --------------------------------------------------------------------------
+# The command
+# --------------------------------------------------------------------------
+
+
+def annotate(
+    session: Path = typer.Argument(..., help="Session to annotate (.mcap), e.g. recordings/walk.mcap."),
+    annotations: Path = typer.Option(Path("annotations"), "--annotations", help="Annotation root folder."),
+    frames: str | None = typer.Option(None, "--frames", help="Frame indices, comma-separated, e.g. 0,30,60."),
+    every: int | None = typer.Option(None, "--every", min=1, help="Every N-th frame of the session (0, N, 2N...)."),
+    methods: str = typer.Option(DEFAULT_METHODS, "--methods", help="Detectors whose agreement seeds the proposal."),
+    strokes: Path | None = typer.Option(None, "--strokes", help="Correction strokes, a JSON file (docs/annotate.md)."),
+    accept: str | None = typer.Option(None, "--accept", help="Frames to mark reviewed: indices 0,30 or 'all'."),
+    report: Path | None = typer.Option(None, "--report", help="Rerun review recording to write (.rrd)."),
+    refiner: Refiner = typer.Option(Refiner.GRAPH_CUT, "--refiner", help="How seeds grow into a mask."),
+    force: bool = typer.Option(False, "--force", help="Recompute edited, reviewed and imported frames too."),
+    matcher: Matcher = MATCHER_OPTION,
+    calibration: Path | None = typer.Option(None, "--calibration", help="Stereo calibration file; default: the session's."),
+    num_disparities: int = NUM_DISPARITIES_OPTION,
+    camera_height_m: float = CAMERA_HEIGHT_OPTION,
+    params_path: Path | None = PARAMS_OPTION,
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the --report file if it exists."),
+) -> None:
+    """Propose free-path masks from the detectors and correct them with strokes.
+
+    Masks go to ANNOTATIONS/<session stem>/<frame>.png with their record in
+    the store's index (status, methods, settings, strokes, history). Strokes
+    are added to those stored for their frame, and the frame is recomputed
+    from all of them. Frames a person edited or reviewed, and imported
+    ones, are kept unless strokes are added or --force is given.
+    """
+    if frames is not None and every is not None:
+        raise UsageError("--frames/--every", "one of them, not both", f"--frames {frames} --every {every}")
+    check_camera_height(camera_height_m)
+    request = AnnotateRequest(
+        session=session,
+        annotations=annotations,
+        methods=parse_methods(methods),
+        frames=None if frames is None else parse_frame_list(frames, option="--frames"),
+        every=every,
+        strokes=tuple(read_strokes(strokes)) if strokes is not None else (),
+        accept=() if accept is None else ("all" if accept.strip() == "all" else parse_frame_list(accept, option="--accept")),
+        report=None if report is None else check_recording_path(report, overwrite=overwrite, option="--report",
+                                                                inputs=(session, strokes, params_path, calibration)),
+        force=force,
+        overwrite=overwrite,
+        proposal=ProposalParams(refiner=refiner),
+        matcher=matcher,
+        num_disparities=num_disparities,
+        camera_height_m=camera_height_m,
+        calibration=calibration,
+        params=params_path,
+    )
+    began = time.perf_counter()
+    outcomes = run_annotate(request)
+    _print_summary(request, outcomes, time.perf_counter() - began)
+
+
+def parse_frame_list(text: str, *, option: str) -> tuple[int, ...]:
+    """``"0,30,60"`` to sorted unique frame indices."""
+    parts = [part.strip() for part in text.split(",")]
+    if not parts or not all(part.isdigit() for part in parts):
+        raise UsageError(option, "frame indices >= 0, comma-separated, e.g. 0,30,60", text)
+    return tuple(sorted({int(part) for part in parts}))
+
+
+# --------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------
+
+
+def run_annotate(request: AnnotateRequest) -> list[AnnotatedFrame]:
+    """Carry out `request`; everything is checked before the first mask is written.
+
+    Returns
+    -------
+    list of AnnotatedFrame
+        One per frame processed or accepted, by increasing index.
+    """
+    reader = SessionReader(request.session)
+    times = {frame.index: frame.left_time_ns for frame in reader.frames(decode=False)}
+    if not times:
+        raise AnnotateError(f"{reader.path} has no frames to annotate")
+    calib = session_calibration(reader, request.calibration)
+    check_strokes_fit(request.strokes, frames=times, shape=calib.image_shape)
+    store = AnnotationStore.for_session(request.annotations, request.session)
+    records = {record.index: record for record in store.frames()}  # an unreadable index stops us here
+    selected = _selection(request, times)
+    accepted = _accepted(request, selected, records)
+    new_strokes = _by_frame(request.strokes)
+    _check_rebuildable(new_strokes, records, force=request.force)
+    params = load_params(
+        request.params, calibration_rig_params(calib, height_m=request.camera_height_m, num_disparities=request.num_disparities)
+    )
+    pipeline = Pipeline(
+        maps=rectification_maps(calib),
+        stereo=StereoParams(matcher=request.matcher, num_disparities=request.num_disparities),
+        methods=request.methods, params=params, apply_denoise=False,
+    )
+    context = _Context(request, store, pipeline, new_strokes, accepted, times, annotated=set(records))
+    if request.report is None:
+        return context.run(reader, selected, log=None)
+    with recording_file(request.report, overwrite=request.overwrite, name=f"annotate {store.session_stem}") as rec:
+        return context.run(reader, selected, log=AnnotateLog(rec))
+
+
+def _selection(request: AnnotateRequest, times: dict[int, int]) -> tuple[int, ...]:
+    """Frames to process: --frames, --every, else the strokes' frames, else all; strokes' frames always."""
+    known = sorted(times)
+    if request.frames is not None:
+        missing = [i for i in request.frames if i not in times]
+        if missing:
+            raise UsageError("--frames", f"frames of the session ({known[0]} to {known[-1]})", ",".join(map(str, missing)))
+        chosen = set(request.frames)
+    elif request.every is not None:
+        chosen = {i for i in known if (i - known[0]) % request.every == 0}
+    elif request.strokes:
+        chosen = set()
+    elif request.accept:
+        chosen = set()  # accepting alone recomputes nothing
+    else:
+        chosen = set(known)
+    return tuple(sorted(chosen | {s.frame for s in request.strokes}))
+
+
+def _accepted(request: AnnotateRequest, selected: Sequence[int], records: dict[int, FrameRecord]) -> set[int]:
+    """Frames to mark reviewed; each must have a mask already or be processed in this run."""
+    if request.accept == "all":
+        return set(records) | set(selected)
+    missing = [i for i in request.accept if i not in records and i not in selected]
+    if missing:
+        raise UsageError(
+            "--accept", "frames that have a mask or are annotated in this run", ",".join(map(str, missing))
+        )
+    return set(request.accept)
+
+
+def _by_frame(strokes: Iterable[StrokeRecord]) -> dict[int, list[StrokeRecord]]:
+    grouped: dict[int, list[StrokeRecord]] = defaultdict(list)
+    for stroke in strokes:
+        grouped[stroke.frame].append(stroke)
+    return dict(grouped)
+
+
+def _check_rebuildable(new_strokes: dict[int, list[StrokeRecord]], records: dict[int, FrameRecord], *, force: bool) -> None:
+    """Strokes recompute a frame from the detectors: refuse that early, without --force, where the store would.
+
+    The store checks the same rule (:func:`workbench.store.annotations.write_conflict`)
+    again inside the transaction that writes, so a mask imported while this
+    run is under way is not replaced either.
+    """
+    foreign = [i for i in new_strokes if i in records and _rebuild_conflict(records[i]) is not None]
+    if foreign and not force:
+        raise AnnotateError(
+            f"frame(s) {', '.join(map(str, sorted(foreign)))} hold masks made outside annotate (imported or corrected "
+            "in another tool), which strokes cannot rebuild: adding strokes would replace them by a corrected "
+            "proposal. Nothing was written; pass --force to do so"
+        )
+
+
+def _rebuild_conflict(record: FrameRecord | None) -> str | None:
+    return write_conflict(record, status=FrameStatus.EDITED, kind=MaskKind.STROKES, mask_sha256="")
+
+
+class _Context:
+    """The fixed parts of one run, and the frame loop."""
+
+    def __init__(self, request, store, pipeline, new_strokes, accepted, times, *, annotated: set[int]) -> None:
+        self.request, self.store, self.pipeline = request, store, pipeline
+        self.new_strokes, self.accepted, self.times = new_strokes, accepted, times
+        self.annotated = annotated  # frames with a stored mask: the index read once, then this run's writes
+
+    def run(self, reader: SessionReader, selected: Sequence[int], *, log: AnnotateLog | None) -> list[AnnotatedFrame]:
+        outcomes: dict[int, AnnotatedFrame] = {}
+        wanted = set(selected)
+        images: dict[int, StereoFrame] = {}  # the last few frames read, for the previous frame's image
+        if selected:
+            with progress_bar("annotating", len(selected)) as (progress, task):
+                for frame in reader.frames(start=max(0, selected[0] - PREVIOUS_MAX_GAP), stop=selected[-1] + 1):
+                    if frame.index in wanted:
+                        outcomes[frame.index] = self._frame(frame, self._previous(frame.index, images), log)
+                        progress.advance(task)
+                    images = {i: f for i, f in images.items() if i >= frame.index - PREVIOUS_MAX_GAP} | {
+                        frame.index: frame}
+        outcomes.update(self._accept(outcomes))
+        return [outcomes[i] for i in sorted(outcomes)]
+
+    def _previous(self, index: int, images: dict[int, StereoFrame]) -> tuple[int, np.ndarray, np.ndarray] | None:
+        """Index, stored mask and rectified left image of the nearest earlier frame at most
+        PREVIOUS_MAX_GAP back (frames go in order, so one recomputed in this run is already stored)."""
+        for earlier in range(index - 1, max(-1, index - PREVIOUS_MAX_GAP - 1), -1):
+            if earlier in self.annotated and earlier in images:
+                frame = images[earlier]
+                left, _ = rectify(self.pipeline.maps, frame.left, frame.right)
+                return earlier, self.store.read_mask(earlier), left
+        return None
+
+    def _frame(self, frame: StereoFrame, previous, log) -> AnnotatedFrame:
+        """Keep, or recompute and write, one frame; a write that another run overtook is redone on its record."""
+        began = time.perf_counter()
+        added = self.new_strokes.get(frame.index, [])
+        if not added:
+            return self._frame_attempts(frame, previous, log, added, began)
+        with self.store.frame_lock(frame.index):  # concurrent stroke runs on this frame take turns
+            return self._frame_attempts(frame, previous, log, added, began)
+
+    def _frame_attempts(self, frame: StereoFrame, previous, log, added: list[StrokeRecord], began: float) -> AnnotatedFrame:
+        products = None
+        for _ in range(MERGE_ATTEMPTS):
+            record = self.store.get(frame.index)
+            if record is not None and record.status in PROTECTED_STATUSES and not added and not self.request.force:
+                mask = self.store.read_mask(frame.index)
+                if log is not None:
+                    log.log_kept(frame, self.pipeline.maps, mask, status=record.status.value)
+                return _outcome(frame.index, Action.KEPT, record, mask, began)
+            if added and not self.request.force and _rebuild_conflict(record) is not None:
+                raise AnnotationConflictError(_rebuild_conflict(record) + " (it changed while this run was under way)",
+                                              index=frame.index)
+            if products is None:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore", FreepathWarning)  # a detector that sees nothing just seeds nothing
+                    products = self.pipeline.process(frame)
+            # Strokes accumulate: this run's go after whatever the store holds now, another run's included.
+            strokes = _stored_strokes(record) + list(added)
+            proposal = self._propose(products, previous, strokes)
+            status = FrameStatus.EDITED if strokes else FrameStatus.PROPOSED
+            try:
+                record = self.store.write(
+                    frame.index, proposal.mask, status=status, capture_time_ns=frame.left_time_ns,
+                    source_name=frame.source_name, methods=self.request.methods,
+                    params=self._settings(previous[0] if proposal.used_previous else None),
+                    strokes=[s.to_json() for s in strokes], force=self.request.force,
+                    expected_version=None if record is None else record.version,
+                )
+            except StaleRecordError:
+                continue  # another run wrote this frame meanwhile: merge with its record and recompute
+            self.annotated.add(frame.index)
+            if log is not None:
+                unstroked = self._propose(products, previous, []) if strokes else proposal
+                log.log_frame(frame, products.left, unstroked, proposal, strokes, status=status.value)
+            action = Action.EDITED if strokes else Action.PROPOSED
+            return _outcome(frame.index, action, record, proposal.mask, began)
+        raise AnnotateError(
+            f"frame {frame.index} of {self.store.folder} was changed by other runs {MERGE_ATTEMPTS} times while this "
+            "run recomputed it; its strokes were not written. Run the command again"
+        )
+
+    def _propose(self, products, previous, strokes: Sequence[StrokeRecord]):
+        prior, prior_image = (None, None) if previous is None else previous[1:]
+        return propose(products.left, products.disparity, products.results, params=self.request.proposal,
+                       previous=prior, previous_image=prior_image, strokes=[s.to_stroke() for s in strokes])
+
+    def _accept(self, outcomes: dict[int, AnnotatedFrame]) -> dict[int, AnnotatedFrame]:
+        """Mark the accepted frames reviewed, all in one transaction or none.
+
+        Each must still be at the version this run wrote or read, and its mask
+        file must be there; otherwise nothing is accepted.
+        """
+        if not self.accepted:
+            return {}
+        began = time.perf_counter()
+        records = {index: self.store.get(index) for index in sorted(self.accepted)}
+        missing = [i for i, r in records.items() if r is None]
+        if missing:
+            raise AnnotateError(f"--accept: frames {missing[:10]} have no mask in {self.store.folder}; nothing was accepted")
+        masks = {index: self.store.read_mask(index) for index in records}  # a missing or broken mask stops it here
+        with self.store.transaction() as txn:
+            for index, record in records.items():
+                if record.status is not FrameStatus.REVIEWED:
+                    txn.set_status(index, FrameStatus.REVIEWED, expected_version=record.version)
+        done = {**records, **txn.records}
+        seconds = (time.perf_counter() - began) / max(1, len(records))
+        accepted = {}
+        for index, record in done.items():
+            earlier = outcomes.get(index)
+            action = Action.ACCEPTED if earlier is None or earlier.action is Action.KEPT else earlier.action
+            outcome = _outcome(index, action, record, masks[index], time.perf_counter() - seconds)
+            accepted[index] = outcome if earlier is None else dataclasses.replace(
+                outcome, seconds=earlier.seconds + seconds)
+        return accepted
+
+    def _settings(self, previous_frame: int | None) -> dict[str, Any]:
+        """Every setting the mask depends on, JSON-compatible, so that it can be rebuilt."""
+        request, pipeline = self.request, self.pipeline
+        return {
+            "proposal": jsonable(request.proposal),
+            "stereo": jsonable(pipeline.stereo),
+            "detectors": {name: jsonable(pipeline.params.for_method(name)) for name in request.methods},
+            "camera_height_m": request.camera_height_m,
+            "calibration": None if request.calibration is None else str(request.calibration),
+            "previous_frame": previous_frame,
+        }
+
+
+def _stored_strokes(record: FrameRecord | None) -> list[StrokeRecord]:
+    if record is None or not record.strokes:
+        return []
+    return parse_strokes(list(record.strokes), where=f"the stored strokes of frame {record.index}")
+
+
+def _outcome(index: int, action: Action, record: FrameRecord, mask: np.ndarray, began: float) -> AnnotatedFrame:
+    labelled = mask != 255
+    free = float(np.count_nonzero(mask == 1) / max(1, np.count_nonzero(labelled)))
+    return AnnotatedFrame(index=index, action=action, status=record.status, strokes=len(record.strokes),
+                        free_fraction=free, seconds=time.perf_counter() - began)
+
+
+def jsonable(value: object) -> Any:
+    """A settings object as JSON-compatible data: dataclasses as dicts, enums as values, NaN as None."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, enum.Enum):
+        return value.value
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray):
+        return jsonable(value.tolist())
+    if isinstance(value, (np.integer, np.floating)):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+# --------------------------------------------------------------------------
+# Output
+# --------------------------------------------------------------------------
+
+
+def _print_summary(request: AnnotateRequest, outcomes: list[AnnotatedFrame], seconds: float) -> None:
+    console = Console()
+    table = Table(title=f"annotate {request.session.name}")
+    for column in ("frame", "done", "status", "strokes", "free %", "s"):
+        table.add_column(column, justify="right" if column != "done" and column != "status" else "left")
+    for o in outcomes:
+        table.add_row(str(o.index), o.action.value, o.status.value, str(o.strokes), f"{100 * o.free_fraction:.1f}",
+                      f"{o.seconds:.2f}")
+    console.print(table)
+    counts = {action: sum(o.action is action for o in outcomes) for action in Action}
+    store = AnnotationStore.for_session(request.annotations, request.session)
+    typer.echo(
+        f"{len(outcomes)} frame(s) in {store.folder} ({', '.join(f'{n} {a.value}' for a, n in counts.items() if n)}), "
+        f"{seconds:.1f} s"
+    )
+    if request.report is not None:
+        typer.echo(f"review: rerun {request.report}")

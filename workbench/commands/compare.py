@@ -1,0 +1,727 @@
+"""``workbench compare``: score detectors against the ground truth of one or more sessions.
+
+Every frame with ground truth in ``ROOT/<session stem>/`` is run through the
+pipeline of ``workbench detect`` (rectification, disparity, denoising mask)
+and each method; its decision is scored with :mod:`freepath.metrics` over the
+frame's labelled pixels (label 255 ignored). What carries over between frames
+(ransac's Kalman plane track, ``--temporal`` smoothing) runs over each run of
+consecutive scored frames, in order, in one worker call. The frames may run in parallel
+processes (``--workers``); the results are put back in (session, frame)
+order, so a parallel run gives the same numbers as a serial one. Only small
+data comes back from a worker (metrics, the labels, each method's free mask
+and certainty as uint8, the left image as JPEG) and the report (.rrd) is
+written by the parent alone. See docs/compare.md.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import contextlib
+import csv
+import io
+import json
+import math
+import multiprocessing
+import time
+import warnings
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+import freepath
+from freepath import metrics
+from freepath.errors import FreepathWarning
+from freepath.stereo import Matcher, StereoParams, rectification_maps
+from freepath.temporal import TemporalParams
+
+from workbench.commands import detect as detect_module
+from workbench.store import files as _files
+from workbench.store.files import check_output, write_atomic
+from workbench.store.annotations import INDEX_NAME, AnnotationStore, FrameStatus
+from workbench.commands.detect import EmptySessionError, Pipeline, Tracker, calibration_rig_params, run_detector
+from workbench.errors import UsageError, WorkbenchError
+from workbench.commands._options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, PARAMS_OPTION, TEMPORAL_OPTION, TRACKING_OPTION, check_camera_height, temporal_params
+from workbench.store.params_file import ParamsFile, read_params_file
+from workbench.viz.rerun_log import CompareLog, FreeClass, check_recording_path, jpeg_bytes, recording_file
+from workbench.store.session import SessionReader
+
+DEFAULT_METHODS = "fuzzy,linear,vdisparity"
+DENOISE_SUFFIX = "denoise"
+METRIC_KEYS = metrics.METRIC_KEYS
+LOWER_IS_BETTER = frozenset({"mse", "fpr", "fnr"})
+#: Annotation statuses that count as ground truth (``proposed`` only with --include-proposals).
+TRUTH_STATUSES = (FrameStatus.IMPORTED, FrameStatus.REVIEWED, FrameStatus.EDITED)
+#: Frames per task sent to a worker process.
+CHUNK_FRAMES = 4
+
+
+class NoAnnotationsError(WorkbenchError):
+    """A session has no frame with ground truth in the annotation store."""
+
+    exit_code = 3
+
+
+#: The default of ``--annotations``: relative, so it names a folder of the current folder, not of the session's.
+DEFAULT_ANNOTATIONS_ROOT = Path("annotations")
+_MAX_FOLDERS_SCANNED = 500  # subfolders looked into per folder, so that a hint never walks a huge tree
+
+
+def no_ground_truth_message(session: Path | str, store: AnnotationStore, statuses: Sequence[FrameStatus]) -> str:
+    """The message of :class:`NoAnnotationsError`: the folder searched and what to do about it.
+
+    Parameters
+    ----------
+    session : Path or str
+        The session as given on the command line.
+    store : AnnotationStore
+        The store searched (``--annotations ROOT`` and the session's stem).
+    statuses : sequence of FrameStatus
+        The statuses that count as ground truth.
+
+    Returns
+    -------
+    str
+        Names the folder searched, as given and resolved. When ``--annotations`` was left at its default
+        (``annotations`` of the current folder, which is easy to miss when the session lies elsewhere),
+        it suggests ``--annotations ROOT``: with the root of this session's annotations when one is found
+        near the session or the current folder (:func:`find_annotation_roots`), else with a placeholder;
+        a re-import or ``annotate`` is suggested only when no other store was found or when ROOT was given.
+    """
+    root = store.root
+    folder = store.folder
+    searched = str(folder) if folder.is_absolute() else f"{folder} (that is, {folder.resolve()})"
+    wanted = ", ".join(s.value for s in statuses)
+    text = f"no ground truth (frames with status {wanted}) for {session} in {searched}"
+    found = find_annotation_roots(session, store.session_stem, statuses, exclude=root)
+    elsewhere = ""
+    if found:
+        (first, count), others = found[0], [str(r) for r, _ in found[1:]]
+        elsewhere = (
+            f"{first / store.session_stem} holds {count} such frame(s) of this session: pass `--annotations {first}`"
+            + (f" (also found under {', '.join(others)})" if others else "")
+        )
+    make = (
+        f"make it with `workbench annotate {session}` or "
+        f"`workbench import kitti DATASET -o {session} --annotations {root}`"
+    )
+    if Path(root) == DEFAULT_ANNOTATIONS_ROOT:
+        default = f"; --annotations defaults to `{DEFAULT_ANNOTATIONS_ROOT}` in the current folder ({Path.cwd()})"
+        if found:
+            return f"{text}{default}; {elsewhere}"
+        return (
+            f"{text}{default}; if the annotations are elsewhere, pass `--annotations ROOT` (the folder holding "
+            f"{store.session_stem}/), or {make}"
+        )
+    return f"{text}; {elsewhere}; or {make}" if found else f"{text}; {make}"
+
+
+def find_annotation_roots(
+    session: Path | str, stem: str, statuses: Sequence[FrameStatus], *, exclude: Path | str | None = None
+) -> list[tuple[Path, int]]:
+    """Annotation roots near `session` or the current folder that hold its ground truth, for a hint.
+
+    Looked at: ``annotations/`` beside the session and beside its folder (the demo's layout and a
+    project's), the session's folder itself, and each subfolder of the session's folder and of the
+    current folder (e.g. ``ann/`` of ``import kitti ... --annotations ann``). A root counts when
+    ``ROOT/<stem>/index.sqlite3`` is a store of this session with frames of `statuses`; stores are
+    only read.
+
+    Returns
+    -------
+    list of (Path, int)
+        Each root (relative to the current folder when inside it) and its count of such frames, in
+        the order above; `exclude` (the root already searched) left out.
+    """
+    session, cwd = Path(session), Path.cwd()
+    places = [session.parent / "annotations", session.parent.parent / "annotations", session.parent]
+    for folder in (session.parent, cwd):
+        try:
+            children = sorted(p for p in folder.iterdir() if not p.name.startswith(".") and p.is_dir())
+        except OSError:
+            continue
+        places += children[:_MAX_FOLDERS_SCANNED]
+    seen = set() if exclude is None else {Path(exclude).resolve()}
+    found = []
+    for place in places:
+        resolved = place.resolve()
+        if resolved in seen or not (place / stem / INDEX_NAME).is_file():
+            continue
+        seen.add(resolved)
+        try:
+            count = sum(r.status in statuses for r in AnnotationStore.for_session(place, session).frames())
+        except Exception:  # noqa: BLE001 - another session's store, an unreadable index: a hint never fails the command
+            continue
+        if count:
+            try:
+                shown = resolved.relative_to(cwd.resolve())
+            except ValueError:
+                shown = resolved
+            found.append((shown, count))
+    return found
+
+
+class GroundTruthShapeError(WorkbenchError):
+    """A ground-truth mask is not the size of the session's frames."""
+
+    exit_code = 3
+
+
+class MissingFrameError(WorkbenchError):
+    """The ground truth names a frame the session does not have."""
+
+    exit_code = 3
+
+
+class OutputExistsError(_files.OutputExistsError):
+    """An output file exists and --overwrite was not given (kept for importers: :func:`workbench.store.files.check_output` raises its base)."""
+
+
+# --------------------------------------------------------------------------
+# What is compared
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One compared method: a registered detector, on the raw or the denoised disparity.
+
+    Attributes
+    ----------
+    label : str
+        As given and reported: ``fuzzy`` or ``fuzzy:denoise``.
+    base : str
+        The registered detector name.
+    denoise : bool
+        Run it on the denoised disparity (the fuzzy paper's Table 1).
+    """
+
+    label: str
+    base: str
+    denoise: bool
+
+
+def parse_method_specs(text: str, *, option: str = "--methods") -> tuple[MethodSpec, ...]:
+    """``"fuzzy,fuzzy:denoise"`` to method specs; unknown detectors list the known ones."""
+    specs = []
+    for part in (p.strip() for p in text.split(",")):
+        if not part:
+            continue
+        base, _, variant = part.partition(":")
+        if variant not in ("", DENOISE_SUFFIX):
+            raise UsageError(option, f"NAME or NAME:{DENOISE_SUFFIX} for each method", part)
+        freepath.get_method(base.strip())  # raises UnknownMethodError naming the known detectors
+        specs.append(MethodSpec(label=part if variant else base.strip(), base=base.strip(), denoise=bool(variant)))
+    if not specs:
+        raise UsageError(option, f"a comma-separated list of {', '.join(freepath.method_names())}", text)
+    if len({s.label for s in specs}) != len(specs):
+        raise UsageError(option, "each method once", text)
+    return tuple(specs)
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything a worker needs to process frames the same way as the parent would."""
+
+    specs: tuple[MethodSpec, ...]
+    matcher: Matcher
+    num_disparities: int
+    camera_height_m: float
+    calibration_path: str | None
+    annotations_root: str
+    tracking: bool = True
+    temporal: TemporalParams | None = None
+    params: ParamsFile | None = None
+
+    def rig_params(self, calib) -> detect_module.RigParams:
+        """The detectors' settings for a session's rig, with the parameter file's overrides."""
+        rig = calibration_rig_params(calib, height_m=self.camera_height_m, num_disparities=self.num_disparities)
+        return rig if self.params is None else self.params.apply(rig)
+
+    @property
+    def carries_state(self) -> bool:
+        """Whether a frame's result depends on the previous frames (ransac tracking, temporal smoothing)."""
+        return self.temporal is not None or (self.tracking and any(s.base == "ransac" for s in self.specs))
+
+
+@dataclass(frozen=True)
+class _Task:
+    """A chunk of frames of one session, processed by one worker call."""
+
+    session_path: str
+    session_position: int
+    frames: tuple[int, ...]
+
+
+@dataclass(frozen=True, eq=False)
+class FrameOutcome:
+    """What a worker returns for one frame (small: uint8 masks and numbers).
+
+    Attributes
+    ----------
+    session_position : int
+        Position of the session on the command line.
+    frame : int
+        Frame index in the session.
+    labels : (H, W) uint8 ndarray
+        The ground truth.
+    left_jpeg : bytes
+        The rectified left image.
+    free_classes : dict of str to (H, W) uint8 ndarray
+        Per method label, :class:`~workbench.viz.rerun_log.FreeClass` ids.
+    histograms : dict of str to (2, 256) int64 ndarray
+        Per method label, the frame's pixels labelled free (row 0) and not
+        free (row 1) in each certainty bin of the KITTI curve; summed over
+        frames they give the pooled curve exactly.
+    metrics : dict of str to FrameMetrics
+    """
+
+    session_position: int
+    frame: int
+    labels: np.ndarray
+    left_jpeg: bytes
+    free_classes: dict[str, np.ndarray]
+    histograms: dict[str, np.ndarray]
+    metrics: dict[str, metrics.FrameMetrics]
+
+
+# --------------------------------------------------------------------------
+# The command
+# --------------------------------------------------------------------------
+
+
+def compare(
+    sessions: list[Path] = typer.Argument(..., help="Sessions to score (.mcap), e.g. recordings/kitti.mcap."),
+    output: Path = typer.Option(..., "-o", "--output", help="Rerun report to write, e.g. reports/kitti.rrd."),
+    methods: str = typer.Option(
+        DEFAULT_METHODS, "--methods", help="Methods, comma-separated; NAME:denoise runs NAME on the denoised disparity."
+    ),
+    annotations: Path = typer.Option(Path("annotations"), "--annotations", help="Root of the annotation store."),
+    json_path: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON (docs/compare.md)."),
+    csv_path: Path | None = typer.Option(None, "--csv", help="Write one row per frame and method as CSV."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Processes that score frames in parallel."),
+    include_proposals: bool = typer.Option(
+        False, "--include-proposals", help="Also score frames whose mask is only a detector's proposal."
+    ),
+    matcher: Matcher = MATCHER_OPTION,
+    calibration: Path | None = typer.Option(
+        None, "--calibration", help="Stereo calibration file (OpenCV YAML) for every session; default: each session's own."
+    ),
+    num_disparities: int = NUM_DISPARITIES_OPTION,
+    camera_height_m: float = CAMERA_HEIGHT_OPTION,
+    tracking: bool = TRACKING_OPTION,
+    temporal: float | None = TEMPORAL_OPTION,
+    params_path: Path | None = PARAMS_OPTION,
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace the output files if they exist."),
+) -> None:
+    """Score detectors against the ground truth of sessions: tables, a Rerun report, JSON and CSV.
+
+    Every frame with ground truth (imported, reviewed or edited) in
+    ANNOTATIONS/<session stem>/ is scored over its labelled pixels. Open the
+    report with `rerun OUTPUT.rrd`. See docs/compare.md.
+    """
+    specs = parse_method_specs(methods)
+    check_camera_height(camera_height_m)
+    smoothing = temporal_params(temporal)
+    settings = Settings(
+        specs=specs, matcher=matcher, num_disparities=num_disparities, camera_height_m=camera_height_m,
+        calibration_path=None if calibration is None else str(calibration), annotations_root=str(annotations),
+        tracking=tracking, temporal=smoothing, params=None if params_path is None else read_params_file(params_path),
+    )
+    statuses = TRUTH_STATUSES + ((FrameStatus.PROPOSED,) if include_proposals else ())
+    planned, stems = _plan(sessions, settings, statuses)
+    # The inputs checked first (above, cheap), then every output, before any frame is scored: none may be
+    # an input or lie in an annotation store, even with --overwrite; a missing folder of --json/--csv is made.
+    inputs = (*sessions, calibration, params_path)
+    output = check_recording_path(output, overwrite=overwrite, inputs=inputs)
+    if json_path is not None:
+        json_path = check_output(json_path, overwrite=overwrite, option="--json", suffixes=(".json",), inputs=inputs)
+    if csv_path is not None:
+        csv_path = check_output(csv_path, overwrite=overwrite, option="--csv", suffixes=(".csv",), inputs=inputs)
+    tasks = _chunks(planned, workers=workers, keep_runs=settings.carries_state)
+    total = sum(len(task.frames) for task in tasks)
+    began = time.perf_counter()
+    with recording_file(output, overwrite=overwrite, name="compare") as rec:
+        log = CompareLog(rec, methods=[s.label for s in specs], metrics=METRIC_KEYS)
+        results = _collect(_outcomes(tasks, settings, workers=workers), stems, specs, log, total=total)
+        log.log_summary(results.means(), report_markdown=report_markdown(results, settings, sessions))
+    document = results.to_json()
+    if json_path is not None:
+        write_atomic(json_path, (json.dumps(document, indent=1, allow_nan=False) + "\n").encode("utf-8"))
+    if csv_path is not None:
+        write_atomic(csv_path, _csv_text(document).encode("utf-8"))
+    _print_tables(results)
+    seconds = time.perf_counter() - began
+    typer.echo(
+        f"wrote {output}: {total} frame(s) of {len(stems)} session(s), {len(specs)} method(s), {seconds:.1f} s"
+        + "".join(f"; {p}" for p in (json_path, csv_path) if p is not None)
+    )
+
+
+# --------------------------------------------------------------------------
+# Planning: sessions, calibrations and ground truth checked before any work
+# --------------------------------------------------------------------------
+
+
+def _plan(
+    sessions: Sequence[Path], settings: Settings, statuses: tuple[FrameStatus, ...]
+) -> tuple[list[_Task], list[str]]:
+    """Every session's frames to score (one task per session, in order), and each session's stem."""
+    tasks, stems = [], []
+    calibration = None if settings.calibration_path is None else Path(settings.calibration_path)
+    for position, path in enumerate(sessions):
+        reader = SessionReader(path)
+        calib = detect_module.session_calibration(reader, calibration)
+        settings.rig_params(calib)  # a parameter file's values refused for this rig stop us here
+        indices = {frame.index for frame in reader.frames(decode=False)}
+        if not indices:
+            raise EmptySessionError(f"{reader.path} has no frames")
+        store = AnnotationStore.for_session(settings.annotations_root, path)
+        frames = [r.index for r in store.frames() if r.status in statuses]
+        if not frames:
+            raise NoAnnotationsError(no_ground_truth_message(path, store, statuses))
+        missing = sorted(set(frames) - indices)
+        if missing:
+            raise MissingFrameError(f"{store.folder} has ground truth of frame {missing[0]}, which {path} does not have")
+        for index in frames:
+            shape = store.read_mask(index).shape
+            if shape != calib.image_shape:
+                raise GroundTruthShapeError(
+                    f"{store.mask_path(index)} is {shape[1]}x{shape[0]}; the frames of {path} are "
+                    f"{calib.image_shape[1]}x{calib.image_shape[0]}"
+                )
+        stems.append(store.session_stem)
+        tasks.append(_Task(str(path), position, tuple(frames)))
+    if len(set(stems)) != len(stems):
+        raise UsageError("SESSIONS", "sessions with different stems (their annotation folders)", ", ".join(stems))
+    return tasks, stems
+
+
+def _chunks(sessions: list[_Task], *, workers: int, keep_runs: bool = False) -> list[_Task]:
+    """Each session's frames cut in chunks of at most CHUNK_FRAMES, smaller when there are few frames
+    so that every worker gets some (two chunks per worker at least).
+
+    With `keep_runs` (results carried from frame to frame) the chunks are instead the runs of
+    consecutive frame indices, never cut: a run is scored in order by one worker, so that the
+    numbers do not depend on the number of workers.
+    """
+    if keep_runs:
+        return [
+            _Task(task.session_path, task.session_position, run)
+            for task in sessions
+            for run in _consecutive_runs(task.frames)
+        ]
+    total = sum(len(task.frames) for task in sessions)
+    size = max(1, min(CHUNK_FRAMES, total // (2 * workers)))
+    return [
+        _Task(task.session_path, task.session_position, task.frames[i : i + size])
+        for task in sessions
+        for i in range(0, len(task.frames), size)
+    ]
+
+
+def _consecutive_runs(frames: tuple[int, ...]) -> list[tuple[int, ...]]:
+    """``(0, 1, 2, 5, 6, 9)`` -> ``[(0, 1, 2), (5, 6), (9,)]`` (the indices in increasing order)."""
+    ordered = np.asarray(sorted(frames), dtype=np.int64)
+    cuts = np.flatnonzero(np.diff(ordered) != 1) + 1
+    return [tuple(int(i) for i in run) for run in np.split(ordered, cuts) if len(run)]
+
+
+# --------------------------------------------------------------------------
+# Scoring frames (in the worker processes, or in this one)
+# --------------------------------------------------------------------------
+
+
+def _score_chunk(task: _Task, settings: Settings) -> list[FrameOutcome]:
+    """Score a chunk of frames of one session; runs in a worker process."""
+    reader = SessionReader(task.session_path)
+    calibration = None if settings.calibration_path is None else Path(settings.calibration_path)
+    calib = detect_module.session_calibration(reader, calibration)
+    params = settings.rig_params(calib)
+    stereo = StereoParams(matcher=settings.matcher, num_disparities=settings.num_disparities)
+    pipeline = Pipeline(maps=rectification_maps(calib), stereo=stereo, methods=(), params=params, apply_denoise=False)
+    store = AnnotationStore.for_session(settings.annotations_root, task.session_path)
+    wanted = set(task.frames)
+    tracker = Tracker(tracking=settings.tracking, temporal=settings.temporal)
+    outcomes = []
+    for frame in reader.frames(start=min(task.frames), stop=max(task.frames) + 1):
+        if frame.index in wanted:
+            tracker.start_frame(frame.index)  # frames skipped in between end the tracks
+            outcomes.append(_score_frame(pipeline, frame, store.read_mask(frame.index), task, settings, tracker))
+    return outcomes
+
+
+def _score_frame(
+    pipeline: Pipeline, frame, labels: np.ndarray, task: _Task, settings: Settings, tracker: Tracker
+) -> FrameOutcome:
+    with warnings.catch_warnings():
+        # a detector that finds nothing, a frame without labelled pixels: their NaNs are the answer
+        warnings.simplefilter("ignore", FreepathWarning)
+        products = pipeline.process(frame)
+        denoised = np.where(products.kept, products.disparity, np.float32(np.nan))
+        grey = detect_module.grey_image(products.left)
+        free_classes, histograms, scores = {}, {}, {}
+        for spec in settings.specs:
+            disparity = denoised if spec.denoise else products.disparity
+            result = run_detector(
+                spec.base, disparity, params=pipeline.params, image=grey, tracker=tracker, label=spec.label
+            )
+            free = result.free & result.roi  # outside its roi a method says nothing is free
+            scores[spec.label] = metrics.frame_metrics(result.certainty, labels, free=free)
+            free_classes[spec.label] = np.where(result.roi, free.view(np.uint8), np.uint8(FreeClass.OUTSIDE_ROI))
+            histograms[spec.label] = frame_histograms(result.certainty, labels)
+    return FrameOutcome(
+        session_position=task.session_position, frame=frame.index, labels=labels,
+        left_jpeg=jpeg_bytes(products.left), free_classes=free_classes, histograms=histograms, metrics=scores,
+    )
+
+
+def frame_histograms(certainty: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(2, 256) int64: pixels labelled free / not free whose certainty falls in each KITTI threshold bin.
+
+    The histograms of a :class:`freepath.metrics.CurveAccumulator` of the
+    frame alone; summed over frames and given back to one with
+    ``add_counts``, they make the pooled curve.
+    """
+    accumulator = metrics.CurveAccumulator()
+    accumulator.add(certainty, labels)
+    return np.stack(accumulator.counts())
+
+
+def pooled_curve(histograms: np.ndarray) -> metrics.CurveResult:
+    """The KITTI curve, MaxF and AP of all frames from their summed (2, 256) histograms."""
+    accumulator = metrics.CurveAccumulator()
+    accumulator.add_counts(histograms[0], histograms[1])
+    return accumulator.result()
+
+
+def _start_worker() -> None:
+    # one OpenCV thread per worker process: the processes are the parallelism
+    import cv2
+
+    cv2.setNumThreads(1)
+
+
+def _outcomes(tasks: list[_Task], settings: Settings, *, workers: int) -> Iterator[FrameOutcome]:
+    """Every frame's outcome, in task order, from this process or from `workers` processes."""
+    if workers == 1 or len(tasks) <= 1:
+        for task in tasks:
+            yield from _score_chunk(task, settings)
+        return
+    # spawn, not fork: forking a process whose Rerun (and rich) threads run can deadlock the child.
+    # A bounded window of tasks in flight keeps the memory of finished-but-unread chunks small.
+    context = multiprocessing.get_context("spawn")
+    with concurrent.futures.ProcessPoolExecutor(
+        max_workers=workers, mp_context=context, initializer=_start_worker
+    ) as pool:
+        pending: collections.deque = collections.deque()
+        queue = iter(tasks)
+        for task in queue:
+            pending.append(pool.submit(_score_chunk, task, settings))
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            outcomes = pending.popleft().result()
+            task = next(queue, None)
+            if task is not None:
+                pending.append(pool.submit(_score_chunk, task, settings))
+            yield from outcomes
+
+
+# --------------------------------------------------------------------------
+# Collecting results
+# --------------------------------------------------------------------------
+
+
+@dataclass
+class Results:
+    """The per-frame scores of every method, and the pooled curves (see :meth:`to_json`)."""
+
+    stems: list[str]
+    labels: list[str]
+    rows: list[tuple[str, int, dict[str, metrics.FrameMetrics]]]
+    curves: dict[str, metrics.CurveResult]
+
+    def per_method(self, stem: str | None = None) -> dict[str, metrics.MetricSummary]:
+        """Mean/min/max per method over every frame, or over one session's."""
+        chosen = [scores for s, _, scores in self.rows if stem is None or s == stem]
+        return {label: metrics.summarize([scores[label] for scores in chosen]) for label in self.labels}
+
+    def means(self) -> dict[str, dict[str, float]]:
+        return {label: summary.mean for label, summary in self.per_method().items()}
+
+    def to_json(self) -> dict:
+        """The JSON document of docs/compare.md (NaN as null)."""
+        overall = self.per_method()
+        methods = {}
+        for label in self.labels:
+            summary, curve = overall[label], self.curves[label]
+            methods[label] = {
+                "mean": summary.mean, "min": summary.min, "max": summary.max,
+                "maxf": curve.max_f, "ap": curve.average_precision,
+                "per_frame": [
+                    {"session": stem, "frame": frame, **_frame_dict(scores[label])} for stem, frame, scores in self.rows
+                ],
+            }
+        per_session = {
+            stem: {
+                label: {"frames": s.n_frames, "mean": s.mean, "min": s.min, "max": s.max}
+                for label, s in self.per_method(stem).items()
+            }
+            for stem in self.stems
+        }
+        return _nulls({"sessions": self.stems, "frames": len(self.rows), "methods": methods, "per_session": per_session})
+
+
+def _frame_dict(scores: metrics.FrameMetrics) -> dict:
+    """A frame's counts (int) and measures (float)."""
+    counts = {key: int(getattr(scores, key)) for key in ("tp", "tn", "fp", "fn", "n_labelled")}
+    return {**counts, **{key: float(getattr(scores, key)) for key in METRIC_KEYS}}
+
+
+def _nulls(value):
+    """`value` with every NaN float replaced by None (JSON null), counts as ints."""
+    if isinstance(value, dict):
+        return {key: _nulls(item) for key, item in value.items()}
+    if isinstance(value, list):
+        return [_nulls(item) for item in value]
+    if isinstance(value, float) and math.isnan(value):
+        return None
+    return value
+
+
+def _collect(
+    outcomes: Iterator[FrameOutcome], stems: list[str], specs: tuple[MethodSpec, ...], log: CompareLog, *, total: int
+) -> Results:
+    """Log each outcome as it arrives and keep only its numbers (and the curves' histograms)."""
+    labels = [s.label for s in specs]
+    histograms = {label: np.zeros((2, metrics.KITTI_N_THRESHOLDS), dtype=np.int64) for label in labels}
+    rows = []
+    with _progress(total) as advance:
+        for position, outcome in enumerate(outcomes):
+            stem = stems[outcome.session_position]
+            for label in labels:
+                histograms[label] += outcome.histograms[label]
+            log.log_frame(
+                position, session=stem, frame=outcome.frame, left_jpeg=outcome.left_jpeg, labels=outcome.labels,
+                free_classes=outcome.free_classes,
+                values={label: outcome.metrics[label].as_dict() for label in labels},
+            )
+            rows.append((stem, outcome.frame, outcome.metrics))
+            advance()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FreepathWarning)  # no free pixel at all: MaxF and AP are NaN, shown as such
+        curves = {label: pooled_curve(counts) for label, counts in histograms.items()}
+    return Results(stems=list(stems), labels=labels, rows=rows, curves=curves)
+
+
+@contextlib.contextmanager
+def _progress(total: int) -> Iterator:
+    """A rich progress bar on stderr, silent when stderr is not a terminal; yields `advance()`."""
+    console = Console(stderr=True)
+    columns = (TextColumn("comparing"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=console, disable=not console.is_terminal, transient=True) as progress:
+        task = progress.add_task("frames", total=total)
+        yield lambda: progress.advance(task)
+
+
+# --------------------------------------------------------------------------
+# Tables, report, CSV
+# --------------------------------------------------------------------------
+
+
+def _rows(summaries: dict[str, metrics.MetricSummary], curves: dict[str, metrics.CurveResult] | None):
+    """(metric, statistic, values, lower is better) rows of the papers' tables, MaxF and AP last."""
+    labels = list(summaries)
+    for key in METRIC_KEYS:
+        for stat in ("mean", "min", "max"):
+            yield key, stat, [getattr(summaries[m], stat)[key] for m in labels], key in LOWER_IS_BETTER
+    if curves is not None:
+        yield "maxf", "all", [curves[m].max_f for m in labels], False
+        yield "ap", "all", [curves[m].average_precision for m in labels], False
+
+
+def _formatted(values: list[float], lower_is_better: bool, mark: tuple[str, str]) -> list[str]:
+    """Values to 4 decimals, the best of the row wrapped in `mark`; n/a for NaN."""
+    finite = [v for v in values if np.isfinite(v)]
+    best = (min if lower_is_better else max)(finite) if finite else None
+    return [
+        "n/a" if not np.isfinite(v) else (f"{mark[0]}{v:.4f}{mark[1]}" if v == best and len(values) > 1 else f"{v:.4f}")
+        for v in values
+    ]
+
+
+def _print_tables(results: Results) -> None:
+    console = Console()
+    blocks = [(f"all {len(results.rows)} frame(s)", results.per_method(), results.curves)]
+    if len(results.stems) > 1:
+        blocks += [(f"session {stem}", results.per_method(stem), None) for stem in results.stems]
+    for title, summaries, curves in blocks:
+        table = Table(title=f"{title}: metrics over the labelled pixels (best of each row in bold)")
+        table.add_column("metric")
+        table.add_column("")
+        for label in results.labels:
+            table.add_column(label, justify="right")
+        previous = None
+        for key, stat, values, lower in _rows(summaries, curves):
+            if previous is not None and key != previous:
+                table.add_section()
+            table.add_row(key if stat in ("mean", "all") else "", stat, *_formatted(values, lower, ("[bold]", "[/bold]")))
+            previous = key
+        console.print(table)
+
+
+def report_markdown(results: Results, settings: Settings, sessions: Sequence[Path]) -> str:
+    """The report's TextDocument: the tables (best of each row in bold) and every parameter used."""
+    lines = ["# workbench compare", ""]
+    blocks = [(f"All {len(results.rows)} frames", results.per_method(), results.curves)]
+    blocks += [(f"Session `{stem}`", results.per_method(stem), None) for stem in results.stems] if len(results.stems) > 1 else []
+    for title, summaries, curves in blocks:
+        lines += [f"## {title}", "", "| metric | | " + " | ".join(results.labels) + " |",
+                  "|---|---|" + "---:|" * len(results.labels)]
+        for key, stat, values, lower in _rows(summaries, curves):
+            lines.append(f"| {key} | {stat} | " + " | ".join(_formatted(values, lower, ("**", "**"))) + " |")
+        lines.append("")
+    specs = ", ".join(f"`{s.label}`" + (" (denoised disparity)" if s.denoise else "") for s in settings.specs)
+    lines += [
+        "## Parameters", "",
+        "- sessions: " + ", ".join(f"`{p}`" for p in sessions),
+        f"- annotations: `{settings.annotations_root}`", f"- methods: {specs}",
+        f"- matcher: {settings.matcher.value}, {settings.num_disparities} disparities",
+        f"- camera height: {settings.camera_height_m} m",
+        f"- ransac plane tracking (Kalman, over consecutive scored frames): {'on' if settings.tracking else 'off'}",
+        "- temporal smoothing of the certainty: "
+        + ("off" if settings.temporal is None else f"alpha {settings.temporal.alpha} ({settings.temporal})"),
+        f"- calibration: {settings.calibration_path or 'each session' + chr(39) + 's own'}",
+        "- scored region: every labelled pixel of the frame (label 255 ignored); outside a method's roi "
+        "a pixel counts as not free",
+        "- decision: the method's free mask; MaxF and AP pooled over all frames, 256 thresholds (KITTI devkit)",
+        "- detector settings: `rig_params` of workbench detect (paper units on the matcher's range)"
+        + ("" if settings.params is None else f", overridden by `{settings.params.source}`: {settings.params.to_json()['methods']}"),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+CSV_FIELDS = ("session", "frame", "method", "tp", "tn", "fp", "fn", "n_labelled", *METRIC_KEYS)
+
+
+def _csv_text(document: dict) -> str:
+    """One row per frame and method, frames in (session, frame) order; empty cells for null."""
+    buffer = io.StringIO()
+    writer = csv.DictWriter(buffer, fieldnames=CSV_FIELDS, lineterminator="\n")
+    writer.writeheader()
+    rows = []
+    for label, block in document["methods"].items():
+        rows += [{"method": label, **entry} for entry in block["per_frame"]]
+    order = {stem: i for i, stem in enumerate(document["sessions"])}
+    methods = list(document["methods"])
+    rows.sort(key=lambda r: (order[r["session"]], r["frame"], methods.index(r["method"])))
+    for row in rows:
+        writer.writerow({key: ("" if row[key] is None else row[key]) for key in CSV_FIELDS})
+    return buffer.getvalue()

@@ -1,0 +1,374 @@
+"""``workbench record``: capture a stereo source into a session file.
+
+The source (two cameras, a side-by-side camera, two videos, two image
+folders or the synthetic walk, see :mod:`workbench.capture.sources`) is read pair by
+pair into a :class:`~workbench.store.session.SessionWriter`, which writes
+``NAME.mcap.partial`` and renames it to ``NAME.mcap`` when the recording
+ends. Compressed images (MJPEG packets, JPEG and PNG files) are stored as
+delivered; pixels are encoded with ``--format``.
+
+A recording ends after ``--duration`` seconds or ``--frames`` pairs, at the
+end of a file source, on Ctrl-C or SIGTERM (both only set a flag, so the
+frame being written is finished and the file closed properly), or when a
+stream stops (a camera unplugged): then the frames so far are kept in a
+complete file and the command exits with 4.
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import itertools
+import math
+import signal
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.live import Live
+from rich.text import Text
+
+from workbench.store.files import check_output
+from workbench.store.calibration_file import CalibrationMismatchError, check_calibration, read_calibration
+from workbench.errors import UsageError
+from workbench.commands._options import parse_size
+from workbench.store.session import SOFTWARE_VERSION, ImageFormat, SessionInfo, SessionWriter, duration_s, format_duration, prepare_output
+from workbench.capture.sources import DEFAULT_FPS, SourceError, StereoSource, open_source
+
+# Seconds between two updates of the live progress line.
+_REFRESH_S = 0.25
+# The live line's rate is measured over the frames of this many seconds: long enough to
+# smooth the jitter of single intervals, short enough to show a camera slowing down.
+_RATE_WINDOW_S = 2.0
+
+
+class OutputFormat(str, enum.Enum):
+    """Encoding of images that a source delivers as pixels."""
+
+    JPEG = "jpeg"
+    PNG = "png"
+
+
+_IMAGE_FORMATS = {OutputFormat.JPEG: ImageFormat.JPEG, OutputFormat.PNG: ImageFormat.PNG}
+
+
+def record(
+    output: Path = typer.Option(..., "-o", "--output", help="Session to write, e.g. recordings/walk.mcap."),
+    source: str = typer.Option(
+        ..., "--source", help="v4l2:DEV,DEV | sbs:DEV_OR_FILE | video:FILE,FILE | images:DIR,DIR | synthetic."
+    ),
+    calibration: Path | None = typer.Option(None, "--calibration", help="Stereo calibration file to store with it."),
+    fps: float | None = typer.Option(
+        None, "--fps", min=0.001, help="Frame rate; default: the camera's or file's own, 30 for folders and synthetic."
+    ),
+    size: str | None = typer.Option(
+        None, "--size", help="Image size COLSxROWS (sbs: the whole frame); default: the camera's or file's own."
+    ),
+    duration: float | None = typer.Option(None, "--duration", help="Stop after this many seconds of capture time."),
+    frames: int | None = typer.Option(None, "--frames", min=1, help="Stop after this many pairs."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT if it exists."),
+    image_format: OutputFormat = typer.Option(
+        OutputFormat.JPEG, "--format", case_sensitive=False,
+        help="Encoding of pixel images (compressed images are stored as delivered).",
+    ),
+    jpeg_quality: int = typer.Option(95, "--jpeg-quality", min=1, max=100, help="JPEG quality of encoded images."),
+    realtime: bool = typer.Option(
+        False, "--realtime/--fast", help="Deliver files, folders and the synthetic walk at their frame rate."
+    ),
+) -> None:
+    """Record a stereo source into a session file (MCAP), until --duration, --frames, the source's end or Ctrl-C.
+
+    Sources: two UVC cameras (v4l2:/dev/video0,/dev/video2), a side-by-side
+    camera or video (sbs:/dev/video0), two video files (video:left.avi,right.avi),
+    two image folders paired in file-name order (images:left/,right/) or
+    freepath's synthetic walk (synthetic). MJPEG packets and JPEG/PNG files are
+    stored without re-encoding. The file is written as OUTPUT.partial and
+    renamed when the recording ends; Ctrl-C or SIGTERM end it cleanly.
+    """
+    if duration is not None and frames is not None:
+        raise UsageError("--duration/--frames", "one of them, not both", f"--duration {duration} --frames {frames}")
+    if duration is not None and not duration > 0:
+        raise UsageError("--duration", "a positive number of seconds", duration)
+    shape = parse_size(size) if size is not None else None
+    calib = read_calibration(calibration) if calibration is not None else None  # checked (check_calibration)
+    _check_output(output, overwrite=overwrite, inputs=(*_source_files(source), calibration))
+    expected = frames if frames is not None else (None if duration is None else math.ceil(duration * (fps or DEFAULT_FPS)))
+    stream = open_source(source, size=shape, fps=fps, realtime=realtime, expected_frames=expected)
+    limits = _Limits(frames=frames, duration_ns=None if duration is None else round(duration * 1e9))
+    with stream, _stop_on_signals() as stop, _closing(stream.pairs()) as pairs:
+        if calib is not None and calib.calibration.image_shape != stream.image_shape:
+            rows, cols = calib.calibration.image_shape
+            raise CalibrationMismatchError(
+                f"{calibration} is for {cols}x{rows} images, the source delivers "
+                f"{stream.image_shape[1]}x{stream.image_shape[0]}"
+            )
+        # The first pair before the file: a source that fails at once (a busy camera, a broken
+        # first image, an empty video) leaves nothing behind.
+        first = next(pairs, None)
+        if first is None:
+            raise SourceError(f"{source} delivered no frames")
+        if stop.reason is not None:
+            typer.echo(f"stopped by {stop.reason} before the first frame: nothing written")
+            return
+        if calib is None and stream.calibration is not None:  # the source's own, checked as a file's would be
+            check_calibration(stream.calibration, source=f"the calibration of --source {source}")
+        writer = SessionWriter(
+            output,
+            info=_session_info(stream),
+            calibration=calib.calibration if calib is not None else stream.calibration,
+            calibration_rms_px=calib.rms_px if calib is not None else None,
+            image_format=_IMAGE_FORMATS[OutputFormat(image_format)],
+            jpeg_quality=jpeg_quality,
+            overwrite=overwrite,
+        )
+        tally, ended = _run(itertools.chain([first], pairs), stream, writer, limits, stop)
+    _summary(output, tally, stream.fps, ended)
+    skipped = getattr(stream, "skipped", [])  # pairs a source left out (an image folder's other sizes)
+    for line in skipped:
+        typer.echo(line)
+    if skipped:
+        typer.echo(f"{_plural(len(skipped), 'pair')} skipped: a session holds one image size")
+    if isinstance(ended, SourceError):
+        raise ended
+
+
+@dataclass(frozen=True)
+class _Limits:
+    frames: int | None
+    duration_ns: int | None
+
+
+class _RateWindow:
+    """Frames per second measured over the arrivals of the last `window_s` seconds.
+
+    Parameters
+    ----------
+    window_s : float
+        Span of arrival times the rate is measured over, s.
+    """
+
+    def __init__(self, window_s: float = _RATE_WINDOW_S) -> None:
+        self.window_s = float(window_s)
+        self._times: collections.deque[float] = collections.deque()
+
+    def add(self, time_s: float) -> None:
+        """Note a frame that arrived at `time_s` (monotonic seconds)."""
+        self._times.append(float(time_s))
+        # Keep two arrivals at least: a rate needs one interval, however slow the source.
+        while len(self._times) > 2 and self._times[-1] - self._times[0] > self.window_s:
+            self._times.popleft()
+
+    def fps(self) -> float | None:
+        """Intervals per second between the first and last arrival kept; None before two frames."""
+        if len(self._times) < 2 or self._times[-1] <= self._times[0]:
+            return None
+        return (len(self._times) - 1) / (self._times[-1] - self._times[0])
+
+
+@dataclass
+class _Tally:
+    """What has been written so far."""
+
+    frames: int = 0
+    first_ns: int | None = None
+    last_ns: int | None = None
+    dropped: int = 0
+    started_s: float = field(default_factory=time.monotonic)
+    rate: _RateWindow = field(default_factory=_RateWindow)
+
+
+class _Stop:
+    """Set by SIGTERM or Ctrl-C; the loop finishes the frame in hand and closes the file."""
+
+    def __init__(self) -> None:
+        self.reason: str | None = None
+
+
+@contextmanager
+def _stop_on_signals():
+    """SIGTERM and a first Ctrl-C request a clean stop; a second Ctrl-C interrupts at once."""
+    stop = _Stop()
+    if threading.current_thread() is not threading.main_thread():
+        yield stop  # signal handlers can only be installed in the main thread
+        return
+
+    def on_term(signum, frame) -> None:
+        stop.reason = "SIGTERM"
+
+    def on_int(signum, frame) -> None:
+        if stop.reason is not None:
+            raise KeyboardInterrupt
+        stop.reason = "Ctrl-C"
+
+    previous = {
+        signal.SIGTERM: signal.signal(signal.SIGTERM, on_term),
+        signal.SIGINT: signal.signal(signal.SIGINT, on_int),
+    }
+    try:
+        yield stop
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def _run(pairs, stream: StereoSource, writer: SessionWriter, limits: _Limits, stop: _Stop):
+    """Copy `pairs` of `stream` to `writer` until a limit, the end, a stop request or a disconnect.
+
+    Returns the tally and how it ended: None (limit or end of the source), a
+    stop reason ("SIGTERM", "Ctrl-C") or the SourceError (a disconnect, a
+    broken file) that stopped it; the frames before it are kept.
+    """
+    tally = _Tally()
+    ended: str | SourceError | None = None
+    console = Console(stderr=True)
+    live = Live(Text(""), console=console, refresh_per_second=4, transient=True) if console.is_terminal else None
+    next_refresh_s = 0.0
+    with writer, (live or _nothing()):
+        try:
+            for pair in pairs:
+                if stop.reason is not None:
+                    break
+                if limits.duration_ns is not None and tally.first_ns is not None:
+                    if pair.left_time_ns - tally.first_ns >= limits.duration_ns:
+                        break
+                writer.write_frame(
+                    tally.frames, pair.left, pair.right, left_time_ns=pair.left_time_ns,
+                    right_time_ns=pair.right_time_ns, source_name=pair.source_name,
+                )
+                _count(tally, pair, stream, writer)
+                if live is not None and time.monotonic() >= next_refresh_s:
+                    live.update(_progress(tally, writer, stream.fps))
+                    next_refresh_s = time.monotonic() + _REFRESH_S
+                if (limits.frames is not None and tally.frames >= limits.frames) or stop.reason is not None:
+                    break
+        except SourceError as error:
+            ended = error
+        except KeyboardInterrupt:  # a second Ctrl-C, or one outside the main thread: still close the file
+            stop.reason = "Ctrl-C"
+        _count_drops(tally, stream, writer)
+    return tally, ended if ended is not None else stop.reason
+
+
+@contextmanager
+def _nothing():
+    yield
+
+
+@contextmanager
+def _closing(pairs):
+    """Close a generator of pairs when done (it releases what it holds); any other iterator as it is."""
+    iterator = iter(pairs)
+    try:
+        yield iterator
+    finally:
+        close = getattr(iterator, "close", None)
+        if close is not None:
+            close()
+
+
+def _count(tally: _Tally, pair, stream: StereoSource, writer: SessionWriter) -> None:
+    now_s = time.monotonic()
+    tally.frames += 1
+    if tally.first_ns is None:
+        tally.first_ns = pair.left_time_ns
+        tally.started_s = now_s
+    tally.last_ns = pair.left_time_ns
+    tally.rate.add(now_s)
+    _count_drops(tally, stream, writer)
+
+
+def _count_drops(tally: _Tally, stream: StereoSource, writer: SessionWriter) -> None:
+    """Pass the pairs the source lost since the last call on to the session."""
+    new = stream.dropped - tally.dropped
+    if new > 0:
+        writer.add_dropped(new)
+        tally.dropped = stream.dropped
+
+
+def _progress(tally: _Tally, writer: SessionWriter, nominal_fps: float) -> Text:
+    # The writer's count, not the file's size: the file grows only when a chunk closes.
+    return Text(
+        _live_line(
+            frames=tally.frames, measured_fps=tally.rate.fps(), nominal_fps=nominal_fps, dropped=tally.dropped,
+            size_bytes=writer.bytes_written, elapsed_s=time.monotonic() - tally.started_s,
+        )
+    )
+
+
+def _live_line(
+    *, frames: int, measured_fps: float | None, nominal_fps: float, dropped: int, size_bytes: int, elapsed_s: float
+) -> str:
+    """The live progress line of ``record``, e.g. ``12 frames  29.8 fps (nominal 30)  0 dropped  1.2 MB  0.4 s``.
+
+    Parameters
+    ----------
+    frames : int
+        Stereo frames written so far.
+    measured_fps : float or None
+        Arrival rate over the last seconds (:class:`_RateWindow`); None, and
+        left out, until two frames have arrived.
+    nominal_fps : float
+        The source's own frame rate.
+    dropped : int
+        Frames the source dropped.
+    size_bytes : int
+        Size of the session so far.
+    elapsed_s : float
+        Seconds since the first frame.
+    """
+    rate = "" if measured_fps is None else f"{measured_fps:.1f} fps (nominal {nominal_fps:g})  "
+    return (
+        f"{_plural(frames, 'frame')}  {rate}{dropped} dropped  {_megabytes(size_bytes)}  "
+        f"{max(elapsed_s, 0.0):.1f} s  Ctrl-C stops"
+    )
+
+
+def _plural(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
+
+
+def _megabytes(size_bytes: int) -> str:
+    return f"{size_bytes / 1e6:.1f} MB"
+
+
+def _session_info(stream: StereoSource) -> SessionInfo:
+    return SessionInfo(
+        rig=stream.rig,
+        devices=tuple(stream.devices),
+        pixel_format=stream.pixel_format,
+        image_shape=tuple(stream.image_shape),
+        fps=float(stream.fps),
+        software_version=SOFTWARE_VERSION,
+        start_time_ns=int(stream.start_time_ns),
+    )
+
+
+def _check_output(output: Path, *, overwrite: bool, inputs: tuple[Path | None, ...] = ()) -> None:
+    """Refuse, before any capture, a name that is not .mcap, an existing session, one of the `inputs` (even
+    with --overwrite), a file inside an annotation store and a folder that cannot be written."""
+    if output.suffix.lower() != ".mcap":
+        raise UsageError("-o/--output", "a session file name ending in .mcap, e.g. recordings/walk.mcap", str(output))
+    prepare_output(output, overwrite=overwrite)  # an existing session or .partial, the folder made and probed
+    check_output(output, overwrite=overwrite, suffixes=(".mcap",), inputs=inputs)
+
+
+def _source_files(source: str) -> tuple[Path, ...]:
+    """The files and folders a ``--source`` reads (``video:``, ``images:``, ``sbs:`` of a file), for the output check."""
+    scheme, _, argument = source.partition(":")
+    if scheme.strip().lower() not in ("video", "images", "sbs"):
+        return ()
+    return tuple(Path(part.strip()) for part in argument.split(",") if part.strip())
+
+
+def _summary(output: Path, tally: _Tally, fps: float, ended) -> None:
+    how = "" if ended is None else f" (stopped by {ended})" if isinstance(ended, str) else " (the source stopped)"
+    length = format_duration(duration_s(tally.frames, fps))  # as `workbench info` prints it
+    size_bytes = output.stat().st_size if output.exists() else 0
+    typer.echo(
+        f"{output}: {_plural(tally.frames, 'frame')}, {length}, {tally.dropped} dropped, "
+        f"{_megabytes(size_bytes)}{how}"
+    )

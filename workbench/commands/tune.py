@@ -1,0 +1,570 @@
+"""``workbench tune``: adjust detector settings to a session's ground truth (the fuzzy paper's section 5.1).
+
+Ortigosa & Morillas adjusted their parameters by hand in an iterative way:
+each parameter starts from an initial value; then, one parameter at a time,
+its values are tried and the best one (the lowest mean square error over the
+training images) is kept; the global performance is evaluated and the round
+is repeated until it converges. ``workbench tune`` does exactly that,
+automatically, over a declared search space (:data:`SEARCH_SPACE`):
+
+* the session's annotated frames are split, by a seeded random draw, into
+  training frames and frames held apart (``--holdout``, 30 %);
+* the disparity of every frame is computed once, with the pipeline of
+  ``workbench detect``; only the detectors run again for each trial;
+* for each method, coordinate descent: for each of its tunable fields in
+  turn, every value of the field's grid is tried with the others fixed and
+  the best is kept if it improves the objective (mean MSE over the training
+  frames, or mean PACC); rounds repeat until a whole round changes nothing
+  (or ``--max-rounds``);
+* the objective on the held-apart frames is reported before and after, and
+  the settings are written as a parameter file (:mod:`workbench.store.params_file`)
+  that detect, compare and annotate accept with ``--params``.
+
+Each frame is scored on its own (no plane tracking, no temporal
+smoothing): the training frames are not consecutive. See docs/tune.md.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import enum
+import math
+import sys
+import time
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+import freepath
+from freepath import metrics
+from freepath.errors import FreepathWarning, InvalidParameterError
+from freepath.stereo import Matcher, StereoParams, rectification_maps
+
+from workbench.store.files import check_output
+from workbench.store.annotations import AnnotationStore
+from workbench.commands.compare import TRUTH_STATUSES, NoAnnotationsError, no_ground_truth_message
+from workbench.commands.detect import METHOD_SETTINGS, Pipeline, RigParams, calibration_rig_params, grey_image, session_calibration
+from workbench.errors import UsageError, WorkbenchError
+from workbench.commands._options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, check_camera_height, parse_methods
+from workbench.store.params_file import ParamsFile, ParamsFileExistsError, load_params, write_params_file
+from workbench.store.session import SessionReader
+
+
+class Objective(str, enum.Enum):
+    """What tuning optimises, over the training frames."""
+
+    MSE = "mse"  # mean square error of the certainty, minimised (the fuzzy paper's)
+    PACC = "pacc"  # (precision + accuracy) / 2 of the decision, maximised (the linear paper's)
+
+
+class TooFewFramesError(WorkbenchError):
+    """Too few annotated frames to split into training and held-apart frames."""
+
+    exit_code = 3
+
+
+# --------------------------------------------------------------------------
+# The search space
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Tunable:
+    """One tunable field of a method's settings and the grid of values tried.
+
+    Attributes
+    ----------
+    field : str
+        A top-level scalar field of the method's settings dataclass.
+    low, high, step : float
+        The grid ``low, low + step, ..., high`` (ints for an int field).
+    """
+
+    field: str
+    low: float
+    high: float
+    step: float
+
+    def grid(self, kind: type) -> list[float | int]:
+        """The values tried, of the field's type."""
+        count = int(math.floor((self.high - self.low) / self.step + 1e-9)) + 1
+        values = [self.low + i * self.step for i in range(count)]
+        if kind is int:
+            return sorted({int(round(v)) for v in values})
+        return [round(v, 10) for v in values]  # no 0.30000000000000004 in the parameter file
+
+
+#: The fields tuned per method, with their grids: thresholds and tolerances that decide what is free;
+#: sizes that the papers fix and the rig sets (block sizes, disparity ranges, seeds) are left alone.
+SEARCH_SPACE: dict[str, tuple[Tunable, ...]] = {
+    "fuzzy": (
+        Tunable("sigma_paper_px", 1.0, 15.0, 1.0),  # Gaussian weighting of the 30 x 30 window
+        Tunable("min_valid_weight", 0.05, 0.8, 0.05),  # share of valid weight a block needs
+        Tunable("free_threshold", 0.1, 0.9, 0.05),  # certainty of the decision
+    ),
+    "linear": (
+        Tunable("correlation_threshold", 0.0, 0.95, 0.05),
+        Tunable("gradient_threshold", -1.0, 0.0, 0.05),
+        Tunable("min_valid_rows", 0.1, 0.9, 0.1),
+    ),
+    "vdisparity": (
+        Tunable("tolerance_px", 0.25, 4.0, 0.25),  # distance to the ground profile still free
+        Tunable("tolerance_rel", 0.0, 0.2, 0.01),
+        Tunable("free_threshold", 0.1, 0.9, 0.05),
+    ),
+    "ransac": (
+        Tunable("threshold_px", 0.2, 5.0, 0.1),  # departure from the plane that makes an obstacle
+        Tunable("inlier_tolerance_px", 0.2, 3.0, 0.1),
+        Tunable("max_tilt_deg", 5.0, 45.0, 5.0),
+    ),
+    "curb": (
+        Tunable("edge_threshold", 0.1, 2.0, 0.1),
+        Tunable("near_ground_px", 0.25, 4.0, 0.25),
+        Tunable("min_disparity_px", 0.0, 40.0, 2.0),
+    ),
+}
+
+
+# --------------------------------------------------------------------------
+# The frames
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class TuningFrame:
+    """One annotated frame, computed once: the detectors' inputs and the ground truth."""
+
+    index: int
+    disparity: np.ndarray  # (H, W) float32, px, NaN = invalid
+    grey: np.ndarray  # (H, W) uint8, the rectified left image
+    labels: np.ndarray  # (H, W) uint8, 0 not free, 1 free, 255 ignore
+
+
+def split_frames(indices: Sequence[int], *, holdout: float, seed: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
+    """``(training, held apart)`` frame indices, each sorted, by a seeded random permutation.
+
+    ``round(holdout * n)`` frames are held apart, at least 1 and leaving at least 1 for training.
+    """
+    ordered = sorted(indices)
+    if len(ordered) < 2:
+        raise TooFewFramesError(
+            f"tuning needs at least 2 annotated frames (training and held apart); found {len(ordered)}"
+        )
+    n_held = min(len(ordered) - 1, max(1, int(round(holdout * len(ordered)))))
+    permuted = np.random.default_rng(seed).permutation(len(ordered))
+    held = sorted(ordered[i] for i in permuted[:n_held])
+    train = sorted(ordered[i] for i in permuted[n_held:])
+    return tuple(train), tuple(held)
+
+
+def score(name: str, settings: object, frames: Sequence[TuningFrame], objective: Objective) -> float:
+    """Mean of the objective over `frames` for detector `name` with `settings` (NaN frames skipped).
+
+    The decision is the method's ``free & roi``, as ``workbench compare`` scores it. Returns NaN
+    when no frame has a value (no labelled pixel).
+    """
+    values = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FreepathWarning)
+        for frame in frames:
+            result = freepath.detect(name, frame.disparity, params=settings, image=frame.grey)
+            scores = metrics.frame_metrics(result.certainty, frame.labels, free=result.free & result.roi)
+            values.append(getattr(scores, objective.value))
+    finite = [v for v in values if math.isfinite(v)]
+    return float(np.mean(finite)) if finite else math.nan
+
+
+# --------------------------------------------------------------------------
+# Coordinate descent
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RoundReport:
+    """What one round of coordinate descent did.
+
+    Attributes
+    ----------
+    round : int
+        1 for the first round.
+    before, after : float
+        The objective on the training frames at the start and at the end of the round (NaN: no value).
+    changed : dict
+        ``{field: (value before the round, value after)}`` of the fields the round changed; empty when
+        it changed nothing (the descent has converged).
+    evaluations : int
+        Settings scored in the round.
+    """
+
+    round: int
+    before: float
+    after: float
+    changed: dict[str, tuple[object, object]]
+    evaluations: int
+
+
+@dataclass(frozen=True)
+class MethodTuning:
+    """The outcome of tuning one method.
+
+    Attributes
+    ----------
+    method : str
+    before, after : object
+        Its settings at the start and at the end.
+    train_before, train_after, held_before, held_after : float
+        The objective on the training and the held-apart frames.
+    rounds : int
+        Rounds of coordinate descent run (the last changed nothing, unless stopped by the limit).
+    evaluations : int
+        Settings scored on the training frames.
+    """
+
+    method: str
+    before: object
+    after: object
+    train_before: float
+    train_after: float
+    held_before: float
+    held_after: float
+    rounds: int
+    evaluations: int
+
+    def changed(self) -> dict[str, tuple[object, object]]:
+        """The tuned fields whose value changed: ``{field: (before, after)}``."""
+        return {
+            t.field: (getattr(self.before, t.field), getattr(self.after, t.field))
+            for t in SEARCH_SPACE[self.method]
+            if getattr(self.before, t.field) != getattr(self.after, t.field)
+        }
+
+
+def coordinate_descent(
+    start: object,
+    space: Sequence[Tunable],
+    evaluate: Callable[[object], float],
+    *,
+    minimise: bool,
+    max_rounds: int,
+    on_round: Callable[[RoundReport], None] | None = None,
+    on_candidate: Callable[[], None] | None = None,
+) -> tuple[object, float, int, int]:
+    """Tune `start`'s fields in `space` one at a time over their grids, round after round.
+
+    Parameters
+    ----------
+    start : frozen dataclass
+        The initial settings.
+    space : sequence of Tunable
+    evaluate : callable
+        Settings -> objective (NaN counts as the worst).
+    minimise : bool
+        Lower is better (MSE) or higher is (PACC).
+    max_rounds : int
+        Stop after this many rounds even if the last changed something.
+    on_round : callable, optional
+        Called with a :class:`RoundReport` at the end of every round.
+    on_candidate : callable, optional
+        Called once per grid value of every round, scored or skipped (the current value, a value the
+        settings refuse), so that a progress bar over ``rounds x sum(grid sizes)`` moves evenly.
+
+    Returns
+    -------
+    (best settings, best objective, rounds run, evaluations)
+
+    Notes
+    -----
+    A candidate replaces the current value only when strictly better, so
+    that ties keep the initial value and the descent ends. Candidates the
+    settings class refuses (e.g. a combination out of range) are skipped.
+    """
+    sign = 1.0 if minimise else -1.0
+
+    def cost(settings) -> float:
+        value = evaluate(settings)
+        return sign * value if math.isfinite(value) else math.inf
+
+    def objective(c: float) -> float:
+        return sign * c if math.isfinite(c) else math.nan
+
+    hints = {t.field: _field_kind(type(start), t.field) for t in space}
+    best, best_cost, evaluations, rounds = start, cost(start), 1, 0
+    while rounds < max_rounds:
+        rounds += 1
+        improved = False
+        round_start, round_cost, round_evaluations = best, best_cost, evaluations
+        for tunable in space:
+            for value in tunable.grid(hints[tunable.field]):
+                if on_candidate is not None:
+                    on_candidate()
+                if value == getattr(best, tunable.field):
+                    continue
+                try:
+                    candidate = dataclasses.replace(best, **{tunable.field: value})
+                except InvalidParameterError:
+                    continue
+                candidate_cost = cost(candidate)
+                evaluations += 1
+                if candidate_cost < best_cost:
+                    best, best_cost, improved = candidate, candidate_cost, True
+        if on_round is not None:
+            changed = {
+                t.field: (getattr(round_start, t.field), getattr(best, t.field))
+                for t in space
+                if getattr(round_start, t.field) != getattr(best, t.field)
+            }
+            on_round(RoundReport(rounds, objective(round_cost), objective(best_cost), changed, evaluations - round_evaluations))
+        if not improved:
+            break
+    return best, objective(best_cost), rounds, evaluations
+
+
+def tune_method(
+    name: str,
+    start: object,
+    train: Sequence[TuningFrame],
+    held: Sequence[TuningFrame],
+    *,
+    objective: Objective,
+    max_rounds: int,
+    on_round: Callable[[RoundReport], None] | None = None,
+    on_candidate: Callable[[], None] | None = None,
+) -> MethodTuning:
+    """Coordinate descent of method `name` from `start` on `train`, evaluated on `held` before and after.
+
+    `on_round` and `on_candidate` are passed to :func:`coordinate_descent` (a line per round, a progress bar).
+    """
+    train_before: list[float] = []
+
+    def evaluate(settings: object) -> float:
+        value = score(name, settings, train, objective)
+        if settings is start and not train_before:
+            train_before.append(value)  # the descent scores the start first: not scored again for the report
+        return value
+
+    best, train_after, rounds, evaluations = coordinate_descent(
+        start, SEARCH_SPACE[name], evaluate, minimise=objective is Objective.MSE, max_rounds=max_rounds,
+        on_round=on_round, on_candidate=on_candidate,
+    )
+    return MethodTuning(
+        method=name, before=start, after=best,
+        train_before=train_before[0] if train_before else evaluate(start), train_after=train_after,
+        held_before=score(name, start, held, objective), held_after=score(name, best, held, objective),
+        rounds=rounds, evaluations=evaluations,
+    )
+
+
+def _field_kind(settings_type: type, field: str) -> type:
+    import typing
+
+    hint = typing.get_type_hints(settings_type)[field]
+    return int if hint is int else float
+
+
+# --------------------------------------------------------------------------
+# The command
+# --------------------------------------------------------------------------
+
+
+def tune(
+    session: Path = typer.Argument(..., help="Session with ground truth (.mcap), e.g. recordings/walk.mcap."),
+    output: Path = typer.Option(..., "-o", "--output", help="Parameter file to write (.json), e.g. params/walk.json."),
+    methods: str = typer.Option(..., "--methods", help=f"Detectors to tune, comma-separated: {', '.join(SEARCH_SPACE)}."),
+    annotations: Path = typer.Option(Path("annotations"), "--annotations", help="Root of the annotation store."),
+    objective: Objective = typer.Option(
+        Objective.MSE, "--objective", case_sensitive=False, help="Minimise mean MSE or maximise mean PACC."
+    ),
+    holdout: float = typer.Option(0.3, "--holdout", help="Share of the annotated frames held apart from the training."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the training / held-apart split."),
+    max_rounds: int = typer.Option(10, "--max-rounds", min=1, help="Most rounds of coordinate descent per method."),
+    start: Path | None = typer.Option(
+        None, "--params", help="Parameter file to start from (default: the rig's settings)."
+    ),
+    matcher: Matcher = MATCHER_OPTION,
+    calibration: Path | None = typer.Option(
+        None, "--calibration", help="Stereo calibration file (OpenCV YAML); default: the session's own."
+    ),
+    num_disparities: int = NUM_DISPARITIES_OPTION,
+    camera_height_m: float = CAMERA_HEIGHT_OPTION,
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT if it exists."),
+) -> None:
+    """Adjust detector settings to a session's ground truth by coordinate descent (fuzzy paper, section 5.1).
+
+    The annotated frames (imported, reviewed or edited) in
+    ANNOTATIONS/<session stem>/ are split into training and held-apart
+    frames; each method's tunable settings are improved one at a time on the
+    training frames until a round changes nothing; the objective on the
+    held-apart frames is reported before and after, and the settings are
+    written to OUTPUT for `--params`. A line per round says what it changed;
+    a progress bar on stderr (in a terminal) counts the detector runs. See
+    docs/tune.md.
+    """
+    names = _tunable_methods(methods)
+    check_camera_height(camera_height_m)
+    if not (math.isfinite(holdout) and 0.0 < holdout < 1.0):
+        raise UsageError("--holdout", "a share of the frames in (0, 1), e.g. 0.3", holdout)
+    if output.suffix.lower() != ".json":
+        raise UsageError("-o/--output", "a parameter file name ending in .json, e.g. params/walk.json", str(output))
+    if output.exists() and not overwrite:
+        raise ParamsFileExistsError(output)
+    reader = SessionReader(session)
+    calib = session_calibration(reader, calibration)
+    rig = load_params(start, calibration_rig_params(calib, height_m=camera_height_m, num_disparities=num_disparities))
+    # the inputs checked first (cheap), then the output: never one of them (e.g. --params FILE -o FILE
+    # --overwrite) nor a file of an annotation store; a missing folder is made
+    check_output(output, overwrite=overwrite, suffixes=(".json",), inputs=(session, start, calibration))
+    store = AnnotationStore.for_session(annotations, session)
+    indices = [record.index for record in store.frames() if record.status in TRUTH_STATUSES]
+    if not indices:
+        raise NoAnnotationsError(no_ground_truth_message(session, store, TRUTH_STATUSES))
+    train_indices, held_indices = split_frames(indices, holdout=holdout, seed=seed)
+    began = time.perf_counter()
+    stereo = StereoParams(matcher=matcher, num_disparities=num_disparities)
+    with _progress() as bar:
+        frames = _load_frames(reader, store, calib, rig, indices, stereo, bar=bar)
+        train = [frames[i] for i in train_indices]
+        held = [frames[i] for i in held_indices]
+        outcomes = [
+            _tune_with_progress(name, rig.for_method(name), train, held, objective=objective, max_rounds=max_rounds,
+                                bar=bar)
+            for name in names
+        ]
+    tuned = ParamsFile(methods=_overrides(rig, outcomes, start), source=str(output))
+    write_params_file(output, tuned, overwrite=overwrite)
+    _print_report(outcomes, objective, train_indices, held_indices)
+    typer.echo(
+        f"wrote {output}: {', '.join(names)} tuned on {len(train)} frame(s), {len(held)} held apart, "
+        f"{time.perf_counter() - began:.1f} s; use it with `--params {output}`"
+    )
+
+
+def _tunable_methods(text: str) -> tuple[str, ...]:
+    names = parse_methods(text)  # unknown names list the registered detectors
+    for name in names:
+        if name not in SEARCH_SPACE or name not in METHOD_SETTINGS:
+            raise UsageError("--methods", f"detectors with a search space: {', '.join(SEARCH_SPACE)}", text)
+    return names
+
+
+def _load_frames(
+    reader, store, calib, rig: RigParams, indices, stereo: StereoParams, *, bar: _Bar | None = None
+) -> dict[int, TuningFrame]:
+    """Each annotated frame's disparity (computed once), grey image and labels; `bar` counts the frames."""
+    pipeline = Pipeline(maps=rectification_maps(calib), stereo=stereo, methods=(), params=rig, apply_denoise=False)
+    wanted, frames = set(indices), {}
+    task = None if bar is None else bar.progress.add_task("disparity of the annotated frames", total=len(wanted))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FreepathWarning)
+        for frame in reader.frames(start=min(indices), stop=max(indices) + 1):
+            if frame.index not in wanted:
+                continue
+            products = pipeline.process(frame)
+            labels = store.read_mask(frame.index)
+            if labels.shape != products.disparity.shape:
+                raise UsageError("--annotations", f"masks of the session's frame size {products.disparity.shape}", labels.shape)
+            frames[frame.index] = TuningFrame(frame.index, products.disparity, grey_image(products.left), labels)
+            if bar is not None:
+                bar.progress.advance(task)
+    if bar is not None:
+        bar.progress.remove_task(task)
+    missing = sorted(wanted - set(frames))
+    if missing:
+        raise NoAnnotationsError(f"{store.folder} has ground truth of frame {missing[0]}, which {reader.path} does not have")
+    return frames
+
+
+class _Bar:
+    """A rich progress bar on stderr (silent when stderr is not a terminal), and lines printed beside it."""
+
+    def __init__(self, progress: Progress) -> None:
+        self.progress = progress
+        self._live = progress.console.is_terminal
+
+    def line(self, text: str) -> None:
+        """`text` on stdout; above the bar when it is shown and stdout is the same terminal (no torn bar)."""
+        if self._live and sys.stdout.isatty():
+            self.progress.console.print(text, markup=False, highlight=False, soft_wrap=True)
+        else:
+            typer.echo(text)
+
+
+@contextlib.contextmanager
+def _progress() -> Iterator[_Bar]:
+    """As ``workbench detect``'s bar; stdout is not redirected through it, so that lines stay on stdout."""
+    console = Console(stderr=True)
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    with Progress(*columns, console=console, disable=not console.is_terminal, transient=True,
+                  redirect_stdout=False) as progress:
+        yield _Bar(progress)
+
+
+def _tune_with_progress(
+    name: str, start: object, train: Sequence[TuningFrame], held: Sequence[TuningFrame], *,
+    objective: Objective, max_rounds: int, bar: _Bar,
+) -> MethodTuning:
+    """:func:`tune_method` with a progress bar over its detector runs and a line per round.
+
+    The bar counts training frames x grid values x rounds, up to ``--max-rounds`` (the descent's
+    worst case; it is removed when a round changes nothing, short of its end).
+    """
+    per_round = sum(len(t.grid(_field_kind(type(start), t.field))) for t in SEARCH_SPACE[name])
+    total = len(train) * per_round * max_rounds
+    task = bar.progress.add_task(f"tuning {name}, round 1 of at most {max_rounds}", total=total)
+
+    def report(done: RoundReport) -> None:
+        if done.changed:
+            changes = ", ".join(f"{k} {_short(a)} -> {_short(b)}" for k, (a, b) in done.changed.items())
+            what = f"changed {changes}" + ("; stopped at --max-rounds" if done.round == max_rounds else "")
+        else:
+            what = "nothing changed: converged"
+        bar.line(
+            f"{name} round {done.round}: training {objective.value} {done.before:.4f} -> {done.after:.4f}; "
+            f"{what} ({done.evaluations} setting(s) tried)"
+        )
+        bar.progress.update(task, description=f"tuning {name}, round {done.round + 1} of at most {max_rounds}")
+
+    outcome = tune_method(
+        name, start, train, held, objective=objective, max_rounds=max_rounds, on_round=report,
+        on_candidate=lambda: bar.progress.advance(task, len(train)),
+    )
+    bar.progress.remove_task(task)  # done: its lines above say how it went
+    return outcome
+
+
+def _overrides(rig: RigParams, outcomes: Sequence[MethodTuning], start: Path | None) -> dict[str, dict[str, object]]:
+    """The parameter file: the starting file's overrides, then every tuned field of each tuned method."""
+    methods: dict[str, dict[str, object]] = {}
+    if start is not None:
+        from workbench.store.params_file import read_params_file
+
+        methods = {name: dict(fields) for name, fields in read_params_file(start).methods.items()}
+    for outcome in outcomes:
+        fields = methods.setdefault(outcome.method, {})
+        fields.update({t.field: getattr(outcome.after, t.field) for t in SEARCH_SPACE[outcome.method]})
+    return methods
+
+
+def _print_report(outcomes: Sequence[MethodTuning], objective: Objective, train, held) -> None:
+    better = "lower" if objective is Objective.MSE else "higher"
+    table = Table(title=f"mean {objective.value} ({better} is better): {len(train)} training, {len(held)} held-apart frame(s)")
+    for column in ("method", "train before", "train after", "held apart before", "held apart after", "rounds", "changed"):
+        table.add_column(column, justify="left" if column in ("method", "changed") else "right")
+    for o in outcomes:
+        changed = ", ".join(f"{k} {_short(a)} -> {_short(b)}" for k, (a, b) in o.changed().items()) or "nothing"
+        table.add_row(
+            o.method, f"{o.train_before:.4f}", f"{o.train_after:.4f}", f"{o.held_before:.4f}", f"{o.held_after:.4f}",
+            str(o.rounds), changed,
+        )
+    Console(width=160).print(table)
+
+
+def _short(value: object) -> str:
+    return f"{value:.4g}" if isinstance(value, float) else str(value)

@@ -1,0 +1,1064 @@
+"""All Rerun logging of the workbench: recording streams, the blueprint, and each pipeline stage.
+
+The entity paths are in :mod:`workbench.viz.entities`; ``docs/rerun.md``
+describes the layout, archetypes, encodings and sizes. Everything goes
+through an explicit :class:`rerun.RecordingStream` saved to one .rrd file
+(never Rerun's global recording), and each frame is logged as soon as it is
+computed: nothing is held across frames, so memory does not grow with the
+length of a session.
+
+Encodings, chosen to keep files small and to display well:
+
+* camera images: JPEG (quality :data:`JPEG_QUALITY`) as ``EncodedImage``;
+* disparity: ``DepthImage`` of uint16 in 1/16 px (:data:`DISPARITY_SCALE`,
+  the matcher's own resolution), ``meter = 16`` so that the viewer's depth
+  read-out is the disparity in pixels; 0 = invalid;
+* certainty: ``DepthImage`` of uint8, 255 = certainty 1 (``meter = 255``, so
+  the read-out is the certainty in [0, 1]), Viridis colour map;
+* masks: ``SegmentationImage`` of uint8 class ids with a static
+  ``AnnotationContext`` naming and colouring the classes.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import enum
+import errno
+import os
+import shutil
+import tempfile
+import threading
+import uuid
+from collections.abc import Iterable, Iterator, Mapping
+from pathlib import Path
+
+import cv2
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from freepath.detectors.curb import CurbResult
+from freepath.detectors.fuzzy import FuzzyResult
+from freepath.detectors.linear import LinearResult
+from freepath.proposal import Proposal, SeedLabel
+from freepath.detectors.ransac import RansacParams, RansacResult
+from freepath.result import DetectionResult
+from freepath.stereo import RectificationMaps, StereoCalibration, rectify
+from freepath.detectors.vdisparity import LineKind, VDisparityParams, VDisparityResult
+
+from workbench.viz import entities as ent
+from workbench.store.files import OutputExistsError, check_output
+from workbench.errors import UsageError, WorkbenchError
+
+APPLICATION_ID = "workbench"
+#: JPEG quality of the logged camera images.
+JPEG_QUALITY = 85
+#: Units of the logged disparity per pixel of disparity (1/16 px, as OpenCV's matchers compute it).
+DISPARITY_SCALE = 16
+#: Logged certainty value of certainty 1.
+CERTAINTY_SCALE = 255
+
+# Value ranges the fit tensors are coloured over (values outside are clamped in the display only):
+# around the fuzzy memberships' supports (docs/methods/fuzzy.md), the paper's units.
+_FUZZY_FIT_RANGES = {"a0": (0.0, 255.0), "a1": (-6.0, 1.0), "a2": (-1.5, 1.5), "r2": (0.0, 1.0)}
+
+
+class FreeClass(enum.IntEnum):
+    """Class ids of ``/methods/<name>/free``."""
+
+    NOT_FREE = 0
+    FREE = 1
+    OUTSIDE_ROI = 2
+
+
+class KeptClass(enum.IntEnum):
+    """Class ids of ``/denoise/kept``."""
+
+    REMOVED = 0  # invalid, zero, or removed by the denoising
+    KEPT = 1
+
+
+class LineClass(enum.IntEnum):
+    """Class ids of the v-disparity lines and ground profile."""
+
+    GROUND = 1
+    OBSTACLE = 2
+    OTHER = 3
+    GROUND_PROFILE = 4
+
+
+class DepartureClass(enum.IntEnum):
+    """Class ids of ``/methods/ransac/departure``: the measured disparity against the plane's."""
+
+    INVALID = 0
+    ON_PLANE = 1  # within threshold_px of the plane
+    ABOVE = 2  # nearer than the plane: an obstacle standing on it
+    BELOW = 3  # farther than the plane: a drop
+
+
+class EdgeClass(enum.IntEnum):
+    """Class ids of ``/methods/curb/edges``."""
+
+    NONE = 0
+    EDGE = 1
+
+
+_LINE_CLASSES = {
+    LineKind.GROUND: LineClass.GROUND,
+    LineKind.OBSTACLE: LineClass.OBSTACLE,
+    LineKind.OTHER: LineClass.OTHER,
+}
+
+# Colours are RGBA; the masks are half transparent so that they can lie over other images,
+# and what is outside a detector's region of interest is not drawn at all.
+_FREE_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=FreeClass.NOT_FREE, label="not free", color=(230, 60, 50, 150)),
+        rr.AnnotationInfo(id=FreeClass.FREE, label="free", color=(40, 200, 90, 150)),
+        rr.AnnotationInfo(id=FreeClass.OUTSIDE_ROI, label="outside roi", color=(0, 0, 0, 0)),
+    ]
+)
+_KEPT_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=KeptClass.REMOVED, label="removed", color=(230, 60, 50, 255)),
+        rr.AnnotationInfo(id=KeptClass.KEPT, label="kept", color=(60, 60, 60, 255)),
+    ]
+)
+_LINE_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=LineClass.GROUND, label="ground", color=(40, 200, 90, 255)),
+        rr.AnnotationInfo(id=LineClass.OBSTACLE, label="obstacle", color=(230, 60, 50, 255)),
+        rr.AnnotationInfo(id=LineClass.OTHER, label="other", color=(120, 140, 255, 255)),
+        rr.AnnotationInfo(id=LineClass.GROUND_PROFILE, label="ground profile", color=(255, 210, 0, 255)),
+    ]
+)
+_DEPARTURE_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=DepartureClass.INVALID, label="invalid", color=(0, 0, 0, 0)),
+        rr.AnnotationInfo(id=DepartureClass.ON_PLANE, label="on the plane", color=(40, 200, 90, 150)),
+        rr.AnnotationInfo(id=DepartureClass.ABOVE, label="above the plane (obstacle)", color=(230, 60, 50, 200)),
+        rr.AnnotationInfo(id=DepartureClass.BELOW, label="below the plane (drop)", color=(60, 120, 255, 200)),
+    ]
+)
+_EDGE_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=EdgeClass.NONE, label="no edge", color=(0, 0, 0, 0)),
+        rr.AnnotationInfo(id=EdgeClass.EDGE, label="curb / drop-off edge", color=(255, 210, 0, 255)),
+    ]
+)
+
+
+# --------------------------------------------------------------------------
+# Recording streams and files
+# --------------------------------------------------------------------------
+
+
+class RecordingFileError(WorkbenchError):
+    """A recording (.rrd) that cannot be written as asked."""
+
+    exit_code = 4
+
+
+class RecordingExistsError(OutputExistsError, RecordingFileError):
+    """The recording to write exists, and overwriting was not asked for (an :class:`~workbench.store.files.OutputExistsError`)."""
+
+
+class RecordingWriteError(RecordingFileError):
+    """The recording cannot be written: its folder is missing or not writable, or Rerun's file sink failed
+    (a full disk, the folder removed while it was written)."""
+
+
+#: Seconds :func:`recording_file` waits, once Rerun has closed the recording, for the copy of its last bytes.
+COPY_TIMEOUT_S = 60.0
+# Timeout of the flush of :func:`close_recording`: in effect none, but finite, because Rerun 0.41 waits
+# forever with its default (1e38 s) when its file-writer thread has already died, and raises with a finite one.
+_FLUSH_TIMEOUT_S = 1e9
+
+
+def check_recording_path(
+    path: str | os.PathLike,
+    *,
+    overwrite: bool,
+    option: str = "-o/--output",
+    inputs: tuple[str | os.PathLike | None, ...] = (),
+) -> Path:
+    """Refuse, before any work, a recording that cannot or may not be written.
+
+    Refused: a name without .rrd, a path that is a folder, a missing folder,
+    and everything :func:`workbench.store.files.check_output` refuses (an
+    existing file unless `overwrite`, one of the command's `inputs` even with
+    `overwrite`, a path inside an annotation store).
+
+    Parameters
+    ----------
+    path : path-like
+        The .rrd file to write.
+    overwrite : bool
+        Whether an existing file may be replaced.
+    option : str
+        The option that names it, for messages.
+    inputs : tuple of path-like
+        The command's inputs (sessions, calibration and parameter files).
+
+    Returns
+    -------
+    Path
+        `path` as a Path.
+    """
+    path = Path(path)
+    if path.suffix.lower() != ".rrd":
+        raise UsageError(option, "a Rerun recording file name ending in .rrd, e.g. recordings/walk.rrd", str(path))
+    if path.is_dir():
+        raise RecordingWriteError(f"cannot write {path}: it is a folder")
+    folder = path.parent
+    if not folder.is_dir():
+        problem = "does not exist" if not folder.exists() else "is not a folder"
+        raise RecordingWriteError(f"cannot write {path}: the folder {folder} {problem}")
+    try:
+        return check_output(path, overwrite=overwrite, option=option, suffixes=(".rrd",), inputs=inputs)
+    except OutputExistsError:
+        raise RecordingExistsError(path, option=option) from None
+
+
+@contextlib.contextmanager
+def recording_file(
+    path: str | os.PathLike, *, overwrite: bool = False, name: str | None = None
+) -> Iterator[rr.RecordingStream]:
+    """A recording stream written atomically to `path`.
+
+    The data goes to a temporary file in the same folder, which is renamed to
+    `path` when the block ends normally; if it ends with an exception (or
+    Ctrl-C) the temporary file is deleted and `path` is left as it was.
+
+    Parameters
+    ----------
+    path : path-like
+        The .rrd file to write.
+    overwrite : bool
+        Replace an existing `path`.
+    name : str, optional
+        The recording's name in the viewer.
+
+    Raises
+    ------
+    UsageError, RecordingExistsError, RecordingWriteError, workbench.store.files.OutputError
+        See :func:`check_recording_path`; RecordingWriteError also when the
+        temporary file cannot be created (a read-only folder, a full disk),
+        and when Rerun's file sink fails while the recording is written or
+        finished (a full disk, the folder removed meanwhile): then the
+        partial file is removed and an existing `path` is left as it was.
+    """
+    path = check_recording_path(path, overwrite=overwrite)
+    temporary = path.with_name(f".{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.partial")
+    try:
+        temporary.open("xb").close()  # fails now, with a clear reason, where the folder is not writable
+    except OSError as error:
+        raise RecordingWriteError(f"cannot write {path}: {_write_problem(error, path.parent)}") from None
+    pipe = None
+    try:
+        pipe = _Pipe.open(temporary, shown=path)
+        rec = open_recording(temporary if pipe is None else pipe.fifo, name=name)
+    except (RuntimeError, OSError) as error:  # the copy or Rerun's file sink could not start
+        if pipe is not None:
+            pipe.finish(timeout_s=1.0)
+        temporary.unlink(missing_ok=True)
+        raise RecordingWriteError(f"cannot write {path}: {_sink_problem(error, temporary)}") from None
+    except BaseException:
+        if pipe is not None:
+            pipe.finish(timeout_s=1.0)
+        temporary.unlink(missing_ok=True)
+        raise
+    if pipe is not None:
+        _PIPES[id(rec)] = pipe
+    try:
+        yield rec
+    except BaseException:
+        with contextlib.suppress(Exception):
+            close_recording(rec)
+        if pipe is not None:
+            _PIPES.pop(id(rec), None)
+            pipe.finish(timeout_s=COPY_TIMEOUT_S)
+        temporary.unlink(missing_ok=True)
+        raise
+    try:
+        try:
+            close_recording(rec)
+        except (RuntimeError, OSError) as error:  # the file-writer thread died: a full disk, a vanished file
+            raise RecordingWriteError(f"cannot write {path}: {_sink_problem(error, temporary)}") from None
+        finally:
+            if pipe is not None:
+                _PIPES.pop(id(rec), None)
+                copied = pipe.finish(timeout_s=COPY_TIMEOUT_S)
+        if pipe is not None and copied is not None:
+            raise RecordingWriteError(f"cannot write {path}: {_sink_problem(copied, temporary)}")
+        if not temporary.is_file():  # the folder (or the file) was removed while it was written
+            raise RecordingWriteError(f"cannot write {path}: {_sink_problem(None, temporary)}")
+        if path.exists() and not overwrite:  # created by someone else meanwhile
+            raise RecordingExistsError(path)
+        os.replace(temporary, path)
+    except OSError as error:
+        raise RecordingWriteError(f"cannot write {path}: {_write_problem(error, path.parent)}") from None
+    finally:
+        temporary.unlink(missing_ok=True)  # gone already once renamed
+
+
+def check_recording(rec: rr.RecordingStream) -> None:
+    """Raise RecordingWriteError at once when the file of a :func:`recording_file` stream can no longer be
+    written (a full disk), rather than after the whole run; called once per logged frame."""
+    pipe = _PIPES.get(id(rec))
+    if pipe is not None and pipe.error is not None:
+        raise RecordingWriteError(f"cannot write {pipe.shown}: {_sink_problem(pipe.error, pipe.target)}")
+
+
+#: The copies of the streams of :func:`recording_file` now open, by ``id`` of the stream.
+_PIPES: dict[int, _Pipe] = {}
+
+
+class _Pipe:
+    """Rerun's file sink writing into a FIFO, whose bytes a thread copies to the real file.
+
+    Rerun 0.41's file sink cannot fail cleanly: when a write fails (a full
+    disk) its writer thread ends, and a flush waiting for it then waits
+    forever, as does every later flush, disconnect and the interpreter's exit.
+    A pipe that is always read never fails; the copy is written by Python,
+    whose errors (``OSError``, with its errno) are kept in :attr:`error` while
+    the pipe goes on being drained, so Rerun finishes normally. Where FIFOs
+    are not available (Windows), Rerun writes the file itself, and a full
+    disk can still hang the close.
+    """
+
+    def __init__(self, target: Path, shown: Path, folder: Path) -> None:
+        self.target, self.shown, self._folder = target, shown, folder
+        self.fifo = folder / "sink.rrd"
+        self.error: OSError | None = None
+        self._read = self._keep = -1
+        self._thread: threading.Thread | None = None
+
+    @classmethod
+    def open(cls, target: Path, *, shown: Path) -> _Pipe | None:
+        """The pipe ready for :func:`open_recording`, or None where FIFOs are not available (Windows).
+
+        Raises
+        ------
+        OSError
+            `target` cannot be opened for writing.
+        """
+        if not hasattr(os, "mkfifo"):
+            return None
+        try:
+            folder = Path(tempfile.mkdtemp(prefix="workbench-rrd-"))
+        except OSError:
+            return None  # no temporary folder: Rerun writes the file itself
+        pipe = cls(target, shown, folder)
+        try:
+            os.mkfifo(pipe.fifo, 0o600)
+            # Opened for reading without blocking, then kept open for writing by us too, so that the
+            # reader sees the end of the stream only once Rerun and we have both closed it.
+            pipe._read = os.open(pipe.fifo, os.O_RDONLY | os.O_NONBLOCK)
+            os.set_blocking(pipe._read, True)
+            pipe._keep = os.open(pipe.fifo, os.O_WRONLY)
+        except OSError:  # no FIFOs in the temporary folder: Rerun writes the file itself
+            pipe.finish(timeout_s=0.0)
+            return None
+        try:
+            out = open(target, "wb")  # noqa: SIM115 - closed by the copying thread
+        except OSError:
+            pipe.finish(timeout_s=0.0)
+            raise
+        pipe._thread = threading.Thread(target=pipe._copy, args=(out,), name="workbench-rrd-copy", daemon=True)
+        pipe._thread.start()
+        return pipe
+
+    def _copy(self, out) -> None:
+        """Copy the pipe to the file until the end of the stream; after an error, drain it only."""
+        while True:
+            try:
+                chunk = os.read(self._read, 1 << 20)
+            except OSError as error:
+                self.error = self.error or error
+                break
+            if not chunk:
+                break
+            if self.error is None:
+                try:
+                    out.write(chunk)
+                except OSError as error:
+                    self.error = error
+        try:
+            out.close()
+        except OSError as error:
+            self.error = self.error or error
+
+    def finish(self, *, timeout_s: float) -> OSError | None:
+        """After Rerun has closed its end: wait for the copy to end, remove the FIFO; the copy's first error."""
+        if self._keep >= 0:
+            os.close(self._keep)
+            self._keep = -1
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            if self._thread.is_alive() and self.error is None:
+                self.error = OSError(errno.EIO, "Rerun did not finish writing the recording")
+        if self._read >= 0 and (self._thread is None or not self._thread.is_alive()):
+            os.close(self._read)
+            self._read = -1
+        shutil.rmtree(self._folder, ignore_errors=True)
+        return self.error
+
+
+def _write_problem(error: OSError, folder: Path) -> str:
+    if error.errno == errno.ENOSPC:
+        return "the disk is full"
+    if error.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+        return f"the folder {folder} cannot be written ({error.strerror})"
+    if error.errno == errno.ENOENT and not folder.is_dir():
+        return f"the folder {folder} was removed while it was written"
+    return error.strerror or str(error)
+
+
+def _sink_problem(error: BaseException | None, temporary: Path) -> str:
+    """Why Rerun's file sink failed, in words: Rerun itself says only that its writer thread stopped."""
+    folder = temporary.parent
+    if not folder.is_dir():
+        return f"the folder {folder} was removed while it was written"
+    if not temporary.is_file():
+        return f"its temporary file {temporary.name} was removed while it was written"
+    if isinstance(error, OSError) and error.errno is not None:
+        return _write_problem(error, folder)
+    if _disk_full(folder):
+        return f"the disk is full (no space left in {folder})"
+    return f"Rerun's file sink failed ({error})" if error is not None else "Rerun's file sink failed"
+
+
+# Free space below which a failed write is put down to a full disk (Rerun writes in chunks of about this size).
+_FULL_DISK_BYTES = 1 << 20
+
+
+def open_recording(
+    path: str | os.PathLike, *, recording_id: str | None = None, name: str | None = None
+) -> rr.RecordingStream:
+    """A recording stream of the workbench that writes to the .rrd file at `path`.
+
+    Parameters
+    ----------
+    path : path-like
+        The file written (created or truncated); call :func:`close_recording` to finish it.
+    recording_id : str, optional
+        Rerun's recording id; a fresh UUID when omitted (files opened
+        together stay apart).
+    name : str, optional
+        The recording's name shown by the viewer (e.g. the session's stem).
+
+    Notes
+    -----
+    Only the timelines the workbench sets are kept: Rerun's automatic
+    ``log_time`` is switched off.
+    """
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=recording_id or uuid.uuid4().hex)
+    rec.set_log_time_enabled(False)
+    rec.save(Path(path))
+    if name is not None:
+        rec.send_recording_name(name)
+    return rec
+
+
+def close_recording(rec: rr.RecordingStream) -> None:
+    """Flush everything logged to the file (blocking) and close it, footer included.
+
+    Raises
+    ------
+    RuntimeError
+        Rerun's file sink failed (``File-writer thread shut down
+        prematurely``, e.g. on a full disk, where Rerun writes the file
+        itself); :func:`recording_file` turns it into a
+        :class:`RecordingWriteError`.
+    """
+    try:
+        rec.flush(timeout_sec=_FLUSH_TIMEOUT_S)
+    finally:
+        rec.disconnect()
+
+
+def _disk_full(folder: Path) -> bool:
+    """Less than _FULL_DISK_BYTES free in `folder` (for this user; root may write reserved blocks too)."""
+    try:
+        stats = os.statvfs(folder)
+    except (OSError, AttributeError):  # no statvfs (Windows), or the folder is gone
+        return False
+    blocks = stats.f_bfree if hasattr(os, "geteuid") and os.geteuid() == 0 else stats.f_bavail
+    return blocks * stats.f_frsize < _FULL_DISK_BYTES
+
+
+def set_frame(rec: rr.RecordingStream, index: int, *, capture_time_ns: int) -> None:
+    """Put what is logged next on frame `index` and at the left camera's capture time.
+
+    Raises
+    ------
+    RecordingWriteError
+        The recording's file can no longer be written (see :func:`check_recording`).
+    """
+    check_recording(rec)
+    rec.set_time(ent.FRAME_TIMELINE, sequence=int(index))
+    rec.set_time(ent.CAPTURE_TIME_TIMELINE, timestamp=np.datetime64(int(capture_time_ns), "ns"))
+
+
+# --------------------------------------------------------------------------
+# The blueprint
+# --------------------------------------------------------------------------
+
+
+def detect_blueprint(methods: Iterable[str]) -> rrb.Blueprint:
+    """The default layout of a ``workbench detect`` recording.
+
+    Left: the rectified cameras (tabs; the left one with the fuzzy block
+    grid), the disparity and the denoising mask. Middle: one row per method,
+    its certainty and its free-path mask over the disparity. Right: the
+    fits of each method, the v-disparity image with its lines, and the
+    per-stage timings.
+
+    Notes
+    -----
+    Rerun shows an image under a Pinhole only in views of that camera's 2D
+    space, so the masks (at ``/methods``) lie over the disparity, which is
+    in the same space, and beside the camera image, not over it.
+    """
+    methods = tuple(methods)
+    inputs = rrb.Vertical(
+        rrb.Tabs(
+            rrb.Spatial2DView(name="left (rectified)", origin=ent.LEFT_CAMERA),
+            rrb.Spatial2DView(name="right (rectified)", origin=ent.RIGHT_CAMERA),
+        ),
+        rrb.Spatial2DView(name="disparity (px)", origin=ent.DISPARITY),
+        rrb.Spatial2DView(name="denoising: kept", origin=ent.DENOISE_KEPT),
+        name="stereo",
+    )
+    per_method = rrb.Vertical(*(_method_views(name) for name in methods), name="methods")
+    details = [view for name in methods for view in _fit_views(name)]
+    details.append(rrb.TimeSeriesView(name="timing (ms)", origin=ent.TIMING))
+    return rrb.Blueprint(
+        rrb.Horizontal(inputs, per_method, rrb.Vertical(*details, name="fits and timing"), column_shares=[1, 2, 1.3]),
+        rrb.TimePanel(timeline=ent.FRAME_TIMELINE),
+        collapse_panels=False,
+    )
+
+
+def _method_views(method: str) -> rrb.Container:
+    return rrb.Horizontal(
+        rrb.Spatial2DView(name=f"{method}: certainty", origin=ent.certainty(method)),
+        rrb.Spatial2DView(
+            name=f"{method}: free over disparity", origin="/", contents=[ent.DISPARITY, ent.free(method)]
+        ),
+        name=method,
+    )
+
+
+def _fit_views(method: str) -> list[rrb.Container | rrb.View]:
+    if method == "fuzzy":
+        tabs = [rrb.TensorView(name=f"fuzzy fit {field}", origin=ent.fits("fuzzy", field)) for field in ent.FUZZY_FITS]
+        return [rrb.Tabs(*tabs, active_tab=1, name="fuzzy fits per block")]
+    if method == "linear":
+        bars = [
+            rrb.BarChartView(name=f"linear {field} per column group", origin=ent.fits("linear", field))
+            for field in ent.LINEAR_FITS
+        ]
+        return [rrb.Tabs(*bars, name="linear fits")]
+    if method == "vdisparity":
+        contents = [ent.VDISPARITY_IMAGE, ent.VDISPARITY_LINES, ent.VDISPARITY_GROUND_PROFILE]
+        origin = ent.method_root("vdisparity")
+        return [rrb.Spatial2DView(name="v-disparity (row x disparity bin)", origin=origin, contents=contents)]
+    if method == "ransac":
+        series = [
+            rrb.TimeSeriesView(name=f"ransac plane {field}", origin=ent.ransac_plane(field))
+            for field in ent.RANSAC_PLANE_FIELDS
+        ]
+        departure = rrb.Spatial2DView(
+            name="ransac: departure from the plane", origin="/", contents=[ent.DISPARITY, ent.RANSAC_DEPARTURE]
+        )
+        return [rrb.Tabs(departure, *series, name="ransac plane")]
+    if method == "curb":
+        return [rrb.Spatial2DView(name="curb: edges over disparity", origin="/", contents=[ent.DISPARITY, ent.CURB_EDGES])]
+    return []
+
+
+# --------------------------------------------------------------------------
+# Stages
+# --------------------------------------------------------------------------
+
+
+class DetectLog:
+    """The logging of ``workbench detect``: static rig and legends once, then each frame's stages.
+
+    Parameters
+    ----------
+    rec : rerun.RecordingStream
+        From :func:`open_recording`.
+    methods : sequence of str
+        The detectors that will be logged (for the blueprint and legends).
+    calibration : StereoCalibration
+        The rig; its rectified cameras are logged as Pinholes.
+    num_disparities : int
+        The matcher's disparity range, px: the colour range of the disparity.
+    """
+
+    def __init__(
+        self, rec: rr.RecordingStream, *, methods: Iterable[str], calibration: StereoCalibration, num_disparities: int
+    ) -> None:
+        self.rec = rec
+        self.methods = tuple(methods)
+        self._disparity_range = (0.0, float(num_disparities * DISPARITY_SCALE))
+        self._grid: tuple[bytes, bytes] | None = None
+        rec.send_blueprint(detect_blueprint(self.methods))
+        self._log_static(calibration)
+
+    def _log_static(self, calibration: StereoCalibration) -> None:
+        rec = self.rec
+        rows, cols = calibration.image_shape
+        left = rr.Pinhole(image_from_camera=calibration.P1[:, :3], resolution=[cols, rows])
+        rec.log(ent.LEFT_CAMERA, left, static=True)
+        # The rectified right camera sits at -P2[0, 3] / fx along the left one's x axis.
+        baseline = -float(calibration.P2[0, 3]) / float(calibration.P2[0, 0])
+        rec.log(
+            ent.RIGHT_CAMERA,
+            rr.Pinhole(image_from_camera=calibration.P2[:, :3], resolution=[cols, rows]),
+            rr.Transform3D(translation=[baseline, 0.0, 0.0]),
+            static=True,
+        )
+        rec.log(ent.DENOISE_KEPT, _KEPT_CONTEXT, static=True)
+        for method in self.methods:
+            rec.log(ent.free(method), _FREE_CONTEXT, static=True)
+        if "vdisparity" in self.methods:
+            rec.log(ent.method_root("vdisparity"), _LINE_CONTEXT, static=True)
+        if "ransac" in self.methods:
+            rec.log(ent.RANSAC_DEPARTURE, _DEPARTURE_CONTEXT, static=True)
+            for field in ent.RANSAC_PLANE_FIELDS:
+                rec.log(ent.ransac_plane(field), rr.SeriesLines(names=[field]), static=True)
+        if "curb" in self.methods:
+            rec.log(ent.CURB_EDGES, _EDGE_CONTEXT, static=True)
+        for stage in (*ent.STAGES, *self.methods):
+            rec.log(ent.timing(stage), rr.SeriesLines(names=[stage]), static=True)
+
+    # -- per frame ---------------------------------------------------------------
+
+    def set_frame(self, index: int, *, capture_time_ns: int) -> None:
+        """Put what follows on frame `index` at `capture_time_ns` (see :func:`set_frame`)."""
+        set_frame(self.rec, index, capture_time_ns=capture_time_ns)
+
+    def log_stereo(self, left: np.ndarray, right: np.ndarray) -> None:
+        """The rectified pair, uint8 (H, W) grey or (H, W, 3) BGR, as JPEG."""
+        self.rec.log(ent.LEFT_IMAGE, _jpeg(left))
+        self.rec.log(ent.RIGHT_IMAGE, _jpeg(right))
+
+    def log_disparity(self, disparity: np.ndarray) -> None:
+        """(H, W) float32 disparity, px, NaN = invalid: uint16 in 1/16 px, 0 = invalid."""
+        scaled = np.multiply(disparity, np.float32(DISPARITY_SCALE), dtype=np.float32)
+        cv2.patchNaNs(scaled, 0.0)
+        np.clip(np.rint(scaled, out=scaled), 0, np.iinfo(np.uint16).max, out=scaled)
+        fixed = scaled.astype(np.uint16)
+        self.rec.log(
+            ent.DISPARITY,
+            rr.DepthImage(
+                fixed, meter=float(DISPARITY_SCALE), colormap=rr.components.Colormap.Turbo,
+                depth_range=self._disparity_range,
+            ),
+        )
+
+    def log_denoise(self, kept: np.ndarray) -> None:
+        """(H, W) bool mask of the pixels the denoising keeps."""
+        self.rec.log(ent.DENOISE_KEPT, rr.SegmentationImage(kept.view(np.uint8)))
+
+    def log_detection(self, result: DetectionResult, *, params: object = None) -> None:
+        """Certainty and free mask of any detector, and the fits of the built-in ones.
+
+        Parameters
+        ----------
+        result : DetectionResult
+            What the detector returned.
+        params : optional
+            The settings it ran with (None = its defaults); the v-disparity
+            lines are placed with its ``bins_per_px``.
+        """
+        method = result.method
+        certainty = cv2.convertScaleAbs(result.certainty, alpha=CERTAINTY_SCALE)  # rounded, saturated uint8
+        self.rec.log(
+            ent.certainty(method),
+            rr.DepthImage(
+                certainty, meter=float(CERTAINTY_SCALE), colormap=rr.components.Colormap.Viridis,
+                depth_range=(0.0, float(CERTAINTY_SCALE)),
+            ),
+        )
+        classes = np.where(result.roi, result.free.view(np.uint8), np.uint8(FreeClass.OUTSIDE_ROI))
+        self.rec.log(ent.free(method), rr.SegmentationImage(classes))
+        if isinstance(result, FuzzyResult):
+            self._log_fuzzy(result)
+        elif isinstance(result, LinearResult):
+            self._log_linear(result)
+        elif isinstance(result, VDisparityResult):
+            settings = params if isinstance(params, VDisparityParams) else VDisparityParams()
+            self._log_vdisparity(result, settings.bins_per_px)
+        elif isinstance(result, RansacResult):
+            settings = params if isinstance(params, RansacParams) else RansacParams()
+            self._log_ransac(result, settings.threshold_px)
+        elif isinstance(result, CurbResult):
+            self.rec.log(ent.CURB_EDGES, rr.SegmentationImage(result.edges.view(np.uint8)))
+
+    def log_timings(self, timings_ms: Mapping[str, float]) -> None:
+        """Milliseconds per stage of the current frame."""
+        for stage, ms in timings_ms.items():
+            self.rec.log(ent.timing(stage), rr.Scalars(float(ms)))
+
+    # -- the detectors' intermediate products ---------------------------------------
+
+    def _log_fuzzy(self, result: FuzzyResult) -> None:
+        fits = result.fits
+        for field in ent.FUZZY_FITS:
+            self.rec.log(
+                ent.fits("fuzzy", field),
+                rr.Tensor(
+                    getattr(fits, field), dim_names=("block_row", "block_col"), value_range=_FUZZY_FIT_RANGES[field]
+                ),
+            )
+        grid = (np.asarray(fits.row_edges).tobytes(), np.asarray(fits.col_edges).tobytes())
+        if grid != self._grid:  # fixed by the image size and settings: static, logged once
+            self.rec.log(ent.FUZZY_GRID, _grid_strips(fits.row_edges, fits.col_edges), static=True)
+            self._grid = grid
+
+    def _log_linear(self, result: LinearResult) -> None:
+        edges = np.asarray(result.fits.col_edges, dtype=np.float64)
+        centres, widths = (edges[:-1] + edges[1:]) / 2, np.diff(edges)
+        for field in ent.LINEAR_FITS:
+            values = np.asarray(getattr(result.fits, field), dtype=np.float32)
+            self.rec.log(ent.fits("linear", field), rr.BarChart(values, abscissa=centres, widths=widths))
+
+    def _log_ransac(self, result: RansacResult, threshold_px: float) -> None:
+        """The plane's coefficients (NaN, a gap in the plot, without a plane) and the departure classes."""
+        for field, value in zip(ent.RANSAC_PLANE_FIELDS, result.plane):
+            self.rec.log(ent.ransac_plane(field), rr.Scalars(float(value)))
+        self.rec.log(ent.RANSAC_DEPARTURE, rr.SegmentationImage(departure_classes(result.departure, threshold_px)))
+
+    def _log_vdisparity(self, result: VDisparityResult, bins_per_px: int) -> None:
+        self.rec.log(ent.VDISPARITY_IMAGE, rr.Image(_log_counts(result.vdisparity)))
+        # (row0, col0, row1, col1) -> strips of (x, y) points, at the centres of the cells.
+        strips = np.asarray(result.lines, dtype=np.float32).reshape(-1, 2, 2)[:, :, ::-1] + np.float32(0.5)
+        class_ids = np.array([_LINE_CLASSES[kind] for kind in result.line_kinds], dtype=np.uint16)
+        self.rec.log(ent.VDISPARITY_LINES, rr.LineStrips2D(strips, class_ids=class_ids))
+        pieces = _profile_pieces(result.ground_profile, bins_per_px)
+        self.rec.log(
+            ent.VDISPARITY_GROUND_PROFILE,
+            rr.LineStrips2D(pieces, class_ids=np.full(len(pieces), LineClass.GROUND_PROFILE, dtype=np.uint16)),
+        )
+
+
+# --------------------------------------------------------------------------
+# Helpers
+# --------------------------------------------------------------------------
+
+
+def departure_classes(departure: np.ndarray, threshold_px: float) -> np.ndarray:
+    """(H, W) uint8 :class:`DepartureClass` ids of a departure map (px, NaN = invalid) at `threshold_px`."""
+    classes = np.full(departure.shape, DepartureClass.ON_PLANE, dtype=np.uint8)
+    with np.errstate(invalid="ignore"):
+        classes[departure > threshold_px] = DepartureClass.ABOVE
+        classes[departure < -threshold_px] = DepartureClass.BELOW
+    classes[np.isnan(departure)] = DepartureClass.INVALID
+    return classes
+
+
+def _jpeg(image: np.ndarray) -> rr.EncodedImage:
+    done, buffer = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not done:
+        raise ValueError(f"OpenCV could not JPEG-encode a {image.dtype} image of shape {image.shape}")
+    return rr.EncodedImage(contents=buffer.tobytes(), media_type="image/jpeg")
+
+
+def _grid_strips(row_edges: np.ndarray, col_edges: np.ndarray) -> rr.LineStrips2D:
+    """The block boundaries as lines in Rerun's image coordinates (x = column, y = row, at pixel edges)."""
+    rows = np.asarray(row_edges, dtype=np.float32)
+    cols = np.asarray(col_edges, dtype=np.float32)
+    # one two-point strip per boundary: (x0, y0) -> (x1, y1)
+    horizontal = np.stack([np.full_like(rows, cols[0]), rows, np.full_like(rows, cols[-1]), rows], axis=1)
+    vertical = np.stack([cols, np.full_like(cols, rows[0]), cols, np.full_like(cols, rows[-1])], axis=1)
+    strips = np.concatenate([horizontal, vertical]).reshape(-1, 2, 2)
+    return rr.LineStrips2D(strips, colors=(255, 210, 0, 160), radii=rr.Radius.ui_points(1.0))
+
+
+def _log_counts(counts: np.ndarray) -> np.ndarray:
+    """v-disparity counts as uint8, log-scaled to the frame's largest count (255)."""
+    top = float(counts.max(initial=0.0))
+    if top <= 0:
+        return np.zeros(counts.shape, np.uint8)
+    return np.rint(np.log1p(counts) * np.float32(255.0 / np.log1p(top))).astype(np.uint8)
+
+
+def _profile_pieces(profile: np.ndarray, bins_per_px: float) -> list[np.ndarray]:
+    """The ground profile as polylines (x = bin column, y = row, at cell centres), split where it is NaN."""
+    rows = np.flatnonzero(np.isfinite(profile))
+    points = np.stack([profile[rows] * np.float32(bins_per_px) + 0.5, rows + 0.5], axis=1).astype(np.float32)
+    pieces = np.split(points, np.flatnonzero(np.diff(rows) > 1) + 1)
+    return [piece for piece in pieces if len(piece) > 1]  # a strip needs two points
+
+
+# --------------------------------------------------------------------------
+# ``workbench compare`` reports
+# --------------------------------------------------------------------------
+
+
+class ErrorClass(enum.IntEnum):
+    """Class ids of ``/compare/methods/<name>/errors`` (positive = free)."""
+
+    IGNORE = 0  # labelled 255: scored by no measure
+    TP = 1  # detected free, labelled free
+    FP = 2  # detected free, labelled not free
+    FN = 3  # not detected free, labelled free
+    TN = 4  # not detected free, labelled not free
+
+
+_ERROR_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=ErrorClass.IGNORE, label="ignore", color=(0, 0, 0, 0)),
+        rr.AnnotationInfo(id=ErrorClass.TP, label="TP", color=(40, 200, 90, 170)),
+        rr.AnnotationInfo(id=ErrorClass.FP, label="FP", color=(230, 60, 50, 200)),
+        rr.AnnotationInfo(id=ErrorClass.FN, label="FN", color=(255, 170, 0, 200)),
+        rr.AnnotationInfo(id=ErrorClass.TN, label="TN", color=(70, 70, 160, 120)),
+    ]
+)
+_TRUTH_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=0, label="not free", color=(230, 60, 50, 150)),
+        rr.AnnotationInfo(id=1, label="free", color=(40, 200, 90, 150)),
+        rr.AnnotationInfo(id=255, label="ignore", color=(0, 0, 0, 0)),
+    ]
+)
+
+
+def error_classes(free: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 :class:`ErrorClass` ids of a decision against labels.
+
+    Parameters
+    ----------
+    free : (H, W) bool ndarray
+        The detector's decision (True = free).
+    labels : (H, W) uint8 ndarray
+        0 = not free, 1 = free, 255 = ignore.
+    """
+    # TP 1, FN 3 for free labels; FP 2, TN 4 for not free: 1 + 2 * (not detected) + (label is not free)
+    classes = (1 + 2 * (~free).view(np.uint8) + (labels == 0).view(np.uint8)).astype(np.uint8)
+    classes[labels == 255] = ErrorClass.IGNORE
+    return classes
+
+
+def compare_blueprint(methods: Iterable[str], metrics: Iterable[str]) -> rrb.Blueprint:
+    """The default layout of a ``workbench compare`` report.
+
+    Left: the left image and the ground truth over it. Middle: one row per
+    method, its free mask and its error map, each over the left image.
+    Right: tabs of the per-frame metric series, of the summary bar charts,
+    and the markdown report.
+    """
+    methods, metrics = tuple(methods), tuple(metrics)
+    inputs = rrb.Vertical(
+        rrb.Spatial2DView(name="left", origin=ent.COMPARE_LEFT_IMAGE),
+        rrb.Spatial2DView(
+            name="ground truth", origin="/", contents=[ent.COMPARE_LEFT_IMAGE, ent.COMPARE_GROUND_TRUTH]
+        ),
+        rrb.TextDocumentView(name="frame", origin=ent.COMPARE_FRAME_INFO),
+        row_shares=[2, 2, 1],
+        name="frame",
+    )
+    rows = [
+        rrb.Horizontal(
+            rrb.Spatial2DView(name=f"{m}: free", origin="/", contents=[ent.COMPARE_LEFT_IMAGE, ent.compare_free(m)]),
+            rrb.Spatial2DView(
+                name=f"{m}: TP/FP/FN/TN", origin="/", contents=[ent.COMPARE_LEFT_IMAGE, ent.compare_errors(m)]
+            ),
+            name=m,
+        )
+        for m in methods
+    ]
+    series = rrb.Tabs(*(rrb.TimeSeriesView(name=k, origin=f"{ent.METRICS}/{k}") for k in metrics), name="per frame")
+    bars = rrb.Tabs(*(rrb.BarChartView(name=f"mean {k}", origin=ent.compare_summary(k)) for k in metrics), name="means")
+    right = rrb.Vertical(series, bars, rrb.TextDocumentView(name="report", origin=ent.COMPARE_REPORT), name="results")
+    return rrb.Blueprint(
+        rrb.Horizontal(inputs, rrb.Vertical(*rows, name="methods"), right, column_shares=[1, 2, 1.5]),
+        rrb.TimePanel(timeline=ent.FRAME_TIMELINE),
+        collapse_panels=False,
+    )
+
+
+class CompareLog:
+    """The logging of ``workbench compare``: legends once, each scored frame, then the summary.
+
+    Parameters
+    ----------
+    rec : rerun.RecordingStream
+        From :func:`recording_file`.
+    methods : sequence of str
+        Method labels as compared (``fuzzy``, ``fuzzy:denoise``...).
+    metrics : sequence of str
+        The per-frame measures logged as series and bar charts.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, *, methods: Iterable[str], metrics: Iterable[str]) -> None:
+        self.rec = rec
+        self.methods = tuple(methods)
+        self.metrics = tuple(metrics)
+        rec.send_blueprint(compare_blueprint(self.methods, self.metrics))
+        rec.log(ent.COMPARE_GROUND_TRUTH, _TRUTH_CONTEXT, static=True)
+        for method in self.methods:
+            rec.log(ent.compare_free(method), _FREE_CONTEXT, static=True)
+            rec.log(ent.compare_errors(method), _ERROR_CONTEXT, static=True)
+            for key in self.metrics:
+                rec.log(ent.metric_series(key, method), rr.SeriesLines(names=[method]), static=True)
+
+    def log_frame(
+        self,
+        position: int,
+        *,
+        session: str,
+        frame: int,
+        left_jpeg: bytes,
+        labels: np.ndarray,
+        free_classes: Mapping[str, np.ndarray],
+        values: Mapping[str, Mapping[str, float]],
+    ) -> None:
+        """One scored frame.
+
+        Parameters
+        ----------
+        position : int
+            Running index over all compared frames (the ``frame`` timeline).
+        session : str
+            The session's stem; `frame` is the index in it (``session_frame``).
+        left_jpeg : bytes
+            The rectified left image, JPEG.
+        labels : (H, W) uint8 ndarray
+            Ground truth, 0 / 1 / 255.
+        free_classes : mapping of method to (H, W) uint8 ndarray
+            :class:`FreeClass` ids of each method's decision.
+        values : mapping of method to mapping of metric to float
+            The frame's measures; NaN ones are not logged (a gap in the series).
+        """
+        rec = self.rec
+        check_recording(rec)  # a full disk ends the comparison now, not after it
+        rec.set_time(ent.FRAME_TIMELINE, sequence=int(position))
+        rec.set_time(ent.SESSION_FRAME_TIMELINE, sequence=int(frame))
+        rec.log(ent.COMPARE_FRAME_INFO, rr.TextDocument(f"session **{session}**, frame {frame}", media_type="text/markdown"))
+        rec.log(ent.COMPARE_LEFT_IMAGE, rr.EncodedImage(contents=left_jpeg, media_type="image/jpeg"))
+        rec.log(ent.COMPARE_GROUND_TRUTH, rr.SegmentationImage(labels))
+        for method in self.methods:
+            classes = free_classes[method]
+            rec.log(ent.compare_free(method), rr.SegmentationImage(classes))
+            rec.log(ent.compare_errors(method), rr.SegmentationImage(error_classes(classes == FreeClass.FREE, labels)))
+            for key in self.metrics:
+                value = float(values[method][key])
+                if np.isfinite(value):
+                    rec.log(ent.metric_series(key, method), rr.Scalars(value))
+
+    def log_summary(self, means: Mapping[str, Mapping[str, float]], *, report_markdown: str) -> None:
+        """Static bar charts (one bar per method, in order; NaN as 0) and the markdown report."""
+        for key in self.metrics:
+            bars = np.array([means[m][key] for m in self.methods], dtype=np.float64)
+            self.rec.log(ent.compare_summary(key), rr.BarChart(np.nan_to_num(bars, nan=0.0)), static=True)
+        self.rec.log(ent.COMPARE_REPORT, rr.TextDocument(report_markdown, media_type="text/markdown"), static=True)
+
+
+def jpeg_bytes(image: np.ndarray) -> bytes:
+    """uint8 (H, W) grey or (H, W, 3) BGR image as JPEG bytes (quality :data:`JPEG_QUALITY`)."""
+    done, buffer = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not done:
+        raise ValueError(f"OpenCV could not JPEG-encode a {image.dtype} image of shape {image.shape}")
+    return buffer.tobytes()
+
+
+# --------------------------------------------------------------------------
+# ``workbench annotate`` review recordings
+# --------------------------------------------------------------------------
+
+_SEED_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=SeedLabel.NOT_FREE, label="sure not free", color=(230, 60, 50, 170)),
+        rr.AnnotationInfo(id=SeedLabel.FREE, label="sure free", color=(40, 200, 90, 170)),
+        rr.AnnotationInfo(id=SeedLabel.PROBABLY_NOT_FREE, label="probably not free", color=(230, 60, 50, 60)),
+        rr.AnnotationInfo(id=SeedLabel.PROBABLY_FREE, label="probably free", color=(40, 200, 90, 60)),
+    ]
+)
+_STROKE_CONTEXT = rr.AnnotationContext(
+    [
+        rr.AnnotationInfo(id=0, label="not free", color=(255, 40, 40, 255)),
+        rr.AnnotationInfo(id=1, label="free", color=(40, 255, 120, 255)),
+    ]
+)
+
+
+def annotate_blueprint() -> rrb.Blueprint:
+    """The default layout of a ``workbench annotate`` review: seeds, proposal, strokes and mask over the image."""
+    over = lambda *paths: [ent.ANNOTATE_IMAGE, *paths]  # noqa: E731 - one-line helper
+    grid = rrb.Grid(
+        rrb.Spatial2DView(name="image", origin=ent.ANNOTATE_IMAGE, contents=over()),
+        rrb.Spatial2DView(name="seeds", origin=ent.ANNOTATE_IMAGE, contents=over(ent.ANNOTATE_SEEDS)),
+        rrb.Spatial2DView(name="proposal (no strokes)", origin=ent.ANNOTATE_IMAGE, contents=over(ent.ANNOTATE_PROPOSAL)),
+        rrb.Spatial2DView(
+            name="strokes and mask", origin=ent.ANNOTATE_IMAGE,
+            contents=over(ent.ANNOTATE_MASK, ent.ANNOTATE_STROKES, ent.ANNOTATE_CLICKS),
+        ),
+        grid_columns=2,
+    )
+    return rrb.Blueprint(
+        rrb.Vertical(grid, rrb.TextDocumentView(name="frame", origin=ent.ANNOTATE_FRAME_INFO), row_shares=[6, 1]),
+        rrb.TimePanel(timeline=ent.FRAME_TIMELINE),
+        collapse_panels=False,
+    )
+
+
+class AnnotateLog:
+    """The logging of ``workbench annotate --report``: per frame the image, seeds, proposal, strokes and mask."""
+
+    def __init__(self, rec: rr.RecordingStream) -> None:
+        self.rec = rec
+        rec.send_blueprint(annotate_blueprint())
+        rec.log(ent.ANNOTATE_SEEDS, _SEED_CONTEXT, static=True)
+        rec.log(ent.ANNOTATE_PROPOSAL, _TRUTH_CONTEXT, static=True)
+        rec.log(ent.ANNOTATE_MASK, _TRUTH_CONTEXT, static=True)
+        rec.log(ent.ANNOTATE_STROKES, _STROKE_CONTEXT, static=True)
+        rec.log(ent.ANNOTATE_CLICKS, _STROKE_CONTEXT, static=True)
+
+    def log_frame(self, frame, left: np.ndarray, unstroked: Proposal, final: Proposal, strokes, *, status: str) -> None:
+        """A recomputed frame: `unstroked` is the proposal without strokes, `final` the stored one."""
+        rec = self.rec
+        set_frame(rec, frame.index, capture_time_ns=frame.left_time_ns)
+        rec.log(ent.ANNOTATE_IMAGE, _jpeg(left))
+        rec.log(ent.ANNOTATE_SEEDS, rr.SegmentationImage(final.seeds))
+        rec.log(ent.ANNOTATE_PROPOSAL, rr.SegmentationImage(unstroked.mask))
+        rec.log(ent.ANNOTATE_MASK, rr.SegmentationImage(final.mask))
+        self._log_strokes(strokes)
+        self._log_info(frame.index, status, len(strokes))
+
+    def log_kept(self, frame, maps: RectificationMaps, mask: np.ndarray, *, status: str) -> None:
+        """A frame kept as stored: its image and mask only."""
+        rec = self.rec
+        set_frame(rec, frame.index, capture_time_ns=frame.left_time_ns)
+        left, _ = rectify(maps, frame.left, frame.right)
+        rec.log(ent.ANNOTATE_IMAGE, _jpeg(left))
+        rec.log(ent.ANNOTATE_MASK, rr.SegmentationImage(mask))
+        for path in (ent.ANNOTATE_SEEDS, ent.ANNOTATE_PROPOSAL, ent.ANNOTATE_STROKES, ent.ANNOTATE_CLICKS):
+            rec.log(path, rr.Clear(recursive=False))
+        self._log_info(frame.index, status, None)
+
+    def _log_strokes(self, strokes) -> None:
+        lines = [s for s in strokes if len(s.points_xy) > 1]
+        clicks = [s for s in strokes if len(s.points_xy) == 1]
+        label = {"free": 1, "not_free": 0}
+        if lines:
+            self.rec.log(ent.ANNOTATE_STROKES, rr.LineStrips2D(
+                [np.array(s.points_xy, np.float32) for s in lines], radii=[s.radius_px for s in lines],
+                class_ids=[label[s.label] for s in lines]))
+        else:
+            self.rec.log(ent.ANNOTATE_STROKES, rr.Clear(recursive=False))
+        if clicks:
+            self.rec.log(ent.ANNOTATE_CLICKS, rr.Points2D(
+                np.array([s.points_xy[0] for s in clicks], np.float32), radii=[s.radius_px for s in clicks],
+                class_ids=[label[s.label] for s in clicks]))
+        else:
+            self.rec.log(ent.ANNOTATE_CLICKS, rr.Clear(recursive=False))
+
+    def _log_info(self, index: int, status: str, n_strokes: int | None) -> None:
+        text = f"frame **{index}**: {status}" + ("" if n_strokes is None else f", {n_strokes} stroke(s)")
+        self.rec.log(ent.ANNOTATE_FRAME_INFO, rr.TextDocument(text, media_type="text/markdown"))
