@@ -47,7 +47,9 @@ from freepath.proposal import ProposalParams, Refiner, clicks_to_target, propose
 from freepath.stereo import StereoParams, plain_sgbm_disparity, rectification_maps  # noqa: E402
 from workbench import cli  # noqa: E402
 from workbench.store.annotations import AnnotationStore  # noqa: E402
-from workbench.commands.detect import Pipeline, calibration_rig_params, grey_image, session_calibration  # noqa: E402
+from workbench.pipeline import Pipeline, grey_image
+from workbench.store.session import session_calibration
+from freepath.rig import calibration_rig_params  # noqa: E402
 from workbench.store.session import SessionReader  # noqa: E402
 
 METHODS = ("fuzzy", "linear", "vdisparity")

@@ -39,7 +39,8 @@ from freepath import metrics  # noqa: E402
 from freepath.stereo import StereoParams, rectification_maps  # noqa: E402
 from workbench import cli  # noqa: E402
 from workbench.store.annotations import AnnotationStore  # noqa: E402
-from workbench.commands.detect import Pipeline, calibration_rig_params  # noqa: E402
+from workbench.pipeline import Pipeline
+from freepath.rig import calibration_rig_params  # noqa: E402
 from workbench.store.session import SessionReader  # noqa: E402
 
 HEIGHT = ("--camera-height-m", "1.65")

@@ -33,7 +33,9 @@ import freepath  # noqa: E402
 from freepath import metrics, synthetic  # noqa: E402
 from freepath.stereo import StereoParams  # noqa: E402
 from freepath.temporal import TemporalParams  # noqa: E402
-from workbench.commands.detect import Tracker, rig_params, run_detector  # noqa: E402
+from freepath.tracking import Tracker
+from freepath.rig import rig_params
+from workbench.pipeline import run_detector  # noqa: E402
 
 SHAPE = (240, 320)
 NUM_DISPARITIES = 64

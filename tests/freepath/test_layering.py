@@ -12,7 +12,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[2] / "freepath"
 FORBIDDEN_IMPORTS = {"rerun", "typer", "mcap", "mcap_protobuf", "foxglove_schemas_protobuf", "workbench", "rich", "click"}
 FORBIDDEN_CALLS = {"open", "imread", "imwrite", "VideoCapture", "VideoWriter", "save", "savez", "load", "loadtxt", "fromfile", "tofile", "FileStorage"}
-SOURCES = sorted(PACKAGE.glob("*.py"))
+SOURCES = sorted(PACKAGE.rglob("*.py"))  # the detectors sub-package included
 
 
 def _imports(tree: ast.AST) -> set[str]:
@@ -38,13 +38,13 @@ def test_the_package_has_sources():
     assert len(SOURCES) >= 8
 
 
-@pytest.mark.parametrize("path", SOURCES, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", SOURCES, ids=lambda p: str(p.relative_to(PACKAGE)))
 def test_no_forbidden_import(path):
     found = _imports(ast.parse(path.read_text())) & FORBIDDEN_IMPORTS
     assert not found, f"{path.name} imports {sorted(found)}"
 
 
-@pytest.mark.parametrize("path", SOURCES, ids=lambda p: p.name)
+@pytest.mark.parametrize("path", SOURCES, ids=lambda p: str(p.relative_to(PACKAGE)))
 def test_no_file_io_call(path):
     found = _calls(ast.parse(path.read_text())) & FORBIDDEN_CALLS
     assert not found, f"{path.name} calls {sorted(found)}"

@@ -22,7 +22,7 @@ from workbench import cli
 from workbench.viz import entities as ent
 from workbench.store.annotations import AnnotationStore, FrameStatus
 from workbench.commands.compare import CSV_FIELDS, _Task, _chunks
-from workbench.commands.detect import calibration_rig_params
+from freepath.rig import calibration_rig_params
 from workbench.viz.rerun_log import ErrorClass
 from workbench.store.session import SessionInfo, SessionReader, SessionWriter
 

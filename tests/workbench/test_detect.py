@@ -25,12 +25,16 @@ from freepath.stereo import StereoCalibration, rectification_maps
 from freepath.detectors.vdisparity import VDisparityParams
 from tests.conftest import data_path
 from workbench import cli
+from freepath import tracking as tracking_module
 from workbench.commands import detect as detect_module
 from workbench.viz import entities as ent
 from workbench.store.calibration_file import write_calibration
 from workbench.errors import UsageError
 from workbench.viz.rerun_log import CERTAINTY_SCALE, DISPARITY_SCALE, FreeClass, KeptClass, LineClass
 from workbench.store.session import SessionInfo, SessionReader, SessionWriter
+from freepath.rig import calibration_rig_params, rig_params
+from freepath.tracking import Tracker
+from workbench.pipeline import Pipeline
 
 SHAPE = (240, 320)
 N_FRAMES = 6
@@ -222,8 +226,8 @@ def _expected_products(session: Path, index: int, *, denoise: bool):
     """The pipeline run directly on one frame, as the command runs it."""
     reader = SessionReader(session)
     calibration = reader.calibration
-    params = detect_module.calibration_rig_params(calibration, height_m=1.5, num_disparities=128)
-    pipeline = detect_module.Pipeline(
+    params = calibration_rig_params(calibration, height_m=1.5, num_disparities=128)
+    pipeline = Pipeline(
         maps=rectification_maps(calibration), stereo=freepath.StereoParams(num_disparities=128),
         methods=METHODS, params=params, apply_denoise=denoise,
     )
@@ -332,7 +336,7 @@ def test_overwrite_replaces_an_existing_recording(session, tmp_path):
 
 
 def test_rig_params_scale_the_papers_units_and_split_the_v_disparity_for_the_rig():
-    params = detect_module.rig_params(focal_px=525.0, baseline_m=0.12, height_m=1.5, num_disparities=64)
+    params = rig_params(focal_px=525.0, baseline_m=0.12, height_m=1.5, num_disparities=64)
     assert params.units.max_disparity_px == 64.0 and params.denoise.units == params.units
     assert isinstance(params.for_method("fuzzy"), FuzzyParams) and params.fuzzy.units == params.units
     assert isinstance(params.for_method("linear"), LinearParams) and params.linear.units == params.units
@@ -520,8 +524,8 @@ def seed_recorded(session, tmp_path_factory):
 def _seed_products(session: Path, *, tracker):
     """Every frame through the pipeline with ransac and curb, one tracker (or None) across them."""
     reader = SessionReader(session)
-    params = detect_module.calibration_rig_params(reader.calibration, height_m=1.5, num_disparities=128)
-    pipeline = detect_module.Pipeline(
+    params = calibration_rig_params(reader.calibration, height_m=1.5, num_disparities=128)
+    pipeline = Pipeline(
         maps=rectification_maps(reader.calibration), stereo=freepath.StereoParams(num_disparities=128),
         methods=("ransac", "curb"), params=params, apply_denoise=False,
     )
@@ -556,7 +560,7 @@ def test_the_logged_plane_departure_and_edges_are_the_detectors(seed_recorded, s
     from workbench.viz.rerun_log import DepartureClass, departure_classes
 
     contents = seed_recorded["tracked"]
-    products, params = _seed_products(session, tracker=detect_module.Tracker())
+    products, params = _seed_products(session, tracker=Tracker())
     for index in (0, N_FRAMES - 1):
         ransac, curb = products[index].results
         assert _logged_plane(contents, index) == pytest.approx(tuple(ransac.plane), rel=1e-6)
@@ -590,13 +594,13 @@ def test_tracking_passes_each_frame_s_plane_state_to_the_next(seed_recorded, ses
 
 def test_the_tracker_drops_its_state_when_frames_are_not_consecutive(session):
     reader = SessionReader(session)
-    params = detect_module.calibration_rig_params(reader.calibration, height_m=1.5, num_disparities=128)
-    pipeline = detect_module.Pipeline(
+    params = calibration_rig_params(reader.calibration, height_m=1.5, num_disparities=128)
+    pipeline = Pipeline(
         maps=rectification_maps(reader.calibration), stereo=freepath.StereoParams(num_disparities=128),
         methods=("ransac",), params=params, apply_denoise=False,
     )
     frames = {frame.index: frame for frame in reader.frames()}
-    tracker = detect_module.Tracker()
+    tracker = Tracker()
     pipeline.process(frames[0], tracker=tracker)
     after_first = tracker.plane_state()
     assert after_first is not None
@@ -605,7 +609,7 @@ def test_the_tracker_drops_its_state_when_frames_are_not_consecutive(session):
     skipped = pipeline.process(frames[3], tracker=tracker)  # frame 2 skipped: a new track
     fresh = pipeline.process(frames[3], tracker=None)
     assert tuple(skipped.results[0].plane) == tuple(fresh.results[0].plane)
-    untracked = detect_module.Tracker(tracking=False)
+    untracked = Tracker(tracking=False)
     pipeline.process(frames[0], tracker=untracked)
     assert untracked.plane_state() is None
 
@@ -615,7 +619,7 @@ def test_temporal_smoothing_filters_the_logged_certainty(session, tmp_path):
     result = run(session, "-o", out, "--methods", "fuzzy,ransac", "--temporal", "0.5", "--frames", "0:3")
     assert result.exit_code == 0, result.output
     contents = read_rrd(out)
-    products, _ = _seed_products(session, tracker=detect_module.Tracker())  # raw certainties, ransac tracked
+    products, _ = _seed_products(session, tracker=Tracker())  # raw certainties, ransac tracked
     raw = [p.results[0].certainty for p in products[:3]]
     smoothed = raw[0]
     for index in range(3):
@@ -642,8 +646,8 @@ def test_temporal_smoothing_restarts_when_the_plane_jumps(session, monkeypatch):
     moved = dataclasses.replace(dimmer, plane=Plane(real.plane.a, real.plane.b, real.plane.c + 3.0))
     for second, restarted in ((dimmer, False), (moved, True)):
         queue = [real, second]
-        monkeypatch.setattr(detect_module, "detect_ransac", lambda *args, **kwargs: queue.pop(0))
-        tracker = detect_module.Tracker(temporal=TemporalParams(alpha=0.5, reset_plane_px=2.0))
+        monkeypatch.setattr(tracking_module, "detect_ransac", lambda *args, **kwargs: queue.pop(0))
+        tracker = Tracker(temporal=TemporalParams(alpha=0.5, reset_plane_px=2.0))
         tracker.start_frame(0)
         tracker.detect("ransac", "ransac", products[0].disparity, params=params.ransac, image=None)
         tracker.start_frame(1)

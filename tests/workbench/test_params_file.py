@@ -12,7 +12,7 @@ from freepath.roi import RegionOfInterest
 from freepath.detectors.vdisparity import CertaintyShape
 from tests.workbench.test_compare import COMMON, write_session
 from workbench import cli
-from workbench.commands.detect import rig_params
+from freepath.rig import rig_params
 from workbench.store.params_file import ParamsFile, ParamsFileError, ParamsFileExistsError, load_params, read_params_file, tunable_fields, write_params_file
 
 RIG = rig_params(focal_px=525.0, baseline_m=0.12, height_m=1.5, num_disparities=64)

@@ -27,6 +27,7 @@ from typer.testing import CliRunner
 from workbench.store import annotations as store_module
 from workbench.store.annotations import AnnotationConflictError, AnnotationPathError, AnnotationStore, FrameStatus, ManifestError, MaskFileError, MaskKind, SessionMismatchError, StaleRecordError
 from workbench.cli import app
+from workbench.pipeline import Pipeline
 
 V1_STORE = Path(__file__).parent / "data" / "store_v1"
 ANNOTATE_PARAMS = {"proposal": {"refiner": "graph_cut"}}  # what marks a mask as annotate's own
@@ -527,16 +528,15 @@ def test_an_import_that_lands_while_annotate_runs_is_not_replaced(tmp_path, monk
     session, root, common = _annotated(tmp_path, runner)
     store = AnnotationStore.for_session(root, session)
     imported = _mask(5, (96, 128))
-    from workbench.commands import detect as detect_module
 
-    original = detect_module.Pipeline.process
+    original = Pipeline.process
 
     def process_and_import_meanwhile(self, frame, **kwargs):
         if frame.index == 2:  # another process imports frame 3's mask while this run is on frame 2
             store.write(3, imported, status="edited", capture_time_ns=0, params={"imported_from": {"format": "cvat"}})
         return original(self, frame, **kwargs)
 
-    monkeypatch.setattr(detect_module.Pipeline, "process", process_and_import_meanwhile)
+    monkeypatch.setattr(Pipeline, "process", process_and_import_meanwhile)
     strokes = tmp_path / "s.json"
     strokes.write_text(json.dumps([{"frame": 3, "label": "free", "points_xy": [[60, 80]], "radius_px": 2}]))
     result = runner.invoke(app, ["annotate", str(session), *common, "--frames", "0,1,2,3", "--strokes", str(strokes)])

@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from tests.workbench.test_compare import COMMON, HEIGHT_M, NUM_DISPARITIES, write_session
 from workbench import cli
-from workbench.commands.detect import METHOD_SETTINGS, calibration_rig_params
+from freepath.rig import METHOD_SETTINGS, calibration_rig_params
 from workbench.store.params_file import load_params, tunable_fields
 from workbench.store.session import SessionReader
 from workbench.commands.tune import SEARCH_SPACE, Objective, TooFewFramesError, Tunable, coordinate_descent, split_frames

@@ -42,20 +42,13 @@ def test_the_demos_commands_are_printed_on_one_line_each_and_parse_back(tmp_path
     monkeypatch.setenv("COLUMNS", "40")
     folder = tmp_path / ("a-rather-long-folder-name-for-the-demo-" * 2) / "demo output"
     ran: list[list[str]] = []
-    real_get_command = typer.main.get_command
+    real_main = typer.core.TyperGroup.main
 
-    def spying_get_command(typer_app):
-        command = real_get_command(typer_app)
-        main = command.main
+    def recording_main(self, *args, **kwargs):  # every run of the command line, the demo's own included
+        ran.append(list(kwargs.get("args") or args[0]))
+        return real_main(self, *args, **kwargs)
 
-        def recording_main(*args, **kwargs):
-            ran.append(list(kwargs["args"]))
-            return main(*args, **kwargs)
-
-        command.main = recording_main
-        return command
-
-    monkeypatch.setattr(typer.main, "get_command", spying_get_command)
+    monkeypatch.setattr(typer.core.TyperGroup, "main", recording_main)
     result = runner.invoke(app, ["demo", "-o", str(folder), "--frames", "1", "--size", "160x96", "--rounds", "0"])
     assert result.exit_code == 0, result.output
     commands = [args for args in ran if args[:1] != ["demo"]]  # the runner's own call to `demo` is not printed

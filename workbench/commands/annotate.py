@@ -40,7 +40,9 @@ from freepath.proposal import ProposalParams, Refiner, propose
 from freepath.stereo import Matcher, StereoParams, rectification_maps, rectify
 
 from workbench.store.annotations import PROTECTED_STATUSES, AnnotationConflictError, AnnotationStore, FrameRecord, FrameStatus, MaskKind, StaleRecordError, write_conflict
-from workbench.commands.detect import Pipeline, calibration_rig_params, session_calibration
+from workbench.pipeline import Pipeline
+from workbench.store.session import session_calibration
+from freepath.rig import calibration_rig_params
 from workbench.errors import UsageError, WorkbenchError
 from workbench.commands._options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, PARAMS_OPTION, check_camera_height, parse_methods
 from workbench.store.params_file import load_params

@@ -41,12 +41,23 @@ from freepath.errors import FreepathWarning
 from freepath.stereo import Matcher, StereoParams, rectification_maps
 from freepath.temporal import TemporalParams
 
-from workbench.commands import detect as detect_module
 from workbench.store import files as _files
 from workbench.store.files import check_output, write_atomic
-from workbench.store.annotations import INDEX_NAME, AnnotationStore, FrameStatus
-from workbench.commands.detect import EmptySessionError, Pipeline, Tracker, calibration_rig_params, run_detector
-from workbench.errors import UsageError, WorkbenchError
+from workbench.store.annotations import AnnotationStore, FrameStatus
+from workbench.pipeline import EmptySessionError, Pipeline, grey_image, run_detector
+from workbench.store.session import session_calibration
+from workbench.scoring import (
+    TRUTH_STATUSES,
+    GroundTruthShapeError,
+    MissingFrameError,
+    NoAnnotationsError,
+    frame_histograms,
+    no_ground_truth_message,
+    pooled_curve,
+)
+from freepath.tracking import Tracker
+from freepath.rig import RigParams, calibration_rig_params
+from workbench.errors import UsageError
 from workbench.commands._options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, PARAMS_OPTION, TEMPORAL_OPTION, TRACKING_OPTION, check_camera_height, temporal_params
 from workbench.store.params_file import ParamsFile, read_params_file
 from workbench.viz.rerun_log import CompareLog, FreeClass, check_recording_path, jpeg_bytes, recording_file
@@ -56,127 +67,8 @@ DEFAULT_METHODS = "fuzzy,linear,vdisparity"
 DENOISE_SUFFIX = "denoise"
 METRIC_KEYS = metrics.METRIC_KEYS
 LOWER_IS_BETTER = frozenset({"mse", "fpr", "fnr"})
-#: Annotation statuses that count as ground truth (``proposed`` only with --include-proposals).
-TRUTH_STATUSES = (FrameStatus.IMPORTED, FrameStatus.REVIEWED, FrameStatus.EDITED)
 #: Frames per task sent to a worker process.
 CHUNK_FRAMES = 4
-
-
-class NoAnnotationsError(WorkbenchError):
-    """A session has no frame with ground truth in the annotation store."""
-
-    exit_code = 3
-
-
-#: The default of ``--annotations``: relative, so it names a folder of the current folder, not of the session's.
-DEFAULT_ANNOTATIONS_ROOT = Path("annotations")
-_MAX_FOLDERS_SCANNED = 500  # subfolders looked into per folder, so that a hint never walks a huge tree
-
-
-def no_ground_truth_message(session: Path | str, store: AnnotationStore, statuses: Sequence[FrameStatus]) -> str:
-    """The message of :class:`NoAnnotationsError`: the folder searched and what to do about it.
-
-    Parameters
-    ----------
-    session : Path or str
-        The session as given on the command line.
-    store : AnnotationStore
-        The store searched (``--annotations ROOT`` and the session's stem).
-    statuses : sequence of FrameStatus
-        The statuses that count as ground truth.
-
-    Returns
-    -------
-    str
-        Names the folder searched, as given and resolved. When ``--annotations`` was left at its default
-        (``annotations`` of the current folder, which is easy to miss when the session lies elsewhere),
-        it suggests ``--annotations ROOT``: with the root of this session's annotations when one is found
-        near the session or the current folder (:func:`find_annotation_roots`), else with a placeholder;
-        a re-import or ``annotate`` is suggested only when no other store was found or when ROOT was given.
-    """
-    root = store.root
-    folder = store.folder
-    searched = str(folder) if folder.is_absolute() else f"{folder} (that is, {folder.resolve()})"
-    wanted = ", ".join(s.value for s in statuses)
-    text = f"no ground truth (frames with status {wanted}) for {session} in {searched}"
-    found = find_annotation_roots(session, store.session_stem, statuses, exclude=root)
-    elsewhere = ""
-    if found:
-        (first, count), others = found[0], [str(r) for r, _ in found[1:]]
-        elsewhere = (
-            f"{first / store.session_stem} holds {count} such frame(s) of this session: pass `--annotations {first}`"
-            + (f" (also found under {', '.join(others)})" if others else "")
-        )
-    make = (
-        f"make it with `workbench annotate {session}` or "
-        f"`workbench import kitti DATASET -o {session} --annotations {root}`"
-    )
-    if Path(root) == DEFAULT_ANNOTATIONS_ROOT:
-        default = f"; --annotations defaults to `{DEFAULT_ANNOTATIONS_ROOT}` in the current folder ({Path.cwd()})"
-        if found:
-            return f"{text}{default}; {elsewhere}"
-        return (
-            f"{text}{default}; if the annotations are elsewhere, pass `--annotations ROOT` (the folder holding "
-            f"{store.session_stem}/), or {make}"
-        )
-    return f"{text}; {elsewhere}; or {make}" if found else f"{text}; {make}"
-
-
-def find_annotation_roots(
-    session: Path | str, stem: str, statuses: Sequence[FrameStatus], *, exclude: Path | str | None = None
-) -> list[tuple[Path, int]]:
-    """Annotation roots near `session` or the current folder that hold its ground truth, for a hint.
-
-    Looked at: ``annotations/`` beside the session and beside its folder (the demo's layout and a
-    project's), the session's folder itself, and each subfolder of the session's folder and of the
-    current folder (e.g. ``ann/`` of ``import kitti ... --annotations ann``). A root counts when
-    ``ROOT/<stem>/index.sqlite3`` is a store of this session with frames of `statuses`; stores are
-    only read.
-
-    Returns
-    -------
-    list of (Path, int)
-        Each root (relative to the current folder when inside it) and its count of such frames, in
-        the order above; `exclude` (the root already searched) left out.
-    """
-    session, cwd = Path(session), Path.cwd()
-    places = [session.parent / "annotations", session.parent.parent / "annotations", session.parent]
-    for folder in (session.parent, cwd):
-        try:
-            children = sorted(p for p in folder.iterdir() if not p.name.startswith(".") and p.is_dir())
-        except OSError:
-            continue
-        places += children[:_MAX_FOLDERS_SCANNED]
-    seen = set() if exclude is None else {Path(exclude).resolve()}
-    found = []
-    for place in places:
-        resolved = place.resolve()
-        if resolved in seen or not (place / stem / INDEX_NAME).is_file():
-            continue
-        seen.add(resolved)
-        try:
-            count = sum(r.status in statuses for r in AnnotationStore.for_session(place, session).frames())
-        except Exception:  # noqa: BLE001 - another session's store, an unreadable index: a hint never fails the command
-            continue
-        if count:
-            try:
-                shown = resolved.relative_to(cwd.resolve())
-            except ValueError:
-                shown = resolved
-            found.append((shown, count))
-    return found
-
-
-class GroundTruthShapeError(WorkbenchError):
-    """A ground-truth mask is not the size of the session's frames."""
-
-    exit_code = 3
-
-
-class MissingFrameError(WorkbenchError):
-    """The ground truth names a frame the session does not have."""
-
-    exit_code = 3
 
 
 class OutputExistsError(_files.OutputExistsError):
@@ -239,7 +131,7 @@ class Settings:
     temporal: TemporalParams | None = None
     params: ParamsFile | None = None
 
-    def rig_params(self, calib) -> detect_module.RigParams:
+    def rig_params(self, calib) -> RigParams:
         """The detectors' settings for a session's rig, with the parameter file's overrides."""
         rig = calibration_rig_params(calib, height_m=self.camera_height_m, num_disparities=self.num_disparities)
         return rig if self.params is None else self.params.apply(rig)
@@ -377,7 +269,7 @@ def _plan(
     calibration = None if settings.calibration_path is None else Path(settings.calibration_path)
     for position, path in enumerate(sessions):
         reader = SessionReader(path)
-        calib = detect_module.session_calibration(reader, calibration)
+        calib = session_calibration(reader, calibration)
         settings.rig_params(calib)  # a parameter file's values refused for this rig stop us here
         indices = {frame.index for frame in reader.frames(decode=False)}
         if not indices:
@@ -442,7 +334,7 @@ def _score_chunk(task: _Task, settings: Settings) -> list[FrameOutcome]:
     """Score a chunk of frames of one session; runs in a worker process."""
     reader = SessionReader(task.session_path)
     calibration = None if settings.calibration_path is None else Path(settings.calibration_path)
-    calib = detect_module.session_calibration(reader, calibration)
+    calib = session_calibration(reader, calibration)
     params = settings.rig_params(calib)
     stereo = StereoParams(matcher=settings.matcher, num_disparities=settings.num_disparities)
     pipeline = Pipeline(maps=rectification_maps(calib), stereo=stereo, methods=(), params=params, apply_denoise=False)
@@ -465,7 +357,7 @@ def _score_frame(
         warnings.simplefilter("ignore", FreepathWarning)
         products = pipeline.process(frame)
         denoised = np.where(products.kept, products.disparity, np.float32(np.nan))
-        grey = detect_module.grey_image(products.left)
+        grey = grey_image(products.left)
         free_classes, histograms, scores = {}, {}, {}
         for spec in settings.specs:
             disparity = denoised if spec.denoise else products.disparity
@@ -480,25 +372,6 @@ def _score_frame(
         session_position=task.session_position, frame=frame.index, labels=labels,
         left_jpeg=jpeg_bytes(products.left), free_classes=free_classes, histograms=histograms, metrics=scores,
     )
-
-
-def frame_histograms(certainty: np.ndarray, labels: np.ndarray) -> np.ndarray:
-    """(2, 256) int64: pixels labelled free / not free whose certainty falls in each KITTI threshold bin.
-
-    The histograms of a :class:`freepath.metrics.CurveAccumulator` of the
-    frame alone; summed over frames and given back to one with
-    ``add_counts``, they make the pooled curve.
-    """
-    accumulator = metrics.CurveAccumulator()
-    accumulator.add(certainty, labels)
-    return np.stack(accumulator.counts())
-
-
-def pooled_curve(histograms: np.ndarray) -> metrics.CurveResult:
-    """The KITTI curve, MaxF and AP of all frames from their summed (2, 256) histograms."""
-    accumulator = metrics.CurveAccumulator()
-    accumulator.add_counts(histograms[0], histograms[1])
-    return accumulator.result()
 
 
 def _start_worker() -> None:

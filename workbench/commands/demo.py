@@ -65,6 +65,7 @@ class _Round:
 
 
 def demo(
+    ctx: typer.Context,
     output: Path = typer.Option(DEMO_FOLDER, "-o", "--output", help="Folder for everything the demo writes."),
     frames: int = typer.Option(6, "--frames", min=1, max=300, help="Frames of the synthetic walk."),
     size: str = typer.Option("640x480", "--size", help="Image size, COLSxROWS."),
@@ -87,8 +88,8 @@ def demo(
     _check_output(output, overwrite=overwrite)
     console = Console()
     with _fresh_folder(output):
-        rounds_done = _chain(console, output, shape=shape, n_frames=frames, names=names, rounds=rounds,
-                             num_disparities=num_disparities)
+        rounds_done = _chain(console, ctx.find_root().command, output, shape=shape, n_frames=frames, names=names,
+                             rounds=rounds, num_disparities=num_disparities)
     _print_end(console, output, rounds_done)
 
 
@@ -119,8 +120,8 @@ def _check_output(output: Path, *, overwrite: bool) -> None:
         output.parent.mkdir(parents=True)
 
 
-def _chain(console: Console, folder: Path, *, shape, n_frames: int, names, rounds: int, num_disparities: int):
-    run = functools.partial(_run, console)
+def _chain(console: Console, app, folder: Path, *, shape, n_frames: int, names, rounds: int, num_disparities: int):
+    run = functools.partial(_run, console, app)
     session = folder / SESSION_NAME
     root = folder / "annotations"
     rows, cols = shape
@@ -150,15 +151,17 @@ def _chain(console: Console, folder: Path, *, shape, n_frames: int, names, round
     return history
 
 
-def _run(console: Console, *args: str) -> None:
-    """Run one workbench command in-process, as typed on the command line."""
-    from workbench.cli import app  # the app assembles this module: import it late
+def _run(console: Console, app, *args: str) -> None:
+    """Run one workbench command in-process, as typed on the command line.
 
+    `app` is the command line's root command, taken from the demo's own
+    context: a command does not import the app that assembles it.
+    """
     # typer, not rich: rich wraps at the terminal's width and reads "[...]" in paths as markup, and the
     # line is meant to be pasted back into a shell.
     typer.secho(f"$ workbench {shlex.join(args)}", bold=True)
     with contextlib.suppress(SystemExit):
-        code = typer.main.get_command(app).main(args=list(args), prog_name="workbench", standalone_mode=False)
+        code = app.main(args=list(args), prog_name="workbench", standalone_mode=False)
         if code:  # guard has already printed the error
             raise DemoError(f"the demo stopped: `workbench {args[0]}` failed with exit code {code}")
 

@@ -50,8 +50,10 @@ from freepath.stereo import Matcher, StereoParams, rectification_maps
 
 from workbench.store.files import check_output
 from workbench.store.annotations import AnnotationStore
-from workbench.commands.compare import TRUTH_STATUSES, NoAnnotationsError, no_ground_truth_message
-from workbench.commands.detect import METHOD_SETTINGS, Pipeline, RigParams, calibration_rig_params, grey_image, session_calibration
+from workbench.scoring import TRUTH_STATUSES, NoAnnotationsError, no_ground_truth_message
+from freepath.rig import METHOD_SETTINGS, RigParams, calibration_rig_params
+from workbench.pipeline import Pipeline, grey_image
+from workbench.store.session import session_calibration
 from workbench.errors import UsageError, WorkbenchError
 from workbench.commands._options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, check_camera_height, parse_methods
 from workbench.store.params_file import ParamsFile, ParamsFileExistsError, load_params, write_params_file

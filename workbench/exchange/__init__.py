@@ -62,7 +62,7 @@ except ImportError:  # pragma: no cover - a Python without lzma
 from workbench import __version__
 from workbench.store.files import JsonInputError, OutputExistsError, OutputIsInputError, check_output, parse_json, write_atomic
 from workbench.store.annotations import FREE, IGNORE, MAX_FRAME_INDEX, NOT_FREE, PROTECTED_STATUSES, AnnotationConflictError, AnnotationStore, FrameRecord, FrameStatus, MaskFileError, MaskKind, write_conflict
-from workbench.commands.detect import session_calibration
+from workbench.store.session import session_calibration
 from workbench.errors import UsageError, WorkbenchError
 from workbench.store.limits import ZIP_RATIO_FLOOR_BYTES, LimitExceededError, check_image_bytes, check_pixels, max_pixels, max_zip_member_bytes, max_zip_ratio
 from workbench.store.session import EncodedImage, SessionReader

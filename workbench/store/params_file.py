@@ -30,12 +30,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from freepath.errors import InvalidParameterError
+from freepath.rig import METHOD_SETTINGS
 
 from workbench.store.files import JsonInputError, parse_json, write_atomic
 from workbench.errors import WorkbenchError
 
 if typing.TYPE_CHECKING:
-    from workbench.commands.detect import RigParams
+    from freepath.rig import RigParams
 
 VERSION = 1
 _SCALARS = (bool, int, float, str)
@@ -137,7 +138,6 @@ def read_params_file(path: str | os.PathLike, *, rig: RigParams | None = None) -
 
 def parse_params(document: object, *, source: str) -> ParamsFile:
     """A parameter file's JSON document checked against the detectors' settings classes (see :func:`read_params_file`)."""
-    from workbench.commands.detect import METHOD_SETTINGS  # detect imports this module
     expected = '{"version": 1, "methods": {"METHOD": {"FIELD": VALUE, ...}, ...}}'
     if not isinstance(document, dict) or set(document) != {"version", "methods"}:
         raise ParamsFileError(f"{source}: expected {expected}")

@@ -27,13 +27,7 @@ DENOISE_KEPT = "/denoise/kept"
 METHODS = "/methods"
 TIMING = "/timing"
 
-# Stages timed under TIMING besides the methods (which are timed under their own name).
-STAGE_READ = "read"  # reading and decoding the pair from the session
-STAGE_RECTIFY = "rectify"  # rectification and grey conversion
-STAGE_DISPARITY = "disparity"
-STAGE_DENOISE = "denoise"
-STAGE_LOG = "log"  # encoding and logging the frame to Rerun
-STAGES = (STAGE_READ, STAGE_RECTIFY, STAGE_DISPARITY, STAGE_DENOISE, STAGE_LOG)
+# Stages are timed under TIMING by the names their callers give (the pipeline's, and each method's own).
 
 
 def method_root(method: str) -> str:

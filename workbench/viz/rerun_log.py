@@ -600,10 +600,12 @@ class DetectLog:
     """
 
     def __init__(
-        self, rec: rr.RecordingStream, *, methods: Iterable[str], calibration: StereoCalibration, num_disparities: int
+        self, rec: rr.RecordingStream, *, methods: Iterable[str], calibration: StereoCalibration, num_disparities: int,
+        stages: Iterable[str] = (),
     ) -> None:
         self.rec = rec
         self.methods = tuple(methods)
+        self.stages = tuple(stages)  # the timed stages besides the methods, in the caller's order
         self._disparity_range = (0.0, float(num_disparities * DISPARITY_SCALE))
         self._grid: tuple[bytes, bytes] | None = None
         rec.send_blueprint(detect_blueprint(self.methods))
@@ -633,7 +635,7 @@ class DetectLog:
                 rec.log(ent.ransac_plane(field), rr.SeriesLines(names=[field]), static=True)
         if "curb" in self.methods:
             rec.log(ent.CURB_EDGES, _EDGE_CONTEXT, static=True)
-        for stage in (*ent.STAGES, *self.methods):
+        for stage in (*self.stages, *self.methods):
             rec.log(ent.timing(stage), rr.SeriesLines(names=[stage]), static=True)
 
     # -- per frame ---------------------------------------------------------------

@@ -64,7 +64,7 @@ from freepath.stereo import StereoCalibration
 
 from workbench import __version__
 from workbench.store.files import check_output
-from workbench.store.calibration_file import calibration_from_yaml, calibration_to_yaml
+from workbench.store.calibration_file import CalibrationMismatchError, calibration_from_yaml, calibration_to_yaml, read_calibration
 from workbench.errors import WorkbenchError
 
 __all__ = [
@@ -1606,3 +1606,26 @@ def _nothing_to_recover(reader: SessionReader, skipped: list, destination: Path)
         f"no complete frame can be recovered from {reader.path} ({'; '.join(why)}); expected a session with at "
         f"least one whole, undamaged chunk of frames; nothing was written to {destination}"
     )
+
+
+class NoCalibrationError(WorkbenchError):
+    """The session has no calibration and none was given."""
+
+    exit_code = 3
+
+
+def session_calibration(reader: SessionReader, path: Path | None) -> StereoCalibration:
+    """The calibration file given, else the session's; it must be for the session's image size."""
+    if path is not None:
+        calib, source = read_calibration(path).calibration, str(path)
+    elif reader.calibration is not None:
+        calib, source = reader.calibration, f"the calibration of {reader.path}"
+    else:
+        raise NoCalibrationError(
+            f"{reader.path} has no stereo calibration; pass one with --calibration FILE "
+            "(an OpenCV YAML file, e.g. from `workbench calibrate`)"
+        )
+    if reader.info is not None and calib.image_shape != reader.info.image_shape:
+        (rows, cols), (s_rows, s_cols) = calib.image_shape, reader.info.image_shape
+        raise CalibrationMismatchError(f"{source} is for {cols}x{rows} images; the session's are {s_cols}x{s_rows}")
+    return calib

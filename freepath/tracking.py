@@ -1,0 +1,99 @@
+"""What a run of consecutive frames carries from one frame to the next: stateful detectors and smoothed certainty."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections import Counter
+
+import numpy as np
+
+import freepath
+from freepath.detectors.ransac import PlaneState, RansacParams, RansacResult, detect_ransac
+from freepath.temporal import TemporalParams, TemporalState, plane_change_px, smooth_certainty
+
+
+class Tracker:
+    """What one run carries from a frame to the next: the ransac plane track and the smoothed certainties.
+
+    The registry is stateless; a run keeps one Tracker, calls
+    :meth:`start_frame` with each frame's index, in order, and runs the
+    detectors through :meth:`detect`. Everything is dropped when a frame
+    does not follow the previous one (a gap, a new chunk of frames).
+
+    Parameters
+    ----------
+    tracking : bool
+        Pass each ransac frame's Kalman state to the next (Se & Brady's
+        dynamic recalibration); False = a fresh fit every frame.
+    temporal : TemporalParams or None
+        Smooth every detector's certainty along the frames
+        (:func:`freepath.temporal.smooth_certainty`); None = not.
+    """
+
+    def __init__(self, *, tracking: bool = True, temporal: TemporalParams | None = None) -> None:
+        self.tracking = tracking
+        self.temporal = temporal
+        self._last_index: int | None = None
+        self._planes: dict[str, PlaneState | None] = {}
+        self._smoothed: dict[str, TemporalState] = {}
+        self._plane_seen: dict[str, tuple[float, float, float]] = {}
+        #: Restarts of each track (ransac plane or certainty filter) so far, by label: for the summary.
+        self.resets: Counter = Counter()
+
+    def start_frame(self, index: int) -> None:
+        """Announce frame `index`; a frame that is not the previous one's successor drops the carried state."""
+        if self._last_index is not None and index != self._last_index + 1:
+            self.reset()
+        self._last_index = index
+
+    def reset(self) -> None:
+        """Drop everything carried (the next frame starts new tracks)."""
+        self._planes.clear()
+        self._smoothed.clear()
+        self._plane_seen.clear()
+
+    def plane_state(self, label: str = "ransac") -> PlaneState | None:
+        """The ransac track after the last frame, or None."""
+        return self._planes.get(label)
+
+    def detect(
+        self, label: str, name: str, disparity: np.ndarray, *, params: object, image: np.ndarray | None
+    ) -> freepath.DetectionResult:
+        """Run detector `name` under `label`'s carried state, and update it."""
+        if name == "ransac" and self.tracking:
+            settings = params if params is not None else RansacParams()
+            result = detect_ransac(disparity, params=settings, state=self._planes.get(label), image=image)
+            self._planes[label] = result.state
+        else:
+            result = freepath.detect(name, disparity, params=params, image=image)
+        if self.temporal is None:
+            return result
+        return self._smooth(label, result)
+
+    def _smooth(self, label: str, result: freepath.DetectionResult) -> freepath.DetectionResult:
+        """The result with its certainty filtered over the frames and the decision taken on it."""
+        plane = _result_plane(result)
+        reset = False
+        if plane is not None:
+            previous = self._plane_seen.get(label)
+            jump = previous is not None and plane_change_px(previous, plane, shape=result.certainty.shape) > (
+                self.temporal.reset_plane_px
+            )
+            reset = jump or not all(np.isfinite(plane))
+            self._plane_seen[label] = plane
+        before = self._smoothed.get(label)
+        smoothed, state = smooth_certainty(result.certainty, state=before, params=self.temporal, reset=reset)
+        if state.frames == 1:
+            self.resets[label] += 1
+        self._smoothed[label] = state
+        free = (smoothed >= np.float32(self.temporal.free_threshold)) & result.roi
+        return dataclasses.replace(result, certainty=smoothed, free=free)
+
+
+def _result_plane(result: freepath.DetectionResult) -> tuple[float, float, float] | None:
+    """The ground plane a detector fitted (ransac: the tracked one; curb: its fit), else None."""
+    if isinstance(result, RansacResult):
+        return tuple(float(v) for v in result.plane)
+    plane = getattr(result, "plane", None)
+    inner = getattr(plane, "plane", None)  # the curb's PlaneFit
+    return None if inner is None else tuple(float(v) for v in inner)
