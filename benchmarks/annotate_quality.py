@@ -65,7 +65,7 @@ def frames(kitti: Path, folder: Path):
     calib = session_calibration(reader, None)
     pipeline = Pipeline(
         maps=rectification_maps(calib), stereo=StereoParams(num_disparities=128), methods=METHODS,
-        params=calibration_rig_params(calib, height_m=1.65, num_disparities=128), apply_denoise=False,
+        params=calibration_rig_params(calib, height_m=1.65, num_disparities=128),
     )
     store = AnnotationStore.for_session(root, session)
     with warnings.catch_warnings():

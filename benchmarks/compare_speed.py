@@ -67,8 +67,8 @@ def metrics_seconds(session: Path, store: AnnotationStore) -> float:
     calib = reader.calibration
     params = calibration_rig_params(calib, height_m=1.65, num_disparities=128)
     pipeline = Pipeline(maps=rectification_maps(calib), stereo=StereoParams(), methods=("fuzzy", "linear", "vdisparity"),
-                        params=params, apply_denoise=False)
-    curves = {name: metrics.CurveAccumulator() for name in pipeline.methods}
+                        params=params)
+    curves = {spec.label: metrics.CurveAccumulator() for spec in pipeline.methods}
     spent = 0.0
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", freepath.FreepathWarning)

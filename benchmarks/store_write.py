@@ -80,7 +80,7 @@ def bulk_commands(frames: int) -> dict:
     with tempfile.TemporaryDirectory() as folder:
         folder = Path(folder)
         session = folder / "walk.mcap"
-        result = runner.invoke(app, ["record", "-o", str(session), "--source", "synthetic", "--frames", str(frames),
+        result = runner.invoke(app, ["record", "-o", str(session), "--source", "synthetic", "--count", str(frames),
                                      "--size", "160x120"])
         assert result.exit_code == 0, result.output
         rng = np.random.default_rng(1)

@@ -3,7 +3,8 @@
 Pure functions on NumPy arrays: rectification and disparity (:mod:`.stereo`),
 the fuzzy paper's denoising (:mod:`.denoise`), the detectors (:mod:`.fuzzy`,
 :mod:`.linear`, :mod:`.vdisparity`, :mod:`.ransac`, :mod:`.curb`, found by
-name through :func:`detect`), smoothing of certainty over frames
+name through :func:`detect`; every detector's settings for a rig from
+:func:`rig_params`), smoothing of certainty over frames
 (:mod:`.temporal`), masks proposed for annotation and the simulated
 annotator (:mod:`.proposal`), evaluation (:mod:`.metrics`) and a synthetic
 stereo world (:mod:`.synthetic`). No file I/O happens here.
@@ -11,8 +12,9 @@ stereo world (:mod:`.synthetic`). No file I/O happens here.
 
 from freepath.denoise import DenoiseParams, denoise_mask, remove_noise
 from freepath.errors import FreepathError, FreepathWarning, InvalidInputError, InvalidParameterError, UnknownMethodError
-from freepath.detectors import Method, detect, get_method, method_names, register
-from freepath.result import DetectionResult
+from freepath.detectors import Method, detect, get_method, method_names, register, track, unregister, value_grid
+from freepath.result import DetectionResult, Product, ProductClass, ProductKind
+from freepath.rig import RigParams, calibration_rig_params, rig_params
 from freepath.roi import RegionOfInterest
 from freepath.stereo import StereoParams, compute_disparity
 from freepath.units import PaperUnits
@@ -26,9 +28,14 @@ __all__ = [
     "InvalidParameterError",
     "Method",
     "PaperUnits",
+    "Product",
+    "ProductClass",
+    "ProductKind",
     "RegionOfInterest",
+    "RigParams",
     "StereoParams",
     "UnknownMethodError",
+    "calibration_rig_params",
     "compute_disparity",
     "denoise_mask",
     "detect",
@@ -36,4 +43,8 @@ __all__ = [
     "method_names",
     "register",
     "remove_noise",
+    "rig_params",
+    "track",
+    "unregister",
+    "value_grid",
 ]

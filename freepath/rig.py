@@ -1,81 +1,129 @@
 """Settings of every stage for a rig: its focal length, baseline, camera height and the matcher's disparity range.
 
 The papers state their thresholds in grey levels of a 255-level disparity image of their own rig; here
-each detector's settings follow from the rig the session was recorded with.
+each detector's settings follow from the rig the session was recorded with, through the ``for_rig`` hook
+it was registered with (:class:`freepath.detectors.Method`).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
 
+from freepath._checks import check_range
 from freepath.denoise import DenoiseParams
-from freepath.detectors.curb import CurbParams
-from freepath.detectors.fuzzy import FuzzyParams
-from freepath.detectors.linear import LinearParams
-from freepath.detectors.ransac import RansacParams
-from freepath.detectors.vdisparity import VDisparityParams
+from freepath.detectors import get_method, method_names
 from freepath.stereo import StereoCalibration
 from freepath.units import PaperUnits
 
 
-#: The settings class of each built-in detector that :class:`RigParams` sets for a rig.
-METHOD_SETTINGS: dict[str, type] = {
-    "fuzzy": FuzzyParams, "linear": LinearParams, "vdisparity": VDisparityParams,
-    "ransac": RansacParams, "curb": CurbParams,
-}
+@dataclass(frozen=True)
+class Rig:
+    """What the detectors' settings follow from: the rectified rig and the matcher's range.
+
+    Attributes
+    ----------
+    focal_px : float
+        Focal length of the rectified cameras, px, > 0 (``StereoCalibration.focal_px``).
+    baseline_m : float
+        Stereo baseline, metres, > 0.
+    height_m : float
+        Height of the cameras above the ground, metres, > 0.
+    num_disparities : int
+        The matcher's disparity range, px: the papers' 255 grey levels.
+    pitch_rad : float
+        Downward tilt of the cameras, radians.
+    units : PaperUnits
+        The papers' grey levels on the matcher's range (derived; one instance
+        shared by every stage's settings).
+
+    Raises
+    ------
+    InvalidParameterError
+        A range the paper units refuse, a focal length, baseline or height that is not > 0.
+    """
+
+    focal_px: float
+    baseline_m: float
+    height_m: float
+    num_disparities: int
+    pitch_rad: float = 0.0
+    units: PaperUnits = field(init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "units", PaperUnits(max_disparity_px=float(self.num_disparities)))
+        for name in ("focal_px", "baseline_m", "height_m"):
+            check_range(name, getattr(self, name), 0.0, math.inf, low_open=True, high_open=True)
 
 
 @dataclass(frozen=True)
 class RigParams:
-    """Settings of the denoising and the built-in detectors for one rig and matcher range.
+    """Settings of the denoising and of every registered detector for one rig and matcher range.
 
     Attributes
     ----------
     units : PaperUnits
         The papers' grey levels on the matcher's disparity range.
     denoise : DenoiseParams
-    fuzzy : FuzzyParams
-    linear : LinearParams
-    vdisparity : VDisparityParams
-        With the obstacle/ground split of the rig's expected ground slope.
-    ransac : RansacParams
-        The paper's obstacle (10 cm at 5 m) in the rig's pixels
-        (:meth:`RansacParams.for_rig`).
-    curb : CurbParams
-        Near-camera test at 5 m for the rig (:meth:`CurbParams.for_rig`), its
-        ground plane fitted with the default RANSAC settings under the rig's
-        orientation prior (`min_row_gradient_px` of `ransac`).
+    settings : mapping of str to settings
+        Each detector's settings by registered name, as its ``for_rig``
+        hook made them (:func:`rig_params`), then as a parameter file
+        replaced them. Also read as attributes: ``params.ransac``.
     """
 
     units: PaperUnits
     denoise: DenoiseParams
-    fuzzy: FuzzyParams
-    linear: LinearParams
-    vdisparity: VDisparityParams
-    ransac: RansacParams
-    curb: CurbParams
+    settings: Mapping[str, object] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "settings", dict(self.settings))
+
+    def __getattr__(self, name: str) -> object:
+        # only called for names that are not attributes: a detector's settings, ``params.fuzzy``
+        if name.startswith("_") or name == "settings":
+            raise AttributeError(name)
+        try:
+            return self.settings[name]
+        except KeyError:
+            raise AttributeError(f"RigParams has no settings for {name!r} (it has {', '.join(self.settings)})") from None
+
+    def __hash__(self) -> int:
+        return hash((self.units, self.denoise, tuple(self.settings.items())))
 
     def for_method(self, name: str) -> object | None:
         """The settings of detector `name`; None (its defaults) for a detector this does not know."""
-        return self.methods().get(name)
+        return self.settings.get(name)
 
     def methods(self) -> dict[str, object]:
-        """Each built-in detector's settings by registered name."""
-        return {name: getattr(self, name) for name in METHOD_SETTINGS}
+        """Each detector's settings by registered name."""
+        return dict(self.settings)
 
-    def replaced(self, settings: dict[str, object]) -> RigParams:
-        """A copy with the settings of the detectors named in `settings` replaced (e.g. from a params file)."""
-        unknown = sorted(set(settings) - set(self.methods()))
+    def replaced(self, settings: Mapping[str, object]) -> RigParams:
+        """A copy with the settings of the detectors named in `settings` replaced (e.g. from a params file).
+
+        A name must be one of these settings' or a registered detector's (one registered after these were made).
+        """
+        unknown = sorted(set(settings) - set(self.settings) - set(method_names()))
         if unknown:
             raise ValueError(f"RigParams has no settings for {unknown}")
-        return dataclasses.replace(self, **settings)
+        return dataclasses.replace(self, settings={**self.settings, **settings})
+
+
+def params_for(rig: Rig) -> RigParams:
+    """Each stage's settings for `rig`: the denoising on its paper units, each registered detector's by its hook."""
+    return RigParams(
+        units=rig.units,
+        denoise=DenoiseParams(units=rig.units),
+        settings={name: get_method(name).settings_for_rig(rig) for name in method_names()},
+    )
 
 
 def rig_params(
     *, focal_px: float, baseline_m: float, height_m: float, num_disparities: int, pitch_rad: float = 0.0
 ) -> RigParams:
-    """Each stage's settings for a rig: paper units on the matcher's range, the detectors set for the rig.
+    """Each stage's settings for a rig: paper units on the matcher's range, every detector set for the rig.
 
     Parameters
     ----------
@@ -94,25 +142,12 @@ def rig_params(
     Raises
     ------
     InvalidParameterError
-        A value the settings refuse (e.g. a height <= 0).
+        A value the rig or the settings refuse (e.g. a height <= 0).
     """
-    units = PaperUnits(max_disparity_px=float(num_disparities))
-    ransac = RansacParams.for_rig(focal_px=focal_px, baseline_m=baseline_m, height_m=height_m)
-    return RigParams(
-        units=units,
-        denoise=DenoiseParams(units=units),
-        fuzzy=FuzzyParams(units=units),
-        linear=LinearParams(units=units),
-        vdisparity=VDisparityParams.for_rig(
-            baseline_m=baseline_m, height_m=height_m, pitch_rad=pitch_rad, max_disparity_px=float(num_disparities)
-        ),
-        ransac=ransac,
-        # the curb's robust plane keeps its 1 px tolerance; only the orientation prior follows the rig
-        curb=CurbParams.for_rig(
-            focal_px=focal_px, baseline_m=baseline_m, units=units,
-            plane=RansacParams(min_row_gradient_px=ransac.min_row_gradient_px),
-        ),
+    rig = Rig(
+        focal_px=focal_px, baseline_m=baseline_m, height_m=height_m, num_disparities=num_disparities, pitch_rad=pitch_rad
     )
+    return params_for(rig)
 
 
 def calibration_rig_params(calib: StereoCalibration, *, height_m: float, num_disparities: int) -> RigParams:

@@ -8,23 +8,26 @@ from collections import Counter
 import numpy as np
 
 import freepath
-from freepath.detectors.ransac import PlaneState, RansacParams, RansacResult, detect_ransac
+from freepath import detectors
 from freepath.temporal import TemporalParams, TemporalState, plane_change_px, smooth_certainty
 
 
 class Tracker:
-    """What one run carries from a frame to the next: the ransac plane track and the smoothed certainties.
+    """What one run carries from a frame to the next: stateful detectors' state and the smoothed certainties.
 
     The registry is stateless; a run keeps one Tracker, calls
     :meth:`start_frame` with each frame's index, in order, and runs the
-    detectors through :meth:`detect`. Everything is dropped when a frame
-    does not follow the previous one (a gap, a new chunk of frames).
+    detectors through :meth:`detect`. A detector registered with a ``track``
+    hook (ransac's Kalman plane track) gets the state its previous frame
+    returned. Everything is dropped when a frame does not follow the
+    previous one (a gap, a new chunk of frames).
 
     Parameters
     ----------
     tracking : bool
-        Pass each ransac frame's Kalman state to the next (Se & Brady's
-        dynamic recalibration); False = a fresh fit every frame.
+        Pass each frame's state of a stateful detector to the next (ransac:
+        Se & Brady's dynamic recalibration); False = every frame on its own
+        (a fresh fit).
     temporal : TemporalParams or None
         Smooth every detector's certainty along the frames
         (:func:`freepath.temporal.smooth_certainty`); None = not.
@@ -34,10 +37,10 @@ class Tracker:
         self.tracking = tracking
         self.temporal = temporal
         self._last_index: int | None = None
-        self._planes: dict[str, PlaneState | None] = {}
+        self._states: dict[str, object] = {}
         self._smoothed: dict[str, TemporalState] = {}
         self._plane_seen: dict[str, tuple[float, float, float]] = {}
-        #: Restarts of each track (ransac plane or certainty filter) so far, by label: for the summary.
+        #: Restarts of each track (a detector's state or certainty filter) so far, by label: for the summary.
         self.resets: Counter = Counter()
 
     def start_frame(self, index: int) -> None:
@@ -48,22 +51,26 @@ class Tracker:
 
     def reset(self) -> None:
         """Drop everything carried (the next frame starts new tracks)."""
-        self._planes.clear()
+        self._states.clear()
         self._smoothed.clear()
         self._plane_seen.clear()
 
-    def plane_state(self, label: str = "ransac") -> PlaneState | None:
-        """The ransac track after the last frame, or None."""
-        return self._planes.get(label)
+    def state(self, label: str) -> object | None:
+        """The state `label`'s detector returned on the last frame (ransac: its ``PlaneState``), or None."""
+        return self._states.get(label)
+
+    def plane_state(self, label: str = "ransac") -> object | None:
+        """The ransac track after the last frame, or None (:meth:`state` of `label`)."""
+        return self.state(label)
 
     def detect(
         self, label: str, name: str, disparity: np.ndarray, *, params: object, image: np.ndarray | None
     ) -> freepath.DetectionResult:
         """Run detector `name` under `label`'s carried state, and update it."""
-        if name == "ransac" and self.tracking:
-            settings = params if params is not None else RansacParams()
-            result = detect_ransac(disparity, params=settings, state=self._planes.get(label), image=image)
-            self._planes[label] = result.state
+        if self.tracking and detectors.get_method(name).track is not None:
+            result, self._states[label] = detectors.track(
+                name, disparity, state=self._states.get(label), params=params, image=image
+            )
         else:
             result = freepath.detect(name, disparity, params=params, image=image)
         if self.temporal is None:
@@ -72,7 +79,7 @@ class Tracker:
 
     def _smooth(self, label: str, result: freepath.DetectionResult) -> freepath.DetectionResult:
         """The result with its certainty filtered over the frames and the decision taken on it."""
-        plane = _result_plane(result)
+        plane = result.ground_plane()
         reset = False
         if plane is not None:
             previous = self._plane_seen.get(label)
@@ -89,11 +96,3 @@ class Tracker:
         free = (smoothed >= np.float32(self.temporal.free_threshold)) & result.roi
         return dataclasses.replace(result, certainty=smoothed, free=free)
 
-
-def _result_plane(result: freepath.DetectionResult) -> tuple[float, float, float] | None:
-    """The ground plane a detector fitted (ransac: the tracked one; curb: its fit), else None."""
-    if isinstance(result, RansacResult):
-        return tuple(float(v) for v in result.plane)
-    plane = getattr(result, "plane", None)
-    inner = getattr(plane, "plane", None)  # the curb's PlaneFit
-    return None if inner is None else tuple(float(v) for v in inner)

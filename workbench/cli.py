@@ -5,8 +5,7 @@ from __future__ import annotations
 import typer
 
 from workbench import __version__
-from workbench.commands import annotate, calibrate, compare, demo, detect, import_ as importing, info, record, recover
-from workbench import exchange
+from workbench.commands import annotate, calibrate, compare, demo, detect, export, import_ as importing, info, record, recover
 from workbench.commands import tune
 from workbench.errors import guard
 
@@ -44,13 +43,13 @@ app.command("recover")(guard(recover.recover))
 
 import_app = typer.Typer(help="Import a data set as a session.", no_args_is_help=True)
 import_app.command("kitti")(guard(importing.kitti))
-import_app.command("coco")(guard(exchange.import_coco))
-import_app.command("cvat")(guard(exchange.import_cvat))
+import_app.command("coco")(guard(importing.import_coco))
+import_app.command("cvat")(guard(importing.import_cvat))
 app.add_typer(import_app, name="import")
 
 export_app = typer.Typer(help="Export a session's masks for other annotation tools (COCO RLE JSON, CVAT zip).", no_args_is_help=True)
-export_app.command("coco")(guard(exchange.export_coco))
-export_app.command("cvat")(guard(exchange.export_cvat))
+export_app.command("coco")(guard(export.export_coco))
+export_app.command("cvat")(guard(export.export_cvat))
 app.add_typer(export_app, name="export")
 
 

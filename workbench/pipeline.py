@@ -32,6 +32,41 @@ class EmptySessionError(WorkbenchError):
     exit_code = 3
 
 
+#: ``NAME:denoise`` in ``--methods``: detector NAME on the denoised disparity.
+DENOISE_SUFFIX = "denoise"
+
+
+@dataclass(frozen=True)
+class MethodSpec:
+    """One method a run asks for: a registered detector, on the raw or on the denoised disparity.
+
+    Attributes
+    ----------
+    label : str
+        As given and reported: ``fuzzy`` or ``fuzzy:denoise``; the key of its
+        timing, its carried state and its results.
+    base : str
+        The registered detector name.
+    denoise : bool
+        Run it on the denoised disparity (pixels the fuzzy paper's denoising
+        removes are NaN), as in the fuzzy paper's Table 1.
+    """
+
+    label: str
+    base: str
+    denoise: bool = False
+
+    @classmethod
+    def of(cls, method: str | MethodSpec) -> MethodSpec:
+        """A spec as it is, a plain detector name as the detector on the raw disparity."""
+        return method if isinstance(method, MethodSpec) else cls(label=method, base=method)
+
+
+def denoised_disparity(disparity: np.ndarray, kept: np.ndarray) -> np.ndarray:
+    """`disparity` with the pixels the denoising removes (not `kept`) set to NaN."""
+    return np.where(kept, disparity, np.float32(np.nan))
+
+
 @dataclass(frozen=True)
 class Pipeline:
     """Everything fixed for a run: rectification maps and each stage's settings.
@@ -41,18 +76,20 @@ class Pipeline:
     maps : RectificationMaps
         Computed once from the calibration.
     stereo : StereoParams
-    methods : tuple of str
-        Registered detector names, run in this order.
+    methods : tuple of MethodSpec
+        The methods, run in this order, each on the disparity its spec asks
+        for (a plain detector name is taken as that detector on the raw
+        disparity: :meth:`MethodSpec.of`).
     params : RigParams
-    apply_denoise : bool
-        Give the detectors the denoised disparity (the mask is computed either way).
     """
 
     maps: RectificationMaps
     stereo: StereoParams
-    methods: tuple[str, ...]
+    methods: tuple[MethodSpec, ...]
     params: RigParams
-    apply_denoise: bool
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "methods", tuple(MethodSpec.of(m) for m in self.methods))
 
     def process(self, frame: StereoFrame, *, tracker: Tracker | None = None) -> FrameProducts:
         """Run every stage on one decoded pair, timing each (ms).
@@ -75,16 +112,21 @@ class Pipeline:
         disparity = freepath.compute_disparity(left_grey, right_grey, params=self.stereo)
         lap(STAGE_DISPARITY)
         kept = freepath.denoise_mask(disparity, params=self.params.denoise)
-        detected_on = np.where(kept, disparity, np.float32(np.nan)) if self.apply_denoise else disparity
+        # the denoised map once, for every spec that asks for it
+        denoised = denoised_disparity(disparity, kept) if any(s.denoise for s in self.methods) else None
         lap(STAGE_DENOISE)
         if tracker is not None:
             tracker.start_frame(frame.index)
         results = []
-        for name in self.methods:
-            results.append(run_detector(name, detected_on, params=self.params, image=left_grey, tracker=tracker))
-            lap(name)
+        for spec in self.methods:
+            detected_on = denoised if spec.denoise else disparity
+            results.append(
+                run_detector(spec.base, detected_on, params=self.params, image=left_grey, tracker=tracker, label=spec.label)
+            )
+            lap(spec.label)
         return FrameProducts(
-            left=left, right=right, disparity=disparity, kept=kept, results=tuple(results), timings_ms=timings
+            left=left, right=right, disparity=disparity, kept=kept, results=tuple(results), timings_ms=timings,
+            labels=tuple(s.label for s in self.methods),
         )
 
 
@@ -128,8 +170,9 @@ class FrameProducts:
     right: np.ndarray
     disparity: np.ndarray
     kept: np.ndarray
-    results: tuple[freepath.DetectionResult, ...]
-    timings_ms: dict[str, float]
+    results: tuple[freepath.DetectionResult, ...]  # in the order of the pipeline's methods
+    timings_ms: dict[str, float]  # by stage and by method label
+    labels: tuple[str, ...] = ()  # each result's method label (``fuzzy``, ``fuzzy:denoise``)
 
 
 def grey_image(image: np.ndarray) -> np.ndarray:

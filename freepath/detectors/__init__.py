@@ -1,25 +1,39 @@
-"""The detector registry: methods found by name.
+"""The detector registry: methods found by name, each with everything the code knows about it.
 
-Each entry pairs a name with its detection function, its settings class and
-its paper. The CLI lists and selects detectors through it, and new detectors
-join by calling :func:`register`.
+Each entry pairs a name with its detection function, its settings class, how
+its settings follow from a rig, its tuning search space, its hook for state
+carried across frames, and its paper. The CLI lists and selects detectors
+through it (``--methods``, ``--params``, ``workbench tune``), and new
+detectors join by calling :func:`register`; what a detector logs besides its
+certainty and free mask is described by its result
+(:meth:`freepath.result.DetectionResult.products`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
+import dataclasses
+import math
+import types
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from freepath.errors import InvalidParameterError, UnknownMethodError
 from freepath.result import DetectionResult
 
+if TYPE_CHECKING:
+    from freepath.rig import Rig
+
+#: ``track(disparity, params, image, state) -> (result, new_state)``: one frame of a detector that keeps
+#: state across frames; `state` is None on the first frame of a run.
+TrackHook = Callable[[np.ndarray, Any, "np.ndarray | None", Any], "tuple[DetectionResult, Any]"]
+
 
 @dataclass(frozen=True)
 class Method:
-    """A registered detector.
+    """A registered detector: the one place that says what the code knows about it.
 
     Attributes
     ----------
@@ -34,6 +48,21 @@ class Method:
         One line on what it does.
     reference : str
         The paper it implements.
+    for_rig : callable or None
+        ``for_rig(rig: freepath.rig.Rig) -> params``: its settings for a rig
+        (focal length, baseline, camera height, the matcher's range and the
+        paper units on it); None: ``params_type()``, the defaults. See
+        :meth:`settings_for_rig`.
+    search_space : mapping of str to sequence
+        The values ``workbench tune`` tries per top-level scalar field of
+        its settings, in order (:func:`value_grid` makes even grids); empty:
+        not tunable.
+    track : callable or None
+        ``track(disparity, params, image, state) -> (result, new_state)``
+        for a detector that keeps state across consecutive frames (ransac's
+        Kalman plane track); `state` is None on a run's first frame. None:
+        stateless. :class:`freepath.tracking.Tracker` calls it through
+        :func:`track`.
     """
 
     name: str
@@ -41,18 +70,66 @@ class Method:
     params_type: type
     summary: str
     reference: str
+    for_rig: Callable[[Rig], Any] | None = None
+    search_space: Mapping[str, Sequence[Any]] = field(default_factory=dict)
+    track: TrackHook | None = None
+
+    def __post_init__(self) -> None:
+        space = self.search_space
+        if not isinstance(space, Mapping):
+            raise InvalidParameterError("search_space", "a mapping of field name to candidate values", space)
+        # read-only, each field's candidates a tuple
+        object.__setattr__(
+            self, "search_space", types.MappingProxyType({str(k): tuple(v) for k, v in space.items()})
+        )
+
+    def settings_for_rig(self, rig: Rig) -> Any:
+        """Its settings for `rig`: ``for_rig(rig)``, or the defaults without a hook."""
+        return self.params_type() if self.for_rig is None else self.for_rig(rig)
+
+    @property
+    def tunable(self) -> bool:
+        """Whether ``workbench tune`` can tune it (its search space is not empty)."""
+        return bool(self.search_space)
 
 
 _REGISTRY: dict[str, Method] = {}
 
 
 def register(method: Method, *, replace: bool = False) -> Method:
-    """Add `method` to the registry; refuse a taken name unless `replace`."""
+    """Add `method` to the registry; refuse a taken name unless `replace`.
+
+    Raises
+    ------
+    InvalidParameterError
+        A malformed or taken name, hooks that are not callable, a search
+        space naming a field its settings type does not have or offering no value.
+    """
     if not method.name or not method.name.replace("_", "").isalnum() or method.name != method.name.lower():
         raise InvalidParameterError("method.name", "a lower-case identifier such as 'fuzzy'", method.name)
     if method.name in _REGISTRY and not replace:
         raise InvalidParameterError("method.name", "a name not yet registered", method.name)
+    for hook in ("function", "for_rig", "track"):
+        value = getattr(method, hook)
+        if value is not None and not callable(value):
+            raise InvalidParameterError(f"method.{hook}", "a callable" + ("" if hook == "function" else " or None"), value)
+    if method.search_space:
+        fields = {f.name for f in dataclasses.fields(method.params_type)} if dataclasses.is_dataclass(method.params_type) else set()
+        for name, values in method.search_space.items():
+            if name not in fields:
+                raise InvalidParameterError(
+                    "method.search_space", f"fields of {method.params_type.__name__} ({', '.join(sorted(fields))})", name
+                )
+            if not values:
+                raise InvalidParameterError(f"method.search_space[{name!r}]", "at least one value", values)
     _REGISTRY[method.name] = method
+    return method
+
+
+def unregister(name: str) -> Method:
+    """Remove the detector called `name` from the registry and return it (to restore it with :func:`register`)."""
+    method = get_method(name)
+    del _REGISTRY[name]
     return method
 
 
@@ -67,6 +144,26 @@ def get_method(name: str) -> Method:
         return _REGISTRY[name]
     except (KeyError, TypeError):
         raise UnknownMethodError(str(name), method_names()) from None
+
+
+def value_grid(low: float, high: float, step: float, *, integer: bool = False) -> tuple[float, ...] | tuple[int, ...]:
+    """The candidates ``low, low + step, ..., high`` of a search space (ints with `integer`, distinct, sorted).
+
+    Floats are rounded to 10 decimals, so that no 0.30000000000000004 reaches a parameter file.
+    """
+    count = int(math.floor((high - low) / step + 1e-9)) + 1
+    values = [low + i * step for i in range(count)]
+    if integer:
+        return tuple(sorted({int(round(v)) for v in values}))
+    return tuple(round(v, 10) for v in values)
+
+
+def _settings(entry: Method, params: Any, method: str) -> Any:
+    if params is None:
+        return entry.params_type()
+    if not isinstance(params, entry.params_type):
+        raise InvalidParameterError("params", f"a {entry.params_type.__name__} for method {method!r}", type(params).__name__)
+    return params
 
 
 def detect(method: str, disparity: np.ndarray, *, params: Any = None, image: np.ndarray | None = None) -> DetectionResult:
@@ -91,11 +188,32 @@ def detect(method: str, disparity: np.ndarray, *, params: Any = None, image: np.
         ``roi``, plus the method's intermediate products.
     """
     entry = get_method(method)
-    if params is None:
-        params = entry.params_type()
-    elif not isinstance(params, entry.params_type):
-        raise InvalidParameterError("params", f"a {entry.params_type.__name__} for method {method!r}", type(params).__name__)
-    return entry.function(disparity, params=params, image=image)
+    return entry.function(disparity, params=_settings(entry, params, method), image=image)
+
+
+def track(
+    method: str, disparity: np.ndarray, *, state: Any = None, params: Any = None, image: np.ndarray | None = None
+) -> tuple[DetectionResult, Any]:
+    """One frame of detector `method` with the state carried from the previous frame.
+
+    Parameters
+    ----------
+    method, disparity, params, image
+        As for :func:`detect`.
+    state : optional
+        What the previous frame returned; None on a run's first frame.
+
+    Returns
+    -------
+    (DetectionResult, state)
+        The result and the state to pass with the next frame; a stateless
+        detector (no ``track`` hook) runs as :func:`detect` and carries None.
+    """
+    entry = get_method(method)
+    settings = _settings(entry, params, method)
+    if entry.track is None:
+        return entry.function(disparity, params=settings, image=image), None
+    return entry.track(disparity, settings, image, state)
 
 
 def _register_builtins() -> None:
@@ -108,6 +226,8 @@ def _register_builtins() -> None:
         run.__doc__ = fn.__doc__
         return run
 
+    # The search spaces tune thresholds and tolerances that decide what is free; sizes that the papers fix
+    # and the rig sets (block sizes, disparity ranges, seeds) are left alone.
     register(
         Method(
             "fuzzy",
@@ -115,6 +235,12 @@ def _register_builtins() -> None:
             fuzzy.FuzzyParams,
             "fuzzy certainty from weighted least-squares plane fits of 10x10 blocks",
             "Ortigosa & Morillas, J. Intell. Robot. Syst. 75(2), 2014",
+            for_rig=fuzzy.params_for_rig,
+            search_space={
+                "sigma_paper_px": value_grid(1.0, 15.0, 1.0),  # Gaussian weighting of the 30 x 30 window
+                "min_valid_weight": value_grid(0.05, 0.8, 0.05),  # share of valid weight a block needs
+                "free_threshold": value_grid(0.1, 0.9, 0.05),  # certainty of the decision
+            },
         )
     )
     register(
@@ -124,6 +250,12 @@ def _register_builtins() -> None:
             linear.LinearParams,
             "crisp mask from line fits to averaged groups of 4 columns",
             "Ortigosa, Morillas, Peris-Fajarnes & Dunai, VISAPP 2010",
+            for_rig=linear.params_for_rig,
+            search_space={
+                "correlation_threshold": value_grid(0.0, 0.95, 0.05),
+                "gradient_threshold": value_grid(-1.0, 0.0, 0.05),
+                "min_valid_rows": value_grid(0.1, 0.9, 0.1),
+            },
         )
     )
     register(
@@ -133,9 +265,14 @@ def _register_builtins() -> None:
             vdisparity.VDisparityParams,
             "ground profile from Hough lines in the v-disparity image",
             "Labayrade, Aubert & Tarel, IEEE IV 2002; improved Hough fitting (paper 003)",
+            for_rig=vdisparity.params_for_rig,
+            search_space={
+                "tolerance_px": value_grid(0.25, 4.0, 0.25),  # distance to the ground profile still free
+                "tolerance_rel": value_grid(0.0, 0.2, 0.01),
+                "free_threshold": value_grid(0.1, 0.9, 0.05),
+            },
         )
     )
-
     register(
         Method(
             "ransac",
@@ -143,6 +280,13 @@ def _register_builtins() -> None:
             ransac.RansacParams,
             "obstacles where disparity departs from a RANSAC ground plane (orientation prior, Kalman-trackable)",
             "Se & Brady, Stereo Vision-based Obstacle Detection for Partially Sighted People",
+            for_rig=ransac.params_for_rig,
+            search_space={
+                "threshold_px": value_grid(0.2, 5.0, 0.1),  # departure from the plane that makes an obstacle
+                "inlier_tolerance_px": value_grid(0.2, 3.0, 0.1),
+                "max_tilt_deg": value_grid(5.0, 45.0, 5.0),
+            },
+            track=ransac.track_ransac,
         )
     )
     register(
@@ -152,6 +296,12 @@ def _register_builtins() -> None:
             curb.CurbParams,
             "curb and drop-off edges of the median-filtered ground departure; not free beyond the first",
             "Coughlan & Shen, Terrain Analysis for Blind Wheelchair Users (curbs and negative obstacles)",
+            for_rig=curb.params_for_rig,
+            search_space={
+                "edge_threshold": value_grid(0.1, 2.0, 0.1),
+                "near_ground_px": value_grid(0.25, 4.0, 0.25),
+                "min_disparity_px": value_grid(0.0, 40.0, 2.0),
+            },
         )
     )
 

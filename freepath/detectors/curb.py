@@ -11,8 +11,10 @@ seen from the camera (from the bottom row up) is not free.
 
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -20,13 +22,17 @@ import numpy as np
 from freepath._checks import as_disparity, as_image, check_disparity, check_int, check_range, check_same_shape
 from freepath.errors import InvalidParameterError
 from freepath.detectors.ransac import PlaneFit, RansacParams
+from freepath.detectors.ransac import params_for_rig as _ransac_params_for_rig
 from freepath.detectors.ransac import _carve
 from freepath.detectors.ransac import _fit as _fit_plane
-from freepath.result import DetectionResult
+from freepath.result import DetectionResult, Product, ProductClass, ProductKind
 from freepath.roi import RegionOfInterest, first_roi_row, roi_mask
 from freepath.units import PaperUnits
 
-__all__ = ["CurbParams", "CurbResult", "detect_curb", "median_filter"]
+if TYPE_CHECKING:
+    from freepath.rig import Rig
+
+__all__ = ["CurbParams", "CurbResult", "EdgeClass", "detect_curb", "median_filter", "params_for_rig"]
 
 
 @dataclass(frozen=True)
@@ -169,6 +175,41 @@ class CurbResult(DetectionResult):
     plane: PlaneFit
     window_px: int
     filter_shape: tuple[int, int]
+
+    def products(self, params: object = None) -> tuple[Product, ...]:
+        """The curb and drop-off edges as classes (``edges``), over the disparity."""
+        return (
+            Product("edges", ProductKind.SEGMENTATION, self.edges.view(np.uint8), label="curb: edges over disparity",
+                    legend=EDGE_LEGEND),
+        )
+
+    def ground_plane(self) -> tuple[float, float, float]:
+        """The robust ground plane it fitted."""
+        return tuple(float(v) for v in self.plane.plane)
+
+
+class EdgeClass(enum.IntEnum):
+    """Class ids of the logged edges (``/methods/curb/edges``)."""
+
+    NONE = 0
+    EDGE = 1
+
+
+EDGE_LEGEND = (
+    ProductClass(EdgeClass.NONE, "no edge", (0, 0, 0, 0)),
+    ProductClass(EdgeClass.EDGE, "curb / drop-off edge", (255, 210, 0, 255)),
+)
+
+
+def params_for_rig(rig: Rig) -> CurbParams:
+    """Near-camera test at 5 m for the rig (:meth:`CurbParams.for_rig`), on its paper units; the ground plane
+    fitted with the default RANSAC settings under the rig's orientation prior (``min_row_gradient_px`` of
+    ransac's settings for the rig): the curb's robust plane keeps its 1 px tolerance."""
+    prior = _ransac_params_for_rig(rig).min_row_gradient_px
+    return CurbParams.for_rig(
+        focal_px=rig.focal_px, baseline_m=rig.baseline_m, units=rig.units,
+        plane=RansacParams(min_row_gradient_px=prior),
+    )
 
 
 def detect_curb(disparity, *, params: CurbParams | None = None, image=None, rng=None) -> CurbResult:

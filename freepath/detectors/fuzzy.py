@@ -4,15 +4,19 @@ from __future__ import annotations
 
 import functools
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from freepath._checks import as_disparity, check_disparity, check_range, warn_no_valid
 from freepath.errors import InvalidParameterError
-from freepath.result import DetectionResult
+from freepath.result import DetectionResult, Product, ProductKind
 from freepath.roi import RegionOfInterest, first_roi_row
 from freepath.units import PaperUnits
+
+if TYPE_CHECKING:
+    from freepath.rig import Rig
 
 
 @dataclass(frozen=True)
@@ -111,6 +115,11 @@ class FuzzyParams:
             raise InvalidParameterError("units", "a PaperUnits instance", self.units)
 
 
+def params_for_rig(rig: Rig) -> FuzzyParams:
+    """The paper's settings with its grey levels on the rig's matcher range (``rig.units``)."""
+    return FuzzyParams(units=rig.units)
+
+
 @dataclass(frozen=True)
 class PlaneFits:
     """Per-block plane fits, all (n_block_rows, n_block_cols) float32; NaN = no fit.
@@ -153,6 +162,24 @@ class FuzzyResult(DetectionResult):
     fits: PlaneFits
     memberships: Memberships
     block_certainty: np.ndarray
+
+    def products(self, params: object = None) -> tuple[Product, ...]:
+        """The plane fit per block (a tensor per field, ``fits/a0`` ...) and the block grid over the left image."""
+        fits = self.fits
+        tensors = tuple(
+            Product(
+                f"fits/{name}", ProductKind.TENSOR, getattr(fits, name), label=f"fuzzy fit {name}",
+                group="fuzzy fits per block", active=name == "a1", dim_names=("block_row", "block_col"),
+                value_range=FIT_RANGES[name],
+            )
+            for name in FIT_RANGES
+        )
+        return (*tensors, Product("grid", ProductKind.GRID, (fits.row_edges, fits.col_edges), label="fuzzy block grid"))
+
+
+#: Value ranges the fit tensors are coloured over (values outside are clamped in the display only):
+#: around the memberships' supports, the paper's units.
+FIT_RANGES = {"a0": (0.0, 255.0), "a1": (-6.0, 1.0), "a2": (-1.5, 1.5), "r2": (0.0, 1.0)}
 
 
 def detect_fuzzy(disparity, *, params: FuzzyParams | None = None) -> FuzzyResult:

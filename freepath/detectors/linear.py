@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from freepath._checks import as_disparity, check_disparity, check_int, check_range, warn_no_valid
 from freepath.errors import InvalidParameterError
-from freepath.result import DetectionResult
+from freepath.result import DetectionResult, Product, ProductKind
 from freepath.roi import RegionOfInterest, first_roi_row
 from freepath.units import PaperUnits
+
+if TYPE_CHECKING:
+    from freepath.rig import Rig
 
 
 @dataclass(frozen=True)
@@ -56,6 +60,11 @@ class LinearParams:
             raise InvalidParameterError("units", "a PaperUnits instance", self.units)
 
 
+def params_for_rig(rig: Rig) -> LinearParams:
+    """The paper's settings with its grey levels on the rig's matcher range (``rig.units``)."""
+    return LinearParams(units=rig.units)
+
+
 @dataclass(frozen=True)
 class LineFits:
     """Per-group line fits, each (n_groups,); NaN where a group was not fitted.
@@ -82,6 +91,18 @@ class LinearResult(DetectionResult):
 
     fits: LineFits
     group_free: np.ndarray
+
+    def products(self, params: object = None) -> tuple[Product, ...]:
+        """The line fits per column group (``fits/gradient``, ``fits/r2``), a bar per group at its centre column."""
+        edges = np.asarray(self.fits.col_edges, dtype=np.float64)
+        centres, widths = (edges[:-1] + edges[1:]) / 2, np.diff(edges)
+        return tuple(
+            Product(
+                f"fits/{name}", ProductKind.BAR_CHART, np.asarray(getattr(self.fits, name), dtype=np.float32),
+                label=f"linear {name} per column group", group="linear fits", abscissa=centres, widths=widths,
+            )
+            for name in ("gradient", "r2")
+        )
 
 
 def detect_linear(disparity, *, params: LinearParams | None = None) -> LinearResult:

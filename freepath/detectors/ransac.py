@@ -15,18 +15,22 @@ paper; no conversion to grey levels (:mod:`.units`) is involved.
 
 from __future__ import annotations
 
+import enum
 import math
 import warnings
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import cv2
 import numpy as np
 
 from freepath._checks import as_disparity, as_image, as_real_array, check_int, check_range, check_same_shape
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
-from freepath.result import DetectionResult
+from freepath.result import DetectionResult, Product, ProductClass, ProductKind
 from freepath.roi import RegionOfInterest, first_roi_row, roi_mask
+
+if TYPE_CHECKING:
+    from freepath.rig import Rig
 
 __all__ = [
     "PairedObject",
@@ -36,11 +40,15 @@ __all__ = [
     "PlaneState",
     "RansacParams",
     "RansacResult",
+    "DepartureClass",
+    "departure_classes",
     "detect_ransac",
     "fit_ground_plane",
     "initial_state",
     "normal_cdf",
+    "params_for_rig",
     "predict",
+    "track_ransac",
     "update",
 ]
 
@@ -417,6 +425,64 @@ class RansacResult(DetectionResult):
     p_detection: np.ndarray
     p_false_alarm: np.ndarray
     objects: tuple[PairedObject, ...] | None
+
+    def products(self, params: object = None) -> tuple[Product, ...]:
+        """The departure from the plane as classes at the settings' ``threshold_px`` (``departure``), and
+        the plane's coefficients as series (``plane/a``, ``plane/b``, ``plane/c``; NaN, a gap, without a plane)."""
+        settings = params if isinstance(params, RansacParams) else RansacParams()
+        departure = Product(
+            "departure", ProductKind.SEGMENTATION, departure_classes(self.departure, settings.threshold_px),
+            label="ransac: departure from the plane", group="ransac plane", legend=DEPARTURE_LEGEND,
+        )
+        series = tuple(
+            Product(f"plane/{name}", ProductKind.SCALAR, float(value), label=f"ransac plane {name}", group="ransac plane")
+            for name, value in zip(Plane._fields, self.plane)
+        )
+        return (departure, *series)
+
+    def ground_plane(self) -> tuple[float, float, float]:
+        """The plane used (the tracked one when tracking)."""
+        return tuple(float(v) for v in self.plane)
+
+
+class DepartureClass(enum.IntEnum):
+    """Class ids of the logged departure (``/methods/ransac/departure``): the measured disparity against the plane's."""
+
+    INVALID = 0
+    ON_PLANE = 1  # within threshold_px of the plane
+    ABOVE = 2  # nearer than the plane: an obstacle standing on it
+    BELOW = 3  # farther than the plane: a drop
+
+
+DEPARTURE_LEGEND = (
+    ProductClass(DepartureClass.INVALID, "invalid", (0, 0, 0, 0)),
+    ProductClass(DepartureClass.ON_PLANE, "on the plane", (40, 200, 90, 150)),
+    ProductClass(DepartureClass.ABOVE, "above the plane (obstacle)", (230, 60, 50, 200)),
+    ProductClass(DepartureClass.BELOW, "below the plane (drop)", (60, 120, 255, 200)),
+)
+
+
+def departure_classes(departure: np.ndarray, threshold_px: float) -> np.ndarray:
+    """(H, W) uint8 :class:`DepartureClass` ids of a departure map (px, NaN = invalid) at `threshold_px`."""
+    classes = np.full(departure.shape, DepartureClass.ON_PLANE, dtype=np.uint8)
+    with np.errstate(invalid="ignore"):
+        classes[departure > threshold_px] = DepartureClass.ABOVE
+        classes[departure < -threshold_px] = DepartureClass.BELOW
+    classes[np.isnan(departure)] = DepartureClass.INVALID
+    return classes
+
+
+def params_for_rig(rig: Rig) -> RansacParams:
+    """The paper's obstacle (10 cm at 5 m) in the rig's pixels (:meth:`RansacParams.for_rig`)."""
+    return RansacParams.for_rig(focal_px=rig.focal_px, baseline_m=rig.baseline_m, height_m=rig.height_m)
+
+
+def track_ransac(
+    disparity, params: RansacParams, image, state: PlaneState | None
+) -> tuple[RansacResult, PlaneState | None]:
+    """One frame of the Kalman plane track (the registry's ``track`` hook): the result and the state after it."""
+    result = detect_ransac(disparity, params=params, state=state, image=image)
+    return result, result.state
 
 
 # --------------------------------------------------------------- plane fit

@@ -18,15 +18,18 @@ import functools
 import math
 import warnings
 from dataclasses import dataclass
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import cv2
 import numpy as np
 
 from freepath._checks import as_disparity, check_disparity, check_int, check_range, warn_no_valid
 from freepath.errors import FreepathWarning, InvalidParameterError
-from freepath.result import DetectionResult
+from freepath.result import DetectionResult, Product, ProductClass, ProductKind
 from freepath.roi import RegionOfInterest, first_roi_row, roi_mask
+
+if TYPE_CHECKING:
+    from freepath.rig import Rig
 
 
 class LineKind(enum.Enum):
@@ -256,6 +259,43 @@ class VDisparityParams:
 _DEFAULT_PARAMS = VDisparityParams()  # frozen, so one shared instance is safe
 
 
+def params_for_rig(rig: Rig) -> VDisparityParams:
+    """The obstacle/ground split of the rig's expected ground slope, on its matcher range
+    (:meth:`VDisparityParams.for_rig`)."""
+    return VDisparityParams.for_rig(
+        baseline_m=rig.baseline_m, height_m=rig.height_m, pitch_rad=rig.pitch_rad,
+        max_disparity_px=float(rig.num_disparities),
+    )
+
+
+class LineClass(enum.IntEnum):
+    """Class ids of the logged lines and ground profile (``/methods/vdisparity/lines``, ``.../ground_profile``)."""
+
+    GROUND = 1
+    OBSTACLE = 2
+    OTHER = 3
+    GROUND_PROFILE = 4
+
+
+_LINE_CLASSES = {LineKind.GROUND: LineClass.GROUND, LineKind.OBSTACLE: LineClass.OBSTACLE, LineKind.OTHER: LineClass.OTHER}
+#: The legend of the lines, shared at the method's root by the lines and the ground profile.
+LINE_LEGEND = (
+    ProductClass(LineClass.GROUND, "ground", (40, 200, 90, 255)),
+    ProductClass(LineClass.OBSTACLE, "obstacle", (230, 60, 50, 255)),
+    ProductClass(LineClass.OTHER, "other", (120, 140, 255, 255)),
+    ProductClass(LineClass.GROUND_PROFILE, "ground profile", (255, 210, 0, 255)),
+)
+_VIEW = "v-disparity (row x disparity bin)"
+
+
+def profile_pieces(profile: np.ndarray, bins_per_px: float) -> list[np.ndarray]:
+    """The ground profile as polylines (x = bin column, y = row, at cell centres), split where it is NaN."""
+    rows = np.flatnonzero(np.isfinite(profile))
+    points = np.stack([profile[rows] * np.float32(bins_per_px) + 0.5, rows + 0.5], axis=1).astype(np.float32)
+    pieces = np.split(points, np.flatnonzero(np.diff(rows) > 1) + 1)
+    return [piece for piece in pieces if len(piece) > 1]  # a strip needs two points
+
+
 @dataclass(frozen=True, kw_only=True)
 class VDisparityResult(DetectionResult):
     """Result of :func:`detect_vdisparity`: the mask plus the v-disparity products.
@@ -290,6 +330,23 @@ class VDisparityResult(DetectionResult):
     line_support: np.ndarray
     ground_profile: np.ndarray
     ground_line: GroundLine | None
+
+    def products(self, params: object = None) -> tuple[Product, ...]:
+        """The v-disparity image (``vdisparity``), its lines (``lines``) and the ground profile
+        (``ground_profile``) in its coordinates, placed with the settings' ``bins_per_px``."""
+        settings = params if isinstance(params, VDisparityParams) else _DEFAULT_PARAMS
+        # (row0, col0, row1, col1) -> strips of (x, y) points, at the centres of the cells.
+        strips = np.asarray(self.lines, dtype=np.float32).reshape(-1, 2, 2)[:, :, ::-1] + np.float32(0.5)
+        kinds = np.array([_LINE_CLASSES[kind] for kind in self.line_kinds], dtype=np.uint16)
+        pieces = profile_pieces(self.ground_profile, settings.bins_per_px)
+        profile_ids = np.full(len(pieces), LineClass.GROUND_PROFILE, dtype=np.uint16)
+        return (
+            Product("vdisparity", ProductKind.COUNTS, self.vdisparity, label="v-disparity", group=_VIEW),
+            Product("lines", ProductKind.LINE_STRIPS, strips, label="v-disparity lines", group=_VIEW,
+                    class_ids=kinds, legend=LINE_LEGEND, legend_at=""),
+            Product("ground_profile", ProductKind.LINE_STRIPS, pieces, label="ground profile", group=_VIEW,
+                    class_ids=profile_ids, legend=LINE_LEGEND, legend_at=""),
+        )
 
 
 def detect_vdisparity(disparity, *, params: VDisparityParams | None = None) -> VDisparityResult:

@@ -269,10 +269,10 @@ def test_unknown_frames_are_named(session, root):
     assert snapshot(root) == before
 
 
-@pytest.mark.parametrize("text", ["a", "1,,2", "-1", "1.5", ""])
+@pytest.mark.parametrize("text", ["a", "1,,2", "1.5", "", "0:2:x"])
 def test_malformed_frame_lists_are_usage_errors(session, tmp_path, text):
     result = run_on(session, tmp_path / "ann", "--frames", text)
-    assert_refused(result, 2, "--frames", "frame indices >= 0")
+    assert_refused(result, 2, "--frames", "frame indices", "START:STOP")
     assert not (tmp_path / "ann").exists()
 
 
@@ -659,12 +659,10 @@ def test_an_existing_report_is_kept_without_overwrite(session, root, tmp_path):
     assert report.read_bytes() != b"keep" and report.stat().st_size > 1000
 
 
-def test_a_report_in_a_missing_folder_is_refused(session, root, tmp_path):
-    before = snapshot(root)
-    result = run_on(session, root, "--report", tmp_path / "no" / "r.rrd")
-    assert result.exit_code != 0
-    assert_refused(result, result.exit_code, "does not exist")
-    assert snapshot(root) == before
+def test_a_report_in_a_missing_folder_is_written_there(session, root, tmp_path):
+    report = tmp_path / "no" / "deeper" / "r.rrd"
+    ok(run_on(session, root, "--report", report, "--frames", "0"))
+    assert report.is_file() and report.stat().st_size > 1000
 
 
 @pytest.mark.parametrize(("content", "words"), [(b"not an mcap file at all\n" * 20, ["not a workbench session"]),

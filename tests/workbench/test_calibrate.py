@@ -235,6 +235,8 @@ def test_a_square_that_is_not_a_positive_length(tmp_path, square):
 
 def test_an_existing_output_is_left_alone(tmp_path):
     (tmp_path / "in").mkdir()
+    for side in ("left", "right"):
+        _blank(tmp_path / "in" / f"{side}01.png")  # a valid input: INPUT is checked before the output
     output = tmp_path / "calib.yml"
     output.write_text("my calibration\n")
     result = _run(tmp_path / "in", "-o", output, "--board", "9x6", "--square", SQUARE_M)
@@ -242,9 +244,21 @@ def test_an_existing_output_is_left_alone(tmp_path):
     assert output.read_text() == "my calibration\n"
 
 
-def test_an_output_in_a_missing_folder(tmp_path):
-    result = _run(tmp_path, "-o", tmp_path / "no" / "c.yml", "--board", "9x6", "--square", SQUARE_M)
-    _fails(result, 4, "does not exist")
+def test_a_wrong_input_is_reported_before_an_existing_output(tmp_path):
+    (tmp_path / "in").mkdir()
+    output = tmp_path / "calib.yml"
+    output.write_text("my calibration\n")
+    result = _run(tmp_path / "in", "-o", output, "--board", "9x6", "--square", SQUARE_M)
+    _fails(result, 4, "no left/right image pairs")
+    assert "exists" not in result.output and output.read_text() == "my calibration\n"
+
+
+def test_an_output_in_a_missing_folder_is_written_there(tmp_path):
+    folder = _sample_copy(tmp_path, ["01", "02", "03", "04"])
+    output = tmp_path / "no" / "deeper" / "c.yml"
+    result = _run(folder, "-o", output, "--board", "9x6", "--square", SQUARE_M)
+    assert result.exit_code == 0, result.output
+    assert read_calibration(output).calibration.image_shape == (480, 640)
 
 
 def test_too_few_pairs_with_the_board(tmp_path):

@@ -32,7 +32,7 @@ def test_version():
 def demo_folder(tmp_path_factory):
     """One short demo run: 2 frames of 320x240, one round of clicks."""
     folder = tmp_path_factory.mktemp("demo") / "demo"
-    result = runner.invoke(app, ["demo", "-o", str(folder), "--frames", "2", "--size", "320x240", "--rounds", "1"])
+    result = runner.invoke(app, ["demo", "-o", str(folder), "--count", "2", "--size", "320x240", "--rounds", "1"])
     assert result.exit_code == 0, result.output
     return folder, result.output
 
@@ -74,11 +74,11 @@ def test_demo_refuses_a_folder_with_files_and_replaces_it_with_overwrite(tmp_pat
     folder = tmp_path / "demo"
     folder.mkdir()
     (folder / "mine.txt").write_text("keep me")
-    result = runner.invoke(app, ["demo", "-o", str(folder), "--frames", "1", "--size", "160x96", "--rounds", "0"])
+    result = runner.invoke(app, ["demo", "-o", str(folder), "--count", "1", "--size", "160x96", "--rounds", "0"])
     assert result.exit_code == 1 and "--overwrite" in result.output and "Traceback" not in result.output
     assert (folder / "mine.txt").read_text() == "keep me"
     result = runner.invoke(
-        app, ["demo", "-o", str(folder), "--frames", "1", "--size", "160x96", "--rounds", "0", "--overwrite"]
+        app, ["demo", "-o", str(folder), "--count", "1", "--size", "160x96", "--rounds", "0", "--overwrite"]
     )
     assert result.exit_code == 0, result.output
     assert not (folder / "mine.txt").exists() and (folder / "demo.mcap").exists()
@@ -90,7 +90,7 @@ def test_a_failing_step_leaves_the_old_folder_as_it_was(tmp_path):
     folder.mkdir()
     (folder / "mine.txt").write_text("keep me")
     result = runner.invoke(
-        app, ["demo", "-o", str(folder), "--frames", "1", "--size", "160x96", "--num-disparities", "24", "--overwrite"]
+        app, ["demo", "-o", str(folder), "--count", "1", "--size", "160x96", "--num-disparities", "24", "--overwrite"]
     )
     assert result.exit_code != 0 and "Traceback" not in result.output
     assert "the demo stopped" in result.output
@@ -118,7 +118,7 @@ def test_parse_size_is_columns_by_rows():
 
 
 def test_parse_methods():
-    assert parse_methods("fuzzy, linear") == ("fuzzy", "linear")
+    assert [s.label for s in parse_methods("fuzzy, linear")] == ["fuzzy", "linear"]
     with pytest.raises(UsageError, match="each method once"):
         parse_methods("fuzzy,fuzzy")
     with pytest.raises(UsageError):

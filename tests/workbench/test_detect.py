@@ -25,11 +25,9 @@ from freepath.stereo import StereoCalibration, rectification_maps
 from freepath.detectors.vdisparity import VDisparityParams
 from tests.conftest import data_path
 from workbench import cli
-from freepath import tracking as tracking_module
-from workbench.commands import detect as detect_module
+from workbench.commands._options import parse_methods
 from workbench.viz import entities as ent
 from workbench.store.calibration_file import write_calibration
-from workbench.errors import UsageError
 from workbench.viz.rerun_log import CERTAINTY_SCALE, DISPARITY_SCALE, FreeClass, KeptClass, LineClass
 from workbench.store.session import SessionInfo, SessionReader, SessionWriter
 from freepath.rig import calibration_rig_params, rig_params
@@ -174,7 +172,7 @@ STATIC = {
 @pytest.fixture(scope="module")
 def recorded(session, tmp_path_factory):
     out = tmp_path_factory.mktemp("rrd") / "walk.rrd"
-    result = run(session, "-o", out, "--denoise")
+    result = run(session, "-o", out)
     assert result.exit_code == 0, result.output
     return out, result, read_rrd(out)
 
@@ -223,13 +221,13 @@ def test_the_default_blueprint_is_stored_in_the_file(recorded):
 
 
 def _expected_products(session: Path, index: int, *, denoise: bool):
-    """The pipeline run directly on one frame, as the command runs it."""
+    """The pipeline run directly on one frame, as the command runs it (`denoise`: every method as NAME:denoise)."""
     reader = SessionReader(session)
     calibration = reader.calibration
     params = calibration_rig_params(calibration, height_m=1.5, num_disparities=128)
     pipeline = Pipeline(
         maps=rectification_maps(calibration), stereo=freepath.StereoParams(num_disparities=128),
-        methods=METHODS, params=params, apply_denoise=denoise,
+        methods=parse_methods(",".join(f"{m}:denoise" if denoise else m for m in METHODS)), params=params,
     )
     frame = next(reader.frames(start=index, stop=index + 1))
     return pipeline.process(frame)
@@ -237,7 +235,7 @@ def _expected_products(session: Path, index: int, *, denoise: bool):
 
 def test_logged_images_hold_the_pipeline_s_values(recorded, session):
     contents = recorded[2]
-    products = _expected_products(session, 2, denoise=True)
+    products = _expected_products(session, 2, denoise=False)
     disparity = image_of(contents, ent.DISPARITY, "DepthImage", 2, np.uint16) / DISPARITY_SCALE
     valid = np.isfinite(products.disparity)
     assert np.array_equal(disparity > 0, valid & (products.disparity > 0))
@@ -254,7 +252,7 @@ def test_logged_images_hold_the_pipeline_s_values(recorded, session):
 
 def test_v_disparity_lines_and_profile_are_in_image_coordinates_of_the_v_disparity(recorded, session):
     contents = recorded[2]
-    result = {r.method: r for r in _expected_products(session, 2, denoise=True).results}["vdisparity"]
+    result = {r.method: r for r in _expected_products(session, 2, denoise=False).results}["vdisparity"]
     strips = np.array(cell_of(contents, ent.VDISPARITY_LINES, "LineStrips2D:strips", 2), dtype=np.float32)
     expected = result.lines.reshape(-1, 2, 2)[:, :, ::-1] + 0.5  # (row, col) -> (x = col, y = row), cell centres
     np.testing.assert_allclose(strips.reshape(expected.shape), expected, atol=1e-4)
@@ -268,7 +266,7 @@ def test_v_disparity_lines_and_profile_are_in_image_coordinates_of_the_v_dispari
 
 
 def test_the_fuzzy_grid_lies_on_the_block_edges(recorded, session):
-    result = {r.method: r for r in _expected_products(session, 0, denoise=True).results}["fuzzy"]
+    result = {r.method: r for r in _expected_products(session, 0, denoise=False).results}["fuzzy"]
     strips = np.array(recorded[2].cells[(ent.FUZZY_GRID, "static LineStrips2D:strips")][0], dtype=np.float32)
     rows, cols = result.fits.row_edges, result.fits.col_edges
     assert len(strips) == len(rows) + len(cols)
@@ -306,12 +304,12 @@ def probe(monkeypatch):
 @pytest.mark.parametrize("denoise", [True, False])
 def test_denoise_decides_what_the_detectors_see_and_the_mask_is_logged_either_way(session, tmp_path, probe, denoise):
     out = tmp_path / "probe.rrd"
-    flag = "--denoise" if denoise else "--no-denoise"
-    result = run(session, "-o", out, "--methods", "probe", "--frames", "0:2", flag)
+    method, entity = ("probe:denoise", "probe-denoise") if denoise else ("probe", "probe")
+    result = run(session, "-o", out, "--methods", method, "--frames", "0:2")
     assert result.exit_code == 0, result.output
     contents = read_rrd(out)
     for row in range(2):
-        seen = image_of(contents, ent.certainty("probe"), "DepthImage", row, np.uint8) == CERTAINTY_SCALE
+        seen = image_of(contents, ent.certainty(entity), "DepthImage", row, np.uint8) == CERTAINTY_SCALE
         kept = image_of(contents, ent.DENOISE_KEPT, "SegmentationImage", row, np.uint8) == KeptClass.KEPT
         valid = np.isfinite(_expected_products(session, row, denoise=False).disparity)
         assert np.array_equal(seen, kept if denoise else valid)
@@ -350,15 +348,7 @@ def test_rig_params_scale_the_papers_units_and_split_the_v_disparity_for_the_rig
     assert params.for_method("someone_elses") is None
 
 
-@pytest.mark.parametrize(("text", "expected"), [("0:100", (0, 100)), (":", (None, None)), (" -3 : ", (-3, None))])
-def test_parse_frame_range(text, expected):
-    assert detect_module.parse_frame_range(text) == expected
-
-
-@pytest.mark.parametrize("text", ["", "5", "a:b", "1:2:3", "1.5:2"])
-def test_parse_frame_range_refuses_what_is_not_start_stop(text):
-    with pytest.raises(UsageError, match="START:STOP"):
-        detect_module.parse_frame_range(text)
+# the --frames grammar itself: tests/workbench/test_option_grammars.py
 
 
 # -- bad input -----------------------------------------------------------------------------------
@@ -406,12 +396,11 @@ def test_an_existing_output_is_kept_without_overwrite(session, tmp_path):
     assert out.read_bytes() == b"mine" and sorted(p.name for p in tmp_path.iterdir()) == ["kept.rrd"]
 
 
-@pytest.mark.parametrize("where", ["missing folder", "folder is a file", "output is a folder", "not rrd"])
+@pytest.mark.parametrize("where", ["folder is a file", "output is a folder", "not rrd"])
 def test_an_output_that_cannot_be_written_is_refused(session, tmp_path, where):
     (tmp_path / "file.txt").write_text("x")
     (tmp_path / "folder.rrd").mkdir()
     out, code, word = {
-        "missing folder": (tmp_path / "nowhere" / "x.rrd", 4, "does not exist"),
         "folder is a file": (tmp_path / "file.txt" / "x.rrd", 4, "is not a folder"),
         "output is a folder": (tmp_path / "folder.rrd", 4, "is a folder"),
         "not rrd": (tmp_path / "x.mcap", 2, ".rrd"),
@@ -448,9 +437,10 @@ def test_a_missing_session_is_refused(tmp_path):
 def test_help_lists_the_options():
     result = runner.invoke(cli.app, ["detect", "--help"], env={"COLUMNS": "200"})  # no option name cut short
     assert result.exit_code == 0, result.output
-    options = ("--methods", "--frames", "--denoise", "--matcher", "--calibration", "--num-disparities", "--overwrite")
+    options = ("--methods", "--frames", "--matcher", "--calibration", "--num-disparities", "--overwrite")
     for option in options:
         assert option in result.output
+    assert "--denoise" not in result.output  # NAME:denoise in --methods
 
 
 def test_a_camera_height_that_is_not_positive(session, tmp_path):
@@ -527,7 +517,7 @@ def _seed_products(session: Path, *, tracker):
     params = calibration_rig_params(reader.calibration, height_m=1.5, num_disparities=128)
     pipeline = Pipeline(
         maps=rectification_maps(reader.calibration), stereo=freepath.StereoParams(num_disparities=128),
-        methods=("ransac", "curb"), params=params, apply_denoise=False,
+        methods=("ransac", "curb"), params=params,
     )
     return [pipeline.process(frame, tracker=tracker) for frame in reader.frames()], params
 
@@ -597,7 +587,7 @@ def test_the_tracker_drops_its_state_when_frames_are_not_consecutive(session):
     params = calibration_rig_params(reader.calibration, height_m=1.5, num_disparities=128)
     pipeline = Pipeline(
         maps=rectification_maps(reader.calibration), stereo=freepath.StereoParams(num_disparities=128),
-        methods=("ransac",), params=params, apply_denoise=False,
+        methods=("ransac",), params=params,
     )
     frames = {frame.index: frame for frame in reader.frames()}
     tracker = Tracker()
@@ -646,7 +636,8 @@ def test_temporal_smoothing_restarts_when_the_plane_jumps(session, monkeypatch):
     moved = dataclasses.replace(dimmer, plane=Plane(real.plane.a, real.plane.b, real.plane.c + 3.0))
     for second, restarted in ((dimmer, False), (moved, True)):
         queue = [real, second]
-        monkeypatch.setattr(tracking_module, "detect_ransac", lambda *args, **kwargs: queue.pop(0))
+        tracked = dataclasses.replace(registry.get_method("ransac"), track=lambda *args: (queue.pop(0), None))
+        monkeypatch.setitem(registry._REGISTRY, "ransac", tracked)  # the registered track hook, replaced
         tracker = Tracker(temporal=TemporalParams(alpha=0.5, reset_plane_px=2.0))
         tracker.start_frame(0)
         tracker.detect("ransac", "ransac", products[0].disparity, params=params.ransac, image=None)

@@ -175,18 +175,20 @@ def test_tune_output_inside_the_store_is_refused(walk):
 def test_record_output_inside_the_store_is_refused(walk):
     before = snapshot(walk)
     result = invoke("record", "-o", walk / "ann" / "walk" / "x.mcap", "--source", "synthetic", "--size", "160x96",
-                    "--frames", "1")
+                    "--count", "1")
     assert_refused(result, 4, "annotation store")
     assert snapshot(walk) == before
 
 
 def test_record_output_onto_a_source_video_is_refused_even_with_overwrite(tmp_path):
-    left, right = tmp_path / "left.mcap", tmp_path / "right.avi"  # a video with an unlucky name
-    left.write_bytes(b"the left video")
-    right.write_bytes(b"the right video")
+    from tests.workbench.test_sources import mjpg_pair
+
+    avi, right = mjpg_pair(tmp_path)
+    left = avi.rename(tmp_path / "left.mcap")  # a real video (inputs are checked first) with an unlucky name
+    videos = left.read_bytes(), right.read_bytes()
     result = invoke("record", "-o", left, "--source", f"video:{left},{right}", "--overwrite")
     assert_refused(result, 4, "also an input", "left.mcap")
-    assert left.read_bytes() == b"the left video" and right.read_bytes() == b"the right video"
+    assert (left.read_bytes(), right.read_bytes()) == videos
 
 
 def test_calibrate_output_onto_one_of_its_images_is_refused_even_with_overwrite(tmp_path):
@@ -272,7 +274,7 @@ def test_record_refuses_a_bad_calibration_before_capturing(tmp_path, case):
     changes, words = BAD[case]
     (tmp_path / "rig.yml").write_text(calibration_text(**changes))
     out = tmp_path / "out" / "x.mcap"
-    result = invoke("record", "-o", out, "--source", "synthetic", "--size", f"{SHAPE[1]}x{SHAPE[0]}", "--frames", "1",
+    result = invoke("record", "-o", out, "--source", "synthetic", "--size", f"{SHAPE[1]}x{SHAPE[0]}", "--count", "1",
                     "--calibration", tmp_path / "rig.yml")
     assert_refused(result, 3, "rig.yml", *words)
     assert not (tmp_path / "out").exists()
@@ -324,14 +326,14 @@ def test_the_calibration_of_the_shared_chessboard_pairs_passes_and_records(tmp_p
     loaded = read_calibration(tmp_path / "calib.yml").calibration
     assert loaded.image_shape == (480, 640)
     recorded = invoke("record", "-o", tmp_path / "s.mcap", "--source", "synthetic", "--size", "640x480",
-                      "--frames", "1", "--calibration", tmp_path / "calib.yml")
+                      "--count", "1", "--calibration", tmp_path / "calib.yml")
     assert recorded.exit_code == 0, recorded.output
 
 
 def test_record_stores_a_good_calibration(tmp_path):
     (tmp_path / "rig.yml").write_text(calibration_text())
     result = invoke("record", "-o", tmp_path / "x.mcap", "--source", "synthetic", "--size", f"{SHAPE[1]}x{SHAPE[0]}",
-                    "--frames", "1", "--calibration", tmp_path / "rig.yml")
+                    "--count", "1", "--calibration", tmp_path / "rig.yml")
     assert result.exit_code == 0, result.output
 
 

@@ -86,7 +86,7 @@ def test_jpeg_folders_are_recorded_with_their_names(tmp_path):
 
 def test_synthetic_is_recorded_losslessly_the_right_way_round(tmp_path):
     out = tmp_path / "synthetic.mcap"
-    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--frames", "3", "--format", "png")
+    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--count", "3", "--format", "png")
     assert result.exit_code == 0, result.output
     frames = frames_of(out, decode=True)
     walk = synthetic.walk(synthetic.default_world(), synthetic.Rig(shape=SHAPE), 3, supersample=1)
@@ -119,7 +119,7 @@ def test_duration_is_counted_in_capture_time(tmp_path):
 def test_frames_limit(tmp_path):
     left, right = mjpg_pair(tmp_path)
     out = tmp_path / "two.mcap"
-    assert run("-o", out, "--source", f"video:{left},{right}", "--frames", "2").exit_code == 0
+    assert run("-o", out, "--source", f"video:{left},{right}", "--count", "2").exit_code == 0
     assert len(frames_of(out)) == 2
 
 
@@ -130,7 +130,7 @@ def test_the_calibration_is_stored(tmp_path):
     )
     calib = write_calibration(tmp_path / "rig.yml", calibration, rms_px=0.3)
     out = tmp_path / "calibrated.mcap"
-    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--frames", "1", "--calibration", calib)
+    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--count", "1", "--calibration", calib)
     assert result.exit_code == 0, result.output
     with SessionReader(out) as reader:
         assert reader.calibration.baseline_m == pytest.approx(0.12) and reader.calibration_rms_px == pytest.approx(0.3)
@@ -143,8 +143,8 @@ def test_the_calibration_is_stored(tmp_path):
 
 
 def test_duration_and_frames_together_is_a_usage_error(tmp_path):
-    result = run("-o", tmp_path / "x.mcap", "--source", "synthetic", "--duration", "1", "--frames", "3")
-    _clean_failure(result, 2, "--duration/--frames", "not both")
+    result = run("-o", tmp_path / "x.mcap", "--source", "synthetic", "--duration", "1", "--count", "3")
+    _clean_failure(result, 2, "--duration/--count", "not both")
 
 
 def test_unknown_scheme_lists_the_schemes(tmp_path):
@@ -170,13 +170,16 @@ def test_a_malformed_size_is_a_usage_error(tmp_path):
     _clean_failure(run("-o", tmp_path / "x.mcap", "--source", "synthetic", "--size", "640by480"), 2, "COLSxROWS")
 
 
-def test_an_existing_session_is_refused_before_the_source_is_opened(tmp_path):
+def test_an_existing_session_is_refused_after_the_source_is_checked(tmp_path):
     out = tmp_path / "keep.mcap"
     out.write_bytes(b"precious")
-    result = run("-o", out, "--source", "v4l2:/dev/video98,/dev/video99")  # the device error would come second
+    result = run("-o", out, "--source", "v4l2:/dev/video98,/dev/video99")  # a wrong input is reported as such
+    _clean_failure(result, 4, "no such device", "/dev/video98")
+    assert out.read_bytes() == b"precious"
+    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--count", "2")
     _clean_failure(result, 4, "keep.mcap exists", "--overwrite")
     assert out.read_bytes() == b"precious"
-    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--frames", "2", "--overwrite")
+    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--count", "2", "--overwrite")
     assert result.exit_code == 0, result.output
     assert len(frames_of(out)) == 2
 
@@ -185,14 +188,14 @@ def test_an_unfinished_recording_is_not_overwritten(tmp_path):
     out = tmp_path / "crashed.mcap"
     partial = Path(str(out) + PARTIAL_SUFFIX)
     partial.write_bytes(b"frames of a crash")
-    result = run("-o", out, "--source", "synthetic", "--frames", "1")
+    result = run("-o", out, "--source", "synthetic", "--count", "1")
     _clean_failure(result, 4, "crashed.mcap.partial exists", "workbench recover")
     assert partial.read_bytes() == b"frames of a crash"
 
 
 def test_a_missing_output_folder_is_created(tmp_path):
     out = tmp_path / "new" / "deeper" / "x.mcap"
-    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--frames", "1")
+    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--count", "1")
     assert result.exit_code == 0, result.output
     assert out.is_file()
 
@@ -206,7 +209,7 @@ def test_an_unwritable_destination_is_named(tmp_path, where):
         out = Path("/sys/workbench-test.mcap")
         if not Path("/sys").is_dir():
             pytest.skip("needs /sys, a folder that refuses new files even to root")
-    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--frames", "1")
+    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--count", "1")
     _clean_failure(result, 4, "cannot write", "cannot be created or written")
     assert not out.exists()
 
@@ -380,7 +383,7 @@ def test_a_full_disk_is_one_clear_message_and_keeps_the_frames_written(tmp_path)
 
 def test_a_synthetic_recording_carries_the_rigs_exact_calibration(tmp_path):
     out = tmp_path / "walk.mcap"
-    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--frames", "2")
+    result = run("-o", out, "--source", "synthetic", "--size", "160x96", "--count", "2")
     assert result.exit_code == 0, result.output
     rig = synthetic.Rig(shape=(96, 160))
     with SessionReader(out) as reader:

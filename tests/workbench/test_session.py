@@ -1,4 +1,4 @@
-"""Sessions: the MCAP round trip, lazy reading, chunking, files cut short, recovery, errors, Rerun."""
+"""Sessions: the MCAP round trip, lazy reading, chunking, reads through the chunk index, files cut short, recovery, errors, Rerun."""
 
 from __future__ import annotations
 
@@ -23,7 +23,10 @@ from mcap_protobuf.writer import Writer as ProtobufWriter
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
 from tests.workbench.test_calibration_file import assert_same_calibration, chessboard_like, kitti_like
+from freepath.errors import InvalidParameterError
 from workbench.store import session
+from workbench.store.session import reader as session_reader
+from workbench.store.session import writer as session_writer
 from workbench.store.files import OutputIsInputError
 from workbench.errors import exit_code_for
 from workbench.store.session import CALIBRATION_ATTACHMENT, LEFT_CALIBRATION_TOPIC, LEFT_IMAGE_TOPIC, PARTIAL_SUFFIX, RIGHT_CALIBRATION_TOPIC, RIGHT_IMAGE_TOPIC, SESSION_METADATA, EncodedImage, ImageFormat, NotASessionError, NothingToRecoverError, SessionExistsError, SessionFormatError, SessionInfo, SessionReader, SessionWriteError, SessionWriter, recover
@@ -333,6 +336,197 @@ def test_a_shorter_chunk_duration_and_a_size_limit(tmp_path):
     assert [f.index for f in SessionReader(small).frames(decode=False)] == list(range(30))
 
 
+# -- reads through the chunk index ---------------------------------------------------------
+
+
+def without_summary(path, destination):
+    """The file cut where its data section ends: read as a file cut short, so by the scan from byte 0."""
+    data_end = SessionReader(path)._summary.summary_start
+    destination.write_bytes(path.read_bytes()[:data_end])
+    return destination
+
+
+def frame_key(frame):
+    return (frame.index, frame.left_time_ns, frame.right_time_ns, frame.left, frame.right, frame.source_name)
+
+
+@pytest.fixture(scope="module")
+def gappy_session(tmp_path_factory):
+    """Many small chunks (about 3 frames each), gaps in the indices, source names; and its scanned frames."""
+    folder = tmp_path_factory.mktemp("gappy")
+    rng = np.random.default_rng(7)
+    indices = sorted(rng.choice(130, size=70, replace=False).tolist())
+    encoded = [(jpeg(left), jpeg(right)) for left, right in make_pairs(len(indices), seed=3)]
+    path = folder / "walk.mcap"
+    with SessionWriter(path, info=make_info(), max_chunk_duration_ns=100_000_000) as writer:
+        for index, (left, right) in zip(indices, encoded):
+            left_ns, right_ns = times(index)
+            name = f"frame_{index:04d}.jpg" if index % 3 else None  # some frames named, some not
+            writer.write_frame(index, left, right, left_time_ns=left_ns, right_time_ns=right_ns, source_name=name)
+    scan = without_summary(path, folder / "walk.mcap.partial")
+    scanned = [frame_key(f) for f in SessionReader(scan).frames(decode=False)]
+    assert [key[0] for key in scanned] == indices
+    return path, scan, scanned
+
+
+class ChunkCounter:
+    """Counts the chunks a read parses (each one read whole and CRC-checked)."""
+
+    def __init__(self, monkeypatch):
+        self.offsets = []
+        original = session_reader._chunk_records
+
+        def counting(chunk):
+            self.offsets.append(chunk.message_start_time)
+            return original(chunk)
+
+        monkeypatch.setattr(session_reader, "_chunk_records", counting)
+
+    def take(self) -> int:
+        count, self.offsets = len(self.offsets), []
+        return count
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    start=st.integers(0, 135),
+    stop=st.none() | st.integers(0, 135),
+    indices=st.none() | st.sets(st.integers(0, 135), max_size=12),
+)
+def test_indexed_reads_give_the_frames_the_scan_gives(gappy_session, start, stop, indices):
+    path, _, scanned = gappy_session
+    reader = SessionReader(path)
+    assert reader.complete and len(reader._indexed_chunks()) >= 20
+    expected = [
+        key for key in scanned
+        if key[0] >= start and (stop is None or key[0] < stop) and (indices is None or key[0] in indices)
+    ]
+    got = [frame_key(f) for f in reader.frames(start=start, stop=stop, indices=indices, decode=False)]
+    assert got == expected
+
+
+def test_frame_times_list_the_frames_without_reading_a_chunk(gappy_session, monkeypatch):
+    path, scan, scanned = gappy_session
+    expected = {index: (left_ns, right_ns) for index, left_ns, right_ns, *_ in scanned}
+    counter = ChunkCounter(monkeypatch)
+    reader = SessionReader(path)
+    listed = reader.frame_times()
+    assert listed == expected and list(listed) == sorted(listed)  # FrameTime is a (left, right) tuple
+    assert listed[scanned[5][0]].right_time_ns == scanned[5][2]
+    assert counter.take() == 0  # the message indexes and headers only
+    assert reader.frame_indices() == tuple(expected) and reader.frame_times() == expected
+    assert SessionReader(scan).frame_times() == expected  # a file cut short: by the scan
+    assert counter.take() == len(reader._indexed_chunks()) + 1  # and the first once more as it opens (its channels)
+
+
+def test_a_late_frame_is_read_from_its_chunk_alone(gappy_session, monkeypatch):
+    path, scan, scanned = gappy_session
+    late, last = scanned[-3][0], scanned[-1][0]
+    counter = ChunkCounter(monkeypatch)
+    assert [f.index for f in SessionReader(path).frames(start=late, stop=late + 1)] == [late]
+    assert counter.take() == 1
+    assert [f.index for f in SessionReader(path).frames(indices=[scanned[2][0], late, 999])] == [scanned[2][0], late]
+    assert counter.take() == 2
+    assert [f.index for f in SessionReader(path).frames(start=late)][-1] == last
+    assert counter.take() <= 2
+    reader = SessionReader(path)
+    chunks = reader._indexed_chunks()
+    assert all(isinstance(c.span, tuple) for c in chunks)  # every chunk located from its indexes
+    assert list(SessionReader(path).frames(indices=[])) == [] and counter.take() == 0
+    # a file cut short is still walked from byte 0: every chunk up to the frame
+    partial = SessionReader(scan)
+    assert not partial.complete and partial._indexed_chunks() == []
+    assert [f.index for f in partial.frames(start=late, stop=late + 1)] == [late]
+    assert counter.take() >= len(chunks) - 2
+    assert [f.index for f in partial.frames(indices=[late])] == [late]
+
+
+def test_indices_are_checked(gappy_session):
+    path, _, scanned = gappy_session
+    reader = SessionReader(path)
+    for bad in ("12", [1, -2], [1.5], 7):
+        with pytest.raises(InvalidParameterError, match="indices"):
+            list(reader.frames(indices=bad))
+    assert [f.index for f in reader.frames(indices=(i for i in [scanned[1][0], scanned[1][0]]))] == [scanned[1][0]]
+
+
+def _foreign_session(path, n_frames, *, compression):
+    """A session written by the plain mcap writer: one message per chunk, so each pair is split across two chunks."""
+    from mcap.writer import CompressionType
+
+    with open(path, "wb") as file:
+        writer = ProtobufWriter(file, chunk_size=1, compression=getattr(CompressionType, compression))
+        for index in range(n_frames):
+            for topic, side, time_ns in zip((LEFT_IMAGE_TOPIC, RIGHT_IMAGE_TOPIC), ("left", "right"), times(index)):
+                image = CompressedImage(frame_id=side, data=b"\xff\xd8" + bytes([index, side == "left"]), format="jpeg")
+                writer.write_message(topic, image, log_time=time_ns, publish_time=time_ns, sequence=index)
+        writer.finish()
+    return path
+
+
+@pytest.mark.parametrize("compression", ["NONE", "ZSTD"])
+def test_pairs_split_across_chunks_and_compressed_chunks(tmp_path, compression, monkeypatch):
+    path = _foreign_session(tmp_path / "foreign.mcap", 12, compression=compression)
+    reader = SessionReader(path)
+    assert reader.complete and reader.info is None and len(reader._indexed_chunks()) >= 24
+    scanned = [frame_key(f) for f in reader.frames(decode=False)]  # a read of every frame walks every chunk
+    assert [key[0] for key in scanned] == list(range(12))
+    counter = ChunkCounter(monkeypatch)
+    assert [frame_key(f) for f in reader.frames(indices=[3, 7], decode=False)] == [scanned[3], scanned[7]]
+    if compression == "NONE":
+        assert counter.take() == 4  # the two chunks of each pair
+    else:
+        assert counter.take() >= 4  # compressed chunks cannot be located from their headers: read where they may be
+    assert [frame_key(f) for f in reader.frames(start=5, stop=9, decode=False)] == scanned[5:9]
+    assert reader.frame_times() == {key[0]: (key[1], key[2]) for key in scanned}
+    assert reader.frame_count == 12  # counted from the indexes: the file has no session metadata
+
+
+@pytest.mark.parametrize("how", ["content", "length", "opcode"])
+def test_indexed_reads_and_a_damaged_chunk(tmp_path, long_session, how):
+    path, _ = long_session
+    chunks = sorted(chunk_indexes(path), key=lambda c: c.chunk_start_offset)
+    chunk = chunks[1]
+    lost = [i for i in range(90) if chunk.message_start_time <= times(i)[0] <= chunk.message_end_time]
+    offset = chunk.chunk_start_offset
+    position = {"content": offset + chunk.chunk_length // 2, "length": offset + 6, "opcode": offset}[how]
+    damaged = flip_bit(path, position, tmp_path / "walk.mcap")
+    reader = SessionReader(damaged)
+    before, after = lost[0] - 1, lost[-1] + 1
+    # the damaged chunk is not read for frames outside it
+    assert [f.index for f in reader.frames(indices=[0, before, after, 89], decode=False)] == [0, before, after, 89]
+    assert [f.index for f in reader.frames(start=after, decode=False)] == list(range(after, 90))
+    message = rf"walk.mcap is damaged: the chunk at byte {offset}: .*`workbench recover"
+    with pytest.raises(SessionFormatError, match=message):
+        list(reader.frames(indices=[lost[3]], decode=False))
+    with pytest.raises(SessionFormatError, match=message):
+        list(reader.frames(start=before, stop=after, decode=False))
+    kept = [f.index for f in reader.frames(start=before, stop=after + 1, decode=False, skip_damaged=True)]
+    assert kept == [before, after] and reader.damaged_chunks == (offset,)
+    assert [f.index for f in reader.frames(indices=lost, skip_damaged=True)] == [] and reader.damaged_chunks == (offset,)
+
+
+def test_a_damaged_message_index_falls_back_to_reading_the_chunk(tmp_path, long_session, monkeypatch):
+    path, pairs = long_session
+    chunk = sorted(chunk_indexes(path), key=lambda c: c.chunk_start_offset)[1]
+    first_entry_offset = min(chunk.message_index_offsets.values()) + 9 + 2 + 4 + 8  # the first entry's offset field
+    damaged = flip_bit(path, first_entry_offset, tmp_path / "walk.mcap")
+    reader = SessionReader(damaged)
+    spans = [c.span for c in reader._indexed_chunks()]
+    assert spans[1] is None and isinstance(spans[0], tuple) and isinstance(spans[2], tuple)
+    lost = [i for i in range(90) if chunk.message_start_time <= times(i)[0] <= chunk.message_end_time]
+    counter = ChunkCounter(monkeypatch)
+    frames = list(reader.frames(indices=[lost[2]]))
+    assert [f.index for f in frames] == [lost[2]] and counter.take() == 1  # only the chunk that may hold it
+    np.testing.assert_array_equal(frames[0].right, pairs[lost[2]][1])
+    assert list(reader.frame_times()) == list(range(90)) and counter.take() == 1  # that chunk read whole
+    originals = [frame_key(f) for f in SessionReader(path).frames(decode=False)]
+    assert [frame_key(f) for f in reader.frames(start=lost[0] - 2, stop=lost[-1] + 2, decode=False)] == (
+        originals[lost[0] - 2 : lost[-1] + 2]
+    )
+
+
+
 # -- files cut short, and recovery ------------------------------------------------------------
 
 
@@ -637,7 +831,7 @@ class _FillingDisk(io.RawIOBase):
 
 
 def test_a_full_disk_is_a_clear_error_and_keeps_the_frames_written(tmp_path, monkeypatch):
-    monkeypatch.setattr(session, "open", lambda path, mode: _FillingDisk(path, 400_000), raising=False)
+    monkeypatch.setattr(session_writer, "open", lambda path, mode: _FillingDisk(path, 400_000), raising=False)
     pairs = make_pairs(60)
     writer = SessionWriter(
         tmp_path / "walk.mcap", info=make_info(), image_format=ImageFormat.PNG, max_chunk_duration_ns=200_000_000

@@ -22,7 +22,7 @@ def _metadata_ids(path) -> dict[str, str | None]:
 
 
 def _record(path):
-    result = runner.invoke(app, ["record", "-o", str(path), "--source", "synthetic", "--size", "160x96", "--frames", "2"])
+    result = runner.invoke(app, ["record", "-o", str(path), "--source", "synthetic", "--size", "160x96", "--count", "2"])
     assert result.exit_code == 0, result.output
     return path
 

@@ -405,7 +405,7 @@ def test_a_folder_bound_to_one_session_refuses_another(tmp_path):
 def _record_session(folder: Path, runner: CliRunner) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     path = folder / "walk.mcap"
-    result = runner.invoke(app, ["record", "-o", str(path), "--source", "synthetic", "--frames", "4", "--size", "128x96"])
+    result = runner.invoke(app, ["record", "-o", str(path), "--source", "synthetic", "--count", "4", "--size", "128x96"])
     assert result.exit_code == 0, result.output
     return path
 

@@ -13,10 +13,11 @@ from typer.testing import CliRunner
 
 from tests.workbench.test_compare import COMMON, HEIGHT_M, NUM_DISPARITIES, write_session
 from workbench import cli
-from freepath.rig import METHOD_SETTINGS, calibration_rig_params
+import freepath
+from freepath.rig import calibration_rig_params
 from workbench.store.params_file import load_params, tunable_fields
 from workbench.store.session import SessionReader
-from workbench.commands.tune import SEARCH_SPACE, Objective, TooFewFramesError, Tunable, coordinate_descent, split_frames
+from workbench.commands.tune import Objective, TooFewFramesError, Tunable, coordinate_descent, split_frames, tunable_methods
 
 runner = CliRunner()
 N_FRAMES = 6
@@ -72,7 +73,7 @@ def test_tuning_improves_the_objective_on_held_apart_frames(walk, tuned):
     assert after > before + 0.02, (before, after)
     document = json.loads((walk / "tuned.json").read_text())
     assert document["version"] == 1 and set(document["methods"]) == {"ransac"}
-    assert set(document["methods"]["ransac"]) == {t.field for t in SEARCH_SPACE["ransac"]}
+    assert set(document["methods"]["ransac"]) == set(freepath.get_method("ransac").search_space)
     assert document["methods"]["ransac"]["threshold_px"] < 5.0
 
 
@@ -118,23 +119,30 @@ def test_coordinate_descent_keeps_the_start_on_ties_and_counts_nan_as_worst():
     assert coordinate_descent(Settings(), (Tunable("x", 0.0, 1.0, 0.25),), nan_elsewhere, minimise=False, max_rounds=5)[0].x == 0.5
 
 
-@pytest.mark.parametrize("method", sorted(SEARCH_SPACE))
+@pytest.mark.parametrize("method", ["fuzzy", "linear", "vdisparity", "ransac", "curb"])
 def test_the_search_space_names_tunable_fields_with_valid_grids(method):
-    settings_type = METHOD_SETTINGS[method]
+    registered = freepath.get_method(method)
+    assert method in tunable_methods()
+    settings_type = registered.params_type
     fields = tunable_fields(settings_type)
-    for tunable in SEARCH_SPACE[method]:
-        assert tunable.field in fields and tunable.low < tunable.high and tunable.step > 0
-        kind = int if fields[tunable.field] is int else float
-        grid = tunable.grid(kind)
-        assert len(grid) >= 3 and grid[0] == tunable.low and grid[-1] == pytest.approx(tunable.high)
+    for field, grid in registered.search_space.items():
+        assert field in fields
+        kind = int if fields[field] is int else float
+        assert len(grid) >= 3 and list(grid) == sorted(set(grid)) and all(isinstance(v, kind) for v in grid)
         valid = 0
         for value in grid:
             try:
-                settings_type(**{tunable.field: value})
+                settings_type(**{field: value})
                 valid += 1
             except Exception:  # noqa: BLE001 - a combination the settings refuse is skipped by the descent
                 pass
         assert valid >= 2
+
+
+def test_tunable_grids_are_the_registered_value_grids():
+    assert Tunable("x", 0.1, 0.9, 0.05).grid(float) == list(freepath.value_grid(0.1, 0.9, 0.05))
+    assert freepath.get_method("ransac").search_space["threshold_px"] == freepath.value_grid(0.2, 5.0, 0.1)
+    assert Tunable("y", 0, 5, 1.5).grid(int) == [0, 2, 3, 4]  # rounded, distinct
 
 
 # -- bad input -----------------------------------------------------------------------------------

@@ -49,7 +49,7 @@ def test_the_demos_commands_are_printed_on_one_line_each_and_parse_back(tmp_path
         return real_main(self, *args, **kwargs)
 
     monkeypatch.setattr(typer.core.TyperGroup, "main", recording_main)
-    result = runner.invoke(app, ["demo", "-o", str(folder), "--frames", "1", "--size", "160x96", "--rounds", "0"])
+    result = runner.invoke(app, ["demo", "-o", str(folder), "--count", "1", "--size", "160x96", "--rounds", "0"])
     assert result.exit_code == 0, result.output
     commands = [args for args in ran if args[:1] != ["demo"]]  # the runner's own call to `demo` is not printed
     printed = [shlex.split(line[len(PROMPT):]) for line in result.output.splitlines() if line.startswith(PROMPT)]
@@ -92,7 +92,7 @@ def _record_and_info(out: Path, *record_args: str) -> tuple[str, str, dict]:
 
 def test_record_and_info_print_the_same_duration_frames_times_the_period(tmp_path):
     recorded, shown, document = _record_and_info(
-        tmp_path / "six.mcap", "--source", "synthetic", "--size", "160x96", "--fps", "30", "--frames", "6"
+        tmp_path / "six.mcap", "--source", "synthetic", "--size", "160x96", "--fps", "30", "--count", "6"
     )
     assert format_duration(6 / 30) == "0.20 s"
     assert ", 0.20 s," in recorded and _table_value(shown, "duration") == "0.20 s"
@@ -122,7 +122,7 @@ def test_import_and_record_write_the_same_software_form(tmp_path):
     )
     assert imported.exit_code == 0, imported.output
     recorded = runner.invoke(
-        app, ["record", "-o", str(tmp_path / "r.mcap"), "--source", "synthetic", "--size", "160x96", "--frames", "2"]
+        app, ["record", "-o", str(tmp_path / "r.mcap"), "--source", "synthetic", "--size", "160x96", "--count", "2"]
     )
     assert recorded.exit_code == 0, recorded.output
     forms = set()
@@ -204,7 +204,7 @@ def test_the_size_grows_with_every_frame_before_a_chunk_reaches_the_file(tmp_pat
 
 def test_the_summary_of_one_frame_is_singular(tmp_path):
     out = tmp_path / "one.mcap"
-    result = runner.invoke(app, ["record", "-o", str(out), "--source", "synthetic", "--size", "160x96", "--frames", "1"])
+    result = runner.invoke(app, ["record", "-o", str(out), "--source", "synthetic", "--size", "160x96", "--count", "1"])
     assert result.exit_code == 0, result.output
     assert f"{out}: 1 frame, 0.03 s, 0 dropped" in result.output and "1 frames" not in result.output
 

@@ -37,21 +37,20 @@ from rich.table import Table
 
 from freepath.errors import FreepathWarning
 from freepath.proposal import ProposalParams, Refiner, propose
-from freepath.stereo import Matcher, StereoParams, rectification_maps, rectify
+from freepath.stereo import rectification_maps, rectify
 
 from workbench.store.annotations import PROTECTED_STATUSES, AnnotationConflictError, AnnotationStore, FrameRecord, FrameStatus, MaskKind, StaleRecordError, write_conflict
-from workbench.pipeline import Pipeline
+from workbench.pipeline import MethodSpec, Pipeline
 from workbench.store.session import session_calibration
-from freepath.rig import calibration_rig_params
 from workbench.errors import UsageError, WorkbenchError
-from workbench.commands._options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, PARAMS_OPTION, check_camera_height, parse_methods
-from workbench.store.params_file import load_params
+from workbench.commands._options import (
+    FrameSelection, PipelineOptions, frames_option, methods_option, parse_frames, parse_methods, pipeline_options,
+)
 from workbench.commands._progress import progress_bar
 from workbench.viz.rerun_log import AnnotateLog, check_recording_path, recording_file
 from workbench.store.session import SessionReader, StereoFrame
 from workbench.store.strokes import StrokeRecord, check_strokes_fit, parse_strokes, read_strokes
 
-DEFAULT_METHODS = "fuzzy,linear,vdisparity"
 #: The previous frame's mask seeds a frame only when it is at most this many frames back.
 PREVIOUS_MAX_GAP = 3
 #: How often a frame changed by another run meanwhile is recomputed with the strokes merged before giving up.
@@ -91,20 +90,16 @@ class AnnotateRequest:
 
     session: Path
     annotations: Path
-    methods: tuple[str, ...]
-    frames: tuple[int, ...] | None = None  # None: see `every` / the strokes
-    every: int | None = None
+    methods: tuple[MethodSpec, ...]
+    frames: FrameSelection | None = None  # --frames (--every N is ::N); None: see the strokes
     strokes: tuple[StrokeRecord, ...] = ()
-    accept: tuple[int, ...] | str = ()  # frame indices, or "all"
-    report: Path | None = None
+    strokes_file: Path | None = None  # where `strokes` came from, an input no output may replace
+    accept: FrameSelection | str | None = None  # --accept: frames, or "all"
+    report: Path | None = None  # checked by run_annotate, after the inputs
     force: bool = False
     overwrite: bool = False
     proposal: ProposalParams = ProposalParams()
-    matcher: Matcher = Matcher.SGBM
-    num_disparities: int = 128
-    camera_height_m: float = CAMERA_HEIGHT_OPTION.default
-    calibration: Path | None = None
-    params: Path | None = None  # --params: detector settings file over the rig's
+    pipeline: PipelineOptions = PipelineOptions()
 
 
 # --------------------------------------------------------------------------
@@ -112,22 +107,19 @@ class AnnotateRequest:
 # --------------------------------------------------------------------------
 
 
+@pipeline_options()
 def annotate(
     session: Path = typer.Argument(..., help="Session to annotate (.mcap), e.g. recordings/walk.mcap."),
     annotations: Path = typer.Option(Path("annotations"), "--annotations", help="Annotation root folder."),
-    frames: str | None = typer.Option(None, "--frames", help="Frame indices, comma-separated, e.g. 0,30,60."),
-    every: int | None = typer.Option(None, "--every", min=1, help="Every N-th frame of the session (0, N, 2N...)."),
-    methods: str = typer.Option(DEFAULT_METHODS, "--methods", help="Detectors whose agreement seeds the proposal."),
+    frames: str | None = frames_option("Frame indices to annotate", default="every frame, or with --strokes the strokes' frames"),
+    every: int | None = typer.Option(None, "--every", min=1, help="Every N-th frame of the session, as --frames ::N."),
+    methods: str = methods_option("Detectors whose agreement seeds the proposal"),
     strokes: Path | None = typer.Option(None, "--strokes", help="Correction strokes, a JSON file (docs/annotate.md)."),
-    accept: str | None = typer.Option(None, "--accept", help="Frames to mark reviewed: indices 0,30 or 'all'."),
+    accept: str | None = typer.Option(None, "--accept", help="Frames to mark reviewed: as --frames, or 'all'."),
     report: Path | None = typer.Option(None, "--report", help="Rerun review recording to write (.rrd)."),
     refiner: Refiner = typer.Option(Refiner.GRAPH_CUT, "--refiner", help="How seeds grow into a mask."),
     force: bool = typer.Option(False, "--force", help="Recompute edited, reviewed and imported frames too."),
-    matcher: Matcher = MATCHER_OPTION,
-    calibration: Path | None = typer.Option(None, "--calibration", help="Stereo calibration file; default: the session's."),
-    num_disparities: int = NUM_DISPARITIES_OPTION,
-    camera_height_m: float = CAMERA_HEIGHT_OPTION,
-    params_path: Path | None = PARAMS_OPTION,
+    pipeline: PipelineOptions = PipelineOptions(),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the --report file if it exists."),
 ) -> None:
     """Propose free-path masks from the detectors and correct them with strokes.
@@ -140,37 +132,23 @@ def annotate(
     """
     if frames is not None and every is not None:
         raise UsageError("--frames/--every", "one of them, not both", f"--frames {frames} --every {every}")
-    check_camera_height(camera_height_m)
     request = AnnotateRequest(
         session=session,
         annotations=annotations,
         methods=parse_methods(methods),
-        frames=None if frames is None else parse_frame_list(frames, option="--frames"),
-        every=every,
+        frames=parse_frames(frames) if frames is not None else None if every is None else parse_frames(f"::{every}"),
         strokes=tuple(read_strokes(strokes)) if strokes is not None else (),
-        accept=() if accept is None else ("all" if accept.strip() == "all" else parse_frame_list(accept, option="--accept")),
-        report=None if report is None else check_recording_path(report, overwrite=overwrite, option="--report",
-                                                                inputs=(session, strokes, params_path, calibration)),
+        strokes_file=strokes,
+        accept=None if accept is None else ("all" if accept.strip() == "all" else parse_frames(accept, option="--accept")),
+        report=report,
         force=force,
         overwrite=overwrite,
         proposal=ProposalParams(refiner=refiner),
-        matcher=matcher,
-        num_disparities=num_disparities,
-        camera_height_m=camera_height_m,
-        calibration=calibration,
-        params=params_path,
+        pipeline=pipeline,
     )
     began = time.perf_counter()
     outcomes = run_annotate(request)
     _print_summary(request, outcomes, time.perf_counter() - began)
-
-
-def parse_frame_list(text: str, *, option: str) -> tuple[int, ...]:
-    """``"0,30,60"`` to sorted unique frame indices."""
-    parts = [part.strip() for part in text.split(",")]
-    if not parts or not all(part.isdigit() for part in parts):
-        raise UsageError(option, "frame indices >= 0, comma-separated, e.g. 0,30,60", text)
-    return tuple(sorted({int(part) for part in parts}))
 
 
 # --------------------------------------------------------------------------
@@ -187,42 +165,37 @@ def run_annotate(request: AnnotateRequest) -> list[AnnotatedFrame]:
         One per frame processed or accepted, by increasing index.
     """
     reader = SessionReader(request.session)
-    times = {frame.index: frame.left_time_ns for frame in reader.frames(decode=False)}
+    times = {index: pair.left_time_ns for index, pair in reader.frame_times().items()}  # no image read
     if not times:
         raise AnnotateError(f"{reader.path} has no frames to annotate")
-    calib = session_calibration(reader, request.calibration)
+    calib = session_calibration(reader, request.pipeline.calibration)
     check_strokes_fit(request.strokes, frames=times, shape=calib.image_shape)
     store = AnnotationStore.for_session(request.annotations, request.session)
     records = {record.index: record for record in store.frames()}  # an unreadable index stops us here
     selected = _selection(request, times)
-    accepted = _accepted(request, selected, records)
+    accepted = _accepted(request, selected, records, known=times)
     new_strokes = _by_frame(request.strokes)
     _check_rebuildable(new_strokes, records, force=request.force)
-    params = load_params(
-        request.params, calibration_rig_params(calib, height_m=request.camera_height_m, num_disparities=request.num_disparities)
-    )
+    params = request.pipeline.rig_params(calib)
+    # the inputs checked first (above), then the output, before any frame is processed
+    inputs = (request.session, request.strokes_file, *request.pipeline.inputs)
+    report = None if request.report is None else check_recording_path(
+        request.report, overwrite=request.overwrite, option="--report", inputs=inputs)
     pipeline = Pipeline(
-        maps=rectification_maps(calib),
-        stereo=StereoParams(matcher=request.matcher, num_disparities=request.num_disparities),
-        methods=request.methods, params=params, apply_denoise=False,
+        maps=rectification_maps(calib), stereo=request.pipeline.stereo, methods=request.methods, params=params
     )
     context = _Context(request, store, pipeline, new_strokes, accepted, times, annotated=set(records))
-    if request.report is None:
+    if report is None:
         return context.run(reader, selected, log=None)
-    with recording_file(request.report, overwrite=request.overwrite, name=f"annotate {store.session_stem}") as rec:
+    with recording_file(report, overwrite=request.overwrite, name=f"annotate {store.session_stem}") as rec:
         return context.run(reader, selected, log=AnnotateLog(rec))
 
 
 def _selection(request: AnnotateRequest, times: dict[int, int]) -> tuple[int, ...]:
-    """Frames to process: --frames, --every, else the strokes' frames, else all; strokes' frames always."""
+    """Frames to process: --frames (or --every), else the strokes' frames, else all; strokes' frames always."""
     known = sorted(times)
     if request.frames is not None:
-        missing = [i for i in request.frames if i not in times]
-        if missing:
-            raise UsageError("--frames", f"frames of the session ({known[0]} to {known[-1]})", ",".join(map(str, missing)))
-        chosen = set(request.frames)
-    elif request.every is not None:
-        chosen = {i for i in known if (i - known[0]) % request.every == 0}
+        chosen = set(request.frames.resolve(known))
     elif request.strokes:
         chosen = set()
     elif request.accept:
@@ -232,16 +205,21 @@ def _selection(request: AnnotateRequest, times: dict[int, int]) -> tuple[int, ..
     return tuple(sorted(chosen | {s.frame for s in request.strokes}))
 
 
-def _accepted(request: AnnotateRequest, selected: Sequence[int], records: dict[int, FrameRecord]) -> set[int]:
-    """Frames to mark reviewed; each must have a mask already or be processed in this run."""
+def _accepted(
+    request: AnnotateRequest, selected: Sequence[int], records: dict[int, FrameRecord], *, known: Iterable[int]
+) -> set[int]:
+    """Frames to mark reviewed (`known`: the session's indices); each must have a mask already or be processed in this run."""
+    if request.accept is None:
+        return set()
     if request.accept == "all":
         return set(records) | set(selected)
-    missing = [i for i in request.accept if i not in records and i not in selected]
+    chosen = request.accept.resolve(sorted(set(records) | set(selected) | set(known)), option="--accept")
+    missing = [i for i in chosen if i not in records and i not in selected]
     if missing:
         raise UsageError(
             "--accept", "frames that have a mask or are annotated in this run", ",".join(map(str, missing))
         )
-    return set(request.accept)
+    return set(chosen)
 
 
 def _by_frame(strokes: Iterable[StrokeRecord]) -> dict[int, list[StrokeRecord]]:
@@ -336,7 +314,7 @@ class _Context:
             try:
                 record = self.store.write(
                     frame.index, proposal.mask, status=status, capture_time_ns=frame.left_time_ns,
-                    source_name=frame.source_name, methods=self.request.methods,
+                    source_name=frame.source_name, methods=[m.label for m in self.request.methods],
                     params=self._settings(previous[0] if proposal.used_previous else None),
                     strokes=[s.to_json() for s in strokes], force=self.request.force,
                     expected_version=None if record is None else record.version,
@@ -394,9 +372,9 @@ class _Context:
         return {
             "proposal": jsonable(request.proposal),
             "stereo": jsonable(pipeline.stereo),
-            "detectors": {name: jsonable(pipeline.params.for_method(name)) for name in request.methods},
-            "camera_height_m": request.camera_height_m,
-            "calibration": None if request.calibration is None else str(request.calibration),
+            "detectors": {s.base: jsonable(pipeline.params.for_method(s.base)) for s in request.methods},
+            "camera_height_m": request.pipeline.camera_height_m,
+            "calibration": None if request.pipeline.calibration is None else str(request.pipeline.calibration),
             "previous_frame": previous_frame,
         }
 

@@ -109,8 +109,9 @@ def calibrate(
     lengths.
     """
     target = Board(*parse_board(board), square=_checked_square(square))
-    _check_output(output, overwrite=overwrite, inputs=_input_files(input_path, left_glob, right_glob))
+    # INPUT checked first (its pairs found, or the session opened), then the output, before any board is sought
     views = _views(input_path, left_glob=left_glob, right_glob=right_glob, every=every)
+    _check_output(output, overwrite=overwrite, inputs=_input_files(input_path, left_glob, right_glob))
     found = _find_boards(views, target)
     used = len(found.left_points)
     if used < MIN_PAIRS:
@@ -241,14 +242,12 @@ def _checked_square(square: float) -> float:
 
 def _check_output(output: Path, *, overwrite: bool, inputs: tuple[Path, ...] = ()) -> None:
     """Refuse before any work, not after it, when the file cannot be written: it exists (unless
-    `overwrite`), is a folder or in a missing one, is one of the `inputs` (even with `overwrite`) or
-    lies inside an annotation store."""
+    `overwrite`), is a folder, is one of the `inputs` (even with `overwrite`) or lies inside an
+    annotation store; a missing folder is made."""
     if output.exists() and not overwrite:
         raise CalibrationFileExistsError(output)
     if output.is_dir():
         raise CalibrationInputError(f"-o {output}: is a folder; expected the calibration file to write, e.g. calib.yml")
-    if not output.parent.is_dir():
-        raise CalibrationInputError(f"-o {output}: the folder {output.parent} does not exist")
     check_output(output, overwrite=overwrite, inputs=inputs)
 
 
@@ -268,22 +267,26 @@ def _input_files(input_path: Path, left_glob: str, right_glob: str) -> tuple[Pat
 
 
 def _views(input_path: Path, *, left_glob: str, right_glob: str, every: int) -> Iterator[_View]:
+    """The views of INPUT, read lazily; INPUT itself is checked now (its pairs found, or the session opened)."""
     if input_path.is_dir():
         pairs, notes = find_image_pairs(input_path, left_glob=left_glob, right_glob=right_glob)
         for note in notes:
             typer.echo(note, err=True)
-        for left, right in pairs[::every]:
-            yield _View(f"{left.name} / {right.name}", left.name, right.name, _read_grey(left), _read_grey(right))
-    elif input_path.is_file():
-        with SessionReader(input_path) as reader:
-            for position, frame in enumerate(reader.frames(decode=True)):
-                if position % every == 0:
-                    name = f"frame {frame.index}"
-                    yield _View(name, f"the left image of {name}", f"the right image of {name}",
-                                _grey(frame.left), _grey(frame.right))
-    else:
-        raise CalibrationInputError(f"{input_path}: no such folder or session file; expected a folder of left/right "
-                                    "image pairs or a session .mcap")
+        return (_View(f"{left.name} / {right.name}", left.name, right.name, _read_grey(left), _read_grey(right))
+                for left, right in pairs[::every])
+    if input_path.is_file():
+        return _session_views(SessionReader(input_path), every=every)
+    raise CalibrationInputError(f"{input_path}: no such folder or session file; expected a folder of left/right "
+                                "image pairs or a session .mcap")
+
+
+def _session_views(reader: SessionReader, *, every: int) -> Iterator[_View]:
+    with reader:
+        for position, frame in enumerate(reader.frames(decode=True)):
+            if position % every == 0:
+                name = f"frame {frame.index}"
+                yield _View(name, f"the left image of {name}", f"the right image of {name}",
+                            _grey(frame.left), _grey(frame.right))
 
 
 def find_image_pairs(

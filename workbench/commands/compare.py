@@ -44,7 +44,7 @@ from freepath.temporal import TemporalParams
 from workbench.store import files as _files
 from workbench.store.files import check_output, write_atomic
 from workbench.store.annotations import AnnotationStore, FrameStatus
-from workbench.pipeline import EmptySessionError, Pipeline, grey_image, run_detector
+from workbench.pipeline import EmptySessionError, MethodSpec, Pipeline
 from workbench.store.session import session_calibration
 from workbench.scoring import (
     TRUTH_STATUSES,
@@ -58,13 +58,14 @@ from workbench.scoring import (
 from freepath.tracking import Tracker
 from freepath.rig import RigParams, calibration_rig_params
 from workbench.errors import UsageError
-from workbench.commands._options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, PARAMS_OPTION, TEMPORAL_OPTION, TRACKING_OPTION, check_camera_height, temporal_params
+from workbench.commands._options import (
+    FrameSelection, PipelineOptions, frames_option, methods_option, parse_frames, parse_methods, pipeline_options,
+    session_frame_indices,
+)
 from workbench.store.params_file import ParamsFile, read_params_file
 from workbench.viz.rerun_log import CompareLog, FreeClass, check_recording_path, jpeg_bytes, recording_file
 from workbench.store.session import SessionReader
 
-DEFAULT_METHODS = "fuzzy,linear,vdisparity"
-DENOISE_SUFFIX = "denoise"
 METRIC_KEYS = metrics.METRIC_KEYS
 LOWER_IS_BETTER = frozenset({"mse", "fpr", "fnr"})
 #: Frames per task sent to a worker process.
@@ -80,41 +81,8 @@ class OutputExistsError(_files.OutputExistsError):
 # --------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class MethodSpec:
-    """One compared method: a registered detector, on the raw or the denoised disparity.
-
-    Attributes
-    ----------
-    label : str
-        As given and reported: ``fuzzy`` or ``fuzzy:denoise``.
-    base : str
-        The registered detector name.
-    denoise : bool
-        Run it on the denoised disparity (the fuzzy paper's Table 1).
-    """
-
-    label: str
-    base: str
-    denoise: bool
-
-
-def parse_method_specs(text: str, *, option: str = "--methods") -> tuple[MethodSpec, ...]:
-    """``"fuzzy,fuzzy:denoise"`` to method specs; unknown detectors list the known ones."""
-    specs = []
-    for part in (p.strip() for p in text.split(",")):
-        if not part:
-            continue
-        base, _, variant = part.partition(":")
-        if variant not in ("", DENOISE_SUFFIX):
-            raise UsageError(option, f"NAME or NAME:{DENOISE_SUFFIX} for each method", part)
-        freepath.get_method(base.strip())  # raises UnknownMethodError naming the known detectors
-        specs.append(MethodSpec(label=part if variant else base.strip(), base=base.strip(), denoise=bool(variant)))
-    if not specs:
-        raise UsageError(option, f"a comma-separated list of {', '.join(freepath.method_names())}", text)
-    if len({s.label for s in specs}) != len(specs):
-        raise UsageError(option, "each method once", text)
-    return tuple(specs)
+# The methods compared are --methods' specs (workbench.pipeline.MethodSpec, parsed by
+# workbench.commands._options.parse_methods): NAME, or NAME:denoise on the denoised disparity.
 
 
 @dataclass(frozen=True)
@@ -138,8 +106,10 @@ class Settings:
 
     @property
     def carries_state(self) -> bool:
-        """Whether a frame's result depends on the previous frames (ransac tracking, temporal smoothing)."""
-        return self.temporal is not None or (self.tracking and any(s.base == "ransac" for s in self.specs))
+        """Whether a frame's result depends on the previous frames (a stateful detector tracked, temporal smoothing)."""
+        return self.temporal is not None or (
+            self.tracking and any(freepath.get_method(s.base).track is not None for s in self.specs)
+        )
 
 
 @dataclass(frozen=True)
@@ -188,12 +158,12 @@ class FrameOutcome:
 # --------------------------------------------------------------------------
 
 
+@pipeline_options(carried=True)
 def compare(
     sessions: list[Path] = typer.Argument(..., help="Sessions to score (.mcap), e.g. recordings/kitti.mcap."),
     output: Path = typer.Option(..., "-o", "--output", help="Rerun report to write, e.g. reports/kitti.rrd."),
-    methods: str = typer.Option(
-        DEFAULT_METHODS, "--methods", help="Methods, comma-separated; NAME:denoise runs NAME on the denoised disparity."
-    ),
+    methods: str = methods_option("Methods to score"),
+    frames: str | None = frames_option("Frame indices of each session to score", default="every frame with ground truth"),
     annotations: Path = typer.Option(Path("annotations"), "--annotations", help="Root of the annotation store."),
     json_path: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON (docs/compare.md)."),
     csv_path: Path | None = typer.Option(None, "--csv", help="Write one row per frame and method as CSV."),
@@ -201,15 +171,7 @@ def compare(
     include_proposals: bool = typer.Option(
         False, "--include-proposals", help="Also score frames whose mask is only a detector's proposal."
     ),
-    matcher: Matcher = MATCHER_OPTION,
-    calibration: Path | None = typer.Option(
-        None, "--calibration", help="Stereo calibration file (OpenCV YAML) for every session; default: each session's own."
-    ),
-    num_disparities: int = NUM_DISPARITIES_OPTION,
-    camera_height_m: float = CAMERA_HEIGHT_OPTION,
-    tracking: bool = TRACKING_OPTION,
-    temporal: float | None = TEMPORAL_OPTION,
-    params_path: Path | None = PARAMS_OPTION,
+    pipeline: PipelineOptions = PipelineOptions(),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the output files if they exist."),
 ) -> None:
     """Score detectors against the ground truth of sessions: tables, a Rerun report, JSON and CSV.
@@ -218,19 +180,20 @@ def compare(
     ANNOTATIONS/<session stem>/ is scored over its labelled pixels. Open the
     report with `rerun OUTPUT.rrd`. See docs/compare.md.
     """
-    specs = parse_method_specs(methods)
-    check_camera_height(camera_height_m)
-    smoothing = temporal_params(temporal)
+    specs = parse_methods(methods)
+    selection = None if frames is None else parse_frames(frames)
     settings = Settings(
-        specs=specs, matcher=matcher, num_disparities=num_disparities, camera_height_m=camera_height_m,
-        calibration_path=None if calibration is None else str(calibration), annotations_root=str(annotations),
-        tracking=tracking, temporal=smoothing, params=None if params_path is None else read_params_file(params_path),
+        specs=specs, matcher=pipeline.matcher, num_disparities=pipeline.num_disparities,
+        camera_height_m=pipeline.camera_height_m,
+        calibration_path=None if pipeline.calibration is None else str(pipeline.calibration),
+        annotations_root=str(annotations), tracking=pipeline.tracking, temporal=pipeline.smoothing,
+        params=None if pipeline.params is None else read_params_file(pipeline.params),
     )
     statuses = TRUTH_STATUSES + ((FrameStatus.PROPOSED,) if include_proposals else ())
-    planned, stems = _plan(sessions, settings, statuses)
+    planned, stems = _plan(sessions, settings, statuses, selection)
     # The inputs checked first (above, cheap), then every output, before any frame is scored: none may be
-    # an input or lie in an annotation store, even with --overwrite; a missing folder of --json/--csv is made.
-    inputs = (*sessions, calibration, params_path)
+    # an input or lie in an annotation store, even with --overwrite; a missing folder of any output is made.
+    inputs = (*sessions, *pipeline.inputs)
     output = check_recording_path(output, overwrite=overwrite, inputs=inputs)
     if json_path is not None:
         json_path = check_output(json_path, overwrite=overwrite, option="--json", suffixes=(".json",), inputs=inputs)
@@ -262,18 +225,24 @@ def compare(
 
 
 def _plan(
-    sessions: Sequence[Path], settings: Settings, statuses: tuple[FrameStatus, ...]
+    sessions: Sequence[Path], settings: Settings, statuses: tuple[FrameStatus, ...],
+    selection: FrameSelection | None = None,
 ) -> tuple[list[_Task], list[str]]:
-    """Every session's frames to score (one task per session, in order), and each session's stem."""
+    """Every session's frames to score (one task per session, in order), and each session's stem.
+
+    The frames are those with ground truth, of the frames `selection` (``--frames``) picks in each session.
+    """
     tasks, stems = [], []
     calibration = None if settings.calibration_path is None else Path(settings.calibration_path)
     for position, path in enumerate(sessions):
         reader = SessionReader(path)
         calib = session_calibration(reader, calibration)
         settings.rig_params(calib)  # a parameter file's values refused for this rig stop us here
-        indices = {frame.index for frame in reader.frames(decode=False)}
-        if not indices:
+        listed = session_frame_indices(reader)
+        if not listed:
             raise EmptySessionError(f"{reader.path} has no frames")
+        indices = set(listed)
+        chosen = None if selection is None else set(selection.resolve(listed))
         store = AnnotationStore.for_session(settings.annotations_root, path)
         frames = [r.index for r in store.frames() if r.status in statuses]
         if not frames:
@@ -281,6 +250,12 @@ def _plan(
         missing = sorted(set(frames) - indices)
         if missing:
             raise MissingFrameError(f"{store.folder} has ground truth of frame {missing[0]}, which {path} does not have")
+        if chosen is not None:
+            frames = [index for index in frames if index in chosen]
+            if not frames:
+                raise NoAnnotationsError(
+                    f"--frames {selection.text} picks no frame of {path} with ground truth in {store.folder}"
+                )
         for index in frames:
             shape = store.read_mask(index).shape
             if shape != calib.image_shape:
@@ -337,33 +312,24 @@ def _score_chunk(task: _Task, settings: Settings) -> list[FrameOutcome]:
     calib = session_calibration(reader, calibration)
     params = settings.rig_params(calib)
     stereo = StereoParams(matcher=settings.matcher, num_disparities=settings.num_disparities)
-    pipeline = Pipeline(maps=rectification_maps(calib), stereo=stereo, methods=(), params=params, apply_denoise=False)
+    pipeline = Pipeline(maps=rectification_maps(calib), stereo=stereo, methods=settings.specs, params=params)
     store = AnnotationStore.for_session(settings.annotations_root, task.session_path)
     wanted = set(task.frames)
     tracker = Tracker(tracking=settings.tracking, temporal=settings.temporal)
     outcomes = []
     for frame in reader.frames(start=min(task.frames), stop=max(task.frames) + 1):
-        if frame.index in wanted:
-            tracker.start_frame(frame.index)  # frames skipped in between end the tracks
-            outcomes.append(_score_frame(pipeline, frame, store.read_mask(frame.index), task, settings, tracker))
+        if frame.index in wanted:  # the pipeline tells the tracker: frames skipped in between end the tracks
+            outcomes.append(_score_frame(pipeline, frame, store.read_mask(frame.index), task, tracker))
     return outcomes
 
 
-def _score_frame(
-    pipeline: Pipeline, frame, labels: np.ndarray, task: _Task, settings: Settings, tracker: Tracker
-) -> FrameOutcome:
+def _score_frame(pipeline: Pipeline, frame, labels: np.ndarray, task: _Task, tracker: Tracker) -> FrameOutcome:
     with warnings.catch_warnings():
         # a detector that finds nothing, a frame without labelled pixels: their NaNs are the answer
         warnings.simplefilter("ignore", FreepathWarning)
-        products = pipeline.process(frame)
-        denoised = np.where(products.kept, products.disparity, np.float32(np.nan))
-        grey = grey_image(products.left)
+        products = pipeline.process(frame, tracker=tracker)  # each spec on its disparity, raw or denoised
         free_classes, histograms, scores = {}, {}, {}
-        for spec in settings.specs:
-            disparity = denoised if spec.denoise else products.disparity
-            result = run_detector(
-                spec.base, disparity, params=pipeline.params, image=grey, tracker=tracker, label=spec.label
-            )
+        for spec, result in zip(pipeline.methods, products.results):
             free = result.free & result.roi  # outside its roi a method says nothing is free
             scores[spec.label] = metrics.frame_metrics(result.certainty, labels, free=free)
             free_classes[spec.label] = np.where(result.roi, free.view(np.uint8), np.uint8(FreeClass.OUTSIDE_ROI))
@@ -568,7 +534,8 @@ def report_markdown(results: Results, settings: Settings, sessions: Sequence[Pat
         f"- annotations: `{settings.annotations_root}`", f"- methods: {specs}",
         f"- matcher: {settings.matcher.value}, {settings.num_disparities} disparities",
         f"- camera height: {settings.camera_height_m} m",
-        f"- ransac plane tracking (Kalman, over consecutive scored frames): {'on' if settings.tracking else 'off'}",
+        f"- tracking (the state of {_stateful(settings)} carried over consecutive scored frames): "
+        f"{'on' if settings.tracking else 'off'}",
         "- temporal smoothing of the certainty: "
         + ("off" if settings.temporal is None else f"alpha {settings.temporal.alpha} ({settings.temporal})"),
         f"- calibration: {settings.calibration_path or 'each session' + chr(39) + 's own'}",
@@ -579,6 +546,12 @@ def report_markdown(results: Results, settings: Settings, sessions: Sequence[Pat
         + ("" if settings.params is None else f", overridden by `{settings.params.source}`: {settings.params.to_json()['methods']}"),
     ]
     return "\n".join(lines) + "\n"
+
+
+def _stateful(settings: Settings) -> str:
+    """The compared detectors that keep state across frames (a registered ``track`` hook), for the report."""
+    names = dict.fromkeys(s.base for s in settings.specs if freepath.get_method(s.base).track is not None)
+    return ", ".join(f"`{name}`" for name in names) or "no compared detector"
 
 
 CSV_FIELDS = ("session", "frame", "method", "tp", "tn", "fp", "fn", "n_labelled", *METRIC_KEYS)

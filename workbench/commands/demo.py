@@ -39,7 +39,7 @@ from workbench.store import strokes as stroke_file
 from workbench.store.files import write_atomic
 from workbench.store.annotations import AnnotationStore
 from workbench.errors import UsageError, WorkbenchError
-from workbench.commands._options import parse_methods, parse_size
+from workbench.commands._options import DEFAULT_METHODS, methods_option, parse_methods, parse_size
 from workbench.capture.sources import synthetic_walk
 
 DEMO_FOLDER = Path("recordings") / "demo"
@@ -67,11 +67,9 @@ class _Round:
 def demo(
     ctx: typer.Context,
     output: Path = typer.Option(DEMO_FOLDER, "-o", "--output", help="Folder for everything the demo writes."),
-    frames: int = typer.Option(6, "--frames", min=1, max=300, help="Frames of the synthetic walk."),
+    count: int = typer.Option(6, "--count", min=1, max=300, help="Frames of the synthetic walk (record --count)."),
     size: str = typer.Option("640x480", "--size", help="Image size, COLSxROWS."),
-    methods: str = typer.Option(
-        "fuzzy,linear,vdisparity", "--methods", help="Detectors to compare (the proposals use annotate's default)."
-    ),
+    methods: str = methods_option("Methods to compare (the proposals use annotate's default)", default=DEFAULT_METHODS),
     rounds: int = typer.Option(3, "--rounds", min=0, max=20, help="Rounds of simulated clicks."),
     num_disparities: int = typer.Option(64, "--num-disparities", min=16, help="Matcher range, a multiple of 16."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT if it holds an earlier demo."),
@@ -84,11 +82,11 @@ def demo(
     round of clicks) and OUTPUT/compare.rrd (Rerun), OUTPUT/compare.json.
     """
     shape = parse_size(size)
-    names = parse_methods(methods)
+    specs = parse_methods(methods)
     _check_output(output, overwrite=overwrite)
     console = Console()
     with _fresh_folder(output):
-        rounds_done = _chain(console, ctx.find_root().command, output, shape=shape, n_frames=frames, names=names,
+        rounds_done = _chain(console, ctx.find_root().command, output, shape=shape, n_frames=count, specs=specs,
                              rounds=rounds, num_disparities=num_disparities)
     _print_end(console, output, rounds_done)
 
@@ -120,14 +118,14 @@ def _check_output(output: Path, *, overwrite: bool) -> None:
         output.parent.mkdir(parents=True)
 
 
-def _chain(console: Console, app, folder: Path, *, shape, n_frames: int, names, rounds: int, num_disparities: int):
+def _chain(console: Console, app, folder: Path, *, shape, n_frames: int, specs, rounds: int, num_disparities: int):
     run = functools.partial(_run, console, app)
     session = folder / SESSION_NAME
     root = folder / "annotations"
     rows, cols = shape
     common = ["--num-disparities", str(num_disparities), "--camera-height-m", "1.5"]
     console.rule("1. record")
-    run("record", "--source", "synthetic", "--size", f"{cols}x{rows}", "--frames", str(n_frames),
+    run("record", "--source", "synthetic", "--size", f"{cols}x{rows}", "--count", str(n_frames),
          "-o", str(session))
     console.rule("2. annotate")
     run("annotate", str(session), "--annotations", str(root), "--report", str(folder / "annotate.rrd"),
@@ -146,7 +144,7 @@ def _chain(console: Console, app, folder: Path, *, shape, n_frames: int, names, 
         history.append(_score(store, truth, clicks=len(clicks)))
     run("annotate", str(session), "--annotations", str(root), "--accept", "all", *common)
     console.rule("3. compare")
-    run("compare", str(session), "--annotations", str(root), "--methods", ",".join(names),
+    run("compare", str(session), "--annotations", str(root), "--methods", ",".join(s.label for s in specs),
          "-o", str(folder / "compare.rrd"), "--json", str(folder / "compare.json"), *common)
     return history
 

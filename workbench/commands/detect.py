@@ -1,14 +1,15 @@
 """``workbench detect``: the pipeline over a session, every stage logged to one Rerun recording (.rrd).
 
 Per frame: rectification with the calibration (maps computed once), grey
-conversion, disparity, the denoising mask (applied with ``--denoise``,
-logged either way), then each detector. Each stage is timed. The frames
-are streamed: read, processed, logged and dropped one at a time.
+conversion, disparity, the denoising mask (logged; the detectors named
+``NAME:denoise`` in ``--methods`` run on the denoised disparity), then each
+detector. Each stage is timed. The frames are streamed: read, processed,
+logged and dropped one at a time.
 """
 
 from __future__ import annotations
 
-import re
+import dataclasses
 import time
 import warnings
 from collections import Counter
@@ -16,32 +17,26 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import typer
 
 from freepath.errors import FreepathWarning
-from freepath.stereo import Matcher, StereoParams, rectification_maps
+from freepath.stereo import rectification_maps
 
-from workbench.errors import UsageError
-from workbench.commands._options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, PARAMS_OPTION, TEMPORAL_OPTION, TRACKING_OPTION, check_camera_height, parse_methods, temporal_params
+from workbench.commands._options import (
+    PipelineOptions, frames_option, methods_option, parse_frames, parse_methods, pipeline_options,
+    session_frame_indices,
+)
 from workbench.commands._progress import progress_bar
-from freepath.rig import calibration_rig_params
 from freepath.tracking import Tracker
 from workbench.pipeline import STAGES as PIPELINE_STAGES
 from workbench.pipeline import EmptySessionError, FrameProducts, Pipeline
 from workbench.store.session import session_calibration
-from workbench.store.params_file import load_params
+from workbench.viz.entities import entity_name
 from workbench.viz.rerun_log import DetectLog, check_recording_path, recording_file
 from workbench.store.session import SessionReader, StereoFrame
 
-DEFAULT_METHODS = "fuzzy,linear,vdisparity"
 STAGE_READ = "read"  # reading and decoding the pair from the session
 STAGE_LOG = "log"  # encoding and logging the frame to Rerun
-
-
-# --------------------------------------------------------------------------
-# Detector settings for a rig (shared with ``workbench demo``)
-# --------------------------------------------------------------------------
 
 
 # --------------------------------------------------------------------------
@@ -49,25 +44,13 @@ STAGE_LOG = "log"  # encoding and logging the frame to Rerun
 # --------------------------------------------------------------------------
 
 
+@pipeline_options(carried=True)
 def detect(
     session: Path = typer.Argument(..., help="Session to process (.mcap), e.g. recordings/walk.mcap."),
     output: Path = typer.Option(..., "-o", "--output", help="Rerun recording to write, e.g. recordings/walk.rrd."),
-    methods: str = typer.Option(DEFAULT_METHODS, "--methods", help="Detectors, comma-separated."),
-    frames: str | None = typer.Option(
-        None, "--frames", help="Frame indices START:STOP, STOP excluded, either optional, negative from the end."
-    ),
-    denoise: bool = typer.Option(
-        False, "--denoise/--no-denoise", help="Give the detectors the denoised disparity (its mask is logged anyway)."
-    ),
-    matcher: Matcher = MATCHER_OPTION,
-    calibration: Path | None = typer.Option(
-        None, "--calibration", help="Stereo calibration file (OpenCV YAML); default: the session's own."
-    ),
-    num_disparities: int = NUM_DISPARITIES_OPTION,
-    camera_height_m: float = CAMERA_HEIGHT_OPTION,
-    tracking: bool = TRACKING_OPTION,
-    temporal: float | None = TEMPORAL_OPTION,
-    params_path: Path | None = PARAMS_OPTION,
+    methods: str = methods_option("Detectors"),
+    frames: str | None = frames_option("Frame indices to process"),
+    pipeline: PipelineOptions = PipelineOptions(),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT if it exists."),
 ) -> None:
     """Run the detectors over a session and log every stage to one Rerun recording (.rrd).
@@ -77,73 +60,51 @@ def detect(
     every stage, on the timelines `frame` and `capture_time`, with a default
     layout. Open it with `rerun OUTPUT.rrd`. See docs/rerun.md.
 
-    ransac tracks its ground plane across consecutive frames (--no-tracking:
-    a fresh fit per frame); --temporal ALPHA smooths every detector's
-    certainty over the frames; --params FILE overrides detector settings
-    (docs/tune.md).
+    NAME:denoise in --methods runs NAME on the denoised disparity, logged
+    under /methods/NAME-denoise. ransac tracks its ground plane across
+    consecutive frames (--no-tracking: a fresh fit per frame); --temporal
+    ALPHA smooths every detector's certainty over the frames; --params FILE
+    overrides detector settings (docs/tune.md).
     """
-    names = parse_methods(methods)
-    check_camera_height(camera_height_m)
-    smoothing = temporal_params(temporal)
-    stereo = StereoParams(matcher=matcher, num_disparities=num_disparities)
-    selection = parse_frame_range(frames) if frames is not None else None
+    specs = parse_methods(methods)
+    selection = None if frames is None else parse_frames(frames)
     reader = SessionReader(session)
-    calib = session_calibration(reader, calibration)
-    params = load_params(params_path, calibration_rig_params(calib, height_m=camera_height_m, num_disparities=num_disparities))
-    start, stop, total = _frame_selection(reader, selection, text=frames)
+    calib = session_calibration(reader, pipeline.calibration)
+    params = pipeline.rig_params(calib)
+    indices = _frame_indices(reader, selection)
     # the inputs checked first (cheap), then the output, before any frame is processed
-    output = check_recording_path(output, overwrite=overwrite, inputs=(session, calibration, params_path))
-    pipeline = Pipeline(
-        maps=rectification_maps(calib), stereo=stereo, methods=names, params=params, apply_denoise=denoise
-    )
+    output = check_recording_path(output, overwrite=overwrite, inputs=(session, *pipeline.inputs))
+    per_frame = Pipeline(maps=rectification_maps(calib), stereo=pipeline.stereo, methods=specs, params=params)
+    labels = tuple(s.label for s in specs)
     began = time.perf_counter()
     with recording_file(output, overwrite=overwrite, name=Path(session).stem) as rec:
-        log = DetectLog(rec, methods=names, calibration=calib, num_disparities=num_disparities,
-                        stages=(STAGE_READ, *PIPELINE_STAGES, STAGE_LOG))
-        tracker = Tracker(tracking=tracking, temporal=smoothing)
-        tally = _run(reader.frames(start=start, stop=stop), pipeline, log, total=total, tracker=tracker)
-    _summary(output, tally, names, time.perf_counter() - began)
+        log = DetectLog(rec, methods=[entity_name(label) for label in labels], calibration=calib,
+                        num_disparities=pipeline.num_disparities, stages=(STAGE_READ, *PIPELINE_STAGES, STAGE_LOG))
+        tracker = Tracker(tracking=pipeline.tracking, temporal=pipeline.smoothing)
+        if indices is None:
+            chosen, total = reader.frames(), reader.frame_count
+        else:  # one pass that reads and decodes only those frames
+            chosen, total = reader.frames(indices=indices), len(indices)
+        tally = _run(chosen, per_frame, log, total=total, tracker=tracker)
+    _summary(output, tally, labels, time.perf_counter() - began)
 
 
-_RANGE = re.compile(r"\s*(-?\d+)?\s*:\s*(-?\d+)?\s*")
+def _frame_indices(reader: SessionReader, selection) -> tuple[int, ...] | None:
+    """The frame indices `selection` (a :class:`~workbench.commands._options.FrameSelection`) picks, None = all.
 
-
-def parse_frame_range(text: str, *, option: str = "--frames") -> tuple[int | None, int | None]:
-    """``"START:STOP"`` (either part may be empty) to ``(start, stop)``, None where left out."""
-    match = _RANGE.fullmatch(text)
-    if match is None:
-        raise UsageError(option, "START:STOP frame indices, e.g. 0:100, 50: or :-10", text)
-    return tuple(None if part is None else int(part) for part in match.groups())
-
-
-def _frame_selection(
-    reader: SessionReader, selection: tuple[int | None, int | None] | None, *, text: str | None
-) -> tuple[int, int | None, int]:
-    """``(start, stop, number of frames)`` of the frames to process (stop None = to the end).
-
-    `selection` is :func:`parse_frame_range`'s of `text`, or None for every frame.
+    Raises
+    ------
+    EmptySessionError
+        The session has no frames.
     """
     if selection is None:
-        total = reader.frame_count
-        if total == 0:
+        if reader.frame_count == 0:
             raise EmptySessionError(f"{reader.path} has no frames")
-        return 0, None, total
-    start, stop = selection
-    indices = np.array([frame.index for frame in reader.frames(decode=False)], dtype=np.int64)
-    if indices.size == 0:
+        return None
+    indices = session_frame_indices(reader)
+    if not indices:
         raise EmptySessionError(f"{reader.path} has no frames")
-    end = int(indices[-1]) + 1
-    first = 0 if start is None else (start + end if start < 0 else start)
-    last = end if stop is None else (stop + end if stop < 0 else stop)
-    count = int(np.count_nonzero((indices >= first) & (indices < last)))
-    if not (0 <= first < last <= end) or count == 0:
-        raise UsageError(
-            "--frames",
-            f"START:STOP within the session's frames {int(indices[0])}:{end} "
-            f"({indices.size} frames, indices {int(indices[0])} to {end - 1})",
-            text,
-        )
-    return first, last, count
+    return selection.resolve(indices)
 
 
 # --------------------------------------------------------------------------
@@ -176,7 +137,8 @@ def _run(
             logged = time.perf_counter()
             _log_frame(log, frame, products, pipeline)
             log_ms = (time.perf_counter() - logged) * 1e3
-            log.log_timings({STAGE_READ: read_ms, **products.timings_ms, STAGE_LOG: log_ms})
+            timings = {entity_name(stage): ms for stage, ms in products.timings_ms.items()}
+            log.log_timings({STAGE_READ: read_ms, **timings, STAGE_LOG: log_ms})
             count, first, last = count + 1, frame.index if first is None else first, frame.index
             progress.advance(task)
             clock = time.perf_counter()
@@ -188,8 +150,11 @@ def _log_frame(log: DetectLog, frame: StereoFrame, products: FrameProducts, pipe
     log.log_stereo(products.left, products.right)
     log.log_disparity(products.disparity)
     log.log_denoise(products.kept)
-    for result in products.results:
-        log.log_detection(result, params=pipeline.params.for_method(result.method))
+    for spec, result in zip(pipeline.methods, products.results):
+        # under its label's entity name: fuzzy at /methods/fuzzy, fuzzy:denoise at /methods/fuzzy-denoise
+        name = entity_name(spec.label)
+        shown = result if result.method == name else dataclasses.replace(result, method=name)
+        log.log_detection(shown, params=pipeline.params.for_method(spec.base))
 
 
 def _summary(output: Path, tally: _Tally, names: tuple[str, ...], seconds: float) -> None:

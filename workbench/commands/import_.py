@@ -1,4 +1,11 @@
-"""``workbench import kitti``: a folder in the KITTI road layout becomes a session.
+"""``workbench import kitti|coco|cvat``: a KITTI road folder as a session; COCO or CVAT masks into a session's store.
+
+``workbench import coco|cvat`` (at the end of this module) read a COCO RLE
+JSON file or a CVAT "Segmentation mask 1.1" zip (``workbench.exchange``),
+check everything against the session and the store, and write the masks in
+one transaction, or nothing; see ``docs/exchange.md``.
+
+``workbench import kitti``: a folder in the KITTI road layout becomes a session.
 
 ``DIR`` (or ``DIR/training``) holds ``image_2`` (left) and ``image_3``
 (right), optionally ``calib`` (per-frame ``P2``/``P3``) and ``gt_image_2``
@@ -9,6 +16,7 @@ source names. Ground-truth masks become annotations with status ``imported``.
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,12 +26,15 @@ import typer
 
 from freepath.stereo import StereoCalibration
 
+from workbench.commands._options import ANNOTATIONS_OPTION
+from workbench.exchange import ImportStatus, IncomingFrame, NothingToImportError, SessionMismatchError, import_frames, read_coco, read_cvat
+from workbench.exchange.common import _SHOWN, _decode_image
 from workbench.store.annotations import AnnotationStore, FrameStatus, session_stem
 from workbench.store.calibration_file import calibration_from_projections, check_calibration, read_calibration
 from workbench.errors import WorkbenchError
 from workbench.store.files import check_output
 from workbench.store.limits import check_image_bytes, check_pixels, image_header_size
-from workbench.store.session import EncodedImage, ImageFormat, SessionInfo, SessionWriter
+from workbench.store.session import EncodedImage, ImageFormat, SessionInfo, SessionReader, SessionWriter
 
 IMAGE_SUFFIXES = {".png": ImageFormat.PNG, ".jpg": ImageFormat.JPEG, ".jpeg": ImageFormat.JPEG}
 
@@ -262,3 +273,106 @@ def _check_store(store: AnnotationStore, *, overwrite: bool) -> None:
         )
     if existing and not overwrite:
         raise LayoutError(f"{store.folder}: annotations exist already; use --overwrite to replace the imported ones")
+
+
+# --------------------------------------------------------------------------
+# workbench import coco|cvat: masks from another annotation tool into the session's store
+# --------------------------------------------------------------------------
+
+IMPORT_SESSION_OPTION = typer.Option(..., "--session", help="The session (.mcap) the masks belong to.")
+IMPORT_STATUS_OPTION = typer.Option(
+    None, "--status", case_sensitive=False,
+    help="Status of the imported masks; default: edited, and a proposal that comes back unchanged stays proposed.",
+)
+FORCE_OPTION = typer.Option(
+    False, "--force", help="Replace edited, reviewed or imported masks that differ from the incoming ones."
+)
+
+
+def import_coco(
+    file: Path = typer.Argument(..., help="The COCO RLE JSON file to import."),
+    session: Path = IMPORT_SESSION_OPTION,
+    annotations: Path = ANNOTATIONS_OPTION,
+    status: ImportStatus | None = IMPORT_STATUS_OPTION,
+    force: bool = FORCE_OPTION,
+) -> None:
+    """Import masks from COCO RLE JSON (images NNNNNN.png or with frame_index; categories free, not_free, ignore)."""
+    frames = read_coco(file.read_bytes(), source=str(file))
+    _import(frames, (), file, session=session, annotations=annotations, status=status, force=force, kind="coco")
+
+
+def import_cvat(
+    file: Path = typer.Argument(..., help='The CVAT "Segmentation mask 1.1" zip to import.'),
+    session: Path = IMPORT_SESSION_OPTION,
+    annotations: Path = ANNOTATIONS_OPTION,
+    status: ImportStatus | None = IMPORT_STATUS_OPTION,
+    force: bool = FORCE_OPTION,
+) -> None:
+    """Import masks from a CVAT "Segmentation mask 1.1" zip (as CVAT exports it)."""
+    contents = read_cvat(file.read_bytes(), source=str(file))
+    _import(list(contents.frames), contents.unannotated, file, session=session, annotations=annotations,
+            status=status, force=force, kind="cvat")
+
+
+def _import(frames: list[IncomingFrame], unannotated: Iterable[str], file: Path, *, session: Path, annotations: Path,
+            status: ImportStatus | None, force: bool, kind: str) -> None:
+    unannotated = tuple(unannotated)
+    if not frames:
+        raise NothingToImportError(f"{file}: no annotated images to import")
+    frames_of = _session_frames(session)
+    _check_against_session(frames, frames_of)
+    store = AnnotationStore.for_session(annotations, session)
+    origin = {"imported_from": {"format": kind, "file": file.name}}
+    report = import_frames(store, frames, times_ns=frames_of.times_ns, sources=frames_of.sources, status=status,
+                           force=force, origin=origin)
+    shown_status = ImportStatus(status or ImportStatus.EDITED).value
+    typer.echo(f"{store.folder}: {len(report.written)} masks imported from {file} as {shown_status}"
+               + (f", {len(report.unchanged)} unchanged" if report.unchanged else ""))
+    if unannotated:
+        shown = ", ".join(unannotated[:_SHOWN]) + (" ..." if len(unannotated) > _SHOWN else "")
+        typer.echo(f"skipped {len(unannotated)} images without a mask (not annotated in CVAT): {shown}")
+
+
+@dataclass(frozen=True)
+class _SessionFrames:
+    """What an import needs of the session: its image size and each frame's capture time and source."""
+
+    path: Path
+    shape: tuple[int, int]
+    times_ns: Mapping[int, int]
+    sources: Mapping[int, str | None]
+
+
+def _session_frames(path: Path) -> _SessionFrames:
+    reader = SessionReader(path)
+    times, sources, shape = {}, {}, None if reader.info is None else reader.info.image_shape
+    for frame in reader.frames(decode=False):
+        times[frame.index] = frame.left_time_ns
+        sources[frame.index] = frame.source_name
+        if shape is None:
+            shape = _decode_image(frame.left, frame.index, path).shape[:2]
+    if not times:
+        raise SessionMismatchError(f"{path} has no frames to import masks for")
+    return _SessionFrames(path=path, shape=shape, times_ns=times, sources=sources)
+
+
+def _check_against_session(incoming: Sequence[IncomingFrame], session: _SessionFrames) -> None:
+    """Every image names a frame of the session and has its size; else one error listing them."""
+    unknown = [f for f in incoming if f.index not in session.times_ns]
+    if unknown:
+        indices = ", ".join(str(f.index) for f in unknown[:_SHOWN]) + (" ..." if len(unknown) > _SHOWN else "")
+        others = f" and {len(unknown) - 1} more images" if len(unknown) > 1 else ""
+        verb = "name frames" if others else "names frame"
+        has = f"{len(session.times_ns)} frames, indices {min(session.times_ns)} ... {max(session.times_ns)}"
+        raise SessionMismatchError(
+            f"{unknown[0].where}{others} {verb} {indices}, which {session.path} does not have (it has {has}); "
+            "nothing was written"
+        )
+    rows, cols = session.shape
+    wrong = [f for f in incoming if f.shape != session.shape]
+    if wrong:
+        first = wrong[0]
+        raise SessionMismatchError(
+            f"{first.where}: {first.shape[1]}x{first.shape[0]}, the session's images are {cols}x{rows}"
+            + (f" ({len(wrong)} images differ)" if len(wrong) > 1 else "") + "; nothing was written"
+        )

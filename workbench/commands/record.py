@@ -7,7 +7,7 @@ pair into a :class:`~workbench.store.session.SessionWriter`, which writes
 ends. Compressed images (MJPEG packets, JPEG and PNG files) are stored as
 delivered; pixels are encoded with ``--format``.
 
-A recording ends after ``--duration`` seconds or ``--frames`` pairs, at the
+A recording ends after ``--duration`` seconds or ``--count`` pairs, at the
 end of a file source, on Ctrl-C or SIGTERM (both only set a flag, so the
 frame being written is finished and the file closed properly), or when a
 stream stops (a camera unplugged): then the frames so far are kept in a
@@ -69,7 +69,7 @@ def record(
         None, "--size", help="Image size COLSxROWS (sbs: the whole frame); default: the camera's or file's own."
     ),
     duration: float | None = typer.Option(None, "--duration", help="Stop after this many seconds of capture time."),
-    frames: int | None = typer.Option(None, "--frames", min=1, help="Stop after this many pairs."),
+    count: int | None = typer.Option(None, "--count", min=1, help="Stop after this many pairs."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT if it exists."),
     image_format: OutputFormat = typer.Option(
         OutputFormat.JPEG, "--format", case_sensitive=False,
@@ -80,7 +80,7 @@ def record(
         False, "--realtime/--fast", help="Deliver files, folders and the synthetic walk at their frame rate."
     ),
 ) -> None:
-    """Record a stereo source into a session file (MCAP), until --duration, --frames, the source's end or Ctrl-C.
+    """Record a stereo source into a session file (MCAP), until --duration, --count, the source's end or Ctrl-C.
 
     Sources: two UVC cameras (v4l2:/dev/video0,/dev/video2), a side-by-side
     camera or video (sbs:/dev/video0), two video files (video:left.avi,right.avi),
@@ -89,16 +89,17 @@ def record(
     stored without re-encoding. The file is written as OUTPUT.partial and
     renamed when the recording ends; Ctrl-C or SIGTERM end it cleanly.
     """
-    if duration is not None and frames is not None:
-        raise UsageError("--duration/--frames", "one of them, not both", f"--duration {duration} --frames {frames}")
+    if duration is not None and count is not None:
+        raise UsageError("--duration/--count", "one of them, not both", f"--duration {duration} --count {count}")
     if duration is not None and not duration > 0:
         raise UsageError("--duration", "a positive number of seconds", duration)
     shape = parse_size(size) if size is not None else None
     calib = read_calibration(calibration) if calibration is not None else None  # checked (check_calibration)
-    _check_output(output, overwrite=overwrite, inputs=(*_source_files(source), calibration))
-    expected = frames if frames is not None else (None if duration is None else math.ceil(duration * (fps or DEFAULT_FPS)))
+    expected = count if count is not None else (None if duration is None else math.ceil(duration * (fps or DEFAULT_FPS)))
     stream = open_source(source, size=shape, fps=fps, realtime=realtime, expected_frames=expected)
-    limits = _Limits(frames=frames, duration_ns=None if duration is None else round(duration * 1e9))
+    limits = _Limits(frames=count, duration_ns=None if duration is None else round(duration * 1e9))
+    # The inputs first (the source opened, its first pair read, the calibration matched), then the output:
+    # a wrong source is reported as such, not as an existing output; a failure leaves nothing behind.
     with stream, _stop_on_signals() as stop, _closing(stream.pairs()) as pairs:
         if calib is not None and calib.calibration.image_shape != stream.image_shape:
             rows, cols = calib.calibration.image_shape
@@ -106,16 +107,15 @@ def record(
                 f"{calibration} is for {cols}x{rows} images, the source delivers "
                 f"{stream.image_shape[1]}x{stream.image_shape[0]}"
             )
-        # The first pair before the file: a source that fails at once (a busy camera, a broken
-        # first image, an empty video) leaves nothing behind.
         first = next(pairs, None)
         if first is None:
             raise SourceError(f"{source} delivered no frames")
+        if calib is None and stream.calibration is not None:  # the source's own, checked as a file's would be
+            check_calibration(stream.calibration, source=f"the calibration of --source {source}")
         if stop.reason is not None:
             typer.echo(f"stopped by {stop.reason} before the first frame: nothing written")
             return
-        if calib is None and stream.calibration is not None:  # the source's own, checked as a file's would be
-            check_calibration(stream.calibration, source=f"the calibration of --source {source}")
+        _check_output(output, overwrite=overwrite, inputs=(*_source_files(source), calibration))
         writer = SessionWriter(
             output,
             info=_session_info(stream),

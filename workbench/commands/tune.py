@@ -5,7 +5,8 @@ each parameter starts from an initial value; then, one parameter at a time,
 its values are tried and the best one (the lowest mean square error over the
 training images) is kept; the global performance is evaluated and the round
 is repeated until it converges. ``workbench tune`` does exactly that,
-automatically, over a declared search space (:data:`SEARCH_SPACE`):
+automatically, over the search space each detector was registered with
+(``freepath.get_method(name).search_space``; :func:`search_space`):
 
 * the session's annotated frames are split, by a seeded random draw, into
   training frames and frames held apart (``--holdout``, 30 %);
@@ -46,17 +47,20 @@ from rich.table import Table
 import freepath
 from freepath import metrics
 from freepath.errors import FreepathWarning, InvalidParameterError
-from freepath.stereo import Matcher, StereoParams, rectification_maps
+from freepath.stereo import StereoParams, rectification_maps
 
 from workbench.store.files import check_output
 from workbench.store.annotations import AnnotationStore
 from workbench.scoring import TRUTH_STATUSES, NoAnnotationsError, no_ground_truth_message
-from freepath.rig import METHOD_SETTINGS, RigParams, calibration_rig_params
-from workbench.pipeline import Pipeline, grey_image
+from freepath.detectors import value_grid
+from freepath.rig import RigParams
+from workbench.pipeline import DENOISE_SUFFIX, MethodSpec, Pipeline, denoised_disparity, grey_image
 from workbench.store.session import session_calibration
 from workbench.errors import UsageError, WorkbenchError
-from workbench.commands._options import CAMERA_HEIGHT_OPTION, MATCHER_OPTION, NUM_DISPARITIES_OPTION, check_camera_height, parse_methods
-from workbench.store.params_file import ParamsFile, ParamsFileExistsError, load_params, write_params_file
+from workbench.commands._options import (
+    PipelineOptions, frames_option, methods_option, parse_frames, parse_methods, pipeline_options, session_frame_indices,
+)
+from workbench.store.params_file import ParamsFile, write_params_file
 from workbench.store.session import SessionReader
 
 
@@ -80,7 +84,7 @@ class TooFewFramesError(WorkbenchError):
 
 @dataclass(frozen=True)
 class Tunable:
-    """One tunable field of a method's settings and the grid of values tried.
+    """One tunable field of a method's settings and an even grid of values tried.
 
     Attributes
     ----------
@@ -96,43 +100,30 @@ class Tunable:
     step: float
 
     def grid(self, kind: type) -> list[float | int]:
-        """The values tried, of the field's type."""
-        count = int(math.floor((self.high - self.low) / self.step + 1e-9)) + 1
-        values = [self.low + i * self.step for i in range(count)]
-        if kind is int:
-            return sorted({int(round(v)) for v in values})
-        return [round(v, 10) for v in values]  # no 0.30000000000000004 in the parameter file
+        """The values tried, of the field's type (:func:`freepath.value_grid`)."""
+        return list(value_grid(self.low, self.high, self.step, integer=kind is int))
 
 
-#: The fields tuned per method, with their grids: thresholds and tolerances that decide what is free;
-#: sizes that the papers fix and the rig sets (block sizes, disparity ranges, seeds) are left alone.
-SEARCH_SPACE: dict[str, tuple[Tunable, ...]] = {
-    "fuzzy": (
-        Tunable("sigma_paper_px", 1.0, 15.0, 1.0),  # Gaussian weighting of the 30 x 30 window
-        Tunable("min_valid_weight", 0.05, 0.8, 0.05),  # share of valid weight a block needs
-        Tunable("free_threshold", 0.1, 0.9, 0.05),  # certainty of the decision
-    ),
-    "linear": (
-        Tunable("correlation_threshold", 0.0, 0.95, 0.05),
-        Tunable("gradient_threshold", -1.0, 0.0, 0.05),
-        Tunable("min_valid_rows", 0.1, 0.9, 0.1),
-    ),
-    "vdisparity": (
-        Tunable("tolerance_px", 0.25, 4.0, 0.25),  # distance to the ground profile still free
-        Tunable("tolerance_rel", 0.0, 0.2, 0.01),
-        Tunable("free_threshold", 0.1, 0.9, 0.05),
-    ),
-    "ransac": (
-        Tunable("threshold_px", 0.2, 5.0, 0.1),  # departure from the plane that makes an obstacle
-        Tunable("inlier_tolerance_px", 0.2, 3.0, 0.1),
-        Tunable("max_tilt_deg", 5.0, 45.0, 5.0),
-    ),
-    "curb": (
-        Tunable("edge_threshold", 0.1, 2.0, 0.1),
-        Tunable("near_ground_px", 0.25, 4.0, 0.25),
-        Tunable("min_disparity_px", 0.0, 40.0, 2.0),
-    ),
-}
+@dataclass(frozen=True)
+class Candidates:
+    """One field of a registered search space and the values tried, in order."""
+
+    field: str
+    values: tuple[object, ...]
+
+    def grid(self, kind: type | None = None) -> list[object]:
+        """The values tried (as registered, whatever the field's type)."""
+        return list(self.values)
+
+
+def search_space(name: str) -> tuple[Candidates, ...]:
+    """The fields tuned of detector `name`, with their values: its registered ``search_space`` (empty: not tunable)."""
+    return tuple(Candidates(field, tuple(values)) for field, values in freepath.get_method(name).search_space.items())
+
+
+def tunable_methods() -> tuple[str, ...]:
+    """The registered detectors with a search space, in registration order."""
+    return tuple(name for name in freepath.method_names() if freepath.get_method(name).tunable)
 
 
 # --------------------------------------------------------------------------
@@ -148,6 +139,7 @@ class TuningFrame:
     disparity: np.ndarray  # (H, W) float32, px, NaN = invalid
     grey: np.ndarray  # (H, W) uint8, the rectified left image
     labels: np.ndarray  # (H, W) uint8, 0 not free, 1 free, 255 ignore
+    denoised: np.ndarray | None = None  # `disparity` denoised, for NAME:denoise methods (None: not asked for)
 
 
 def split_frames(indices: Sequence[int], *, holdout: float, seed: int) -> tuple[tuple[int, ...], tuple[int, ...]]:
@@ -167,17 +159,21 @@ def split_frames(indices: Sequence[int], *, holdout: float, seed: int) -> tuple[
     return tuple(train), tuple(held)
 
 
-def score(name: str, settings: object, frames: Sequence[TuningFrame], objective: Objective) -> float:
+def score(
+    name: str, settings: object, frames: Sequence[TuningFrame], objective: Objective, *, denoise: bool = False
+) -> float:
     """Mean of the objective over `frames` for detector `name` with `settings` (NaN frames skipped).
 
-    The decision is the method's ``free & roi``, as ``workbench compare`` scores it. Returns NaN
-    when no frame has a value (no labelled pixel).
+    The decision is the method's ``free & roi``, as ``workbench compare`` scores it; with `denoise`
+    the detector sees each frame's denoised disparity (``NAME:denoise``). Returns NaN when no
+    frame has a value (no labelled pixel).
     """
     values = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FreepathWarning)
         for frame in frames:
-            result = freepath.detect(name, frame.disparity, params=settings, image=frame.grey)
+            disparity = frame.denoised if denoise else frame.disparity
+            result = freepath.detect(name, disparity, params=settings, image=frame.grey)
             scores = metrics.frame_metrics(result.certainty, frame.labels, free=result.free & result.roi)
             values.append(getattr(scores, objective.value))
     finite = [v for v in values if math.isfinite(v)]
@@ -228,6 +224,8 @@ class MethodTuning:
         Rounds of coordinate descent run (the last changed nothing, unless stopped by the limit).
     evaluations : int
         Settings scored on the training frames.
+    denoise : bool
+        Tuned on the denoised disparity (``NAME:denoise``).
     """
 
     method: str
@@ -239,12 +237,18 @@ class MethodTuning:
     held_after: float
     rounds: int
     evaluations: int
+    denoise: bool = False
+
+    @property
+    def label(self) -> str:
+        """As ``--methods`` named it: ``fuzzy`` or ``fuzzy:denoise``."""
+        return f"{self.method}:{DENOISE_SUFFIX}" if self.denoise else self.method
 
     def changed(self) -> dict[str, tuple[object, object]]:
         """The tuned fields whose value changed: ``{field: (before, after)}``."""
         return {
             t.field: (getattr(self.before, t.field), getattr(self.after, t.field))
-            for t in SEARCH_SPACE[self.method]
+            for t in search_space(self.method)
             if getattr(self.before, t.field) != getattr(self.after, t.field)
         }
 
@@ -339,28 +343,31 @@ def tune_method(
     max_rounds: int,
     on_round: Callable[[RoundReport], None] | None = None,
     on_candidate: Callable[[], None] | None = None,
+    denoise: bool = False,
 ) -> MethodTuning:
     """Coordinate descent of method `name` from `start` on `train`, evaluated on `held` before and after.
 
-    `on_round` and `on_candidate` are passed to :func:`coordinate_descent` (a line per round, a progress bar).
+    `on_round` and `on_candidate` are passed to :func:`coordinate_descent` (a line per round, a progress bar);
+    with `denoise` the detector runs on the denoised disparity.
     """
     train_before: list[float] = []
 
     def evaluate(settings: object) -> float:
-        value = score(name, settings, train, objective)
+        value = score(name, settings, train, objective, denoise=denoise)
         if settings is start and not train_before:
             train_before.append(value)  # the descent scores the start first: not scored again for the report
         return value
 
     best, train_after, rounds, evaluations = coordinate_descent(
-        start, SEARCH_SPACE[name], evaluate, minimise=objective is Objective.MSE, max_rounds=max_rounds,
+        start, search_space(name), evaluate, minimise=objective is Objective.MSE, max_rounds=max_rounds,
         on_round=on_round, on_candidate=on_candidate,
     )
     return MethodTuning(
         method=name, before=start, after=best,
         train_before=train_before[0] if train_before else evaluate(start), train_after=train_after,
-        held_before=score(name, start, held, objective), held_after=score(name, best, held, objective),
-        rounds=rounds, evaluations=evaluations,
+        held_before=score(name, start, held, objective, denoise=denoise),
+        held_after=score(name, best, held, objective, denoise=denoise),
+        rounds=rounds, evaluations=evaluations, denoise=denoise,
     )
 
 
@@ -376,10 +383,14 @@ def _field_kind(settings_type: type, field: str) -> type:
 # --------------------------------------------------------------------------
 
 
+@pipeline_options()
 def tune(
     session: Path = typer.Argument(..., help="Session with ground truth (.mcap), e.g. recordings/walk.mcap."),
     output: Path = typer.Option(..., "-o", "--output", help="Parameter file to write (.json), e.g. params/walk.json."),
-    methods: str = typer.Option(..., "--methods", help=f"Detectors to tune, comma-separated: {', '.join(SEARCH_SPACE)}."),
+    methods: str = methods_option(
+        f"Detectors to tune, each once (those with a search space: {', '.join(tunable_methods())})", default=None
+    ),
+    frames: str | None = frames_option("Frame indices whose ground truth tuning uses", default="every frame with ground truth"),
     annotations: Path = typer.Option(Path("annotations"), "--annotations", help="Root of the annotation store."),
     objective: Objective = typer.Option(
         Objective.MSE, "--objective", case_sensitive=False, help="Minimise mean MSE or maximise mean PACC."
@@ -387,15 +398,7 @@ def tune(
     holdout: float = typer.Option(0.3, "--holdout", help="Share of the annotated frames held apart from the training."),
     seed: int = typer.Option(0, "--seed", help="Seed of the training / held-apart split."),
     max_rounds: int = typer.Option(10, "--max-rounds", min=1, help="Most rounds of coordinate descent per method."),
-    start: Path | None = typer.Option(
-        None, "--params", help="Parameter file to start from (default: the rig's settings)."
-    ),
-    matcher: Matcher = MATCHER_OPTION,
-    calibration: Path | None = typer.Option(
-        None, "--calibration", help="Stereo calibration file (OpenCV YAML); default: the session's own."
-    ),
-    num_disparities: int = NUM_DISPARITIES_OPTION,
-    camera_height_m: float = CAMERA_HEIGHT_OPTION,
+    pipeline: PipelineOptions = PipelineOptions(),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT if it exists."),
 ) -> None:
     """Adjust detector settings to a session's ground truth by coordinate descent (fuzzy paper, section 5.1).
@@ -406,61 +409,77 @@ def tune(
     training frames until a round changes nothing; the objective on the
     held-apart frames is reported before and after, and the settings are
     written to OUTPUT for `--params`. A line per round says what it changed;
-    a progress bar on stderr (in a terminal) counts the detector runs. See
-    docs/tune.md.
+    a progress bar on stderr (in a terminal) counts the detector runs.
+    --params FILE is the settings to start from (default: the rig's);
+    NAME:denoise tunes NAME on the denoised disparity. See docs/tune.md.
     """
-    names = _tunable_methods(methods)
-    check_camera_height(camera_height_m)
+    specs = _tunable_methods(methods)
+    selection = None if frames is None else parse_frames(frames)
     if not (math.isfinite(holdout) and 0.0 < holdout < 1.0):
         raise UsageError("--holdout", "a share of the frames in (0, 1), e.g. 0.3", holdout)
     if output.suffix.lower() != ".json":
         raise UsageError("-o/--output", "a parameter file name ending in .json, e.g. params/walk.json", str(output))
-    if output.exists() and not overwrite:
-        raise ParamsFileExistsError(output)
+    start = pipeline.params
     reader = SessionReader(session)
-    calib = session_calibration(reader, calibration)
-    rig = load_params(start, calibration_rig_params(calib, height_m=camera_height_m, num_disparities=num_disparities))
-    # the inputs checked first (cheap), then the output: never one of them (e.g. --params FILE -o FILE
-    # --overwrite) nor a file of an annotation store; a missing folder is made
-    check_output(output, overwrite=overwrite, suffixes=(".json",), inputs=(session, start, calibration))
+    calib = session_calibration(reader, pipeline.calibration)
+    rig = pipeline.rig_params(calib)
     store = AnnotationStore.for_session(annotations, session)
     indices = [record.index for record in store.frames() if record.status in TRUTH_STATUSES]
     if not indices:
         raise NoAnnotationsError(no_ground_truth_message(session, store, TRUTH_STATUSES))
+    if selection is not None:
+        chosen = set(selection.resolve(session_frame_indices(reader)))
+        indices = [index for index in indices if index in chosen]
+        if not indices:
+            raise NoAnnotationsError(f"--frames {selection.text} picks no frame of {session} with ground truth in {store.folder}")
     train_indices, held_indices = split_frames(indices, holdout=holdout, seed=seed)
+    # the inputs checked first, then the output: never one of them (e.g. --params FILE -o FILE
+    # --overwrite) nor a file of an annotation store; a missing folder is made
+    check_output(output, overwrite=overwrite, suffixes=(".json",), inputs=(session, *pipeline.inputs))
     began = time.perf_counter()
-    stereo = StereoParams(matcher=matcher, num_disparities=num_disparities)
     with _progress() as bar:
-        frames = _load_frames(reader, store, calib, rig, indices, stereo, bar=bar)
+        frames = _load_frames(reader, store, calib, rig, indices, pipeline.stereo, bar=bar,
+                              denoise=any(s.denoise for s in specs))
         train = [frames[i] for i in train_indices]
         held = [frames[i] for i in held_indices]
         outcomes = [
-            _tune_with_progress(name, rig.for_method(name), train, held, objective=objective, max_rounds=max_rounds,
-                                bar=bar)
-            for name in names
+            _tune_with_progress(s.base, rig.for_method(s.base), train, held, objective=objective,
+                                max_rounds=max_rounds, bar=bar, denoise=s.denoise)
+            for s in specs
         ]
     tuned = ParamsFile(methods=_overrides(rig, outcomes, start), source=str(output))
     write_params_file(output, tuned, overwrite=overwrite)
     _print_report(outcomes, objective, train_indices, held_indices)
     typer.echo(
-        f"wrote {output}: {', '.join(names)} tuned on {len(train)} frame(s), {len(held)} held apart, "
+        f"wrote {output}: {', '.join(s.label for s in specs)} tuned on {len(train)} frame(s), {len(held)} held apart, "
         f"{time.perf_counter() - began:.1f} s; use it with `--params {output}`"
     )
 
 
-def _tunable_methods(text: str) -> tuple[str, ...]:
-    names = parse_methods(text)  # unknown names list the registered detectors
-    for name in names:
-        if name not in SEARCH_SPACE or name not in METHOD_SETTINGS:
-            raise UsageError("--methods", f"detectors with a search space: {', '.join(SEARCH_SPACE)}", text)
-    return names
+def _tunable_methods(text: str) -> tuple[MethodSpec, ...]:
+    """--methods' specs, each a detector with a search space, each detector once (a parameter file holds one
+    set of settings per detector)."""
+    specs = parse_methods(text)  # unknown names list the registered detectors
+    if len({s.base for s in specs}) != len(specs):
+        raise UsageError("--methods", "each detector once (a parameter file holds one set of settings per detector)", text)
+    for name in (s.base for s in specs):
+        if not freepath.get_method(name).tunable:
+            raise UsageError(
+                "--methods",
+                f"detectors with a search space ({name} was registered without one, so it cannot be tuned): "
+                f"{', '.join(tunable_methods())}",
+                text,
+            )
+    return specs
 
 
 def _load_frames(
-    reader, store, calib, rig: RigParams, indices, stereo: StereoParams, *, bar: _Bar | None = None
+    reader, store, calib, rig: RigParams, indices, stereo: StereoParams, *, bar: _Bar | None = None,
+    denoise: bool = False,
 ) -> dict[int, TuningFrame]:
-    """Each annotated frame's disparity (computed once), grey image and labels; `bar` counts the frames."""
-    pipeline = Pipeline(maps=rectification_maps(calib), stereo=stereo, methods=(), params=rig, apply_denoise=False)
+    """Each annotated frame's disparity (computed once; with `denoise` also denoised), grey image and labels;
+    `bar` counts the frames."""
+    pipeline = Pipeline(maps=rectification_maps(calib), stereo=stereo, methods=(), params=rig)
     wanted, frames = set(indices), {}
     task = None if bar is None else bar.progress.add_task("disparity of the annotated frames", total=len(wanted))
     with warnings.catch_warnings():
@@ -472,7 +491,8 @@ def _load_frames(
             labels = store.read_mask(frame.index)
             if labels.shape != products.disparity.shape:
                 raise UsageError("--annotations", f"masks of the session's frame size {products.disparity.shape}", labels.shape)
-            frames[frame.index] = TuningFrame(frame.index, products.disparity, grey_image(products.left), labels)
+            denoised = denoised_disparity(products.disparity, products.kept) if denoise else None
+            frames[frame.index] = TuningFrame(frame.index, products.disparity, grey_image(products.left), labels, denoised)
             if bar is not None:
                 bar.progress.advance(task)
     if bar is not None:
@@ -510,16 +530,17 @@ def _progress() -> Iterator[_Bar]:
 
 def _tune_with_progress(
     name: str, start: object, train: Sequence[TuningFrame], held: Sequence[TuningFrame], *,
-    objective: Objective, max_rounds: int, bar: _Bar,
+    objective: Objective, max_rounds: int, bar: _Bar, denoise: bool = False,
 ) -> MethodTuning:
     """:func:`tune_method` with a progress bar over its detector runs and a line per round.
 
     The bar counts training frames x grid values x rounds, up to ``--max-rounds`` (the descent's
     worst case; it is removed when a round changes nothing, short of its end).
     """
-    per_round = sum(len(t.grid(_field_kind(type(start), t.field))) for t in SEARCH_SPACE[name])
+    per_round = sum(len(t.grid(_field_kind(type(start), t.field))) for t in search_space(name))
     total = len(train) * per_round * max_rounds
-    task = bar.progress.add_task(f"tuning {name}, round 1 of at most {max_rounds}", total=total)
+    label = f"{name}:{DENOISE_SUFFIX}" if denoise else name
+    task = bar.progress.add_task(f"tuning {label}, round 1 of at most {max_rounds}", total=total)
 
     def report(done: RoundReport) -> None:
         if done.changed:
@@ -528,14 +549,14 @@ def _tune_with_progress(
         else:
             what = "nothing changed: converged"
         bar.line(
-            f"{name} round {done.round}: training {objective.value} {done.before:.4f} -> {done.after:.4f}; "
+            f"{label} round {done.round}: training {objective.value} {done.before:.4f} -> {done.after:.4f}; "
             f"{what} ({done.evaluations} setting(s) tried)"
         )
-        bar.progress.update(task, description=f"tuning {name}, round {done.round + 1} of at most {max_rounds}")
+        bar.progress.update(task, description=f"tuning {label}, round {done.round + 1} of at most {max_rounds}")
 
     outcome = tune_method(
         name, start, train, held, objective=objective, max_rounds=max_rounds, on_round=report,
-        on_candidate=lambda: bar.progress.advance(task, len(train)),
+        on_candidate=lambda: bar.progress.advance(task, len(train)), denoise=denoise,
     )
     bar.progress.remove_task(task)  # done: its lines above say how it went
     return outcome
@@ -550,7 +571,7 @@ def _overrides(rig: RigParams, outcomes: Sequence[MethodTuning], start: Path | N
         methods = {name: dict(fields) for name, fields in read_params_file(start).methods.items()}
     for outcome in outcomes:
         fields = methods.setdefault(outcome.method, {})
-        fields.update({t.field: getattr(outcome.after, t.field) for t in SEARCH_SPACE[outcome.method]})
+        fields.update({t.field: getattr(outcome.after, t.field) for t in search_space(outcome.method)})
     return methods
 
 
@@ -562,7 +583,7 @@ def _print_report(outcomes: Sequence[MethodTuning], objective: Objective, train,
     for o in outcomes:
         changed = ", ".join(f"{k} {_short(a)} -> {_short(b)}" for k, (a, b) in o.changed().items()) or "nothing"
         table.add_row(
-            o.method, f"{o.train_before:.4f}", f"{o.train_after:.4f}", f"{o.held_before:.4f}", f"{o.held_after:.4f}",
+            o.label, f"{o.train_before:.4f}", f"{o.train_after:.4f}", f"{o.held_before:.4f}", f"{o.held_after:.4f}",
             str(o.rounds), changed,
         )
     Console(width=160).print(table)

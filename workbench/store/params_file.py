@@ -6,10 +6,11 @@ The file is JSON::
      "methods": {"ransac": {"threshold_px": 1.2, "max_tilt_deg": 20.0},
                  "fuzzy": {"free_threshold": 0.45}}}
 
-Each method's entries replace top-level fields of its settings dataclass
-(:class:`workbench.commands.detect.RigParams`: ``FuzzyParams``, ``LinearParams``,
-``VDisparityParams``, ``RansacParams``, ``CurbParams``) after the rig's own
-settings are made, so that everything not named keeps the rig's value. Only
+Each method, any registered detector (:func:`freepath.method_names`), has
+its entries replace top-level fields of its registered settings dataclass
+(``freepath.get_method(name).params_type``: ``FuzzyParams``, ``RansacParams``...)
+after the rig's own settings are made (:func:`freepath.rig_params`), so that
+everything not named keeps the rig's value. Only
 scalar fields (int, float, bool, str, an Enum by its value, or null where the
 field may be None) can be set; nested settings (membership trapezoids, the
 curb's plane fit, the paper units) cannot. The values are checked by the
@@ -29,8 +30,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
+from freepath.detectors import get_method, method_names
 from freepath.errors import InvalidParameterError
-from freepath.rig import METHOD_SETTINGS
 
 from workbench.store.files import JsonInputError, parse_json, write_atomic
 from workbench.errors import WorkbenchError
@@ -78,6 +79,8 @@ class ParamsFile:
         replaced = {}
         for method, fields in self.methods.items():
             settings = params.for_method(method)
+            if settings is None:  # a detector registered after `params` were made: its defaults
+                settings = get_method(method).params_type()
             try:
                 replaced[method] = dataclasses.replace(settings, **fields)
             except InvalidParameterError as error:
@@ -137,7 +140,7 @@ def read_params_file(path: str | os.PathLike, *, rig: RigParams | None = None) -
 
 
 def parse_params(document: object, *, source: str) -> ParamsFile:
-    """A parameter file's JSON document checked against the detectors' settings classes (see :func:`read_params_file`)."""
+    """A parameter file's JSON document checked against the registered detectors' settings classes (see :func:`read_params_file`)."""
     expected = '{"version": 1, "methods": {"METHOD": {"FIELD": VALUE, ...}, ...}}'
     if not isinstance(document, dict) or set(document) != {"version", "methods"}:
         raise ParamsFileError(f"{source}: expected {expected}")
@@ -146,7 +149,7 @@ def parse_params(document: object, *, source: str) -> ParamsFile:
     methods = document["methods"]
     if not isinstance(methods, dict):
         raise ParamsFileError(f"{source}: 'methods' must be an object, {expected}")
-    known = METHOD_SETTINGS
+    known = {name: get_method(name).params_type for name in method_names()}
     out = {}
     for method, fields in methods.items():
         if method not in known:

@@ -1,8 +1,9 @@
 """Rerun entity paths and timelines of the workbench's recordings (.rrd), in one place.
 
 Other commands, the tests and ``docs/rerun.md`` rely on these names: extend
-the layout, never rename a path. ``workbench/rerun_log.py`` is the only
-module that logs to them.
+the layout, never rename a path. ``workbench/viz/rerun_log.py`` is the only
+module that logs to them; a detector's products go to :func:`product` (and
+:func:`product_overlay`) by the names its result gives them.
 """
 
 from __future__ import annotations
@@ -18,8 +19,6 @@ LEFT_CAMERA = "/stereo/left"
 RIGHT_CAMERA = "/stereo/right"
 LEFT_IMAGE = "/stereo/left/image"
 RIGHT_IMAGE = "/stereo/right/image"
-#: The fuzzy detector's block grid, under the left image so that it overlays it.
-FUZZY_GRID = "/stereo/left/image/fuzzy_grid"
 
 DISPARITY = "/disparity"
 DENOISE_KEPT = "/denoise/kept"
@@ -45,11 +44,27 @@ def free(method: str) -> str:
     return f"{method_root(method)}/free"
 
 
+def product(method: str, name: str) -> str:
+    """``/methods/<method>/<name>``: one of the products a detector's result describes
+    (:meth:`freepath.result.DetectionResult.products`); ``name`` empty: the method's root."""
+    return f"{method_root(method)}/{name}" if name else method_root(method)
+
+
+def product_overlay(method: str, name: str) -> str:
+    """``/stereo/left/image/<method>_<name>``: a GRID product, drawn over the left image."""
+    return f"{LEFT_IMAGE}/{method}_{name}"
+
+
 def fits(method: str, name: str) -> str:
     """``/methods/<method>/fits/<name>``: one of the method's intermediate fits."""
-    return f"{method_root(method)}/fits/{name}"
+    return product(method, f"fits/{name}")
 
 
+# The built-in detectors' products land here (their results name them; nothing logs by these
+# constants, which are kept for readers of the recordings: the tests and docs/rerun.md).
+
+#: The fuzzy detector's block grid, under the left image so that it overlays it.
+FUZZY_GRID = product_overlay("fuzzy", "grid")
 #: Fields of the fuzzy detector's plane fits logged as one Tensor each (a value per block).
 FUZZY_FITS = ("a0", "a1", "a2", "r2")
 #: Fields of the linear detector's line fits logged as one BarChart each (a bar per column group).
@@ -75,6 +90,7 @@ CURB_EDGES = "/methods/curb/edges"
 def ransac_plane(field: str) -> str:
     """``/methods/ransac/plane/<field>``: one coefficient of the ransac plane per frame (Scalars)."""
     return f"{RANSAC_PLANE}/{field}"
+
 
 def timing(stage: str) -> str:
     """``/timing/<stage>``: milliseconds the stage took on each frame (Scalars)."""

@@ -17,6 +17,11 @@ Encodings, chosen to keep files small and to display well:
   the read-out is the certainty in [0, 1]), Viridis colour map;
 * masks: ``SegmentationImage`` of uint8 class ids with a static
   ``AnnotationContext`` naming and colouring the classes.
+
+What a detector logs besides its certainty and free mask is described by its
+result (:meth:`freepath.result.DetectionResult.products`) and logged here by
+kind (:class:`freepath.result.ProductKind`), the same way for every
+detector, built-in or registered by a plugin: nothing here names a detector.
 """
 
 from __future__ import annotations
@@ -29,7 +34,8 @@ import shutil
 import tempfile
 import threading
 import uuid
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -37,14 +43,13 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from freepath.detectors.curb import CurbResult
-from freepath.detectors.fuzzy import FuzzyResult
-from freepath.detectors.linear import LinearResult
+# the built-ins' class ids, re-exported for readers of their recordings (defined with their detectors)
+from freepath.detectors.curb import EdgeClass  # noqa: F401
+from freepath.detectors.ransac import DepartureClass, departure_classes  # noqa: F401
+from freepath.detectors.vdisparity import LineClass  # noqa: F401
 from freepath.proposal import Proposal, SeedLabel
-from freepath.detectors.ransac import RansacParams, RansacResult
-from freepath.result import DetectionResult
+from freepath.result import DetectionResult, Product, ProductClass, ProductKind
 from freepath.stereo import RectificationMaps, StereoCalibration, rectify
-from freepath.detectors.vdisparity import LineKind, VDisparityParams, VDisparityResult
 
 from workbench.viz import entities as ent
 from workbench.store.files import OutputExistsError, check_output
@@ -57,10 +62,6 @@ JPEG_QUALITY = 85
 DISPARITY_SCALE = 16
 #: Logged certainty value of certainty 1.
 CERTAINTY_SCALE = 255
-
-# Value ranges the fit tensors are coloured over (values outside are clamped in the display only):
-# around the fuzzy memberships' supports (docs/methods/fuzzy.md), the paper's units.
-_FUZZY_FIT_RANGES = {"a0": (0.0, 255.0), "a1": (-6.0, 1.0), "a2": (-1.5, 1.5), "r2": (0.0, 1.0)}
 
 
 class FreeClass(enum.IntEnum):
@@ -78,37 +79,6 @@ class KeptClass(enum.IntEnum):
     KEPT = 1
 
 
-class LineClass(enum.IntEnum):
-    """Class ids of the v-disparity lines and ground profile."""
-
-    GROUND = 1
-    OBSTACLE = 2
-    OTHER = 3
-    GROUND_PROFILE = 4
-
-
-class DepartureClass(enum.IntEnum):
-    """Class ids of ``/methods/ransac/departure``: the measured disparity against the plane's."""
-
-    INVALID = 0
-    ON_PLANE = 1  # within threshold_px of the plane
-    ABOVE = 2  # nearer than the plane: an obstacle standing on it
-    BELOW = 3  # farther than the plane: a drop
-
-
-class EdgeClass(enum.IntEnum):
-    """Class ids of ``/methods/curb/edges``."""
-
-    NONE = 0
-    EDGE = 1
-
-
-_LINE_CLASSES = {
-    LineKind.GROUND: LineClass.GROUND,
-    LineKind.OBSTACLE: LineClass.OBSTACLE,
-    LineKind.OTHER: LineClass.OTHER,
-}
-
 # Colours are RGBA; the masks are half transparent so that they can lie over other images,
 # and what is outside a detector's region of interest is not drawn at all.
 _FREE_CONTEXT = rr.AnnotationContext(
@@ -124,28 +94,11 @@ _KEPT_CONTEXT = rr.AnnotationContext(
         rr.AnnotationInfo(id=KeptClass.KEPT, label="kept", color=(60, 60, 60, 255)),
     ]
 )
-_LINE_CONTEXT = rr.AnnotationContext(
-    [
-        rr.AnnotationInfo(id=LineClass.GROUND, label="ground", color=(40, 200, 90, 255)),
-        rr.AnnotationInfo(id=LineClass.OBSTACLE, label="obstacle", color=(230, 60, 50, 255)),
-        rr.AnnotationInfo(id=LineClass.OTHER, label="other", color=(120, 140, 255, 255)),
-        rr.AnnotationInfo(id=LineClass.GROUND_PROFILE, label="ground profile", color=(255, 210, 0, 255)),
-    ]
-)
-_DEPARTURE_CONTEXT = rr.AnnotationContext(
-    [
-        rr.AnnotationInfo(id=DepartureClass.INVALID, label="invalid", color=(0, 0, 0, 0)),
-        rr.AnnotationInfo(id=DepartureClass.ON_PLANE, label="on the plane", color=(40, 200, 90, 150)),
-        rr.AnnotationInfo(id=DepartureClass.ABOVE, label="above the plane (obstacle)", color=(230, 60, 50, 200)),
-        rr.AnnotationInfo(id=DepartureClass.BELOW, label="below the plane (drop)", color=(60, 120, 255, 200)),
-    ]
-)
-_EDGE_CONTEXT = rr.AnnotationContext(
-    [
-        rr.AnnotationInfo(id=EdgeClass.NONE, label="no edge", color=(0, 0, 0, 0)),
-        rr.AnnotationInfo(id=EdgeClass.EDGE, label="curb / drop-off edge", color=(255, 210, 0, 255)),
-    ]
-)
+
+
+def _context(legend: tuple[ProductClass, ...]) -> rr.AnnotationContext:
+    """A product's legend as an AnnotationContext."""
+    return rr.AnnotationContext([rr.AnnotationInfo(id=int(c.id), label=c.label, color=tuple(c.color)) for c in legend])
 
 
 # --------------------------------------------------------------------------
@@ -184,10 +137,10 @@ def check_recording_path(
 ) -> Path:
     """Refuse, before any work, a recording that cannot or may not be written.
 
-    Refused: a name without .rrd, a path that is a folder, a missing folder,
-    and everything :func:`workbench.store.files.check_output` refuses (an
+    Refused: a name without .rrd, a path that is a folder, a "folder" that is
+    a file, and everything :func:`workbench.store.files.check_output` refuses (an
     existing file unless `overwrite`, one of the command's `inputs` even with
-    `overwrite`, a path inside an annotation store).
+    `overwrite`, a path inside an annotation store); a missing folder is made.
 
     Parameters
     ----------
@@ -211,9 +164,8 @@ def check_recording_path(
     if path.is_dir():
         raise RecordingWriteError(f"cannot write {path}: it is a folder")
     folder = path.parent
-    if not folder.is_dir():
-        problem = "does not exist" if not folder.exists() else "is not a folder"
-        raise RecordingWriteError(f"cannot write {path}: the folder {folder} {problem}")
+    if folder.exists() and not folder.is_dir():  # a missing folder is made (check_output)
+        raise RecordingWriteError(f"cannot write {path}: the folder {folder} is not a folder")
     try:
         return check_output(path, overwrite=overwrite, option=option, suffixes=(".rrd",), inputs=inputs)
     except OutputExistsError:
@@ -506,14 +458,27 @@ def set_frame(rec: rr.RecordingStream, index: int, *, capture_time_ns: int) -> N
 # --------------------------------------------------------------------------
 
 
-def detect_blueprint(methods: Iterable[str]) -> rrb.Blueprint:
+def detect_blueprint(
+    methods: Iterable[str], products: Mapping[str, Sequence[Product]] | None = None
+) -> rrb.Blueprint:
     """The default layout of a ``workbench detect`` recording.
 
-    Left: the rectified cameras (tabs; the left one with the fuzzy block
-    grid), the disparity and the denoising mask. Middle: one row per method,
-    its certainty and its free-path mask over the disparity. Right: the
-    fits of each method, the v-disparity image with its lines, and the
-    per-stage timings.
+    Left: the rectified cameras (tabs; the left one with the overlays of
+    GRID products, e.g. the fuzzy block grid), the disparity and the
+    denoising mask. Middle: one row per method, its certainty and its
+    free-path mask over the disparity. Right: the views of each method's
+    products (:func:`product_views`: the fuzzy fits, the v-disparity image
+    with its lines, the ransac departure and plane...), and the per-stage
+    timings.
+
+    Parameters
+    ----------
+    methods : iterable of str
+        The detectors, in order.
+    products : mapping of method to sequence of Product, optional
+        What each method's results log (one frame's
+        :meth:`~freepath.result.DetectionResult.products`); a method without
+        gets its certainty and free mask only.
 
     Notes
     -----
@@ -522,6 +487,7 @@ def detect_blueprint(methods: Iterable[str]) -> rrb.Blueprint:
     in the same space, and beside the camera image, not over it.
     """
     methods = tuple(methods)
+    products = products or {}
     inputs = rrb.Vertical(
         rrb.Tabs(
             rrb.Spatial2DView(name="left (rectified)", origin=ent.LEFT_CAMERA),
@@ -532,7 +498,7 @@ def detect_blueprint(methods: Iterable[str]) -> rrb.Blueprint:
         name="stereo",
     )
     per_method = rrb.Vertical(*(_method_views(name) for name in methods), name="methods")
-    details = [view for name in methods for view in _fit_views(name)]
+    details = [view for name in methods for view in product_views(name, products.get(name, ()))]
     details.append(rrb.TimeSeriesView(name="timing (ms)", origin=ent.TIMING))
     return rrb.Blueprint(
         rrb.Horizontal(inputs, per_method, rrb.Vertical(*details, name="fits and timing"), column_shares=[1, 2, 1.3]),
@@ -551,32 +517,71 @@ def _method_views(method: str) -> rrb.Container:
     )
 
 
-def _fit_views(method: str) -> list[rrb.Container | rrb.View]:
-    if method == "fuzzy":
-        tabs = [rrb.TensorView(name=f"fuzzy fit {field}", origin=ent.fits("fuzzy", field)) for field in ent.FUZZY_FITS]
-        return [rrb.Tabs(*tabs, active_tab=1, name="fuzzy fits per block")]
-    if method == "linear":
-        bars = [
-            rrb.BarChartView(name=f"linear {field} per column group", origin=ent.fits("linear", field))
-            for field in ent.LINEAR_FITS
+# Products drawn in a 2-D space of their own (one view per group, at the method's root).
+_OWN_SPACE = (ProductKind.COUNTS, ProductKind.LINE_STRIPS)
+
+
+def product_views(method: str, products: Sequence[Product]) -> list[rrb.Container | rrb.View]:
+    """The views of one method's products, in their order, by kind.
+
+    TENSOR: a TensorView; BAR_CHART: a BarChartView; SCALAR: a
+    TimeSeriesView; SEGMENTATION: a 2-D view of it over the disparity;
+    COUNTS and LINE_STRIPS: one 2-D view per group (named after the group)
+    at the method's root; GRID: none (it is drawn over the left image, in
+    the camera's view). The views of one group are tabs named after it
+    (its ``active`` product's tab shown first); a group of one view, or a
+    product without a group, stands alone.
+    """
+    groups: dict[object, list] = {}  # a group's name, or (None, product name) for a product on its own
+    for product in products:
+        if product.kind is ProductKind.GRID:
+            continue
+        path = ent.product(method, product.name)
+        label = product.label or f"{method}: {product.name}"
+        views = groups.setdefault(product.group or (None, product.name), [])
+        if product.kind in _OWN_SPACE:
+            shared = next((v for v in views if isinstance(v, _SharedSpace)), None)
+            if shared is None:
+                views.append(_SharedSpace(label, [path]))
+            else:
+                shared.paths.append(path)
+        else:
+            views.append((_product_view(product.kind, label, path), product.active))
+    out: list[rrb.Container | rrb.View] = []
+    for group, views in groups.items():
+        named = isinstance(group, str)
+        built = [
+            (view.view(method, group if named and len(view.paths) > 1 else view.label), False)
+            if isinstance(view, _SharedSpace) else view
+            for view in views
         ]
-        return [rrb.Tabs(*bars, name="linear fits")]
-    if method == "vdisparity":
-        contents = [ent.VDISPARITY_IMAGE, ent.VDISPARITY_LINES, ent.VDISPARITY_GROUND_PROFILE]
-        origin = ent.method_root("vdisparity")
-        return [rrb.Spatial2DView(name="v-disparity (row x disparity bin)", origin=origin, contents=contents)]
-    if method == "ransac":
-        series = [
-            rrb.TimeSeriesView(name=f"ransac plane {field}", origin=ent.ransac_plane(field))
-            for field in ent.RANSAC_PLANE_FIELDS
-        ]
-        departure = rrb.Spatial2DView(
-            name="ransac: departure from the plane", origin="/", contents=[ent.DISPARITY, ent.RANSAC_DEPARTURE]
-        )
-        return [rrb.Tabs(departure, *series, name="ransac plane")]
-    if method == "curb":
-        return [rrb.Spatial2DView(name="curb: edges over disparity", origin="/", contents=[ent.DISPARITY, ent.CURB_EDGES])]
-    return []
+        if len(built) == 1:
+            out.append(built[0][0])
+        else:
+            active = next((i for i, (_, flag) in enumerate(built) if flag), None)
+            out.append(rrb.Tabs(*(view for view, _ in built), active_tab=active, name=group))
+    return out
+
+
+@dataclass
+class _SharedSpace:
+    """COUNTS and LINE_STRIPS products of one group: one 2-D view of their own space, at the method's root."""
+
+    label: str
+    paths: list[str]
+
+    def view(self, method: str, name: str) -> rrb.View:
+        return rrb.Spatial2DView(name=name, origin=ent.method_root(method), contents=list(self.paths))
+
+
+def _product_view(kind: ProductKind, name: str, path: str) -> rrb.View:
+    if kind is ProductKind.TENSOR:
+        return rrb.TensorView(name=name, origin=path)
+    if kind is ProductKind.BAR_CHART:
+        return rrb.BarChartView(name=name, origin=path)
+    if kind is ProductKind.SCALAR:
+        return rrb.TimeSeriesView(name=name, origin=path)
+    return rrb.Spatial2DView(name=name, origin="/", contents=[ent.DISPARITY, path])  # SEGMENTATION
 
 
 # --------------------------------------------------------------------------
@@ -586,6 +591,9 @@ def _fit_views(method: str) -> list[rrb.Container | rrb.View]:
 
 class DetectLog:
     """The logging of ``workbench detect``: static rig and legends once, then each frame's stages.
+
+    The layout (blueprint) is sent once every method has logged its first
+    result, whose products say which views it needs.
 
     Parameters
     ----------
@@ -607,8 +615,10 @@ class DetectLog:
         self.methods = tuple(methods)
         self.stages = tuple(stages)  # the timed stages besides the methods, in the caller's order
         self._disparity_range = (0.0, float(num_disparities * DISPARITY_SCALE))
-        self._grid: tuple[bytes, bytes] | None = None
-        rec.send_blueprint(detect_blueprint(self.methods))
+        self._products: dict[str, tuple[Product, ...]] = {}  # each method's first products: for the blueprint
+        self._static: set[str] = set()  # entities whose static parts (legend, series name) are logged
+        self._grids: dict[str, tuple[bytes, bytes]] = {}  # each GRID's last logged edges
+        self._blueprint_sent = False
         self._log_static(calibration)
 
     def _log_static(self, calibration: StereoCalibration) -> None:
@@ -627,16 +637,14 @@ class DetectLog:
         rec.log(ent.DENOISE_KEPT, _KEPT_CONTEXT, static=True)
         for method in self.methods:
             rec.log(ent.free(method), _FREE_CONTEXT, static=True)
-        if "vdisparity" in self.methods:
-            rec.log(ent.method_root("vdisparity"), _LINE_CONTEXT, static=True)
-        if "ransac" in self.methods:
-            rec.log(ent.RANSAC_DEPARTURE, _DEPARTURE_CONTEXT, static=True)
-            for field in ent.RANSAC_PLANE_FIELDS:
-                rec.log(ent.ransac_plane(field), rr.SeriesLines(names=[field]), static=True)
-        if "curb" in self.methods:
-            rec.log(ent.CURB_EDGES, _EDGE_CONTEXT, static=True)
         for stage in (*self.stages, *self.methods):
             rec.log(ent.timing(stage), rr.SeriesLines(names=[stage]), static=True)
+
+    def send_blueprint(self) -> None:
+        """Send the default layout now, with the products seen so far (done once, by itself, after the first frame)."""
+        if not self._blueprint_sent:
+            self.rec.send_blueprint(detect_blueprint(self.methods, self._products))
+            self._blueprint_sent = True
 
     # -- per frame ---------------------------------------------------------------
 
@@ -668,15 +676,16 @@ class DetectLog:
         self.rec.log(ent.DENOISE_KEPT, rr.SegmentationImage(kept.view(np.uint8)))
 
     def log_detection(self, result: DetectionResult, *, params: object = None) -> None:
-        """Certainty and free mask of any detector, and the fits of the built-in ones.
+        """Certainty and free mask of any detector, and the products its result describes.
 
         Parameters
         ----------
         result : DetectionResult
             What the detector returned.
         params : optional
-            The settings it ran with (None = its defaults); the v-disparity
-            lines are placed with its ``bins_per_px``.
+            The settings it ran with (None = its defaults), passed to
+            ``result.products(params)`` (e.g. the v-disparity lines are placed
+            with its ``bins_per_px``).
         """
         method = result.method
         certainty = cv2.convertScaleAbs(result.certainty, alpha=CERTAINTY_SCALE)  # rounded, saturated uint8
@@ -689,79 +698,59 @@ class DetectLog:
         )
         classes = np.where(result.roi, result.free.view(np.uint8), np.uint8(FreeClass.OUTSIDE_ROI))
         self.rec.log(ent.free(method), rr.SegmentationImage(classes))
-        if isinstance(result, FuzzyResult):
-            self._log_fuzzy(result)
-        elif isinstance(result, LinearResult):
-            self._log_linear(result)
-        elif isinstance(result, VDisparityResult):
-            settings = params if isinstance(params, VDisparityParams) else VDisparityParams()
-            self._log_vdisparity(result, settings.bins_per_px)
-        elif isinstance(result, RansacResult):
-            settings = params if isinstance(params, RansacParams) else RansacParams()
-            self._log_ransac(result, settings.threshold_px)
-        elif isinstance(result, CurbResult):
-            self.rec.log(ent.CURB_EDGES, rr.SegmentationImage(result.edges.view(np.uint8)))
+        products = tuple(result.products(params))
+        for product in products:
+            self._log_product(method, product)
+        self._products.setdefault(method, products)
+        if not self._blueprint_sent and all(m in self._products for m in self.methods):
+            self.send_blueprint()
 
     def log_timings(self, timings_ms: Mapping[str, float]) -> None:
         """Milliseconds per stage of the current frame."""
         for stage, ms in timings_ms.items():
             self.rec.log(ent.timing(stage), rr.Scalars(float(ms)))
+        self.send_blueprint()  # the frame is complete: whatever it logged is in the layout
 
-    # -- the detectors' intermediate products ---------------------------------------
+    # -- the detectors' products ----------------------------------------------------
 
-    def _log_fuzzy(self, result: FuzzyResult) -> None:
-        fits = result.fits
-        for field in ent.FUZZY_FITS:
-            self.rec.log(
-                ent.fits("fuzzy", field),
-                rr.Tensor(
-                    getattr(fits, field), dim_names=("block_row", "block_col"), value_range=_FUZZY_FIT_RANGES[field]
-                ),
-            )
-        grid = (np.asarray(fits.row_edges).tobytes(), np.asarray(fits.col_edges).tobytes())
-        if grid != self._grid:  # fixed by the image size and settings: static, logged once
-            self.rec.log(ent.FUZZY_GRID, _grid_strips(fits.row_edges, fits.col_edges), static=True)
-            self._grid = grid
-
-    def _log_linear(self, result: LinearResult) -> None:
-        edges = np.asarray(result.fits.col_edges, dtype=np.float64)
-        centres, widths = (edges[:-1] + edges[1:]) / 2, np.diff(edges)
-        for field in ent.LINEAR_FITS:
-            values = np.asarray(getattr(result.fits, field), dtype=np.float32)
-            self.rec.log(ent.fits("linear", field), rr.BarChart(values, abscissa=centres, widths=widths))
-
-    def _log_ransac(self, result: RansacResult, threshold_px: float) -> None:
-        """The plane's coefficients (NaN, a gap in the plot, without a plane) and the departure classes."""
-        for field, value in zip(ent.RANSAC_PLANE_FIELDS, result.plane):
-            self.rec.log(ent.ransac_plane(field), rr.Scalars(float(value)))
-        self.rec.log(ent.RANSAC_DEPARTURE, rr.SegmentationImage(departure_classes(result.departure, threshold_px)))
-
-    def _log_vdisparity(self, result: VDisparityResult, bins_per_px: int) -> None:
-        self.rec.log(ent.VDISPARITY_IMAGE, rr.Image(_log_counts(result.vdisparity)))
-        # (row0, col0, row1, col1) -> strips of (x, y) points, at the centres of the cells.
-        strips = np.asarray(result.lines, dtype=np.float32).reshape(-1, 2, 2)[:, :, ::-1] + np.float32(0.5)
-        class_ids = np.array([_LINE_CLASSES[kind] for kind in result.line_kinds], dtype=np.uint16)
-        self.rec.log(ent.VDISPARITY_LINES, rr.LineStrips2D(strips, class_ids=class_ids))
-        pieces = _profile_pieces(result.ground_profile, bins_per_px)
-        self.rec.log(
-            ent.VDISPARITY_GROUND_PROFILE,
-            rr.LineStrips2D(pieces, class_ids=np.full(len(pieces), LineClass.GROUND_PROFILE, dtype=np.uint16)),
-        )
+    def _log_product(self, method: str, product: Product) -> None:
+        """One product, by its kind; its static parts (legend, series name) the first time its entity is seen."""
+        rec, kind, data = self.rec, product.kind, product.data
+        if kind is ProductKind.GRID:
+            path = ent.product_overlay(method, product.name)
+            rows, cols = data
+            grid = (np.asarray(rows).tobytes(), np.asarray(cols).tobytes())
+            if self._grids.get(path) != grid:  # fixed by the image size and settings: static, logged on change
+                rec.log(path, _grid_strips(rows, cols), static=True)
+                self._grids[path] = grid
+            return
+        path = ent.product(method, product.name)
+        if path not in self._static:
+            self._static.add(path)
+            if product.legend:
+                at = path if product.legend_at is None else ent.product(method, product.legend_at)
+                if at not in self._static or at == path:
+                    rec.log(at, _context(product.legend), static=True)
+                    self._static.add(at)
+            if kind is ProductKind.SCALAR:
+                rec.log(path, rr.SeriesLines(names=[product.name.rsplit("/", 1)[-1]]), static=True)
+        if kind is ProductKind.TENSOR:
+            rec.log(path, rr.Tensor(data, dim_names=product.dim_names or None, value_range=product.value_range))
+        elif kind is ProductKind.BAR_CHART:
+            rec.log(path, rr.BarChart(data, abscissa=product.abscissa, widths=product.widths))
+        elif kind is ProductKind.SCALAR:
+            rec.log(path, rr.Scalars(float(data)))
+        elif kind is ProductKind.SEGMENTATION:
+            rec.log(path, rr.SegmentationImage(data))
+        elif kind is ProductKind.COUNTS:
+            rec.log(path, rr.Image(_log_counts(np.asarray(data))))
+        elif kind is ProductKind.LINE_STRIPS:
+            rec.log(path, rr.LineStrips2D(data, class_ids=product.class_ids))
 
 
 # --------------------------------------------------------------------------
 # Helpers
 # --------------------------------------------------------------------------
-
-
-def departure_classes(departure: np.ndarray, threshold_px: float) -> np.ndarray:
-    """(H, W) uint8 :class:`DepartureClass` ids of a departure map (px, NaN = invalid) at `threshold_px`."""
-    classes = np.full(departure.shape, DepartureClass.ON_PLANE, dtype=np.uint8)
-    with np.errstate(invalid="ignore"):
-        classes[departure > threshold_px] = DepartureClass.ABOVE
-        classes[departure < -threshold_px] = DepartureClass.BELOW
-    classes[np.isnan(departure)] = DepartureClass.INVALID
-    return classes
 
 
 def _jpeg(image: np.ndarray) -> rr.EncodedImage:
@@ -783,19 +772,11 @@ def _grid_strips(row_edges: np.ndarray, col_edges: np.ndarray) -> rr.LineStrips2
 
 
 def _log_counts(counts: np.ndarray) -> np.ndarray:
-    """v-disparity counts as uint8, log-scaled to the frame's largest count (255)."""
+    """Counts (e.g. the v-disparity histogram) as uint8, log-scaled to the frame's largest count (255)."""
     top = float(counts.max(initial=0.0))
     if top <= 0:
         return np.zeros(counts.shape, np.uint8)
     return np.rint(np.log1p(counts) * np.float32(255.0 / np.log1p(top))).astype(np.uint8)
-
-
-def _profile_pieces(profile: np.ndarray, bins_per_px: float) -> list[np.ndarray]:
-    """The ground profile as polylines (x = bin column, y = row, at cell centres), split where it is NaN."""
-    rows = np.flatnonzero(np.isfinite(profile))
-    points = np.stack([profile[rows] * np.float32(bins_per_px) + 0.5, rows + 0.5], axis=1).astype(np.float32)
-    pieces = np.split(points, np.flatnonzero(np.diff(rows) > 1) + 1)
-    return [piece for piece in pieces if len(piece) > 1]  # a strip needs two points
 
 
 # --------------------------------------------------------------------------
