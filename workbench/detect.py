@@ -8,7 +8,6 @@ are streamed: read, processed, logged and dropped one at a time.
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import re
 import time
@@ -531,7 +530,6 @@ def _log_frame(log: DetectLog, frame: StereoFrame, products: FrameProducts, pipe
         log.log_detection(result, params=pipeline.params.for_method(result.method))
 
 
-@contextlib.contextmanager
 def _summary(output: Path, tally: _Tally, names: tuple[str, ...], seconds: float) -> None:
     rate = tally.frames / seconds if seconds > 0 else float("inf")
     typer.echo(
