@@ -56,7 +56,7 @@ from .params_file import load_params
 from .progress import progress_bar
 from .rerun_log import AnnotateLog, check_recording_path, recording_file
 from .session import SessionReader, StereoFrame
-from .strokes import StrokeRecord, check_strokes_fit, parse_strokes, read_strokes
+from .strokes import StrokeRecord, check_point_count, check_strokes_fit, parse_strokes, read_strokes
 
 DEFAULT_METHODS = "fuzzy,linear,vdisparity"
 #: The previous frame's mask seeds a frame only when it is at most this many frames back.
@@ -338,6 +338,7 @@ class _Context:
                     products = self.pipeline.process(frame)
             # Strokes accumulate: this run's go after whatever the store holds now, another run's included.
             strokes = _stored_strokes(record) + list(added)
+            check_point_count(sum(len(s.points_xy) for s in strokes), f"frame {frame.index}'s strokes, stored and new")
             proposal = self._propose(products, previous, strokes)
             status = FrameStatus.EDITED if strokes else FrameStatus.PROPOSED
             try:
@@ -389,7 +390,7 @@ class _Context:
         accepted = {}
         for index, record in done.items():
             earlier = outcomes.get(index)
-            action = Action.ACCEPTED if earlier is None or earlier.action is Action.KEPT else earlier.action
+            action = Action.ACCEPTED  # what the frame is now: its summary counts it as accepted
             outcome = _outcome(index, action, record, masks[index], time.perf_counter() - seconds)
             accepted[index] = outcome if earlier is None else dataclasses.replace(
                 outcome, seconds=earlier.seconds + seconds)

@@ -674,6 +674,13 @@ class AnnotationStore:
                     if staged:
                         _fsync_folder(self._folder)
                     superseded = self._apply(db, ops)
+                except OSError as error:
+                    _discard_staged(db, self._folder, [op.name for op in staged])
+                    if error.filename is not None:
+                        raise
+                    # name the folder (os.write and fsync errors name no file); nothing was committed
+                    raise OSError(error.errno, f"{error.strerror or error}; nothing of this change was written",
+                                  str(self._folder)) from None
                 except BaseException:
                     _discard_staged(db, self._folder, [op.name for op in staged])
                     raise

@@ -31,6 +31,7 @@ from ._chessboard import Board, StereoFit, calibrate_stereo, find_corners, large
 from ._files import check_output
 from .calibration_file import CalibrationFileExistsError, check_calibration, write_calibration
 from .errors import UsageError, WorkbenchError
+from .limits import check_image_bytes
 from .session import SessionReader
 
 __all__ = [
@@ -336,7 +337,7 @@ def _numbered(folder: Path, pattern: str) -> tuple[dict[int, Path], list[str]]:
     files = sorted(p for p in folder.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
     for path in files:
         digits = re.findall(r"\d+", path.stem)
-        if not digits:
+        if not digits or len(digits[-1]) > 18:  # 18 digits: int() of any longer run is no frame number
             notes.append(f"skipped {path.name}: no number in its name to pair it by")
             continue
         number = int(digits[-1])
@@ -350,6 +351,7 @@ def _numbered(folder: Path, pattern: str) -> tuple[dict[int, Path], list[str]]:
 
 
 def _read_grey(path: Path) -> np.ndarray:
+    check_image_bytes(path, what=str(path))  # the header's size, before a decoder allocates it
     image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if image is None:
         raise CalibrationInputError(f"{path}: not a readable image")

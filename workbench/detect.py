@@ -241,6 +241,11 @@ def session_calibration(reader: SessionReader, path: Path | None) -> StereoCalib
         calib, source = read_calibration(path).calibration, str(path)
     elif reader.calibration is not None:
         calib, source = reader.calibration, f"the calibration of {reader.path}"
+    elif reader.calibration_damaged:
+        raise NoCalibrationError(
+            f"the calibration attachment of {reader.path} is damaged (its CRC does not match), so it is not used; "
+            "pass the rig's calibration with --calibration FILE (an OpenCV YAML file, e.g. from `workbench calibrate`)"
+        )
     else:
         raise NoCalibrationError(
             f"{reader.path} has no stereo calibration; pass one with --calibration FILE "

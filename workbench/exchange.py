@@ -674,6 +674,8 @@ def _index_from_name(name: str, where: str) -> int | None:
     stem = PurePosixPath(name.replace("\\", "/")).name.split(".")[0]
     if not re.fullmatch(r"\d+", stem):
         return None
+    if len(stem.lstrip("0")) > len(str(MAX_FRAME_INDEX)):  # before int(): Python refuses over 4300 digits
+        raise ExchangeFormatError(f"{where}: {name!r} names a frame beyond the largest index {MAX_FRAME_INDEX}")
     index = int(stem)
     if index > MAX_FRAME_INDEX:
         raise ExchangeFormatError(f"{where}: {name!r} would be frame {index}, beyond the largest index {MAX_FRAME_INDEX}")
@@ -933,7 +935,8 @@ def _parse_labelmap(data: bytes, where: str) -> _Labelmap:
     except UnicodeDecodeError:
         raise ExchangeFormatError(f"{where}: not UTF-8 text") from None
     colors: dict[tuple[int, int, int], tuple[str, int | None]] = {}
-    names: list[str] = []
+    names: list[str] = []  # in labelmap order: grey class masks number the labels so
+    seen: set[str] = set()  # the duplicate test, in constant time (a labelmap may have many lines)
     for number, line in enumerate(text.splitlines(), start=1):
         line = line.strip()
         if not line or line.startswith("#"):
@@ -942,9 +945,10 @@ def _parse_labelmap(data: bytes, where: str) -> _Labelmap:
         if len(fields) != 4:
             raise ExchangeFormatError(f"{where}, line {number}: expected 'label:r,g,b:parts:actions', got {line!r}")
         name, color_text = fields[0], fields[1].strip()
-        if name in names:
+        if name in seen:
             raise ExchangeFormatError(f"{where}, line {number}: label {name!r} is defined twice")
         names.append(name)
+        seen.add(name)
         label = _label_of(name)
         if not color_text:
             if label in (FREE, NOT_FREE):
@@ -956,7 +960,7 @@ def _parse_labelmap(data: bytes, where: str) -> _Labelmap:
         colors.setdefault(color, (name, label))
     order = tuple(_label_of(name) for name in names)
     if FREE not in order and NOT_FREE not in order:
-        raise ExchangeFormatError(f"{where}: no label free or not_free among {names}; expected the labels free and not_free")
+        raise ExchangeFormatError(f"{where}: no label free or not_free among {names[:20]}; expected the labels free and not_free")
     if (0, 0, 0) not in colors:  # datumaro's VOC reader: black is the background unless a label has it
         colors[(0, 0, 0)] = ("background", IGNORE)
     return _Labelmap(colors=colors, order=order)

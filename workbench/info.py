@@ -19,7 +19,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from .annotations import AnnotationStore, FrameRecord, FrameStatus
+from .annotations import AnnotationError, AnnotationStore, FrameRecord, FrameStatus
 from .session import SessionReader, duration_s, format_duration, software_name
 
 
@@ -34,21 +34,26 @@ def info(
         rows = _rows(reader, n_frames, first_ns, last_ns)
         session_id = reader.session_id if n_frames or reader.info is not None and reader.info.session_id else None
     store = AnnotationStore.for_session(annotations, session)
-    records = store.frames()
+    try:
+        records, problem = store.frames(), None
+    except AnnotationError as error:  # the session is still described; what is wrong with its store is said
+        records, problem = [], str(error)
     if as_json:
         document = {
             "session": {"path": str(session), "session_id": session_id, "frames": n_frames,
                         "duration_s": _duration_s(n_frames, first_ns, last_ns, reader), "complete": reader.complete,
                         "size": None if reader.info is None else [reader.info.image_shape[1], reader.info.image_shape[0]],
                         "fps": None if reader.info is None else reader.info.fps},
-            "annotations": _annotations_json(store, records),
+            "annotations": _annotations_json(store, records) if problem is None else {
+                "root": str(store.root), "folder": str(store.folder), "error": problem},
         }
         typer.echo(json.dumps(document, indent=1))
         return
     table = Table(title=str(session), show_header=False)
     table.add_column("field", style="bold")
     table.add_column("value")
-    for field, value in rows + _annotation_rows(store, records):
+    notes = _annotation_rows(store, records) if problem is None else [("annotations", f"cannot be read: {problem}")]
+    for field, value in rows + notes:
         table.add_row(field, value)
     Console().print(table)
 
@@ -126,6 +131,8 @@ def _scan(reader: SessionReader) -> tuple[int, int, int]:
 
 def _calibration_summary(reader: SessionReader) -> str:
     calib = reader.calibration
+    if calib is None and reader.calibration_damaged:
+        return "DAMAGED (the attachment's CRC does not match): give the rig's with --calibration where a command needs it"
     if calib is None:
         return "none (give one with --calibration where a command needs it)"
     text = f"focal {calib.focal_px:.2f} px, baseline {calib.baseline_m:.4f} m, image {calib.image_shape[1]}x{calib.image_shape[0]}"

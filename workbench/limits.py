@@ -122,11 +122,12 @@ def check_pixels(rows: int, cols: int, *, what: str) -> None:
     LimitExceededError
     """
     limit = max_pixels()
-    if int(rows) * int(cols) > limit:
-        raise LimitExceededError(
-            f"{what} is {int(cols)}x{int(rows)}", f"{int(rows) * int(cols) / 1e6:.1f}", f"{limit / 1e6:g}",
-            unit="megapixels", variable=_MEGAPIXELS.variable,
-        )
+    pixels = int(rows) * int(cols)
+    if pixels > limit:
+        shown = f"{pixels / 1e6:.1f}" if pixels < 10**15 else f"about 10^{len(str(pixels)) - 7}"  # no float overflow
+        size = f"{int(cols)}x{int(rows)}" if pixels < 10**30 else "of an absurd size"
+        raise LimitExceededError(f"{what} is {size}", shown, f"{limit / 1e6:g}", unit="megapixels",
+                                 variable=_MEGAPIXELS.variable)
 
 
 def image_header_size(source: bytes | str | os.PathLike[str]) -> tuple[int, int] | None:

@@ -32,7 +32,13 @@ def parse_size(text: str, *, option: str = "--size") -> tuple[int, int]:
         raise UsageError(option, "COLSxROWS in pixels, e.g. 640x480", text)
     rows, cols = int(match[2]), int(match[1])
     check_pixels(rows, cols, what=option)
+    if max(rows, cols) > MAX_SIDE_PX:
+        raise UsageError(option, f"COLSxROWS with each side at most {MAX_SIDE_PX} px (JPEG's limit)", text)
     return rows, cols
+
+
+#: The longest image side a session can store: JPEG's (and OpenCV's encoders') limit.
+MAX_SIDE_PX = 65500
 
 
 def parse_methods(text: str, *, option: str = "--methods") -> tuple[str, ...]:

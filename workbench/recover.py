@@ -6,6 +6,7 @@ from pathlib import Path
 
 import typer
 
+from .session import SessionReader
 from .session import recover as recover_session
 
 
@@ -15,6 +16,7 @@ def recover(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT if it exists."),
 ) -> None:
     """Rewrite every complete frame of SESSION into a complete file at OUTPUT."""
+    damaged_calibration = SessionReader(session).calibration_damaged
     report = recover_session(session, output, overwrite=overwrite)
     state = "complete already" if report.complete_source else "truncated"
     if report.complete_source and report.damaged_chunks:
@@ -28,6 +30,10 @@ def recover(
         lost = f"lost frames {_ranges(report.lost_frames)} ({chunks})" if report.lost_frames else f"skipped {chunks}"
         damage = f"; {lost}"
     typer.echo(f"{session} ({state}): recovered {report.frames} frames{span} -> {output}{damage}")
+    if damaged_calibration:
+        typer.echo(f"warning: the calibration attachment of {session} is damaged (its CRC does not match) and was not "
+                   f"copied: {output} has no calibration; give the rig's with --calibration FILE where a command "
+                   "needs it", err=True)
 
 
 def _ranges(indices: tuple[int, ...]) -> str:

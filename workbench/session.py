@@ -835,7 +835,11 @@ class SessionWriter:
             self.close()
             return False
         # Finish what was written (e.g. a recording stopped by Ctrl-C), then let
-        # the original exception go on.
+        # the original exception go on. With no frame written there is nothing to
+        # keep: the file is discarded, so an existing session it would replace stays.
+        if self.frame_count == 0:
+            self._discard()
+            return False
         try:
             self.close()
         except Exception as close_error:  # noqa: BLE001 - reported on the original exception
@@ -1009,6 +1013,7 @@ class _Summary:
     chunk_indexes: list = field(default_factory=list)
     metadata: list = field(default_factory=list)  # mcap Metadata records in file order
     attachments: list = field(default_factory=list)  # mcap Attachment records
+    damaged_attachments: int = 0  # attachments whose CRC does not match (left out of `attachments`)
     summary_start: int | None = None  # where the summary section starts: the end of the data section
     metadata_offsets: list = field(default_factory=list)  # where the metadata indexes put metadata records
 
@@ -1116,6 +1121,12 @@ class SessionReader:
                 loaded = calibration_from_yaml(text, source=f"{self.path}:{CALIBRATION_ATTACHMENT}")
                 return loaded.calibration, loaded.rms_px
         return None, None
+
+    @property
+    def calibration_damaged(self) -> bool:
+        """The file holds an attachment whose CRC does not match (the only one it writes is the calibration):
+        :attr:`calibration` is then None because it could not be trusted, not because there was none."""
+        return self.calibration is None and self._summary.damaged_attachments > 0
 
     # -- counts ------------------------------------------------------------------
 
@@ -1438,8 +1449,11 @@ def _read_indexed(file, index, summary: _Summary, size: int) -> None:
     for offset, opcode, body in _read_records(file, index.offset, min(size, index.offset + index.length)):
         if isinstance(index, mcap_records.MetadataIndex) and opcode == Opcode.METADATA:
             summary.metadata.append(_parse(opcode, body))
-        elif opcode == Opcode.ATTACHMENT and _attachment_intact(body):
-            summary.attachments.append(_parse(opcode, body))
+        elif opcode == Opcode.ATTACHMENT:
+            if _attachment_intact(body):
+                summary.attachments.append(_parse(opcode, body))
+            else:
+                summary.damaged_attachments += 1
         return
 
 
@@ -1458,8 +1472,11 @@ def _read_head(file, size: int) -> _Summary:
         for _, opcode, body in _read_records(file, len(_MAGIC), size, wanted=wanted):
             if opcode == Opcode.METADATA:
                 head.metadata.append(_parse(opcode, body))
-            elif opcode == Opcode.ATTACHMENT and _attachment_intact(body):
-                head.attachments.append(_parse(opcode, body))
+            elif opcode == Opcode.ATTACHMENT:
+                if _attachment_intact(body):
+                    head.attachments.append(_parse(opcode, body))
+                else:
+                    head.damaged_attachments += 1
             elif opcode == Opcode.CHUNK and body is not None:
                 first_chunk[0] = False
                 for record in _chunk_records(_parse(opcode, body)):

@@ -106,7 +106,7 @@ def read_strokes(path: str | os.PathLike[str]) -> list[StrokeRecord]:
         raise StrokesError(f"--strokes: no such file: {path}") from None
     except (OSError, UnicodeDecodeError) as error:
         raise StrokesError(f"--strokes: cannot read {path}: {error}") from None
-    _check_point_count(json_array_count(text, depth=_POINT_DEPTH), f"--strokes: {path}")
+    check_point_count(json_array_count(text, depth=_POINT_DEPTH), f"--strokes: {path}")
     with _collector_paused():
         try:
             document = parse_json(text, source=f"--strokes: {path}", expected=_EXPECTED)
@@ -134,7 +134,8 @@ def _collector_paused():
             gc.enable()
 
 
-def _check_point_count(count: int, where: str) -> None:
+def check_point_count(count: int, where: str) -> None:
+    """Refuse more points than :func:`workbench.limits.max_stroke_points` (a file's, or a frame's in all)."""
     limit = max_stroke_points()
     if count > limit:
         raise StrokesLimitError(f"{where}: points in all strokes", count, limit, unit="points",
@@ -146,7 +147,7 @@ def parse_strokes(document: object, *, where: str = "strokes") -> list[StrokeRec
     if not isinstance(document, list):
         raise StrokesError(f"{where}: expected a JSON list of strokes, got {type(document).__name__}")
     # Count before any point is converted: len() of each stroke's list, no per-point work.
-    _check_point_count(sum(len(item["points_xy"]) for item in document if isinstance(item, Mapping)
+    check_point_count(sum(len(item["points_xy"]) for item in document if isinstance(item, Mapping)
                            and isinstance(item.get("points_xy"), list)), where)
     return [_parse_stroke(item, f"{where}: stroke {number}") for number, item in enumerate(document)]
 

@@ -844,3 +844,39 @@ def test_rerun_converts_a_session_and_a_file_cut_short(tmp_path):
     rows, _, pinholes = _rrd_contents(cut_rrd)
     assert rows[LEFT_IMAGE_TOPIC] == rows[RIGHT_IMAGE_TOPIC] == expected
     assert set(pinholes) == {LEFT_CALIBRATION_TOPIC, RIGHT_CALIBRATION_TOPIC}
+
+
+# -- found in review -----------------------------------------------------------------
+
+
+def test_a_writer_that_fails_before_its_first_frame_leaves_the_session_it_would_replace(tmp_path):
+    """Found: `record --overwrite` failing on the first frame replaced a good session by an empty one."""
+    path = write_session(tmp_path / "keep.mcap", make_pairs(3))
+    before = path.read_bytes()
+    with pytest.raises(RuntimeError, match="the source failed"):
+        with SessionWriter(path, info=make_info(), overwrite=True):
+            raise RuntimeError("the source failed")
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.mcap"]  # no partial file either
+
+
+def test_a_damaged_calibration_attachment_is_said_not_dropped_in_silence(tmp_path):
+    """Found: one changed byte in the calibration made the session silently uncalibrated."""
+    from typer.testing import CliRunner
+
+    from workbench.cli import app
+
+    path = write_session(tmp_path / "walk.mcap", make_pairs(3), calibration=kitti_like(), rms_px=0.3)
+    data = bytearray(path.read_bytes())
+    at = data.index(b"camera_matrix") if b"camera_matrix" in data else data.index(b"K1")
+    data[at + 40] ^= 0x01  # inside the attachment: its CRC no longer matches
+    path.write_bytes(bytes(data))
+    reader = SessionReader(path)
+    assert reader.calibration is None and reader.calibration_damaged
+    runner = CliRunner()
+    info = runner.invoke(app, ["info", str(path), "--annotations", str(tmp_path / "ann")])
+    assert info.exit_code == 0 and "DAMAGED" in info.output
+    detect = runner.invoke(app, ["detect", str(path), "-o", str(tmp_path / "d.rrd")])
+    assert detect.exit_code == 3 and "calibration attachment" in detect.output and "damaged" in detect.output
+    fixed = runner.invoke(app, ["recover", str(path), "-o", str(tmp_path / "fixed.mcap")])
+    assert fixed.exit_code == 0 and "warning: the calibration attachment" in fixed.output

@@ -588,3 +588,26 @@ def test_annotate_strokes_on_a_full_disk_leaves_the_reviewed_frame_as_it_was(tmp
     assert store.get(1) == before and before.status is FrameStatus.REVIEWED
     np.testing.assert_array_equal(store.read_mask(1), mask)
     _assert_consistent(store)
+
+
+def test_info_describes_a_session_whose_folder_another_session_holds(tmp_path):
+    runner = CliRunner()
+    first, second = _record_session(tmp_path / "a", runner), _record_session(tmp_path / "b", runner)
+    root = tmp_path / "ann"
+    assert runner.invoke(app, ["annotate", str(first), "--annotations", str(root), "--methods", "vdisparity",
+                               "--num-disparities", "16"]).exit_code == 0
+    result = runner.invoke(app, ["info", str(second), "--annotations", str(root), "--json"])
+    assert result.exit_code == 0, result.output
+    document = json.loads(result.output)
+    assert document["session"]["frames"] == 4
+    assert "another session with the same name" in document["annotations"]["error"]
+
+
+def test_a_frame_proposed_and_accepted_in_one_run_is_counted_as_accepted(tmp_path):
+    runner = CliRunner()
+    session = _record_session(tmp_path / "a", runner)
+    result = runner.invoke(app, ["annotate", str(session), "--annotations", str(tmp_path / "ann"), "--frames", "1",
+                                 "--accept", "1", "--methods", "vdisparity", "--num-disparities", "16"])
+    assert result.exit_code == 0, result.output
+    assert "(1 accepted)" in result.output
+    assert AnnotationStore.for_session(tmp_path / "ann", session).get(1).status is FrameStatus.REVIEWED
