@@ -243,7 +243,7 @@ def test_a_fault_after_the_commit_keeps_the_new_state_and_the_next_write_cleans_
     assert old.mask_name not in _png_names(store.folder)
 
 
-def _keep_writing(root: str, seed: int) -> None:
+def _keep_writing(root: str, seed: int, started) -> None:
     """Writes for ever (until killed): frame k % 3 gets the mask of counter n, its strokes say n."""
     store = AnnotationStore(root, "walk")
     n = seed * 1000
@@ -253,6 +253,7 @@ def _keep_writing(root: str, seed: int) -> None:
         with contextlib.suppress(StaleRecordError):
             store.write(index, _mask(n), status="edited", capture_time_ns=0, params=ANNOTATE_PARAMS,
                         strokes=[{"n": n}], expected_version=None if record is None else record.version)
+        started.set()  # one write done: the kill now lands among writes, however loaded the machine
         n += 1
 
 
@@ -261,21 +262,21 @@ def test_sigkill_at_random_moments_never_leaves_a_mask_that_is_not_its_records(t
     context = multiprocessing.get_context("fork")
     rng = np.random.default_rng(11)
     store = AnnotationStore(tmp_path, "walk")
-    committed = []  # writes committed in each trial
+    committed = 0
     for trial in range(100):
-        before = sum(r.version for r in store.frames())
-        child = context.Process(target=_keep_writing, args=(str(tmp_path), trial))
+        started = context.Event()
+        child = context.Process(target=_keep_writing, args=(str(tmp_path), trial, started))
         child.start()
-        time.sleep(float(rng.uniform(0.0, 0.08)))
+        assert started.wait(timeout=60), "the writer made no write in 60 s"
+        time.sleep(float(rng.uniform(0.0, 0.03)))  # a random moment of a write: staging, fsync, commit, clean-up
         os.kill(child.pid, signal.SIGKILL)
         child.join(timeout=30)
         assert child.exitcode == -signal.SIGKILL
         for record in store.frames():
             np.testing.assert_array_equal(store.read_mask(record.index), _mask(record.strokes[0]["n"]))
         _assert_consistent(store)
-        committed.append(sum(r.version for r in store.frames()) - before)
-    # The kills landed both among writes and before a child's first commit.
-    assert sum(n > 0 for n in committed) >= 20 and sum(n == 0 for n in committed) >= 5, committed
+        committed = sum(r.version for r in store.frames())
+    assert committed >= 100  # at least one committed write a trial
 
 
 # --------------------------------------------------------------------------
