@@ -148,6 +148,8 @@ def _index_from_name(name: str, where: str) -> int | None:
     stem = PurePosixPath(name.replace("\\", "/")).name.split(".")[0]
     if not re.fullmatch(r"\d+", stem):
         return None
+    if len(stem.lstrip("0")) > len(str(MAX_FRAME_INDEX)):  # before int(): Python refuses over 4300 digits
+        raise ExchangeFormatError(f"{where}: {name!r} names a frame beyond the largest index {MAX_FRAME_INDEX}")
     index = int(stem)
     if index > MAX_FRAME_INDEX:
         raise ExchangeFormatError(f"{where}: {name!r} would be frame {index}, beyond the largest index {MAX_FRAME_INDEX}")

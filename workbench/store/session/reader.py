@@ -117,6 +117,7 @@ class _Summary:
     chunk_indexes: list = field(default_factory=list)
     metadata: list = field(default_factory=list)  # mcap Metadata records in file order
     attachments: list = field(default_factory=list)  # mcap Attachment records
+    damaged_attachments: int = 0  # attachments whose CRC does not match (left out of `attachments`)
     summary_start: int | None = None  # where the summary section starts: the end of the data section
     metadata_offsets: list = field(default_factory=list)  # where the metadata indexes put metadata records
 
@@ -369,6 +370,12 @@ class SessionReader:
                 loaded = calibration_from_yaml(text, source=f"{self.path}:{CALIBRATION_ATTACHMENT}")
                 return loaded.calibration, loaded.rms_px
         return None, None
+
+    @property
+    def calibration_damaged(self) -> bool:
+        """The file holds an attachment whose CRC does not match (the only one it writes is the calibration):
+        :attr:`calibration` is then None because it could not be trusted, not because there was none."""
+        return self.calibration is None and self._summary.damaged_attachments > 0
 
     # -- counts ------------------------------------------------------------------
 
@@ -886,8 +893,11 @@ def _read_indexed(file, index, summary: _Summary, size: int) -> None:
     for offset, opcode, body in _read_records(file, index.offset, min(size, index.offset + index.length)):
         if isinstance(index, mcap_records.MetadataIndex) and opcode == Opcode.METADATA:
             summary.metadata.append(_parse(opcode, body))
-        elif opcode == Opcode.ATTACHMENT and _attachment_intact(body):
-            summary.attachments.append(_parse(opcode, body))
+        elif opcode == Opcode.ATTACHMENT:
+            if _attachment_intact(body):
+                summary.attachments.append(_parse(opcode, body))
+            else:
+                summary.damaged_attachments += 1
         return
 
 
@@ -906,8 +916,11 @@ def _read_head(file, size: int) -> _Summary:
         for _, opcode, body in _read_records(file, len(_MAGIC), size, wanted=wanted):
             if opcode == Opcode.METADATA:
                 head.metadata.append(_parse(opcode, body))
-            elif opcode == Opcode.ATTACHMENT and _attachment_intact(body):
-                head.attachments.append(_parse(opcode, body))
+            elif opcode == Opcode.ATTACHMENT:
+                if _attachment_intact(body):
+                    head.attachments.append(_parse(opcode, body))
+                else:
+                    head.damaged_attachments += 1
             elif opcode == Opcode.CHUNK and body is not None:
                 first_chunk[0] = False
                 for record in _chunk_records(_parse(opcode, body)):
@@ -926,6 +939,11 @@ def session_calibration(reader: SessionReader, path: Path | None) -> StereoCalib
         calib, source = read_calibration(path).calibration, str(path)
     elif reader.calibration is not None:
         calib, source = reader.calibration, f"the calibration of {reader.path}"
+    elif reader.calibration_damaged:
+        raise NoCalibrationError(
+            f"the calibration attachment of {reader.path} is damaged (its CRC does not match), so it is not used; "
+            "pass the rig's calibration with --calibration FILE (an OpenCV YAML file, e.g. from `workbench calibrate`)"
+        )
     else:
         raise NoCalibrationError(
             f"{reader.path} has no stereo calibration; pass one with --calibration FILE "

@@ -400,7 +400,11 @@ class SessionWriter:
             self.close()
             return False
         # Finish what was written (e.g. a recording stopped by Ctrl-C), then let
-        # the original exception go on.
+        # the original exception go on. With no frame written there is nothing to
+        # keep: the file is discarded, so an existing session it would replace stays.
+        if self.frame_count == 0:
+            self._discard()
+            return False
         try:
             self.close()
         except Exception as close_error:  # noqa: BLE001 - reported on the original exception
