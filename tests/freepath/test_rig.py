@@ -16,7 +16,7 @@ from freepath.temporal import TemporalParams
 from freepath.tracking import Tracker
 from freepath.units import PaperUnits
 
-from .scenes import ground_with_boxes
+from tests.freepath.scenes import ground_with_boxes
 
 RIG = dict(focal_px=525.0, baseline_m=0.12, height_m=1.5, num_disparities=64)
 
@@ -71,7 +71,7 @@ def test_rig_params_compare_hash_copy_and_pickle_by_value():
 
 def test_calibration_rig_params_take_the_calibration_s_focal_length_and_baseline():
     from freepath import synthetic
-    from tests.workbench.test_detect import rig_calibration
+    from tests.workbench.commands.test_detect import rig_calibration
 
     calib = rig_calibration(synthetic.Rig(shape=(120, 160)))
     params = calibration_rig_params(calib, height_m=1.5, num_disparities=64)

@@ -14,7 +14,7 @@ import typer
 from typer.testing import CliRunner
 
 from tests.workbench.kitti_layout import make_kitti
-from tests.workbench.test_sources import SHAPE
+from tests.workbench.capture.test_sources import SHAPE
 from workbench import __version__
 from workbench.commands import record as record_module
 from workbench.cli import app

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from freepath.roi import RegionOfInterest
 from freepath.detectors.vdisparity import CertaintyShape
-from tests.workbench.test_compare import COMMON, write_session
+from tests.workbench.commands.test_compare import COMMON, write_session
 from workbench import cli
 from freepath.rig import rig_params
 from workbench.store.params_file import ParamsFile, ParamsFileError, ParamsFileExistsError, load_params, read_params_file, tunable_fields, write_params_file

@@ -22,7 +22,7 @@ from mcap_protobuf.decoder import DecoderFactory
 from mcap_protobuf.writer import Writer as ProtobufWriter
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
-from tests.workbench.test_calibration_file import assert_same_calibration, chessboard_like, kitti_like
+from tests.workbench.store.test_calibration_file import assert_same_calibration, chessboard_like, kitti_like
 from freepath.errors import InvalidParameterError
 from workbench.store import session
 from workbench.store.session import reader as session_reader

@@ -14,7 +14,7 @@ from freepath.detectors.fuzzy import FuzzyParams, Trapezoid, detect_fuzzy
 from freepath.roi import RegionOfInterest
 from freepath.units import PaperUnits
 
-from .scenes import ground_with_boxes, iou
+from tests.freepath.scenes import ground_with_boxes, iou
 
 
 def test_trapezoid_follows_equation_4():

@@ -16,14 +16,14 @@ from typer.testing import CliRunner
 
 from freepath import synthetic
 from freepath.stereo import StereoCalibration
-from tests.workbench.test_sources import SHAPE, avi_packets, jpeg_folders, mjpg_pair, textures, write_mjpg
+from tests.workbench.capture.test_sources import SHAPE, avi_packets, jpeg_folders, mjpg_pair, textures, write_mjpg
 from workbench import cli
 from workbench.commands import record as record_module
 from workbench.store.calibration_file import write_calibration
 from workbench.store.session import PARTIAL_SUFFIX, SessionReader, recover
 from workbench.capture.sources import SourcePair, StereoSource
 
-REPO = Path(__file__).resolve().parents[2]
+REPO = Path(__file__).resolve().parents[3]
 
 
 # A child process that runs the command line it is given.

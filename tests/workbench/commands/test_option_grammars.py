@@ -20,8 +20,8 @@ import freepath
 from freepath.errors import UnknownMethodError
 from freepath.rig import calibration_rig_params
 from freepath.stereo import StereoParams, rectification_maps
-from tests.workbench.test_compare import COMMON, HEIGHT_M, NUM_DISPARITIES, write_session
-from tests.workbench.test_detect import CERTAINTY_SCALE, read_rrd
+from tests.workbench.commands.test_compare import COMMON, HEIGHT_M, NUM_DISPARITIES, write_session
+from tests.workbench.commands.test_detect import CERTAINTY_SCALE, read_rrd
 from workbench import cli
 from workbench.commands import _options
 from workbench.commands._options import DEFAULT_METHODS, FrameSelection, parse_frames, parse_methods

@@ -14,7 +14,7 @@ from freepath.detectors.linear import LinearParams
 from freepath.detectors import Method, register
 from freepath.result import DetectionResult, Product, ProductKind
 
-from .scenes import ground_with_boxes
+from tests.freepath.scenes import ground_with_boxes
 
 
 def test_the_three_seed_detectors_are_registered():

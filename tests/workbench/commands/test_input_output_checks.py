@@ -10,6 +10,7 @@ import json
 import os
 import shutil
 import subprocess
+import time
 from pathlib import Path
 
 import cv2
@@ -21,8 +22,8 @@ from typer.testing import CliRunner
 from freepath import synthetic
 from freepath.stereo import StereoCalibration
 from tests.conftest import data_path
-from tests.workbench.test_compare import COMMON, SHAPE, write_session
-from tests.workbench.test_detect import rig_calibration
+from tests.workbench.commands.test_compare import COMMON, SHAPE, write_session
+from tests.workbench.commands.test_detect import rig_calibration
 from workbench import cli
 from workbench.viz import rerun_log
 from workbench.store.files import STORE_MARKERS
@@ -181,7 +182,7 @@ def test_record_output_inside_the_store_is_refused(walk):
 
 
 def test_record_output_onto_a_source_video_is_refused_even_with_overwrite(tmp_path):
-    from tests.workbench.test_sources import mjpg_pair
+    from tests.workbench.capture.test_sources import mjpg_pair
 
     avi, right = mjpg_pair(tmp_path)
     left = avi.rename(tmp_path / "left.mcap")  # a real video (inputs are checked first) with an unlucky name
@@ -409,10 +410,11 @@ def test_a_full_disk_is_an_error_the_partial_file_is_removed_and_the_old_file_ke
     logged = 0
     with (pytest.raises(RecordingWriteError, match=f"cannot write {target}: the disk is full"),
           recording_file(target, overwrite=True) as rec):
-        for index in range(40):  # 40 x 120 kB of noise: far more than the 64 KiB disk
+        for index in range(400):  # 120 kB of noise a frame: a few fill the 64 KiB disk
             log_images(rec, 1)
             logged = index + 1
-    assert logged < 40  # the failure was seen while logging, not only at the end
+            time.sleep(0.01)  # Rerun flushes on its own clock; give the copy thread its turn
+    assert logged < 400  # the failure was seen while logging, not only at the end
     assert sorted(os.listdir(full_disk)) == ["x.rrd"] and target.read_bytes() == b"the previous report"
     assert rerun_log._PIPES == {}
 

@@ -24,8 +24,8 @@ from freepath.rig import Rig, calibration_rig_params, rig_params
 from freepath.stereo import StereoParams, rectification_maps, rectify
 from freepath.tracking import Tracker
 from freepath.units import PaperUnits
-from tests.workbench.test_compare import COMMON, HEIGHT_M, NUM_DISPARITIES, SHAPE, write_session
-from tests.workbench.test_detect import KEPT_CELLS, cell_of, read_rrd
+from tests.workbench.commands.test_compare import COMMON, HEIGHT_M, NUM_DISPARITIES, SHAPE, write_session
+from tests.workbench.commands.test_detect import KEPT_CELLS, cell_of, read_rrd
 from workbench import cli
 from workbench.store.session import SessionReader
 from workbench.viz import entities as ent

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 from workbench.cli import app
 from workbench.store.session import SESSION_METADATA, SESSION_START_METADATA, SessionReader
 
-from .kitti_layout import make_kitti
+from tests.workbench.kitti_layout import make_kitti
 
 runner = CliRunner()
 

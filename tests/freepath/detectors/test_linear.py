@@ -14,7 +14,7 @@ from freepath.detectors.linear import LinearParams, detect_linear
 from freepath.roi import RegionOfInterest
 from freepath.units import PaperUnits
 
-from .scenes import ground_with_boxes, iou
+from tests.freepath.scenes import ground_with_boxes, iou
 
 
 def test_line_fits_recover_the_ground_gradient():

@@ -27,7 +27,7 @@ from freepath import synthetic
 from freepath.metrics import FREE, IGNORE, NOT_FREE
 from freepath.proposal import rasterise_strokes, simulated_click
 from tests.conftest import data_path
-from tests.workbench.test_detect import rig_calibration
+from tests.workbench.commands.test_detect import rig_calibration
 from workbench import cli
 from workbench.viz import entities as ent
 from workbench.store.annotations import AnnotationStore, FrameRecord, FrameStatus
@@ -558,7 +558,7 @@ def test_strokes_broken_by_hand_in_the_store_are_named(session, root, tmp_path):
     assert snapshot(root) == before
 
 
-V1_STORE = Path(__file__).parent / "data" / "store_v1"
+V1_STORE = Path(__file__).parents[1] / "data" / "store_v1"
 
 
 def v1_store(root: Path) -> Path:

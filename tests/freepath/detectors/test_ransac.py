@@ -16,7 +16,7 @@ from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameter
 from freepath.detectors.ransac import PairingParams, Plane, PlaneFit, PlaneState, RansacParams, detect_ransac, fit_ground_plane, initial_state, normal_cdf, predict, update
 from freepath.roi import RegionOfInterest
 
-from .scenes import ground_with_boxes
+from tests.freepath.scenes import ground_with_boxes
 
 # Lopsided (rows != cols) and small, so that axis swaps show and tests stay fast.
 RIG = synthetic.Rig(shape=(240, 320), focal_px=262.5)

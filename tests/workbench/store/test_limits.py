@@ -38,7 +38,7 @@ from workbench.store.params_file import ParamsFileError, read_params_file
 from workbench.store.session import ImageFormat, SessionInfo, SessionWriter
 from workbench.store.strokes import StrokesError, StrokesLimitError, parse_strokes, read_strokes
 
-from .kitti_layout import make_kitti
+from tests.workbench.kitti_layout import make_kitti
 
 SHAPE = (12, 20)  # rows, cols
 INDICES = (0, 1, 2)

@@ -29,7 +29,7 @@ from workbench.store.annotations import AnnotationConflictError, AnnotationPathE
 from workbench.cli import app
 from workbench.pipeline import Pipeline
 
-V1_STORE = Path(__file__).parent / "data" / "store_v1"
+V1_STORE = Path(__file__).parents[1] / "data" / "store_v1"
 ANNOTATE_PARAMS = {"proposal": {"refiner": "graph_cut"}}  # what marks a mask as annotate's own
 
 

@@ -17,7 +17,7 @@ import freepath
 from freepath import metrics, synthetic
 from freepath.stereo import StereoParams, rectification_maps, rectify
 from tests.conftest import data_path
-from tests.workbench.test_detect import rig_calibration
+from tests.workbench.commands.test_detect import rig_calibration
 from workbench import cli
 from workbench.viz import entities as ent
 from workbench.store.annotations import AnnotationStore, FrameStatus

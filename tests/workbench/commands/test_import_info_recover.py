@@ -14,7 +14,7 @@ from workbench.store.annotations import AnnotationStore, FrameStatus
 from workbench.cli import app
 from workbench.store.session import SessionReader
 
-from .kitti_layout import make_kitti
+from tests.workbench.kitti_layout import make_kitti
 
 runner = CliRunner()
 

@@ -16,7 +16,7 @@ from rich.console import Console
 from typer.testing import CliRunner
 
 from tests.conftest import data_path
-from tests.workbench.test_compare import COMMON, write_session
+from tests.workbench.commands.test_compare import COMMON, write_session
 from workbench import cli
 from workbench.commands import tune
 from workbench.capture.chessboard import Board, larger_board

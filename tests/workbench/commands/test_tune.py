@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from tests.workbench.test_compare import COMMON, HEIGHT_M, NUM_DISPARITIES, write_session
+from tests.workbench.commands.test_compare import COMMON, HEIGHT_M, NUM_DISPARITIES, write_session
 from workbench import cli
 import freepath
 from freepath.rig import calibration_rig_params

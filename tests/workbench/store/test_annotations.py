@@ -31,7 +31,7 @@ def _files(folder: Path) -> dict[str, bytes]:
 
 
 MASK_NAME = re.compile(r"(\d{6})\.[0-9a-f]{8}\.png")
-V1_STORE = Path(__file__).parent / "data" / "store_v1"
+V1_STORE = Path(__file__).parents[1] / "data" / "store_v1"
 
 
 def _v1_store(root: Path) -> AnnotationStore:

@@ -16,7 +16,7 @@ from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameter
 from freepath.detectors.ransac import RansacParams
 from freepath.roi import RegionOfInterest
 
-from .scenes import ground_with_boxes
+from tests.freepath.scenes import ground_with_boxes
 
 # A wheelchair-height camera looking down (rows != cols so that axis swaps show); it sees the ground from 1 m.
 RIG = synthetic.Rig(shape=(240, 320), focal_px=262.5, height_m=1.0, pitch_rad=0.35)
