@@ -36,28 +36,32 @@ IMAGES_OPTION = typer.Option(
 OVERWRITE_OPTION = typer.Option(False, "--overwrite", help="Replace OUTPUT (and images in --images DIR) if they exist.")
 
 
-def export_coco(
-    session: Path = SESSION_ARGUMENT,
-    output: Path = typer.Option(..., "-o", "--output", help="The COCO JSON file to write, e.g. walk.json."),
-    annotations: Path = ANNOTATIONS_OPTION,
-    status: str | None = EXPORT_STATUS_OPTION,
-    images: Path | None = IMAGES_OPTION,
-    overwrite: bool = OVERWRITE_OPTION,
-) -> None:
-    """Export a session's masks as COCO RLE JSON (categories free and not_free; other pixels are ignore)."""
-    _export(session, output, annotations=annotations, status=status, images=images, overwrite=overwrite, kind="coco")
+def _export_command(kind: str, *, output_help: str, summary: str):
+    """The ``export KIND`` command: one parameter list for every format."""
+
+    def command(
+        session: Path = SESSION_ARGUMENT,
+        output: Path = typer.Option(..., "-o", "--output", help=output_help),
+        annotations: Path = ANNOTATIONS_OPTION,
+        status: str | None = EXPORT_STATUS_OPTION,
+        images: Path | None = IMAGES_OPTION,
+        overwrite: bool = OVERWRITE_OPTION,
+    ) -> None:
+        _export(session, output, annotations=annotations, status=status, images=images, overwrite=overwrite, kind=kind)
+
+    command.__name__ = command.__qualname__ = f"export_{kind}"
+    command.__doc__ = summary
+    return command
 
 
-def export_cvat(
-    session: Path = SESSION_ARGUMENT,
-    output: Path = typer.Option(..., "-o", "--output", help='The CVAT "Segmentation mask 1.1" zip to write, e.g. walk.zip.'),
-    annotations: Path = ANNOTATIONS_OPTION,
-    status: str | None = EXPORT_STATUS_OPTION,
-    images: Path | None = IMAGES_OPTION,
-    overwrite: bool = OVERWRITE_OPTION,
-) -> None:
-    """Export a session's masks as a CVAT "Segmentation mask 1.1" zip, to upload as annotations of a CVAT task."""
-    _export(session, output, annotations=annotations, status=status, images=images, overwrite=overwrite, kind="cvat")
+export_coco = _export_command(
+    "coco", output_help="The COCO JSON file to write, e.g. walk.json.",
+    summary="Export a session's masks as COCO RLE JSON (categories free and not_free; other pixels are ignore).",
+)
+export_cvat = _export_command(
+    "cvat", output_help='The CVAT "Segmentation mask 1.1" zip to write, e.g. walk.zip.',
+    summary='Export a session\'s masks as a CVAT "Segmentation mask 1.1" zip, to upload as annotations of a CVAT task.',
+)
 
 
 def _export(session: Path, output: Path, *, annotations: Path, status: str | None, images: Path | None,

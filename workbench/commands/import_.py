@@ -289,29 +289,40 @@ FORCE_OPTION = typer.Option(
 )
 
 
-def import_coco(
-    file: Path = typer.Argument(..., help="The COCO RLE JSON file to import."),
-    session: Path = IMPORT_SESSION_OPTION,
-    annotations: Path = ANNOTATIONS_OPTION,
-    status: ImportStatus | None = IMPORT_STATUS_OPTION,
-    force: bool = FORCE_OPTION,
-) -> None:
-    """Import masks from COCO RLE JSON (images NNNNNN.png or with frame_index; categories free, not_free, ignore)."""
-    frames = read_coco(file.read_bytes(), source=str(file))
-    _import(frames, (), file, session=session, annotations=annotations, status=status, force=force, kind="coco")
+def _import_command(kind: str, read, *, file_help: str, summary: str):
+    """The ``import KIND`` command: one parameter list for every format; `read(data, source)` gives
+    the incoming frames and the names of images without a mask."""
+
+    def command(
+        file: Path = typer.Argument(..., help=file_help),
+        session: Path = IMPORT_SESSION_OPTION,
+        annotations: Path = ANNOTATIONS_OPTION,
+        status: ImportStatus | None = IMPORT_STATUS_OPTION,
+        force: bool = FORCE_OPTION,
+    ) -> None:
+        frames, unannotated = read(file.read_bytes(), str(file))
+        _import(frames, unannotated, file, session=session, annotations=annotations, status=status, force=force,
+                kind=kind)
+
+    command.__name__ = command.__qualname__ = f"import_{kind}"
+    command.__doc__ = summary
+    return command
 
 
-def import_cvat(
-    file: Path = typer.Argument(..., help='The CVAT "Segmentation mask 1.1" zip to import.'),
-    session: Path = IMPORT_SESSION_OPTION,
-    annotations: Path = ANNOTATIONS_OPTION,
-    status: ImportStatus | None = IMPORT_STATUS_OPTION,
-    force: bool = FORCE_OPTION,
-) -> None:
-    """Import masks from a CVAT "Segmentation mask 1.1" zip (as CVAT exports it)."""
-    contents = read_cvat(file.read_bytes(), source=str(file))
-    _import(list(contents.frames), contents.unannotated, file, session=session, annotations=annotations,
-            status=status, force=force, kind="cvat")
+def _read_cvat_frames(data: bytes, source: str):
+    contents = read_cvat(data, source=source)
+    return list(contents.frames), contents.unannotated
+
+
+import_coco = _import_command(
+    "coco", lambda data, source: (read_coco(data, source=source), ()),
+    file_help="The COCO RLE JSON file to import.",
+    summary="Import masks from COCO RLE JSON (images NNNNNN.png or with frame_index; categories free, not_free, ignore).",
+)
+import_cvat = _import_command(
+    "cvat", _read_cvat_frames, file_help='The CVAT "Segmentation mask 1.1" zip to import.',
+    summary='Import masks from a CVAT "Segmentation mask 1.1" zip (as CVAT exports it).',
+)
 
 
 def _import(frames: list[IncomingFrame], unannotated: Iterable[str], file: Path, *, session: Path, annotations: Path,

@@ -170,7 +170,7 @@ class _RateWindow:
 
 
 @dataclass
-class _Tally:
+class _RecordCounts:
     """What has been written so far."""
 
     frames: int = 0
@@ -222,7 +222,7 @@ def _run(pairs, stream: StereoSource, writer: SessionWriter, limits: _Limits, st
     stop reason ("SIGTERM", "Ctrl-C") or the SourceError (a disconnect, a
     broken file) that stopped it; the frames before it are kept.
     """
-    tally = _Tally()
+    tally = _RecordCounts()
     ended: str | SourceError | None = None
     console = Console(stderr=True)
     live = Live(Text(""), console=console, refresh_per_second=4, transient=True) if console.is_terminal else None
@@ -270,7 +270,7 @@ def _closing(pairs):
             close()
 
 
-def _count(tally: _Tally, pair, stream: StereoSource, writer: SessionWriter) -> None:
+def _count(tally: _RecordCounts, pair, stream: StereoSource, writer: SessionWriter) -> None:
     now_s = time.monotonic()
     tally.frames += 1
     if tally.first_ns is None:
@@ -281,7 +281,7 @@ def _count(tally: _Tally, pair, stream: StereoSource, writer: SessionWriter) -> 
     _count_drops(tally, stream, writer)
 
 
-def _count_drops(tally: _Tally, stream: StereoSource, writer: SessionWriter) -> None:
+def _count_drops(tally: _RecordCounts, stream: StereoSource, writer: SessionWriter) -> None:
     """Pass the pairs the source lost since the last call on to the session."""
     new = stream.dropped - tally.dropped
     if new > 0:
@@ -289,7 +289,7 @@ def _count_drops(tally: _Tally, stream: StereoSource, writer: SessionWriter) -> 
         tally.dropped = stream.dropped
 
 
-def _progress(tally: _Tally, writer: SessionWriter, nominal_fps: float) -> Text:
+def _progress(tally: _RecordCounts, writer: SessionWriter, nominal_fps: float) -> Text:
     # The writer's count, not the file's size: the file grows only when a chunk closes.
     return Text(
         _live_line(
@@ -364,7 +364,7 @@ def _source_files(source: str) -> tuple[Path, ...]:
     return tuple(Path(part.strip()) for part in argument.split(",") if part.strip())
 
 
-def _summary(output: Path, tally: _Tally, fps: float, ended) -> None:
+def _summary(output: Path, tally: _RecordCounts, fps: float, ended) -> None:
     how = "" if ended is None else f" (stopped by {ended})" if isinstance(ended, str) else " (the source stopped)"
     length = format_duration(duration_s(tally.frames, fps))  # as `workbench info` prints it
     size_bytes = output.stat().st_size if output.exists() else 0
