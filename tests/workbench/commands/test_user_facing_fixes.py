@@ -197,7 +197,7 @@ def test_the_size_grows_with_every_frame_before_a_chunk_reaches_the_file(tmp_pat
             sizes.append(writer.bytes_written)
         assert partial.stat().st_size == on_disk  # the file itself has not grown: the live line would read 0.0 MB
         assert all(b > a for a, b in zip(sizes, sizes[1:]))
-        tally = record_module._Tally(frames=5, dropped=0)
+        tally = record_module._RecordCounts(frames=5, dropped=0)
         assert record_module._megabytes(writer.bytes_written) in record_module._progress(tally, writer, 30.0).plain
     assert writer.bytes_written == (tmp_path / "grow.mcap").stat().st_size
 
