@@ -140,10 +140,7 @@ def check_output(
         if given is not None and Path(given).exists() and path.exists() and _same_file(path, Path(given)):
             raise OutputIsInputError(f"{option} {path} is also an input of this command ({given}); "
                                      "choose another output, nothing was written")
-    store = store_folder_of(path) if path.exists() or path.parent.exists() else None
-    if store is None and not path.exists():
-        parent = next((p for p in path.parents if p.exists()), None)
-        store = None if parent is None else store_folder_of(parent)
+    store = store_folder_of(path)  # walks up from the resolved path, so a file not yet there is checked too
     if store is not None:
         raise OutputIsInputError(f"{option} {path} lies inside the annotation store {store}, whose files only "
                                  "the store writes; choose another output, nothing was written")
