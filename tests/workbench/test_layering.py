@@ -1,4 +1,4 @@
-"""workbench's layers: imports go down only (commands -> pipeline, scoring, exchange, viz, capture -> store -> freepath).
+"""workbench's layers: imports go down only (commands -> annotating -> pipeline, scoring, exchange, viz, capture -> store -> freepath).
 
 Each module's imports of workbench modules are read from its source. A
 module may import a module of a lower layer, or one of its own package
@@ -19,8 +19,9 @@ SOURCES = sorted(PACKAGE.rglob("*.py"))
 
 # Rank of each part: a module imports only parts of a lower rank, or its own part.
 RANKS = {
-    "workbench.cli": 6,
-    "workbench.commands": 5,
+    "workbench.cli": 7,
+    "workbench.commands": 6,
+    "workbench.annotating": 5,
     "workbench.scoring": 4,
     "workbench.exchange": 4,
     "workbench.viz": 4,

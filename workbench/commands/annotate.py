@@ -21,14 +21,12 @@ from __future__ import annotations
 
 import dataclasses
 import enum
-import math
 import time
 import warnings
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import typer
@@ -36,10 +34,11 @@ from rich.console import Console
 from rich.table import Table
 
 from freepath.errors import FreepathWarning
-from freepath.proposal import ProposalParams, Refiner, propose
+from freepath.proposal import ProposalParams, Refiner
 from freepath.stereo import rectification_maps, rectify
 
-from workbench.store.annotations import PROTECTED_STATUSES, AnnotationConflictError, AnnotationStore, FrameRecord, FrameStatus, MaskKind, StaleRecordError, write_conflict
+from workbench.annotating.core import PREVIOUS_MAX_GAP, Annotator, Previous, rebuild_conflict, stored_strokes
+from workbench.store.annotations import PROTECTED_STATUSES, AnnotationConflictError, AnnotationStore, FrameRecord, FrameStatus, StaleRecordError
 from workbench.pipeline import MethodSpec, Pipeline
 from workbench.store.session import session_calibration
 from workbench.errors import UsageError, WorkbenchError
@@ -49,10 +48,8 @@ from workbench.commands._options import (
 from workbench.commands._progress import progress_bar
 from workbench.viz.rerun_log import AnnotateLog, check_recording_path, recording_file
 from workbench.store.session import SessionReader, StereoFrame
-from workbench.store.strokes import StrokeRecord, check_point_count, check_strokes_fit, parse_strokes, read_strokes
+from workbench.store.strokes import StrokeRecord, check_point_count, check_strokes_fit, read_strokes
 
-#: The previous frame's mask seeds a frame only when it is at most this many frames back.
-PREVIOUS_MAX_GAP = 3
 #: How often a frame changed by another run meanwhile is recomputed with the strokes merged before giving up.
 MERGE_ATTEMPTS = 8
 
@@ -236,17 +233,13 @@ def _check_rebuildable(new_strokes: dict[int, list[StrokeRecord]], records: dict
     again inside the transaction that writes, so a mask imported while this
     run is under way is not replaced either.
     """
-    foreign = [i for i in new_strokes if i in records and _rebuild_conflict(records[i]) is not None]
+    foreign = [i for i in new_strokes if i in records and rebuild_conflict(records[i]) is not None]
     if foreign and not force:
         raise AnnotateError(
             f"frame(s) {', '.join(map(str, sorted(foreign)))} hold masks made outside annotate (imported or corrected "
             "in another tool), which strokes cannot rebuild: adding strokes would replace them by a corrected "
             "proposal. Nothing was written; pass --force to do so"
         )
-
-
-def _rebuild_conflict(record: FrameRecord | None) -> str | None:
-    return write_conflict(record, status=FrameStatus.EDITED, kind=MaskKind.STROKES, mask_sha256="")
 
 
 class _Context:
@@ -256,6 +249,11 @@ class _Context:
         self.request, self.store, self.pipeline = request, store, pipeline
         self.new_strokes, self.accepted, self.times = new_strokes, accepted, times
         self.annotated = annotated  # frames with a stored mask: the index read once, then this run's writes
+        self.annotator = Annotator(
+            store=store, pipeline=pipeline, methods=request.methods, proposal=request.proposal,
+            camera_height_m=request.pipeline.camera_height_m,
+            calibration=None if request.pipeline.calibration is None else str(request.pipeline.calibration),
+        )
 
     def run(self, reader: SessionReader, selected: Sequence[int], *, log: AnnotateLog | None) -> list[AnnotatedFrame]:
         outcomes: dict[int, AnnotatedFrame] = {}
@@ -265,33 +263,31 @@ class _Context:
             with progress_bar("annotating", len(selected)) as (progress, task):
                 for frame in reader.frames(start=max(0, selected[0] - PREVIOUS_MAX_GAP), stop=selected[-1] + 1):
                     if frame.index in wanted:
-                        outcomes[frame.index] = self._frame(frame, self._previous(frame.index, images), log)
+                        outcomes[frame.index] = self._frame(frame, images, log)
                         progress.advance(task)
                     images = {i: f for i, f in images.items() if i >= frame.index - PREVIOUS_MAX_GAP} | {
                         frame.index: frame}
         outcomes.update(self._accept(outcomes))
         return [outcomes[i] for i in sorted(outcomes)]
 
-    def _previous(self, index: int, images: dict[int, StereoFrame]) -> tuple[int, np.ndarray, np.ndarray] | None:
-        """Index, stored mask and rectified left image of the nearest earlier frame at most
-        PREVIOUS_MAX_GAP back (frames go in order, so one recomputed in this run is already stored)."""
-        for earlier in range(index - 1, max(-1, index - PREVIOUS_MAX_GAP - 1), -1):
-            if earlier in self.annotated and earlier in images:
-                frame = images[earlier]
-                left, _ = rectify(self.pipeline.maps, frame.left, frame.right)
-                return earlier, self.store.read_mask(earlier), left
-        return None
+    def _previous(self, index: int, record: FrameRecord | None, images: dict[int, StereoFrame]) -> Previous | None:
+        """The earlier frame that seeds `index` (frames go in order, so one recomputed in this run is stored)."""
+        def left_image(earlier: int) -> np.ndarray | None:
+            frame = images.get(earlier)
+            return None if frame is None else rectify(self.pipeline.maps, frame.left, frame.right)[0]
 
-    def _frame(self, frame: StereoFrame, previous, log) -> AnnotatedFrame:
+        return self.annotator.previous_for(index, record, annotated=self.annotated.__contains__, left_image=left_image)
+
+    def _frame(self, frame: StereoFrame, images: dict[int, StereoFrame], log) -> AnnotatedFrame:
         """Keep, or recompute and write, one frame; a write that another run overtook is redone on its record."""
         began = time.perf_counter()
         added = self.new_strokes.get(frame.index, [])
         if not added:
-            return self._frame_attempts(frame, previous, log, added, began)
+            return self._frame_attempts(frame, images, log, added, began)
         with self.store.frame_lock(frame.index):  # concurrent stroke runs on this frame take turns
-            return self._frame_attempts(frame, previous, log, added, began)
+            return self._frame_attempts(frame, images, log, added, began)
 
-    def _frame_attempts(self, frame: StereoFrame, previous, log, added: list[StrokeRecord], began: float) -> AnnotatedFrame:
+    def _frame_attempts(self, frame: StereoFrame, images, log, added: list[StrokeRecord], began: float) -> AnnotatedFrame:
         products = None
         for _ in range(MERGE_ATTEMPTS):
             record = self.store.get(frame.index)
@@ -300,43 +296,34 @@ class _Context:
                 if log is not None:
                     log.log_kept(frame, self.pipeline.maps, mask, status=record.status.value)
                 return _outcome(frame.index, Action.KEPT, record, mask, began)
-            if added and not self.request.force and _rebuild_conflict(record) is not None:
-                raise AnnotationConflictError(_rebuild_conflict(record) + " (it changed while this run was under way)",
+            if added and not self.request.force and rebuild_conflict(record) is not None:
+                raise AnnotationConflictError(rebuild_conflict(record) + " (it changed while this run was under way)",
                                               index=frame.index)
             if products is None:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", FreepathWarning)  # a detector that sees nothing just seeds nothing
                     products = self.pipeline.process(frame)
             # Strokes accumulate: this run's go after whatever the store holds now, another run's included.
-            strokes = _stored_strokes(record) + list(added)
+            strokes = stored_strokes(record) + list(added)
             check_point_count(sum(len(s.points_xy) for s in strokes), f"frame {frame.index}'s strokes, stored and new")
-            proposal = self._propose(products, previous, strokes)
-            status = FrameStatus.EDITED if strokes else FrameStatus.PROPOSED
+            previous = self._previous(frame.index, record, images)
+            proposal = self.annotator.propose(products, previous, strokes)
             try:
-                record = self.store.write(
-                    frame.index, proposal.mask, status=status, capture_time_ns=frame.left_time_ns,
-                    source_name=frame.source_name, methods=[m.label for m in self.request.methods],
-                    params=self._settings(previous[0] if proposal.used_previous else None),
-                    strokes=[s.to_json() for s in strokes], force=self.request.force,
-                    expected_version=None if record is None else record.version,
-                )
+                record = self.annotator.write(
+                    frame.index, frame.left_time_ns, frame.source_name, proposal, previous, strokes,
+                    force=self.request.force, expected_version=None if record is None else record.version)
             except StaleRecordError:
                 continue  # another run wrote this frame meanwhile: merge with its record and recompute
             self.annotated.add(frame.index)
             if log is not None:
-                unstroked = self._propose(products, previous, []) if strokes else proposal
-                log.log_frame(frame, products.left, unstroked, proposal, strokes, status=status.value)
+                unstroked = self.annotator.propose(products, previous, []) if strokes else proposal
+                log.log_frame(frame, products.left, unstroked, proposal, strokes, status=record.status.value)
             action = Action.EDITED if strokes else Action.PROPOSED
             return _outcome(frame.index, action, record, proposal.mask, began)
         raise AnnotateError(
             f"frame {frame.index} of {self.store.folder} was changed by other runs {MERGE_ATTEMPTS} times while this "
             "run recomputed it; its strokes were not written. Run the command again"
         )
-
-    def _propose(self, products, previous, strokes: Sequence[StrokeRecord]):
-        prior, prior_image = (None, None) if previous is None else previous[1:]
-        return propose(products.left, products.disparity, products.results, params=self.request.proposal,
-                       previous=prior, previous_image=prior_image, strokes=[s.to_stroke() for s in strokes])
 
     def _accept(self, outcomes: dict[int, AnnotatedFrame]) -> dict[int, AnnotatedFrame]:
         """Mark the accepted frames reviewed, all in one transaction or none.
@@ -367,24 +354,6 @@ class _Context:
                 outcome, seconds=earlier.seconds + seconds)
         return accepted
 
-    def _settings(self, previous_frame: int | None) -> dict[str, Any]:
-        """Every setting the mask depends on, JSON-compatible, so that it can be rebuilt."""
-        request, pipeline = self.request, self.pipeline
-        return {
-            "proposal": jsonable(request.proposal),
-            "stereo": jsonable(pipeline.stereo),
-            "detectors": {s.base: jsonable(pipeline.params.for_method(s.base)) for s in request.methods},
-            "camera_height_m": request.pipeline.camera_height_m,
-            "calibration": None if request.pipeline.calibration is None else str(request.pipeline.calibration),
-            "previous_frame": previous_frame,
-        }
-
-
-def _stored_strokes(record: FrameRecord | None) -> list[StrokeRecord]:
-    if record is None or not record.strokes:
-        return []
-    return parse_strokes(list(record.strokes), where=f"the stored strokes of frame {record.index}")
-
 
 def _outcome(index: int, action: Action, record: FrameRecord, mask: np.ndarray, began: float) -> AnnotatedFrame:
     labelled = mask != 255
@@ -392,24 +361,6 @@ def _outcome(index: int, action: Action, record: FrameRecord, mask: np.ndarray, 
     return AnnotatedFrame(index=index, action=action, status=record.status, strokes=len(record.strokes),
                         free_fraction=free, seconds=time.perf_counter() - began)
 
-
-def jsonable(value: object) -> Any:
-    """A settings object as JSON-compatible data: dataclasses as dicts, enums as values, NaN as None."""
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, enum.Enum):
-        return value.value
-    if isinstance(value, (list, tuple)):
-        return [jsonable(v) for v in value]
-    if isinstance(value, dict):
-        return {str(k): jsonable(v) for k, v in value.items()}
-    if isinstance(value, np.ndarray):
-        return jsonable(value.tolist())
-    if isinstance(value, (np.integer, np.floating)):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
 
 
 # --------------------------------------------------------------------------
