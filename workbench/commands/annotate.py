@@ -20,9 +20,12 @@ Who decided what:
 from __future__ import annotations
 
 import dataclasses
+import contextlib
 import enum
+import threading
 import time
 import warnings
+import webbrowser
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -38,7 +41,11 @@ from freepath.proposal import ProposalParams, Refiner
 from freepath.stereo import rectification_maps, rectify
 
 from workbench.annotating.core import PREVIOUS_MAX_GAP, Annotator, Previous, rebuild_conflict, stored_strokes
-from workbench.store.annotations import PROTECTED_STATUSES, AnnotationConflictError, AnnotationStore, FrameRecord, FrameStatus, StaleRecordError
+from workbench.annotating.labelling import FrameWork, LabellingSession
+from workbench.annotating.server import bind, create_app, is_loopback, new_token, serve, url_host
+from workbench.store.annotations import (
+    PROTECTED_STATUSES, AnnotationConflictError, AnnotationStore, FrameRecord, FrameStatus, StaleRecordError, session_stem,
+)
 from workbench.pipeline import MethodSpec, Pipeline
 from workbench.store.session import session_calibration
 from workbench.errors import UsageError, WorkbenchError
@@ -82,6 +89,15 @@ class AnnotatedFrame:
 
 
 @dataclass(frozen=True)
+class PageOptions:
+    """Where the labelling page is served."""
+
+    open_browser: bool = True
+    port: int = 0
+    host: str = "127.0.0.1"
+
+
+@dataclass(frozen=True)
 class AnnotateRequest:
     """Everything an annotate run needs (the command's options, checked)."""
 
@@ -118,8 +134,17 @@ def annotate(
     force: bool = typer.Option(False, "--force", help="Recompute edited, reviewed and imported frames too."),
     pipeline: PipelineOptions = PipelineOptions(),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the --report file if it exists."),
+    batch: bool = typer.Option(False, "--batch", help="Propose every frame without the page (as --frames ::1)."),
+    no_browser: bool = typer.Option(False, "--no-browser", help="Print the page's URL; do not open a browser."),
+    port: int = typer.Option(0, "--port", min=0, max=65535, help="The page's port (0: a free one)."),
+    host: str = typer.Option("127.0.0.1", "--host", help="The page's address; another than 127.0.0.1 is reachable from other machines."),
 ) -> None:
-    """Propose free-path masks from the detectors and correct them with strokes.
+    """Propose free-path masks from the detectors and correct them with strokes, on a labelling page or in batch.
+
+    Without --frames, --every, --strokes, --accept or --batch, a local
+    labelling page opens: correct each frame with brush strokes, accept it,
+    go on. It stops on Ctrl-C and writes the work session to --report
+    (default: beside the session). With one of them, annotate runs in batch.
 
     Masks go to ANNOTATIONS/<session stem>/<frame>.png with their record in
     the store's index (status, methods, settings, strokes, history). Strokes
@@ -129,6 +154,9 @@ def annotate(
     """
     if frames is not None and every is not None:
         raise UsageError("--frames/--every", "one of them, not both", f"--frames {frames} --every {every}")
+    on_page = not (batch or frames is not None or every is not None or strokes is not None or accept is not None)
+    page = PageOptions(open_browser=not no_browser, port=port, host=host)
+    _check_mode(on_page, page, force=force)
     request = AnnotateRequest(
         session=session,
         annotations=annotations,
@@ -143,9 +171,25 @@ def annotate(
         proposal=ProposalParams(refiner=refiner),
         pipeline=pipeline,
     )
+    if on_page:
+        run_page(request, page)
+        return
     began = time.perf_counter()
     outcomes = run_annotate(request)
     _print_summary(request, outcomes, time.perf_counter() - began)
+
+
+def _check_mode(on_page: bool, page: PageOptions, *, force: bool) -> None:
+    """The page's options only with the page, --force only in batch."""
+    if on_page and force:
+        raise UsageError("--force", "a batch option (--batch, --frames, --every, --strokes, --accept); on the page, "
+                         "replacing a reviewed or imported mask is confirmed frame by frame", "--force")
+    if not on_page:
+        given = [name for name, differs in (("--no-browser", not page.open_browser), ("--port", page.port != 0),
+                                            ("--host", page.host != "127.0.0.1")) if differs]
+        if given:
+            raise UsageError(given[0], "the labelling page only: leave out --batch, --frames, --every, --strokes "
+                             "and --accept", given[0])
 
 
 # --------------------------------------------------------------------------
@@ -186,6 +230,80 @@ def run_annotate(request: AnnotateRequest) -> list[AnnotatedFrame]:
         return context.run(reader, selected, log=None)
     with recording_file(report, overwrite=request.overwrite, name=f"annotate {store.session_stem}") as rec:
         return context.run(reader, selected, log=AnnotateLog(rec))
+
+
+# --------------------------------------------------------------------------
+# The labelling page
+# --------------------------------------------------------------------------
+
+
+def run_page(request: AnnotateRequest, page: PageOptions) -> list[FrameWork]:
+    """Serve the labelling page until Ctrl-C or SIGTERM, then write the work session's report.
+
+    Everything is checked, and the port bound, before the URL is printed.
+    Every change on the page is in the store when it is answered; the report
+    is written when the server stops (a server killed loses the report, never
+    a change).
+    """
+    reader = SessionReader(request.session)
+    if not reader.frame_times():
+        raise AnnotateError(f"{reader.path} has no frames to annotate")
+    calib = session_calibration(reader, request.pipeline.calibration)
+    store = AnnotationStore.for_session(request.annotations, request.session)
+    store.frames()  # an unreadable index stops us here
+    report = check_recording_path(request.report or _default_report(request.session), overwrite=request.overwrite,
+                                  option="--report", inputs=(request.session, *request.pipeline.inputs))
+    pipeline = Pipeline(maps=rectification_maps(calib), stereo=request.pipeline.stereo, methods=request.methods,
+                        params=request.pipeline.rig_params(calib))
+    annotator = Annotator(store=store, pipeline=pipeline, methods=request.methods, proposal=request.proposal,
+                          camera_height_m=request.pipeline.camera_height_m,
+                          calibration=None if request.pipeline.calibration is None else str(request.pipeline.calibration))
+    sock = bind(page.host, page.port)
+    port = sock.getsockname()[1]
+    token = new_token()
+    labelling = LabellingSession(request.session, annotator)
+    app = create_app(labelling, token=token, host=page.host, port=port)
+    url = f"http://{url_host(page.host)}:{port}/?token={token}"
+    if not is_loopback(page.host):
+        typer.echo(f"warning: --host {page.host} is reachable from other machines: anyone who has the URL can "
+                   "change this session's annotations", err=True)
+    typer.echo(f"labelling page: {url}", err=False)
+    typer.echo(f"store: {store.folder}; stop with Ctrl-C", err=False)
+    if page.open_browser:
+        threading.Thread(target=_open_browser, args=(url,), daemon=True).start()
+    try:
+        serve(app, sock)
+    finally:
+        labelling.close()
+        sock.close()
+    work = labelling.work_log()
+    _write_work_report(report, work, labelling, request, name=f"labelling {store.session_stem}")
+    return work
+
+
+def _default_report(session: Path) -> Path:
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    return session.with_name(f"{session_stem(session)}.labelling-{stamp}.rrd")
+
+
+def _open_browser(url: str) -> None:
+    with contextlib.suppress(Exception):  # no browser here: the printed URL is enough
+        webbrowser.open(url)
+
+
+def _write_work_report(report: Path, work: list[FrameWork], labelling: LabellingSession, request: AnnotateRequest,
+                       *, name: str) -> None:
+    if not work:
+        typer.echo("no frame was changed; no report written")
+        return
+    with recording_file(report, overwrite=request.overwrite, name=name) as rec:
+        log = AnnotateLog(rec)
+        for frame in work:
+            log.log_work(frame.index, capture_time_ns=frame.time_ns, left=labelling.left_image(frame.index),
+                         before=frame.before, status=frame.status, seconds=frame.seconds,
+                         touches=[(t.time_ns, t.action, t.mask, t.strokes) for t in frame.touches])
+    changes = sum(len(frame.touches) for frame in work)
+    typer.echo(f"{len(work)} frame(s) changed ({changes} change(s)); replay the work: rerun {report}")
 
 
 def _selection(request: AnnotateRequest, times: dict[int, int]) -> tuple[int, ...]:

@@ -128,7 +128,7 @@ def _chain(console: Console, app, folder: Path, *, shape, n_frames: int, specs, 
     run("record", "--source", "synthetic", "--size", f"{cols}x{rows}", "--count", str(n_frames),
          "-o", str(session))
     console.rule("2. annotate")
-    run("annotate", str(session), "--annotations", str(root), "--report", str(folder / "annotate.rrd"),
+    run("annotate", str(session), "--batch", "--annotations", str(root), "--report", str(folder / "annotate.rrd"),
          *common)
     truth = {frame.index: frame.labels for frame in synthetic_walk(shape, n_frames=n_frames)}
     store = AnnotationStore.for_session(root, session)

@@ -12,6 +12,8 @@ from __future__ import annotations
 FRAME_TIMELINE = "frame"
 #: Timeline of the left camera's capture time (a timestamp, ns since the Unix epoch).
 CAPTURE_TIME_TIMELINE = "capture_time"
+#: Wall-clock time of a change made on the labelling page (its work-session report).
+WORK_TIME_TIMELINE = "work_time"
 
 # The rectified cameras: Pinhole (and, for the right one, the baseline as a
 # Transform3D) at the camera, the JPEG image beneath it.

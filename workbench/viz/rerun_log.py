@@ -1025,6 +1025,30 @@ class AnnotateLog:
             rec.log(path, rr.Clear(recursive=False))
         self._log_info(frame.index, status, None)
 
+    def log_work(self, index: int, *, capture_time_ns: int, left: np.ndarray, before: np.ndarray,
+                 touches: Sequence[tuple[int, str, np.ndarray, Sequence]], status: str, seconds: float) -> None:
+        """A frame changed on the labelling page: the mask before, then each change at the wall time it was made.
+
+        `touches` are ``(time_ns, action, mask after, strokes after)``, in
+        order; each is logged on the ``work_time`` timeline too, so that
+        scrubbing it replays the labelling. On the frame timeline the last
+        one is what the frame holds.
+        """
+        rec = self.rec
+        rec.reset_time()  # the frame's image and starting mask belong to no moment of the work session
+        set_frame(rec, index, capture_time_ns=capture_time_ns)
+        rec.log(ent.ANNOTATE_IMAGE, _jpeg(left))
+        rec.log(ent.ANNOTATE_PROPOSAL, rr.SegmentationImage(before))
+        for number, (time_ns, action, mask, strokes) in enumerate(touches, start=1):
+            rec.set_time(ent.WORK_TIME_TIMELINE, timestamp=np.datetime64(int(time_ns), "ns"))
+            rec.log(ent.ANNOTATE_MASK, rr.SegmentationImage(mask))
+            self._log_strokes(strokes)
+            rec.log(ent.ANNOTATE_FRAME_INFO, rr.TextDocument(
+                f"frame **{index}**, change {number} of {len(touches)}: {action}, {len(strokes)} stroke(s); "
+                f"now {status if number == len(touches) else 'in progress'}; {seconds:.1f} s on this frame",
+                media_type="text/markdown"))
+        rec.reset_time()
+
     def _log_strokes(self, strokes) -> None:
         lines = [s for s in strokes if len(s.points_xy) > 1]
         clicks = [s for s in strokes if len(s.points_xy) == 1]

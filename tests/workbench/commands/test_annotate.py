@@ -46,8 +46,15 @@ CLICK_RADIUS_PX = 3
 runner = CliRunner()
 
 
+BATCH_OPTIONS = {"--batch", "--frames", "--every", "--strokes", "--accept"}
+
+
 def annotate(*args: object):
-    return runner.invoke(cli.app, ["annotate", *map(str, args)])
+    """annotate in batch: without a batch option, over every frame (--batch), not on the labelling page
+    (tests/workbench/annotating tests the page, its refusals of bad input included)."""
+    words = list(map(str, args))
+    batch = [] if BATCH_OPTIONS & set(words) else ["--batch"]
+    return runner.invoke(cli.app, ["annotate", *batch, *words])
 
 
 def run_on(session: Path, root: Path, *args: object):

@@ -416,8 +416,8 @@ def test_two_sessions_of_one_name_in_two_folders_do_not_share_annotations(tmp_pa
     first, second = _record_session(tmp_path / "a", runner), _record_session(tmp_path / "b", runner)
     root = tmp_path / "ann"
     common = ["--annotations", str(root), "--methods", "vdisparity", "--num-disparities", "16"]
-    assert runner.invoke(app, ["annotate", str(first), *common]).exit_code == 0
-    result = runner.invoke(app, ["annotate", str(second), *common])
+    assert runner.invoke(app, ["annotate", "--batch", str(first), *common]).exit_code == 0
+    result = runner.invoke(app, ["annotate", "--batch", str(second), *common])
     assert result.exit_code == 3, result.output
     assert "another session with the same name" in result.output and "--annotations" in result.output
     assert "Traceback" not in result.output
@@ -425,7 +425,7 @@ def test_two_sessions_of_one_name_in_two_folders_do_not_share_annotations(tmp_pa
                                  "-o", str(tmp_path / "c.rrd"), "--num-disparities", "16"])
     assert result.exit_code == 3 and "another session with the same name" in result.output
     other = ["--annotations", str(tmp_path / "ann-b"), "--methods", "vdisparity", "--num-disparities", "16"]
-    assert runner.invoke(app, ["annotate", str(second), *other]).exit_code == 0  # the way to keep both
+    assert runner.invoke(app, ["annotate", "--batch", str(second), *other]).exit_code == 0  # the way to keep both
 
 
 def test_the_binding_survives_recover(tmp_path):
@@ -473,7 +473,7 @@ def test_eight_processes_of_fifty_stroke_writes_lose_no_stroke(tmp_path):
     runner = CliRunner()
     session = _record_session(tmp_path / "rec", runner)
     root = tmp_path / "ann"
-    assert runner.invoke(app, ["annotate", str(session), "--annotations", str(root), "--methods", "vdisparity",
+    assert runner.invoke(app, ["annotate", "--batch", str(session), "--annotations", str(root), "--methods", "vdisparity",
                                "--num-disparities", "16"]).exit_code == 0
     context = multiprocessing.get_context("fork")
     barrier = context.Barrier(N_WRITERS)
@@ -513,7 +513,7 @@ def _annotated(tmp_path: Path, runner: CliRunner) -> tuple[Path, Path, list[str]
     session = _record_session(tmp_path / "rec", runner)
     root = tmp_path / "ann"
     common = ["--annotations", str(root), "--methods", "vdisparity", "--num-disparities", "16"]
-    assert runner.invoke(app, ["annotate", str(session), *common]).exit_code == 0
+    assert runner.invoke(app, ["annotate", "--batch", str(session), *common]).exit_code == 0
     return session, root, common
 
 
@@ -565,7 +565,7 @@ def test_annotate_strokes_on_a_full_disk_leaves_the_reviewed_frame_as_it_was(tmp
     session = _record_session(tmp_path / "rec", runner)
     root = small_disk / "ann"
     common = ["--annotations", str(root), "--methods", "vdisparity", "--num-disparities", "16"]
-    assert runner.invoke(app, ["annotate", str(session), *common]).exit_code == 0
+    assert runner.invoke(app, ["annotate", "--batch", str(session), *common]).exit_code == 0
     assert runner.invoke(app, ["annotate", str(session), *common, "--accept", "all"]).exit_code == 0
     store = AnnotationStore.for_session(root, session)
     before, mask = store.get(1), store.read_mask(1)
@@ -585,7 +585,7 @@ def test_info_describes_a_session_whose_folder_another_session_holds(tmp_path):
     runner = CliRunner()
     first, second = _record_session(tmp_path / "a", runner), _record_session(tmp_path / "b", runner)
     root = tmp_path / "ann"
-    assert runner.invoke(app, ["annotate", str(first), "--annotations", str(root), "--methods", "vdisparity",
+    assert runner.invoke(app, ["annotate", "--batch", str(first), "--annotations", str(root), "--methods", "vdisparity",
                                "--num-disparities", "16"]).exit_code == 0
     result = runner.invoke(app, ["info", str(second), "--annotations", str(root), "--json"])
     assert result.exit_code == 0, result.output
