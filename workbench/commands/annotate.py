@@ -245,6 +245,35 @@ def run_page(request: AnnotateRequest, page: PageOptions) -> list[FrameWork]:
     is written when the server stops (a server killed loses the report, never
     a change).
     """
+    labelling, report = open_labelling(request)
+    try:
+        sock = bind(page.host, page.port)
+    except BaseException:
+        labelling.close()
+        raise
+    port = sock.getsockname()[1]
+    token = new_token()
+    app = create_app(labelling, token=token, host=page.host, port=port)
+    url = f"http://{url_host(page.host)}:{port}/?token={token}"
+    if not is_loopback(page.host):
+        typer.echo(f"warning: --host {page.host} is reachable from other machines: anyone who has the URL can "
+                   "change this session's annotations", err=True)
+    typer.echo(f"labelling page: {url}")
+    typer.echo(f"store: {labelling.store.folder}; stop with Ctrl-C")
+    if page.open_browser:
+        threading.Thread(target=_open_browser, args=(url,), daemon=True).start()
+    try:
+        serve(app, sock)
+    finally:
+        labelling.close()
+        sock.close()
+    work = labelling.work_log()
+    _write_work_report(report, work, labelling, request, name=f"labelling {labelling.store.session_stem}")
+    return work
+
+
+def open_labelling(request: AnnotateRequest) -> tuple[LabellingSession, Path]:
+    """The page's session, every input checked, and the report's path, checked too."""
     reader = SessionReader(request.session)
     if not reader.frame_times():
         raise AnnotateError(f"{reader.path} has no frames to annotate")
@@ -255,30 +284,14 @@ def run_page(request: AnnotateRequest, page: PageOptions) -> list[FrameWork]:
                                   option="--report", inputs=(request.session, *request.pipeline.inputs))
     pipeline = Pipeline(maps=rectification_maps(calib), stereo=request.pipeline.stereo, methods=request.methods,
                         params=request.pipeline.rig_params(calib))
-    annotator = Annotator(store=store, pipeline=pipeline, methods=request.methods, proposal=request.proposal,
-                          camera_height_m=request.pipeline.camera_height_m,
-                          calibration=None if request.pipeline.calibration is None else str(request.pipeline.calibration))
-    sock = bind(page.host, page.port)
-    port = sock.getsockname()[1]
-    token = new_token()
-    labelling = LabellingSession(request.session, annotator)
-    app = create_app(labelling, token=token, host=page.host, port=port)
-    url = f"http://{url_host(page.host)}:{port}/?token={token}"
-    if not is_loopback(page.host):
-        typer.echo(f"warning: --host {page.host} is reachable from other machines: anyone who has the URL can "
-                   "change this session's annotations", err=True)
-    typer.echo(f"labelling page: {url}", err=False)
-    typer.echo(f"store: {store.folder}; stop with Ctrl-C", err=False)
-    if page.open_browser:
-        threading.Thread(target=_open_browser, args=(url,), daemon=True).start()
-    try:
-        serve(app, sock)
-    finally:
-        labelling.close()
-        sock.close()
-    work = labelling.work_log()
-    _write_work_report(report, work, labelling, request, name=f"labelling {store.session_stem}")
-    return work
+    return LabellingSession(request.session, _annotator(request, store, pipeline)), report
+
+
+def _annotator(request: AnnotateRequest, store: AnnotationStore, pipeline: Pipeline) -> Annotator:
+    calibration = request.pipeline.calibration
+    return Annotator(store=store, pipeline=pipeline, methods=request.methods, proposal=request.proposal,
+                     camera_height_m=request.pipeline.camera_height_m,
+                     calibration=None if calibration is None else str(calibration))
 
 
 def _default_report(session: Path) -> Path:
@@ -367,11 +380,7 @@ class _Context:
         self.request, self.store, self.pipeline = request, store, pipeline
         self.new_strokes, self.accepted, self.times = new_strokes, accepted, times
         self.annotated = annotated  # frames with a stored mask: the index read once, then this run's writes
-        self.annotator = Annotator(
-            store=store, pipeline=pipeline, methods=request.methods, proposal=request.proposal,
-            camera_height_m=request.pipeline.camera_height_m,
-            calibration=None if request.pipeline.calibration is None else str(request.pipeline.calibration),
-        )
+        self.annotator = _annotator(request, store, pipeline)
 
     def run(self, reader: SessionReader, selected: Sequence[int], *, log: AnnotateLog | None) -> list[AnnotatedFrame]:
         outcomes: dict[int, AnnotatedFrame] = {}

@@ -342,8 +342,7 @@ def test_undo_redo_and_clear_post_the_frames_stroke_list(server, context, root):
     # two strokes drawn at once: the second waits for the first's answer
     drag(page, segment(first))
     drag(page, segment(second), button="right")
-    wait_for(page, "s.pending === 0 && s.strokes === 2 && s.version !== null")
-    wait_for(page, "s.pending === 0")
+    wait_for(page, "s.pending === 0 && s.queued === 0 && s.strokes === 2")
 
     def stored() -> list[str]:
         record = store(root).get(0)
@@ -362,7 +361,7 @@ def test_undo_redo_and_clear_post_the_frames_stroke_list(server, context, root):
     press(page, "c")
     wait_for(page, "s.pending === 0 && s.version > arg", version)
     record = store(root).get(0)
-    assert record.strokes == [] and record.status is FrameStatus.PROPOSED
+    assert list(record.strokes) == [] and record.status is FrameStatus.PROPOSED
     press(page, "z")  # a clear is undone like a stroke
     wait_for(page, "s.pending === 0 && s.version > arg", record.version)
     assert stored() == ["free", "not_free"]

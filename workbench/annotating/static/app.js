@@ -1222,6 +1222,7 @@
         version: state.version ?? null,
         maskVersion: app.maskVersion,
         pending,
+        queued: [...app.edits.values()].reduce((n, e) => n + e.ops.length, 0), // writes waiting their turn
         strokes: entry ? entry.strokes.length : (state.strokes || []).length,
         conflict: entry && entry.conflict ? entry.conflict.kind : null,
         maskUrl: state.mask_url ?? null,
