@@ -362,3 +362,48 @@ def test_the_work_log_holds_each_change_with_the_mask_before_and_after(page):
     assert np.array_equal(work.before, before)
     assert np.array_equal(work.touches[-1].mask, store_mask := labelling.store.read_mask(1)) and store_mask.shape == before.shape
     assert len(work.touches[-1].strokes) == 1 and work.seconds >= 0.0
+
+
+# -- invariants over any sequence of page actions ---------------------------------------------------
+
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+
+_ACTIONS = st.lists(st.tuples(
+    st.sampled_from(["stroke", "undo", "clear", "accept", "stale", "replace"]),
+    st.integers(0, 159), st.integers(0, 95), st.sampled_from(["free", "not_free"])), min_size=1, max_size=7)
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(actions=_ACTIONS)
+def test_any_sequence_of_actions_keeps_the_stores_promises(page, actions):
+    """Each answered change adds one version; a refused one changes nothing; a reviewed mask
+    changes only when replaced on purpose; the store stays consistent."""
+    client, _, root = page
+    index = 1
+    strokes = [dict(s) for s in (store(root).get(index).strokes if store(root).get(index) else ())]
+    for action, x, y, label in actions:
+        before = store(root).get(index)
+        version = None if before is None else before.version
+        stroke = {"label": label, "points_xy": [[x, y]], "radius_px": 3}
+        body = {"stroke": {"strokes": strokes + [stroke], "expected_version": version},
+                "undo": {"strokes": strokes[:-1], "expected_version": version},
+                "clear": {"strokes": [], "expected_version": version},
+                "accept": {"expected_version": version},
+                "stale": {"strokes": strokes + [stroke], "expected_version": (version or 0) + 5},
+                "replace": {"strokes": strokes + [stroke], "expected_version": version, "replace": True}}[action]
+        path = "accept" if action == "accept" else "strokes"
+        response = client.post(f"/api/frames/{index}/{path}", json=body)
+        after = store(root).get(index)
+        if response.status_code == 200:
+            grew = 0 if action == "accept" and before is not None and before.status is FrameStatus.REVIEWED else 1
+            assert after.version == (version or 0) + grew
+            if before is not None and before.status is FrameStatus.REVIEWED and action != "accept":
+                assert action == "replace"  # a reviewed mask changed only on purpose
+            strokes = [dict(s) for s in after.strokes]
+        else:
+            assert response.status_code == 409, response.text
+            assert (after is None and before is None) or (after.version, after.mask_sha256) == (
+                before.version, before.mask_sha256)
+            if action == "stale":
+                assert response.json()["kind"] == "stale"
+    assert store(root).verify() == []
