@@ -155,7 +155,7 @@ class LabellingSession:
         self._frame_locks: dict[int, threading.Lock] = collections.defaultdict(threading.Lock)
         self._foreground = 0  # requests a person waits for: the prefetcher yields to them
         self._wake = threading.Condition(self._lock)
-        self._wanted: list[int] = []
+        self._wanted: list[int] = self._first_frames()  # the page opens on the first frame not reviewed
         self._stopping = False
         self.work: dict[int, FrameWork] = {}
         self.seconds: dict[int, float] = {}  # time each frame was shown, by index
@@ -164,6 +164,11 @@ class LabellingSession:
         self._prefetcher.start()
 
     # -- life ----------------------------------------------------------------------
+
+    def _first_frames(self) -> list[int]:
+        done = {r.index for r in self.store.frames() if r.status in (FrameStatus.REVIEWED, FrameStatus.IMPORTED)}
+        first = next((i for i in self.indices if i not in done), self.indices[0] if self.indices else None)
+        return [] if first is None else [i for i in self.indices if i >= first][: 1 + self._ahead]
 
     def close(self) -> None:
         """Stop computing ahead; the work log is kept."""
@@ -199,9 +204,12 @@ class LabellingSession:
 
     def mask_png(self, index: int, *, outline: bool = False) -> bytes:
         with self._working():
-            mask, key = self._shown_mask(index)
-            return self._png(index, ("outline" if outline else "mask", key),
-                             lambda: _outline_rgba(mask) if outline else _mask_rgba(mask))
+            return self._mask_png(index, outline=outline)
+
+    def _mask_png(self, index: int, *, outline: bool) -> bytes:
+        mask, key = self._shown_mask(index)
+        return self._png(index, ("outline" if outline else "mask", key),
+                         lambda: _outline_rgba(mask) if outline else _mask_rgba(mask))
 
     def layer_png(self, index: int, name: str) -> bytes:
         if name not in self.layers:
@@ -458,6 +466,7 @@ class LabellingSession:
                 index = self._next_wanted()
             with contextlib.suppress(Exception):  # a frame that fails is reported when it is shown
                 self._frame(index)
+                self._mask_png(index, outline=False)  # and its proposal, with the previous frame's mask as it is now
 
     def _next_wanted(self) -> int | None:
         for index in self._wanted:
