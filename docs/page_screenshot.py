@@ -32,6 +32,10 @@ import numpy as np
 from PIL import Image
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # this checkout's workbench, not an installed copy
+
+from workbench.store.annotations import AnnotationStore  # noqa: E402
+
 KITTI = REPO.parent / "shared" / "data" / "kitti_road_train"
 URL_LINE = re.compile(r"labelling page: (http://\S+)")
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -47,14 +51,16 @@ def workbench(*args: object, **kwargs) -> subprocess.Popen | subprocess.Complete
     return subprocess.run(command, cwd=REPO, check=True, capture_output=True, text=True, **kwargs)
 
 
-def make_session(folder: Path, *, synthetic: bool) -> tuple[Path, list[str]]:
-    """A session to label and the pipeline options that suit it."""
+def make_session(folder: Path, *, synthetic: bool) -> tuple[Path, list[str], object]:
+    """A session to label, the pipeline options that suit it, and its ground truth by frame (or None)."""
     if not synthetic and KITTI.exists():
         # KITTI's own ground truth goes to a root of its own: the page starts from unlabelled frames
         workbench("import", "kitti", KITTI, "-o", folder / "kitti.mcap", "--annotations", folder / "ground-truth")
-        return folder / "kitti.mcap", ["--camera-height-m", "1.65", "--num-disparities", "128"]
+        truth = AnnotationStore(folder / "ground-truth", "kitti")
+        return (folder / "kitti.mcap", ["--camera-height-m", "1.65", "--num-disparities", "128"],
+                lambda index: truth.read_mask(index) if truth.get(index) is not None else None)
     workbench("record", "-o", folder / "walk.mcap", "--source", "synthetic", "--count", "8")
-    return folder / "walk.mcap", ["--num-disparities", "64"]
+    return folder / "walk.mcap", ["--num-disparities", "64"], lambda index: None
 
 
 def page_url(process: subprocess.Popen) -> str:
@@ -72,26 +78,36 @@ def page_url(process: subprocess.Popen) -> str:
     raise SystemExit(f"the page did not start: {process.communicate(timeout=30)[1]}")
 
 
-def shown_mask(page, url: str) -> np.ndarray:
-    """The page's current mask as booleans: True = not free (transparent in the server's RGBA PNG)."""
+def shown_labels(page, url: str) -> np.ndarray:
+    """The page's current mask from the server's RGBA PNG: 0 = not free (transparent), 1 = free (green), 255 = ignore."""
     parts = urllib.parse.urlsplit(url)
     token = urllib.parse.parse_qs(parts.query)["token"][0]
     path = page.evaluate("() => window.workbench.state().maskUrl")
     with urllib.request.urlopen(f"{parts.scheme}://{parts.netloc}{path}&token={token}", timeout=120) as response:
-        rgba = np.asarray(Image.open(io.BytesIO(response.read())).convert("RGBA"))
-    return rgba[..., 3] == 0
+        rgba = np.asarray(Image.open(io.BytesIO(response.read())).convert("RGBA")).astype(int)
+    labels = np.full(rgba.shape[:2], 255, np.uint8)
+    labels[rgba[..., 3] == 0] = 0
+    labels[(rgba[..., 3] > 0) & (rgba[..., 1] > rgba[..., 0] + 40) & (rgba[..., 1] > rgba[..., 2] + 40)] = 1
+    return labels
 
 
-def correction_stroke(not_free: np.ndarray) -> list[tuple[float, float]]:
-    """A short drag inside the widest not-free region of the lower half, where the path is (x = column, y = row)."""
-    rows, cols = not_free.shape
-    region = np.zeros_like(not_free, np.uint8)
-    region[rows // 2:] = not_free[rows // 2:]
-    distance = cv2.distanceTransform(np.pad(region, 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
-    row, col = np.unravel_index(int(np.argmax(distance)), distance.shape)
-    reach = max(4.0, min(float(distance[row, col]) * 0.6, cols * 0.05))
-    col, row = float(col), float(row)
-    return [(col - reach, row + reach * 0.3), (col, row), (col + reach, row - reach * 0.3)]
+def correction_stroke(labels: np.ndarray, truth: np.ndarray | None) -> tuple[list[tuple[float, float]], str]:
+    """A short drag (x = column, y = row) and its mouse button, as a person would correct the mask.
+
+    With ground truth: inside the widest region the mask has wrong, with the
+    true label there (left button free, right not free). Without: a not-free
+    mark inside the free region's widest part.
+    """
+    if truth is not None:
+        wrong = (truth != 255) & (labels != 255) & (labels != truth)
+    else:
+        wrong = labels == 1
+    distance = cv2.distanceTransform(np.pad(wrong.astype(np.uint8), 1), cv2.DIST_L2, 5)[1:-1, 1:-1]
+    row, col = (float(v) for v in np.unravel_index(int(np.argmax(distance)), distance.shape))
+    label = int(truth[int(row), int(col)]) if truth is not None else 0
+    reach = max(3.0, float(distance.max()) * 0.7)
+    points = [(col - reach, row + reach * 0.2), (col, row), (col + reach, row - reach * 0.2)]
+    return points, "left" if label == 1 else "right"
 
 
 def wait_settled(page) -> None:
@@ -99,7 +115,7 @@ def wait_settled(page) -> None:
                            timeout=180_000)
 
 
-def shoot(url: str, output: Path) -> None:
+def shoot(url: str, output: Path, truth) -> None:
     from playwright.sync_api import sync_playwright
 
     chromium = shutil.which("chromium")
@@ -122,13 +138,15 @@ def shoot(url: str, output: Path) -> None:
         page.wait_for_function("() => window.workbench.state().index === 2")
         wait_settled(page)
         shown = page.evaluate("() => window.workbench.state().maskVersion")
-        points = correction_stroke(shown_mask(page, url))
+        for _ in range(4):
+            page.keyboard.press("]")  # a brush for 1242-pixel-wide frames
+        points, button = correction_stroke(shown_labels(page, url), truth(2))
         to_client = "([x, y]) => window.workbench.toClient(x, y)"
         page.mouse.move(*page.evaluate(to_client, list(points[0])))
-        page.mouse.down()
+        page.mouse.down(button=button)
         for point in points[1:]:
             page.mouse.move(*page.evaluate(to_client, list(point)), steps=10)
-        page.mouse.up()
+        page.mouse.up(button=button)
         page.wait_for_function("(n) => window.workbench.state().maskVersion > n", arg=shown)
         wait_settled(page)
         # the brush circle beside the stroke, as a person would hold it
@@ -147,11 +165,11 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="page-shot-") as tmp:
         folder = Path(tmp)
-        session, options = make_session(folder, synthetic=args.synthetic)
+        session, options, truth = make_session(folder, synthetic=args.synthetic)
         process = workbench("annotate", session, "--annotations", folder / "annotations", "--no-browser",
                             "--report", folder / "work.rrd", *options, background=True)
         try:
-            shoot(page_url(process), args.output)
+            shoot(page_url(process), args.output, truth)
         finally:
             process.terminate()
             try:

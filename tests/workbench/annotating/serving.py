@@ -13,6 +13,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+REPO = Path(__file__).resolve().parents[3]
 URL_LINE = re.compile(r"labelling page: (http://\S+)")
 START_TIMEOUT_S = 120.0  # a cold start imports OpenCV and Rerun; bounded all the same
 
@@ -28,7 +29,7 @@ def start_page(session: Path, root: Path, *extra_args: object, env: dict | None 
     command = [sys.executable, "-m", "workbench.cli", "annotate", str(session), "--annotations", str(root),
                "--no-browser", *map(str, extra_args)]
     process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               env={**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1"})
+                               cwd=REPO, env={**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1"})
     try:
         yield process, _wait_for_url(process)
     finally:

@@ -94,12 +94,17 @@ def store(root: Path) -> AnnotationStore:
     return AnnotationStore(root, "walk")
 
 
-def open_page(context, url: str):
-    """A page on `url`, once its first frame's mask is drawn; errors in its script fail the test."""
-    page = context.new_page()
+def watch_errors(page):
+    """`page` with `page.errors`, the uncaught errors of its script (`settle` fails on any)."""
     errors: list[str] = []
     page.on("pageerror", lambda error: errors.append(str(error)))
     page.errors = errors
+    return page
+
+
+def open_page(context, url: str):
+    """A page on `url`, once its first frame's mask is drawn."""
+    page = watch_errors(context.new_page())
     page.goto(url)
     page.evaluate("() => window.workbench.ready.then(() => true)")
     return page
@@ -321,7 +326,7 @@ def test_the_filters_hide_frames_and_next_skips_them(server, context, root):
 
 
 def test_undo_redo_and_clear_post_the_frames_stroke_list(server, context, root):
-    page = context.new_page()
+    page = watch_errors(context.new_page())
     # Count the page's stroke requests in flight at once: never more than one per frame.
     page.add_init_script("""(() => {
         const original = window.fetch;
@@ -335,7 +340,6 @@ def test_undo_redo_and_clear_post_the_frames_stroke_list(server, context, root):
     })()""")
     page.goto(server)
     page.evaluate("() => window.workbench.ready.then(() => true)")
-    page.errors = []
     labels = shown_labels(page, server)
     first = interior_point(labels, NOT_FREE, margin_px=RADIUS_PX + 6)
     second = interior_point(labels, FREE, margin_px=RADIUS_PX + 6)
@@ -349,6 +353,7 @@ def test_undo_redo_and_clear_post_the_frames_stroke_list(server, context, root):
         return [s["label"] for s in record.strokes]
 
     assert page.evaluate("() => window.strokeRequests.most") == 1
+    assert not page.errors, page.errors
     assert stored() == ["free", "not_free"] and store(root).get(0).status is FrameStatus.EDITED
     for key, labels_after in (("z", ["free"]), ("y", ["free", "not_free"]), ("Control+z", ["free"]),
                               ("Control+Shift+Z", ["free", "not_free"]), ("Control+z", ["free"]), ("Control+y", ["free", "not_free"])):

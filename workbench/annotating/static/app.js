@@ -303,9 +303,18 @@
   async function receiveState(state, { fromServerRead = false } = {}) {
     const index = state.index;
     const before = app.states.get(index);
+    const entry = app.edits.get(index);
+    if (entry && fromServerRead && entry.conflict && entry.conflict.kind === 'stale' && !entry.busy) {
+      // A fresh read is the reload a stale frame needs: its unsaved strokes are kept aside to apply or discard.
+      const keep = unsavedStrokes(index);
+      entry.conflict = null;
+      entry.strokes = state.strokes.map(cleanStroke);
+      entry.undo = [];
+      entry.redo = [];
+      entry.kept = keep.length ? (entry.kept || []).concat(keep) : entry.kept || null;
+    }
     app.states.set(index, state);
     setItem({ index, status: state.status, version: state.version });
-    const entry = app.edits.get(index);
     if (entry && fromServerRead && !entry.busy && entry.ops.length === 0 && !entry.conflict) {
       // Nothing of ours waits to be written: a change made elsewhere simply replaces the local strokes.
       if (!sameStrokes(entry.strokes, state.strokes) || (before && before.version !== state.version)) {
@@ -316,6 +325,7 @@
     }
     if (index === app.index) {
       updateStatusLine(state);
+      updateBanner();
       updateLayerChoices(state);
       return showLayers(state);
     }
@@ -473,6 +483,7 @@
   function markStale(index, current) {
     const entry = edit(index);
     entry.conflict = { kind: 'stale', current: current || null };
+    if (current) setItem(current); // the list shows what the frame is now; the page's base stays the old state
     updateListItem(index);
     if (index === app.index) updateBanner();
     flash(`Frame ${index} was changed elsewhere`, 'error');
@@ -480,17 +491,9 @@
 
   // Reload a stale frame: the server's state becomes the base; the person's unsaved strokes are kept aside.
   async function reloadStale(index) {
-    const entry = edit(index);
-    const keep = unsavedStrokes(index);
     try {
       const state = await api('GET', `/api/frames/${index}`);
-      entry.conflict = null;
-      entry.undo = [];
-      entry.redo = [];
-      entry.strokes = state.strokes.map(cleanStroke);
-      entry.kept = keep.length ? keep : null;
-      receiveState(state);
-      updateBanner();
+      receiveState(state, { fromServerRead: true });
       flash(`Frame ${index} reloaded (v${state.version})`, 'info');
     } catch (error) {
       flash(`Frame ${index}: ${error.message}`, 'error');
@@ -765,7 +768,8 @@
     for (let k = 1; k < points.length; k += 1) ctx.lineTo(points[k][0], points[k][1]);
   }
 
-  // Strokes the mask on screen already reflects: a thin line; strokes still on their way: the brush's full width.
+  // Strokes the mask on screen already reflects: faint, with their centre line; strokes still on their way:
+  // strong; strokes kept aside after a reload (not in the frame until applied): dashed.
   function drawStrokes() {
     const index = app.index;
     const entry = index === null ? null : app.edits.get(index);
@@ -778,14 +782,23 @@
       const colour = LABEL_COLOURS[stroke.label];
       const shown = stroke !== view.drawing && view.shownStrokes.has(strokeKey(stroke));
       strokePath(stroke);
-      if (!shown) {
-        ctx.strokeStyle = `rgba(${colour},0.55)`;
-        ctx.lineWidth = 2 * stroke.radius_px;
-        ctx.stroke();
-      }
+      ctx.strokeStyle = `rgba(${colour},${shown ? 0.16 : 0.55})`;
+      ctx.lineWidth = 2 * stroke.radius_px;
+      ctx.stroke();
       ctx.strokeStyle = shown ? `rgba(${colour},0.9)` : 'rgba(255,255,255,0.85)';
       ctx.lineWidth = 1.5 / view.scale;
       ctx.stroke();
+    }
+    for (const stroke of (entry && entry.kept) || []) {
+      strokePath(stroke);
+      ctx.setLineDash([4 / view.scale, 4 / view.scale]);
+      ctx.strokeStyle = `rgba(${LABEL_COLOURS[stroke.label]},0.35)`;
+      ctx.lineWidth = 2 * stroke.radius_px;
+      ctx.stroke();
+      ctx.strokeStyle = '#fff';
+      ctx.lineWidth = 1.5 / view.scale;
+      ctx.stroke();
+      ctx.setLineDash([]);
     }
   }
 
