@@ -176,7 +176,7 @@ def kitti_run(browser, kitti: Path, folder: Path, max_clicks: int) -> dict:
     sgbm = sgbm_seconds(reader)
     lat = np.array(latencies) if latencies else np.array([np.nan])
     return {
-        "frames": len(indices), "reached_0.90": reached, "reviewed_in_store": statuses.count("reviewed"),
+        "frames": len(indices), "reached_0.90": int(reached), "reviewed_in_store": statuses.count("reviewed"),
         "clicks_per_frame_mean": float(np.mean(clicks)), "clicks_per_frame_median": float(np.median(clicks)),
         "clicks_total": int(sum(c for c in clicks if c <= max_clicks)),
         "seconds_per_frame_mean": float(np.mean(seconds)), "seconds_per_frame_median": float(np.median(seconds)),
@@ -243,7 +243,7 @@ def main() -> None:
         else:
             print(f"no KITTI folder at {args.kitti}: the click and latency part is skipped")
         browser.close()
-    text = json.dumps(results, indent=2)
+    text = json.dumps(results, indent=2, default=float)
     print(text)
     if args.json is not None:
         args.json.write_text(text + "\n")

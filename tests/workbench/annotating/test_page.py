@@ -31,9 +31,8 @@ from freepath import synthetic  # noqa: E402
 from freepath.metrics import FREE, IGNORE, NOT_FREE  # noqa: E402
 from tests.workbench.annotating.serving import start_page  # noqa: E402
 from tests.workbench.commands.test_annotate import interior_point  # noqa: E402
-from tests.workbench.commands.test_detect import rig_calibration  # noqa: E402
+from tests.workbench.commands.test_detect import write_walk  # noqa: E402
 from workbench.store.annotations import AnnotationStore, FrameStatus  # noqa: E402
-from workbench.store.session import SessionInfo, SessionWriter  # noqa: E402
 
 SHAPE = (240, 400)  # rows, cols: lopsided, so that a swapped x and y shows
 N_FRAMES = 5
@@ -49,13 +48,7 @@ CHROMIUM_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-
 
 
 def write_session(path: Path, n_frames: int = N_FRAMES) -> Path:
-    info = SessionInfo(rig="synthetic", image_shape=SHAPE, fps=30.0, start_time_ns=START_NS)
-    frames = synthetic.walk(synthetic.default_world(), RIG, n_frames, supersample=1, noise_grey=1.0, rng=0)
-    with SessionWriter(path, info=info, calibration=rig_calibration(RIG)) as writer:
-        for frame in frames:
-            time_ns = START_NS + frame.time_ns
-            writer.write_frame(frame.index, frame.left, frame.right, left_time_ns=time_ns, right_time_ns=time_ns + 1000)
-    return path
+    return write_walk(path, n_frames=n_frames, rig=RIG)
 
 
 @pytest.fixture(scope="module")

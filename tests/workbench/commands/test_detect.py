@@ -58,8 +58,11 @@ def rig_calibration(rig: synthetic.Rig) -> StereoCalibration:
     )
 
 
-def write_walk(path: Path, *, n_frames: int = N_FRAMES, calibration: bool = True, shape=SHAPE) -> Path:
-    rig = synthetic.Rig(shape=shape)
+def write_walk(path: Path, *, n_frames: int = N_FRAMES, calibration: bool = True, shape=SHAPE,
+               rig: synthetic.Rig | None = None) -> Path:
+    """A synthetic walk as a session, with the rig's calibration (default: the default rig at `shape`)."""
+    rig = synthetic.Rig(shape=shape) if rig is None else rig
+    shape = rig.shape
     info = SessionInfo(rig="synthetic", image_shape=shape, fps=30.0, start_time_ns=START_NS)
     walk = synthetic.walk(synthetic.default_world(), rig, n_frames, supersample=1, noise_grey=1.0, rng=0)
     with SessionWriter(path, info=info, calibration=rig_calibration(rig) if calibration else None) as writer:
