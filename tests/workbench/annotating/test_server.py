@@ -407,3 +407,34 @@ def test_any_sequence_of_actions_keeps_the_stores_promises(page, actions):
             if action == "stale":
                 assert response.json()["kind"] == "stale"
     assert store(root).verify() == []
+
+
+# -- a full disk ------------------------------------------------------------------------------------
+
+from tests.workbench.store.test_store import _fill, small_disk  # noqa: E402,F401  (small_disk: a fixture)
+
+
+def test_a_full_disk_refuses_the_change_with_a_message_and_keeps_the_store(session, small_disk):
+    labelling, _ = open_labelling(request_for(session, small_disk / "ann"))
+    app = create_app(labelling, token=TOKEN, host="127.0.0.1", port=PORT)
+    try:
+        with TestClient(app, base_url=BASE, headers={"X-Workbench-Token": TOKEN}) as client:
+            assert client.post("/api/frames/0/accept", json={"expected_version": None}).status_code == 200
+            kept, kept_mask = store(small_disk / "ann").get(0), store(small_disk / "ann").read_mask(0)
+            stroke = click(shown_mask(labelling, 1), NOT_FREE)
+            filler = _fill(small_disk, 0)
+            try:
+                response = client.post("/api/frames/1/strokes", json={"strokes": [stroke], "expected_version": None})
+            finally:
+                filler.unlink()
+            assert response.status_code == 500 and response.json()["kind"] == "server"
+            assert "space" in response.json()["error"].lower()
+            assert store(small_disk / "ann").get(1) is None
+            assert store(small_disk / "ann").get(0) == kept
+            assert np.array_equal(store(small_disk / "ann").read_mask(0), kept_mask)
+            assert store(small_disk / "ann").verify() == []
+            # with room again, the page's retry goes through
+            again = client.post("/api/frames/1/strokes", json={"strokes": [stroke], "expected_version": None})
+            assert again.status_code == 200 and store(small_disk / "ann").get(1).status is FrameStatus.EDITED
+    finally:
+        labelling.close()
