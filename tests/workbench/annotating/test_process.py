@@ -201,3 +201,39 @@ def test_an_unreadable_index_is_refused_before_the_page_starts(session, tmp_path
 def test_page_and_batch_options_do_not_mix(session, tmp_path, args, words):
     result = runner.invoke(cli.app, ["annotate", str(session), "--annotations", str(tmp_path / "ann"), *args])
     assert result.exit_code == 2 and words in result.stderr and "Traceback" not in result.output
+
+
+def _serve_nothing(monkeypatch, seen: dict):
+    """The command with its server stopping at once (as at an immediate Ctrl-C), binding 127.0.0.1 only."""
+    from workbench.annotating import server as server_module
+    from workbench.commands import annotate as command
+
+    real_bind = server_module.bind
+    monkeypatch.setattr(command, "bind", lambda host, port: (seen.setdefault("host", host), real_bind("127.0.0.1", 0))[1])
+    monkeypatch.setattr(command, "serve", lambda app, sock: seen.setdefault("served", True))
+    monkeypatch.setattr(command.webbrowser, "open", lambda url: seen.setdefault("opened", url))
+
+
+def test_another_address_than_loopback_prints_a_warning(session, tmp_path, monkeypatch):
+    seen: dict = {}
+    _serve_nothing(monkeypatch, seen)
+    result = runner.invoke(cli.app, ["annotate", str(session), "--annotations", str(tmp_path / "ann"), "--no-browser",
+                                     "--host", "0.0.0.0", *map(str, COMMON)])
+    assert result.exit_code == 0, result.output
+    assert seen == {"host": "0.0.0.0", "served": True}
+    assert "warning: --host 0.0.0.0 is reachable from other machines" in result.stderr
+    assert "labelling page: http://127.0.0.1:" in result.stdout and "no frame was changed" in result.stdout
+
+
+def test_the_browser_opens_on_the_page_unless_told_not_to(session, tmp_path, monkeypatch):
+    seen: dict = {}
+    _serve_nothing(monkeypatch, seen)
+    result = runner.invoke(cli.app, ["annotate", str(session), "--annotations", str(tmp_path / "ann"),
+                                     *map(str, COMMON)])
+    assert result.exit_code == 0, result.output
+    for _ in range(100):  # the browser is opened from a thread: bounded wait for it
+        if "opened" in seen:
+            break
+        threading.Event().wait(0.05)
+    assert seen["opened"].startswith("http://127.0.0.1:") and "token=" in seen["opened"]
+    assert "warning" not in result.stderr
