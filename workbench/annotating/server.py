@@ -34,7 +34,7 @@ from starlette.types import ASGIApp, Receive, Scope, Send
 
 from workbench.annotating.labelling import LabellingError, LabellingSession, StaleWriteError, _item
 from workbench.errors import WorkbenchError
-from workbench.store.annotations import AnnotationError
+from workbench.store.annotations import AnnotationConflictError
 from workbench.store.files import JsonInputError, parse_json
 from workbench.store.limits import LimitExceededError
 from workbench.store.strokes import StrokesError, check_point_count, check_strokes_fit, parse_strokes
@@ -223,7 +223,7 @@ def _handler(labelling: LabellingSession) -> Callable:
             return _error(413, "too_large", str(error) or f"a request body is at most {MAX_BODY_BYTES} bytes")
         if isinstance(error, (StrokesError, JsonInputError)):
             return _error(400, "bad_request", str(error))
-        if isinstance(error, AnnotationError):
+        if isinstance(error, AnnotationConflictError):  # the store's protection rule, checked as it commits
             return _error(409, "protected", str(error))
         if isinstance(error, (WorkbenchError, OSError)):
             return _error(500, "server", str(error))

@@ -428,7 +428,8 @@ def test_a_full_disk_refuses_the_change_with_a_message_and_keeps_the_store(sessi
             finally:
                 filler.unlink()
             assert response.status_code == 500 and response.json()["kind"] == "server"
-            assert "space" in response.json()["error"].lower()
+            message = response.json()["error"]  # the store's: the file or folder, and that nothing was written
+            assert str(small_disk) in message and "nothing" in message.lower()
             assert store(small_disk / "ann").get(1) is None
             assert store(small_disk / "ann").get(0) == kept
             assert np.array_equal(store(small_disk / "ann").read_mask(0), kept_mask)
