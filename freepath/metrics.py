@@ -5,10 +5,19 @@ Two families of measures, both counted over labelled pixels only:
 * per frame (:func:`frame_metrics`), then aggregated over frames as mean,
   minimum and maximum (:func:`summarize`), the way the fuzzy and linear
   papers report their tables: MSE of the certainty, precision, accuracy,
-  PACC, false-positive and false-negative rates, IoU and F1;
+  PACC, false-positive and false-negative rates, IoU and F1; and beside them
+  the pooled form, every measure of the counts summed over the frames
+  (:func:`pool`), as the KITTI road devkit pools its pixels;
 * a KITTI-road style precision/recall curve over certainty thresholds,
   accumulated over all frames' pixels together (:class:`CurveAccumulator`,
   :func:`curve`), giving MaxF and the 11-point average precision.
+
+Which frames a measure is defined on depends on the ground truth alone, never
+on the detection, so that no detection can leave a hard frame out of a mean:
+a frame with pixels labelled free and nothing detected free has precision 0
+(and PACC half its accuracy), not NaN; the measures of the free class
+(precision, PACC, FNR, IoU, F1) are NaN on a frame with no pixel labelled
+free, whatever is detected. See :func:`frame_metrics`.
 
 The positive class is *free*. A pixel is detected free when its certainty is
 at least the threshold (``certainty >= threshold``), in :func:`frame_metrics`
@@ -122,10 +131,14 @@ class FrameMetrics:
         free; ``fp``: detected free, labelled not free; and so on.
     n_labelled : int
         Pixels labelled 0 or 1, ``tp + tn + fp + fn``.
+    squared_error : float
+        Sum over labelled pixels of ``(certainty - label)**2`` (the MSE's
+        numerator, kept so that frames pool exactly); NaN when no pixel is
+        labelled.
     mse : float
         Mean over labelled pixels of ``(certainty - label)**2``, in [0, 1].
     precision, accuracy, pacc, fpr, fnr, iou, f1 : float
-        Ratios in [0, 1], or NaN when undefined.
+        Ratios in [0, 1], or NaN when undefined (see :func:`frame_metrics`).
     """
 
     tp: int
@@ -133,6 +146,7 @@ class FrameMetrics:
     fp: int
     fn: int
     n_labelled: int
+    squared_error: float
     mse: float
     precision: float
     accuracy: float
@@ -193,7 +207,7 @@ def frame_metrics(
     Notes
     -----
     With labels :math:`g_i \\in \\{0, 1\\}` and certainties :math:`c_i` over
-    the :math:`N` labelled pixels,
+    the :math:`N` labelled pixels, :math:`P = TP + FN` of them labelled free:
 
     .. math::
 
@@ -206,17 +220,33 @@ def frame_metrics(
 
         IoU = \\frac{TP}{TP + FP + FN}, \\quad F_1 = \\frac{2 TP}{2 TP + FP + FN}.
 
-    A ratio with a zero denominator is NaN: precision when nothing labelled
-    is detected free, FPR when no pixel is labelled not free, FNR when none
-    is labelled free, IoU and F1 when no pixel is labelled or detected free.
-    PACC is NaN whenever precision is. The MSE uses the certainty, not the
-    decision, so it does not depend on `free` or `threshold`.
+    Whether a measure is defined depends on the ground truth only, so that
+    the frames in each mean of :func:`summarize` are the same whatever the
+    detector does:
+
+    * with :math:`P > 0` and nothing detected free (:math:`TP + FP = 0`),
+      precision is 0, not NaN: the detector found none of the free path
+      there is (the 0 that F1 and IoU also give). PACC is then half the
+      accuracy, so detecting nothing on a hard frame cannot raise a mean
+      PACC (Ortigosa et al. 2010 optimise the mean PACC over their images);
+    * with :math:`P = 0` (no pixel labelled free) precision, PACC, FNR, IoU
+      and F1 are NaN whatever is detected: recall is 0/0, and a precision
+      of 0 for any detection against an undefined one for none would let
+      the detection decide whether the frame counts. Accuracy, FPR and MSE
+      still count the frame, and so do all pooled measures (:func:`pool`),
+      where false free pixels on it lower precision, IoU and F1;
+    * FPR is NaN when no pixel is labelled not free; every measure is NaN
+      when no pixel is labelled.
+
+    The MSE uses the certainty, not the decision, so it does not depend on
+    `free` or `threshold`; an empty detection (certainty 0) has MSE
+    :math:`P / N`.
 
     References
     ----------
     N. Ortigosa, S. Morillas, G. Peris-Fajarnes, L. Dunai, "Disparity Maps
-    for Free Path Detection", VISAPP 2010, eq. (4)-(6) (precision, accuracy,
-    PACC). N. Ortigosa, S. Morillas, "Fuzzy Free Path Detection from
+    for Free Path Detection", VISAPP 2010, Sect. 4, eq. (4)-(6) (precision,
+    accuracy, PACC), Sect. 4.1 (the mean PACC over images). N. Ortigosa, S. Morillas, "Fuzzy Free Path Detection from
     Disparity Maps by Using Least-Squares Fitting to a Plane", J. Intell.
     Robot. Syst. 75(2), 2014, Sect. 5 and Tables 1-3 (per-pixel MSE,
     false-positive and false-negative rates).
@@ -234,8 +264,8 @@ def frame_metrics(
             FreepathWarning,
             stacklevel=2,
         )
-        return _metrics_from_counts(*counts, mse=math.nan)
-    return _metrics_from_counts(*counts, mse=_mse(values, labels))
+        return _metrics_from_counts(*counts, squared_error=math.nan)
+    return _metrics_from_counts(*counts, squared_error=_squared_error(values, labels))
 
 
 def _confusion_counts(decision: np.ndarray, labels: np.ndarray) -> tuple[int, int, int, int, int]:
@@ -249,19 +279,31 @@ def _confusion_counts(decision: np.ndarray, labels: np.ndarray) -> tuple[int, in
     return tp, n_negative - fp, fp, n_positive - tp, n_positive + n_negative
 
 
-def _mse(values: np.ndarray, labels: np.ndarray) -> float:
+def _squared_error(values: np.ndarray, labels: np.ndarray) -> float:
     labelled = labels != IGNORE
     error = values[labelled] - labels[labelled].astype(np.float64)
-    return float(np.mean(error * error))
+    return float(np.dot(error, error))
 
 
-def _ratio(numerator: int, denominator: int) -> float:
-    """numerator / denominator, NaN for 0 / 0."""
+def _ratio(numerator: float, denominator: int) -> float:
+    """numerator / denominator, NaN for a zero denominator."""
     return numerator / denominator if denominator else math.nan
 
 
-def _metrics_from_counts(tp: int, tn: int, fp: int, fn: int, n_labelled: int, *, mse: float) -> FrameMetrics:
-    precision = _ratio(tp, tp + fp)
+def _precision(tp: int, fp: int, n_positive: int) -> float:
+    """TP / (TP + FP); 0 when nothing is detected free, NaN when no pixel is labelled free."""
+    if n_positive == 0:
+        return math.nan
+    return tp / (tp + fp) if tp + fp else 0.0
+
+
+def _metrics_from_counts(
+    tp: int, tn: int, fp: int, fn: int, n_labelled: int, *, squared_error: float
+) -> FrameMetrics:
+    """Every measure from the counts, by the rules of :func:`frame_metrics` (also for pooled counts)."""
+    n_positive = tp + fn
+    free_class = n_positive > 0  # precision, PACC, FNR, IoU, F1 are defined
+    precision = _precision(tp, fp, n_positive)
     accuracy = _ratio(tp + tn, n_labelled)
     return FrameMetrics(
         tp=tp,
@@ -269,15 +311,54 @@ def _metrics_from_counts(tp: int, tn: int, fp: int, fn: int, n_labelled: int, *,
         fp=fp,
         fn=fn,
         n_labelled=n_labelled,
-        mse=mse,
+        squared_error=squared_error if n_labelled else math.nan,
+        mse=_ratio(squared_error, n_labelled),
         precision=precision,
         accuracy=accuracy,
         pacc=(precision + accuracy) / 2.0,
         fpr=_ratio(fp, fp + tn),
-        fnr=_ratio(fn, fn + tp),
-        iou=_ratio(tp, tp + fp + fn),
-        f1=_ratio(2 * tp, 2 * tp + fp + fn),
+        fnr=_ratio(fn, n_positive),
+        iou=tp / (tp + fp + fn) if free_class else math.nan,
+        f1=2 * tp / (2 * tp + fp + fn) if free_class else math.nan,
     )
+
+
+def pool(frames: Sequence[FrameMetrics]) -> FrameMetrics:
+    """The measures of the frames' counts summed: the pooled (micro-averaged) form.
+
+    Parameters
+    ----------
+    frames : sequence of FrameMetrics
+        At least one.
+
+    Returns
+    -------
+    FrameMetrics
+        ``tp, tn, fp, fn, n_labelled`` and ``squared_error`` summed over the
+        frames, and every measure of those sums by the rules of
+        :func:`frame_metrics`: e.g. precision
+        :math:`\\sum_f TP_f / \\sum_f (TP_f + FP_f)`, MSE the mean over every
+        labelled pixel of every frame. A frame without labelled pixels adds
+        nothing.
+
+    Raises
+    ------
+    InvalidInputError
+        Naming `frames` when it is empty or holds something other than
+        FrameMetrics.
+
+    Notes
+    -----
+    Each labelled pixel weighs the same, whatever its frame, as in the KITTI
+    road devkit, which sums its per-image counts before taking any ratio
+    (``evaluateRoad.py``); the per-frame means of :func:`summarize` weigh
+    each frame the same. A measure is NaN pooled only when it is NaN in
+    every frame (e.g. no pixel labelled free anywhere).
+    """
+    frames = _checked_frames(frames)
+    counts = np.array([[f.tp, f.tn, f.fp, f.fn, f.n_labelled] for f in frames], dtype=np.int64).sum(axis=0)
+    squared = sum(f.squared_error for f in frames if f.n_labelled)
+    return _metrics_from_counts(*(int(c) for c in counts), squared_error=float(squared))
 
 
 # ---------------------------------------------------------------------------
@@ -287,13 +368,17 @@ def _metrics_from_counts(tp: int, tn: int, fp: int, fn: int, n_labelled: int, *,
 
 @dataclass(frozen=True, kw_only=True)
 class MetricSummary:
-    """Mean, minimum and maximum of each per-frame measure over frames.
+    """Mean, minimum and maximum of each per-frame measure over frames, and its pooled value.
 
     Attributes
     ----------
     mean, min, max : dict of str to float
-        Keyed by :data:`METRIC_KEYS`. NaN frames are left out; a measure NaN
-        in every frame gives NaN.
+        Keyed by :data:`METRIC_KEYS`. Frames where the measure is NaN are
+        left out (which frames those are depends on the ground truth alone:
+        see :func:`frame_metrics`); a measure NaN in every frame gives NaN.
+    pooled : dict of str to float
+        Keyed by :data:`METRIC_KEYS`: each measure of the counts summed over
+        all frames (:func:`pool`).
     n_frames : int
         Number of frames summarised.
     n_contributing : dict of str to int
@@ -303,17 +388,20 @@ class MetricSummary:
     mean: dict[str, float]
     min: dict[str, float]
     max: dict[str, float]
+    pooled: dict[str, float]
     n_frames: int
     n_contributing: dict[str, int]
 
 
 def summarize(frames: Sequence[FrameMetrics]) -> MetricSummary:
-    """Mean, minimum and maximum of each measure over frames, NaN ignored.
+    """Mean, minimum and maximum of each measure over frames, NaN ignored, and the pooled measures.
 
-    This is the per-image aggregation of the papers' tables (Average,
-    Minimum, Maximum in Ortigosa & Morillas 2014, Tables 1-2): every frame
-    weighs the same, whatever its number of labelled pixels. For pixel-pooled
-    figures use :class:`CurveAccumulator`.
+    The mean, minimum and maximum are the per-image aggregation of the
+    papers' tables (Average, Minimum, Maximum in Ortigosa & Morillas 2014,
+    Tables 1-2; the mean PACC over the images in Ortigosa et al. 2010,
+    Sect. 4.1): every frame weighs the same, whatever its number of labelled
+    pixels. The pooled measures (:func:`pool`) weigh every labelled pixel the
+    same; for the pooled curve use :class:`CurveAccumulator`.
 
     Parameters
     ----------
@@ -330,6 +418,14 @@ def summarize(frames: Sequence[FrameMetrics]) -> MetricSummary:
         Naming `frames` when it is empty or holds something other than
         FrameMetrics.
     """
+    frames = _checked_frames(frames)
+    table = np.array([[getattr(frame, key) for key in METRIC_KEYS] for frame in frames], dtype=np.float64)
+    pooled = pool(frames)
+    return _summarize_table(table, pooled={key: float(getattr(pooled, key)) for key in METRIC_KEYS})
+
+
+def _checked_frames(frames: object) -> list[FrameMetrics]:
+    """`frames` as a non-empty list of FrameMetrics."""
     if isinstance(frames, FrameMetrics):
         raise InvalidInputError("frames", "a sequence of FrameMetrics", "a single FrameMetrics")
     frames = list(frames)
@@ -338,11 +434,10 @@ def summarize(frames: Sequence[FrameMetrics]) -> MetricSummary:
     wrong = [type(frame).__name__ for frame in frames if not isinstance(frame, FrameMetrics)]
     if wrong:
         raise InvalidInputError("frames", "FrameMetrics items only", f"items of type {sorted(set(wrong))}")
-    table = np.array([[getattr(frame, key) for key in METRIC_KEYS] for frame in frames], dtype=np.float64)
-    return _summarize_table(table)
+    return frames
 
 
-def _summarize_table(table: np.ndarray) -> MetricSummary:
+def _summarize_table(table: np.ndarray, *, pooled: dict[str, float]) -> MetricSummary:
     """Column-wise NaN-ignoring mean/min/max of a (frames, keys) table."""
     defined = ~np.isnan(table)
     n_contributing = defined.sum(axis=0)
@@ -358,6 +453,7 @@ def _summarize_table(table: np.ndarray) -> MetricSummary:
         mean={key: float(v) for key, v in zip(METRIC_KEYS, mean)},
         min={key: float(v) for key, v in zip(METRIC_KEYS, low)},
         max={key: float(v) for key, v in zip(METRIC_KEYS, high)},
+        pooled=pooled,
         n_frames=int(table.shape[0]),
         n_contributing={key: int(n) for key, n in zip(METRIC_KEYS, n_contributing)},
     )
@@ -380,7 +476,8 @@ class CurveResult:
     thresholds : (K,) float64 ndarray
         ``k / (K - 1)`` for ``k = 0 .. K-1`` (KITTI: K = 256).
     precision : (K,) float64 ndarray
-        TP / (TP + FP); NaN where nothing is detected free.
+        TP / (TP + FP); 0 where nothing is detected free; NaN everywhere when
+        no pixel is labelled free (as :func:`frame_metrics` at each threshold).
     recall : (K,) float64 ndarray
         TP / (TP + FN); NaN everywhere when no pixel is labelled free.
     fpr : (K,) float64 ndarray
@@ -527,7 +624,14 @@ class CurveAccumulator:
 
         As the devkit, thresholds with :math:`TP_k = 0` are left out of MaxF
         and AP. The devkit adds 1e-10 to the denominators of precision and
-        F; here the ratios are exact (a perfect detection gives exactly 1).
+        F; here the ratios are exact (a perfect detection gives exactly 1),
+        and a threshold where nothing is detected has precision 0, as the
+        devkit's padded ratio gives.
+
+        An empty detection (certainty 0 everywhere) is detected free only at
+        :math:`t_0 = 0`, where every pixel is: MaxF
+        :math:`= 2P / (2P + N)` and AP :math:`= P / (P + N)`. Every
+        detection's curve holds that point, so no detection scores lower.
         """
         return _curve_result(self._thresholds, self._positive, self._negative)
 
@@ -625,8 +729,11 @@ def _curve_result(thresholds: np.ndarray, positive: np.ndarray, negative: np.nda
     tp = np.cumsum(positive[::-1])[::-1]
     fp = np.cumsum(negative[::-1])[::-1]
     n_positive, n_negative = int(positive.sum()), int(negative.sum())
-    with np.errstate(divide="ignore", invalid="ignore"):
-        precision = np.where(tp + fp > 0, tp / (tp + fp), np.nan)
+    # the rules of frame_metrics: 0 where nothing is detected free, NaN everywhere when nothing is labelled free
+    if n_positive:
+        precision = tp / np.maximum(tp + fp, 1)
+    else:
+        precision = np.full(thresholds.shape, np.nan)
     recall = tp / n_positive if n_positive else np.full(thresholds.shape, np.nan)
     fpr = fp / n_negative if n_negative else np.full(thresholds.shape, np.nan)
     common = dict(thresholds=thresholds, precision=precision, recall=recall, fpr=fpr,

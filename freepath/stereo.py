@@ -7,8 +7,11 @@ detectors read:
   (:func:`rectification_maps`) and applied to every frame (:func:`rectify`);
 * disparity, :func:`compute_disparity`: OpenCV semi-global matching followed by
   a left-right consistency check, occlusion filling along the rows and a 5 x 5
-  median. :func:`plain_sgbm_disparity` is one plain SGBM computation, the
-  reference the benchmarks time against and the quality tests compare with.
+  median (:attr:`DisparitySetting.FILTERED`, the default), or the matcher
+  alone with every filter off (:attr:`DisparitySetting.RAW`,
+  :meth:`StereoParams.raw`): the noisy maps the papers detect on.
+  :func:`plain_sgbm_disparity` is one plain SGBM computation, the reference
+  the benchmarks time against and the quality tests compare with.
 
 Disparity maps are (H, W) float32 arrays in pixels with NaN = invalid; the
 left image is the reference, so left pixel ``(row, col)`` matches right pixel
@@ -36,6 +39,7 @@ from freepath._checks import as_disparity, as_image, as_real_array, check_bool, 
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
 
 __all__ = [
+    "DisparitySetting",
     "Matcher",
     "RectificationMaps",
     "SgbmMode",
@@ -340,6 +344,23 @@ class SgbmMode(enum.Enum):
     SGBM_3WAY = cv2.STEREO_SGBM_MODE_SGBM_3WAY  #: 3 paths, fastest
 
 
+class DisparitySetting(enum.Enum):
+    """The named disparity settings of :meth:`StereoParams.of` (``--disparity`` of the workbench)."""
+
+    #: The defaults of :class:`StereoParams`: padded matching, left-right check, hole filling, 5 x 5 median.
+    FILTERED = "filtered"
+    #: The matcher alone (:meth:`StereoParams.raw`): the noisy maps of the papers, before their denoising.
+    RAW = "raw"
+
+
+# What RAW turns off: every stage of ours after the matcher, and the matcher's own
+# post-filters (uniqueness test, speckle removal; its left-right check is already off).
+_RAW_FIELDS = dict(
+    pad_border=False, left_right_check=False, fill_holes=False, median_size=1, guided_radius_px=0,
+    uniqueness_ratio=0, speckle_window_size=0,
+)
+
+
 @dataclass(frozen=True)
 class StereoParams:
     """Settings of :func:`compute_disparity`.
@@ -456,6 +477,64 @@ class StereoParams:
             raise InvalidParameterError("median_size", "1 (off), 3 or 5", self.median_size)
         check_int("guided_radius_px", self.guided_radius_px, 0)
         check_range("guided_eps", self.guided_eps, 0.0, low_open=True)
+
+    @classmethod
+    def raw(cls, **fields: object) -> StereoParams:
+        """The papers' setting: one run of the matcher, with no filter of its output.
+
+        Parameters
+        ----------
+        **fields
+            Any other fields (``matcher``, ``num_disparities``, ``block_size``...);
+            the filters cannot be switched back on here.
+
+        Returns
+        -------
+        StereoParams
+            `fields` over the defaults, with ``pad_border``, ``left_right_check``
+            and ``fill_holes`` False, ``median_size`` 1, ``guided_radius_px``,
+            ``uniqueness_ratio`` and ``speckle_window_size`` 0.
+
+        Raises
+        ------
+        InvalidParameterError
+            Naming a filter field given in `fields`, or a value the settings refuse.
+
+        Notes
+        -----
+        Ortigosa et al. detect on dense dynamic-programming disparity maps
+        (Birchfield & Tomasi 1999) as the matcher gives them: matching errors,
+        untextured and occluded "flat black zones" included (Ortigosa et al.
+        2010, Sect. 2; Ortigosa & Morillas 2014, Sect. 3). Their denoising
+        (section 5.2, :mod:`freepath.denoise`) removes those pixels, and
+        Table 1 compares detection on the maps with noise against the denoised
+        ones. Here the matcher's unmatched pixels are NaN (invalid), not 0;
+        the left border it cannot see (``min_disparity + num_disparities``
+        columns) stays NaN; the pre-filter of the images (`pre_filter_cap`)
+        is part of the matcher and kept.
+        """
+        given = sorted(set(fields) & set(_RAW_FIELDS))
+        if given:
+            expected = "no filter setting in StereoParams.raw (it turns them all off)"
+            raise InvalidParameterError(given[0], expected, fields[given[0]])
+        return cls(**{**fields, **_RAW_FIELDS})
+
+    @classmethod
+    def of(cls, setting: DisparitySetting, **fields: object) -> StereoParams:
+        """The settings of a named :class:`DisparitySetting` with `fields` (``matcher``, ``num_disparities``...).
+
+        ``FILTERED`` is ``StereoParams(**fields)``, ``RAW`` is :meth:`raw`.
+
+        Raises
+        ------
+        InvalidParameterError
+            `setting` is not a DisparitySetting, or a value the settings refuse.
+        """
+        if not isinstance(setting, DisparitySetting):
+            raise InvalidParameterError(
+                "setting", f"a DisparitySetting ({', '.join(m.value for m in DisparitySetting)})", setting
+            )
+        return cls.raw(**fields) if setting is DisparitySetting.RAW else cls(**fields)
 
     def _check_penalties(self) -> None:
         for name in ("p1", "p2"):
@@ -681,7 +760,9 @@ def compute_disparity(left: np.ndarray, right: np.ndarray, *, params: StereoPara
 
     Notes
     -----
-    The default pipeline:
+    The default pipeline (:attr:`DisparitySetting.FILTERED`; with
+    :meth:`StereoParams.raw` only step 1, unpadded, without the matcher's
+    uniqueness test and speckle filter):
 
     1. SGBM [1]_ on the pair, left-padded (`pad_border`) so the left border
        is matched too;

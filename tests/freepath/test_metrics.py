@@ -13,7 +13,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
-from freepath.metrics import KITTI_N_THRESHOLDS, METRIC_KEYS, CurveAccumulator, FrameMetrics, curve, frame_metrics, summarize
+from freepath.metrics import (
+    KITTI_N_THRESHOLDS, METRIC_KEYS, CurveAccumulator, FrameMetrics, curve, frame_metrics, pool, summarize,
+)
 from tests.conftest import data_path
 
 RATIO_KEYS = ("precision", "accuracy", "pacc", "fpr", "fnr", "iou", "f1")
@@ -62,9 +64,9 @@ def test_hand_computed_3x4_frame():
 
 def test_as_dict_gives_floats_for_every_field():
     d = frame_metrics(CERTAINTY_3X4, GT_3X4).as_dict()
-    assert list(d) == ["tp", "tn", "fp", "fn", "n_labelled", *METRIC_KEYS]
+    assert list(d) == ["tp", "tn", "fp", "fn", "n_labelled", "squared_error", *METRIC_KEYS]
     assert all(type(v) is float for v in d.values())
-    assert d["tp"] == 3.0 and d["n_labelled"] == 10.0
+    assert d["tp"] == 3.0 and d["n_labelled"] == 10.0 and d["squared_error"] == 2.125
 
 
 def test_float32_certainty_gives_the_same_measures():
@@ -100,18 +102,21 @@ def test_threshold_zero_and_one():
     assert (only_ones.tp, only_ones.fp) == (1, 1)
 
 
-def test_nothing_detected_gives_nan_precision_and_pacc():
+def test_nothing_detected_where_there_is_free_path_gives_precision_zero():
     gt = np.array([[1, 0, 0], [1, 1, 0]], dtype=np.uint8)
     m = frame_metrics(np.zeros((2, 3)), gt)
     assert (m.tp, m.fp, m.tn, m.fn) == (0, 0, 3, 3)
-    assert math.isnan(m.precision) and math.isnan(m.pacc)
+    assert m.precision == 0.0 and m.pacc == 0.25  # half the accuracy, not NaN
     assert m.accuracy == 0.5 and m.fpr == 0.0 and m.fnr == 1.0 and m.iou == 0.0 and m.f1 == 0.0
+    assert m.mse == 0.5  # P / N of certainty 0
 
 
-def test_all_not_free_labels_nothing_detected():
+@pytest.mark.parametrize("certainty", [0.25, 0.75])
+def test_no_free_label_leaves_the_free_class_measures_undefined_whatever_is_detected(certainty):
     gt = np.zeros((2, 5), dtype=np.uint8)
-    m = frame_metrics(np.full((2, 5), 0.25), gt)
-    assert m.accuracy == 1.0 and m.fpr == 0.0 and m.mse == 0.0625
+    m = frame_metrics(np.full((2, 5), certainty), gt)
+    assert m.fpr == (0.0 if certainty < 0.5 else 1.0) and m.accuracy == 1.0 - m.fpr
+    assert m.mse == (certainty * certainty)
     for key in ("precision", "pacc", "fnr", "iou", "f1"):
         assert math.isnan(getattr(m, key)), key
 
@@ -168,7 +173,7 @@ def _three_frames() -> list[FrameMetrics]:
     hand = frame_metrics(CERTAINTY_3X4, GT_3X4)  # mse .2125, precision .75, accuracy .7, fpr .2
     perfect_gt = np.array([[1, 0, 0], [1, 0, 1]], dtype=np.uint8)
     perfect = frame_metrics(perfect_gt.astype(np.float64), perfect_gt)  # mse 0, all 1, fpr 0
-    missed = frame_metrics(np.full((2, 3), 0.25), np.ones((2, 3), dtype=np.uint8))  # precision NaN, fpr NaN
+    missed = frame_metrics(np.full((2, 3), 0.25), np.ones((2, 3), dtype=np.uint8))  # precision 0, fpr NaN
     return [hand, perfect, missed]
 
 
@@ -177,13 +182,66 @@ def test_summarize_by_hand():
     assert s.n_frames == 3
     assert s.mean["mse"] == pytest.approx((0.2125 + 0.0 + 0.5625) / 3, rel=1e-15)
     assert (s.min["mse"], s.max["mse"]) == (0.0, 0.5625)
-    assert s.mean["precision"] == 0.875 and s.n_contributing["precision"] == 2
-    assert (s.min["precision"], s.max["precision"]) == (0.75, 1.0)
+    assert s.mean["precision"] == pytest.approx(1.75 / 3, rel=1e-15) and s.n_contributing["precision"] == 3
+    assert (s.min["precision"], s.max["precision"]) == (0.0, 1.0)
+    assert s.mean["pacc"] == pytest.approx((0.725 + 1.0 + 0.0) / 3, rel=1e-15)
     assert s.mean["accuracy"] == pytest.approx(1.7 / 3, rel=1e-15)
     assert (s.min["accuracy"], s.max["accuracy"]) == (0.0, 1.0)
     assert s.mean["fpr"] == pytest.approx(0.1, rel=1e-15) and s.n_contributing["fpr"] == 2
     assert s.mean["fnr"] == pytest.approx(1.4 / 3, rel=1e-15) and s.n_contributing["fnr"] == 3
-    assert set(s.mean) == set(s.min) == set(s.max) == set(s.n_contributing) == set(METRIC_KEYS)
+    assert set(s.mean) == set(s.min) == set(s.max) == set(s.pooled) == set(s.n_contributing) == set(METRIC_KEYS)
+    # pooled: TP 3+3+0, FP 1+0+0, FN 2+0+6, TN 4+3+0 over 10 + 6 + 6 pixels
+    assert s.pooled["precision"] == 6 / 7 and s.pooled["accuracy"] == 13 / 22
+    assert s.pooled["fpr"] == 1 / 8 and s.pooled["fnr"] == 8 / 14 and s.pooled["iou"] == 6 / 15
+    assert s.pooled["mse"] == pytest.approx((2.125 + 0.0 + 6 * 0.5625) / 22, rel=1e-15)
+    assert s.pooled["pacc"] == pytest.approx((6 / 7 + 13 / 22) / 2, rel=1e-15)
+
+
+def test_detecting_nothing_on_a_hard_frame_does_not_raise_the_mean_pacc():
+    """One perfect frame and one frame, all free path, where nothing is detected: mean PACC 0.5, not 1.0."""
+    labels = np.array([[1, 1, 0, 0, 0], [1, 1, 1, 0, 0], [1, 1, 1, 1, 0]], dtype=np.uint8)  # 3 x 5
+    perfect = frame_metrics(labels.astype(np.float64), labels)
+    hard = np.ones((3, 5), dtype=np.uint8)
+    nothing = frame_metrics(np.zeros((3, 5)), hard)
+    assert (perfect.pacc, nothing.precision, nothing.accuracy, nothing.pacc) == (1.0, 0.0, 0.0, 0.0)
+    summary = summarize([perfect, nothing])
+    assert summary.mean["pacc"] == 0.5 and summary.n_contributing["pacc"] == 2
+    assert summary.mean["precision"] == 0.5 and summary.mean["iou"] == 0.5
+    # a detector that finds half of the hard frame's free path beats detecting nothing there
+    half = np.zeros((3, 5))
+    half[:, :2] = 1.0
+    some = frame_metrics(half, hard)
+    assert summarize([perfect, some]).mean["pacc"] > summary.mean["pacc"]
+    # pooled: TP 9 + 0, FP 0, FN 0 + 15, TN 6 over 30 pixels
+    assert summary.pooled["precision"] == 1.0 and summary.pooled["accuracy"] == 15 / 30
+    assert summary.pooled["pacc"] == 0.75 and summary.pooled["fnr"] == 15 / 24
+
+
+def test_an_empty_detection_scores_the_floor_of_maxf_and_ap():
+    """Certainty 0 everywhere is detected free only at threshold 0, where every pixel is."""
+    labels = np.array([[1, 1, 0], [1, 0, 0], [1, 0, 0], [1, 1, 0]], dtype=np.uint8)  # P = 6, N = 6
+    empty = curve([np.zeros(labels.shape)], [labels])
+    assert empty.max_f == 2 * 6 / (2 * 6 + 6) and empty.average_precision == 6 / 12
+    np.testing.assert_array_equal(empty.precision[1:], 0.0)
+    poor = np.where(labels == 1, 0.3, 0.6)  # worse than chance at every threshold above 0
+    worse = curve([poor], [labels])
+    assert worse.max_f >= empty.max_f and worse.average_precision >= empty.average_precision
+
+
+def test_pool_sums_the_counts_before_any_ratio():
+    frames = _three_frames()
+    pooled = pool(frames)
+    assert (pooled.tp, pooled.tn, pooled.fp, pooled.fn, pooled.n_labelled) == (6, 7, 1, 8, 22)
+    assert pooled.squared_error == pytest.approx(2.125 + 6 * 0.0625 * 9, rel=1e-15)
+    assert pooled.mse == pytest.approx(pooled.squared_error / 22, rel=1e-15)
+    assert summarize(frames).pooled == {key: getattr(pooled, key) for key in METRIC_KEYS}
+    with pytest.warns(FreepathWarning):
+        unlabelled = frame_metrics(np.zeros((2, 2)), np.full((2, 2), 255, dtype=np.uint8))
+    np.testing.assert_equal(pool([*frames, unlabelled]).as_dict(), pooled.as_dict())  # adds nothing
+    assert all(math.isnan(v) for v in summarize([unlabelled]).pooled.values())
+    with pytest.raises(InvalidInputError) as info:
+        pool([])
+    assert info.value.argument == "frames"
 
 
 def test_summarize_all_nan_metric_gives_nan_without_numpy_warning():
@@ -247,7 +305,7 @@ def test_curve_by_hand_five_thresholds():
     certainties, labels = _curve_frames()
     r = curve(certainties, labels, n_thresholds=5)
     np.testing.assert_array_equal(r.thresholds, [0.0, 0.25, 0.5, 0.75, 1.0])
-    np.testing.assert_array_equal(r.precision, [0.5, 0.75, 1.0, 1.0, np.nan])
+    np.testing.assert_array_equal(r.precision, [0.5, 0.75, 1.0, 1.0, 0.0])  # nothing detected at 1.0: 0, as frame_metrics
     np.testing.assert_array_equal(r.recall, [1.0, 1.0, 2 / 3, 1 / 3, 0.0])
     np.testing.assert_array_equal(r.fpr, [1.0, 1 / 3, 0.0, 0.0, 0.0])
     assert (r.n_positive, r.n_negative) == (3, 3)
@@ -324,7 +382,7 @@ def test_curve_without_free_labels_warns_and_gives_nan():
         r = curve([np.full((2, 3), 0.5)], [labels])
     assert math.isnan(r.max_f) and math.isnan(r.max_f_threshold) and math.isnan(r.average_precision)
     assert r.max_f_index == -1
-    assert np.isnan(r.recall).all()
+    assert np.isnan(r.recall).all() and np.isnan(r.precision).all()  # as frame_metrics: undefined whatever is detected
     assert r.fpr[0] == 1.0 and r.fpr[-1] == 0.0
 
 
@@ -518,7 +576,7 @@ def test_property_geometric_invariance(frame, threshold):
         moved = _metrics_dict(np.ascontiguousarray(transform(certainty)), transform(labels), threshold=threshold)
         for key, value in base.items():
             # the MSE sum may be added up in another order
-            if key == "mse":
+            if key in ("mse", "squared_error"):
                 assert moved[key] == pytest.approx(value, rel=1e-12, abs=1e-15)
             else:
                 np.testing.assert_equal(moved[key], value)
@@ -567,6 +625,36 @@ def test_property_streaming_equals_pooled(frames):
             (streamed.max_f, streamed.max_f_threshold, streamed.average_precision),
             (other.max_f, other.max_f_threshold, other.average_precision),
         )
+
+
+@settings(max_examples=100, deadline=None)
+@given(frame=labelled_frames(), threshold=st.floats(0.0, 1.0))
+def test_property_which_measures_are_defined_depends_on_the_labels_alone(frame, threshold):
+    """The same NaN pattern for the detection, for nothing detected and for everything detected."""
+    certainty, labels = frame
+    patterns = set()
+    for free in (certainty >= threshold, np.zeros(labels.shape, bool), np.ones(labels.shape, bool)):
+        m = frame_metrics(certainty, labels, free=free)
+        patterns.add(tuple(math.isnan(getattr(m, key)) for key in METRIC_KEYS))
+    assert len(patterns) == 1
+    has_free, has_not_free = bool(np.any(labels == 1)), bool(np.any(labels == 0))
+    expected = {"mse": False, "accuracy": False, "fpr": not has_not_free}
+    expected.update({key: not has_free for key in ("precision", "pacc", "fnr", "iou", "f1")})
+    assert patterns.pop() == tuple(expected[key] for key in METRIC_KEYS)
+
+
+@settings(max_examples=60, deadline=None)
+@given(frames=st.lists(labelled_frames(max_side=6), min_size=1, max_size=4), threshold=st.floats(0.0, 1.0))
+def test_property_pooled_equals_one_frame_of_all_pixels(frames, threshold):
+    together_c = np.concatenate([c.astype(np.float64).ravel() for c, _ in frames])[np.newaxis, :]
+    together_g = np.concatenate([g.ravel() for _, g in frames])[np.newaxis, :]
+    pooled = pool([frame_metrics(c, g, threshold=threshold) for c, g in frames]).as_dict()
+    one = frame_metrics(together_c, together_g, threshold=threshold).as_dict()
+    for key, value in one.items():
+        if key in ("mse", "squared_error", "pacc") and not math.isnan(value):  # sums in another order
+            assert pooled[key] == pytest.approx(value, rel=1e-12, abs=1e-15), key
+        else:
+            np.testing.assert_equal(pooled[key], value)
 
 
 @settings(max_examples=60, deadline=None)

@@ -12,13 +12,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
-from freepath.stereo import Matcher, RectificationMaps, SgbmMode, StereoCalibration, StereoParams, bad_pixel_fraction, compute_disparity, plain_sgbm_disparity, rectification_maps, rectify
+from freepath.stereo import (
+    DisparitySetting, Matcher, RectificationMaps, SgbmMode, StereoCalibration, StereoParams, bad_pixel_fraction,
+    compute_disparity, plain_sgbm_disparity, rectification_maps, rectify,
+)
 from tests.conftest import data_path
 
 # Bad-pixel fractions (> 2 px, invalid counted wrong) measured when the
 # defaults were tuned; the bounds leave a small margin so that a regression shows.
-ALOE_DEFAULT_MEASURED, ALOE_PLAIN_MEASURED = 0.0620, 0.3175
-MOTORCYCLE_DEFAULT_MEASURED, MOTORCYCLE_PLAIN_MEASURED = 0.0742, 0.1784
+ALOE_DEFAULT_MEASURED, ALOE_PLAIN_MEASURED, ALOE_RAW_MEASURED = 0.0620, 0.3175, 0.3201
+MOTORCYCLE_DEFAULT_MEASURED, MOTORCYCLE_PLAIN_MEASURED, MOTORCYCLE_RAW_MEASURED = 0.0742, 0.1784, 0.1854
 MARGIN = 0.01
 
 
@@ -69,6 +72,11 @@ def _both_fractions(left, right, truth, num_disparities):
     return default, plain
 
 
+def _raw_fraction(left, right, truth, num_disparities):
+    raw = compute_disparity(left, right, params=StereoParams.raw(num_disparities=num_disparities))
+    return bad_pixel_fraction(raw, truth)
+
+
 def test_aloe_default_beats_plain_sgbm():
     folder = data_path("middlebury_aloe")
     left = cv2.imread(str(folder / "aloeL.jpg"))
@@ -77,10 +85,12 @@ def test_aloe_default_beats_plain_sgbm():
     assert left.shape == (1110, 1282, 3) and truth.shape == (1110, 1282)
     # Ground truth reaches 211 px: 256 disparities cover it.
     default, plain = _both_fractions(left, right, truth, 256)
-    print(f"\nAloe bad>2px: default {default:.4f}, plain SGBM {plain:.4f}")
+    raw = _raw_fraction(left, right, truth, 256)
+    print(f"\nAloe bad>2px: default {default:.4f}, plain SGBM {plain:.4f}, raw {raw:.4f}")
     assert default < plain
     assert default <= ALOE_DEFAULT_MEASURED + MARGIN
     assert plain == pytest.approx(ALOE_PLAIN_MEASURED, abs=MARGIN)
+    assert raw == pytest.approx(ALOE_RAW_MEASURED, abs=MARGIN)  # the papers' noisy setting: as bad as plain SGBM
 
 
 def test_motorcycle_default_beats_plain_sgbm():
@@ -90,10 +100,12 @@ def test_motorcycle_default_beats_plain_sgbm():
     assert np.nanmax(truth[np.isfinite(truth)]) < 64  # 64 disparities cover it
     left, right = left_rgb[..., ::-1], right_rgb[..., ::-1]  # RGB -> BGR
     default, plain = _both_fractions(left, right, truth, 64)
-    print(f"\nMotorcycle bad>2px: default {default:.4f}, plain SGBM {plain:.4f}")
+    raw = _raw_fraction(left, right, truth, 64)
+    print(f"\nMotorcycle bad>2px: default {default:.4f}, plain SGBM {plain:.4f}, raw {raw:.4f}")
     assert default < plain
     assert default <= MOTORCYCLE_DEFAULT_MEASURED + MARGIN
     assert plain == pytest.approx(MOTORCYCLE_PLAIN_MEASURED, abs=MARGIN)
+    assert raw == pytest.approx(MOTORCYCLE_RAW_MEASURED, abs=MARGIN)
 
 
 # --------------------------------------------------------------------------
@@ -147,6 +159,51 @@ def test_occlusion_is_rejected_then_filled_with_background():
         left, right, params=dataclasses.replace(params, left_right_check=False, fill_holes=False, median_size=1)
     )
     assert np.isnan(unchecked[occluded]).mean() < np.isnan(checked[occluded]).mean()
+
+
+@pytest.mark.parametrize("matcher", [Matcher.SGBM, Matcher.BM])
+def test_raw_is_one_run_of_the_matcher_without_any_filter(matcher):
+    left, right, _, _ = _occlusion_scene()
+    params = StereoParams.raw(matcher=matcher, num_disparities=32, block_size=7)
+    assert (params.matcher, params.num_disparities, params.block_size) == (matcher, 32, 7)
+    if matcher is Matcher.BM:
+        opencv = cv2.StereoBM_create(32, 7)
+        opencv.setPreFilterCap(params.pre_filter_cap)
+        opencv.setDisp12MaxDiff(-1)
+    else:
+        p1, p2 = params.penalties
+        opencv = cv2.StereoSGBM_create(minDisparity=0, numDisparities=32, blockSize=7, P1=p1, P2=p2,
+                                       preFilterCap=params.pre_filter_cap, mode=params.mode.value)
+    opencv.setUniquenessRatio(0)
+    opencv.setSpeckleWindowSize(0)
+    fixed = opencv.compute(left, right)
+    expected = np.where(fixed < 0, np.float32(np.nan), fixed.astype(np.float32) / 16)
+    np.testing.assert_array_equal(compute_disparity(left, right, params=params), expected)
+
+
+def test_raw_keeps_the_noise_the_filters_remove():
+    left, right, truth, occluded = _occlusion_scene()
+    raw = compute_disparity(left, right, params=StereoParams.raw(num_disparities=32))
+    filtered = compute_disparity(left, right, params=StereoParams(num_disparities=32))
+    assert np.isnan(raw[:, :32]).all()  # the border the matcher cannot see: not padded, not filled
+    assert not np.isnan(filtered).any()
+    assert np.mean(np.abs(raw - truth)[occluded] <= 1) < np.mean(np.abs(filtered - truth)[occluded] <= 1)
+
+
+def test_the_named_settings():
+    assert StereoParams.of(DisparitySetting.FILTERED, num_disparities=64) == StereoParams(num_disparities=64)
+    raw = StereoParams.of(DisparitySetting.RAW, matcher=Matcher.BM)
+    assert raw == StereoParams.raw(matcher=Matcher.BM)
+    assert not (raw.pad_border or raw.left_right_check or raw.fill_holes)
+    assert (raw.median_size, raw.guided_radius_px, raw.uniqueness_ratio, raw.speckle_window_size) == (1, 0, 0, 0)
+    assert {s.value for s in DisparitySetting} == {"filtered", "raw"}
+    with pytest.raises(InvalidParameterError, match="median_size") as info:
+        StereoParams.raw(median_size=5)  # a filter cannot be switched back on
+    assert info.value.name == "median_size"
+    with pytest.raises(InvalidParameterError, match="setting"):
+        StereoParams.of("raw")
+    with pytest.raises(InvalidParameterError, match="num_disparities"):
+        StereoParams.raw(num_disparities=20)
 
 
 def test_guided_filter_keeps_a_plane_and_the_range():

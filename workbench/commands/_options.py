@@ -5,8 +5,9 @@
 * ``--frames``: ``A:B``, ``A:B:STEP`` or ``0,30,60``, negative indices from the end
   (:func:`parse_frames`), for every command that selects frames of a session (detect, compare,
   annotate, tune), resolved against the session's frame indices once (:meth:`FrameSelection.resolve`);
-* the per-frame pipeline's options (``--matcher``, ``--calibration``, ``--num-disparities``,
-  ``--camera-height-m``, ``--params``, and ``--tracking``, ``--temporal`` where frames carry state),
+* the per-frame pipeline's options (``--matcher``, ``--disparity``, ``--calibration``,
+  ``--num-disparities``, ``--camera-height-m``, ``--params``, and ``--tracking``, ``--temporal`` where
+  frames carry state),
   declared on a command by :func:`pipeline_options` and handed to it as one :class:`PipelineOptions`;
 * ``--size``.
 """
@@ -27,7 +28,7 @@ import typer
 from freepath import get_method, method_names
 from freepath.errors import InvalidParameterError
 from freepath.rig import RigParams, calibration_rig_params
-from freepath.stereo import Matcher, StereoCalibration, StereoParams
+from freepath.stereo import DisparitySetting, Matcher, StereoCalibration, StereoParams
 from freepath.temporal import TemporalParams
 
 from workbench.errors import UsageError
@@ -196,6 +197,11 @@ def session_frame_indices(reader) -> tuple[int, ...]:
 # --------------------------------------------------------------------------
 
 MATCHER_OPTION = typer.Option(Matcher.SGBM, "--matcher", case_sensitive=False, help="Disparity matcher.")
+DISPARITY_OPTION = typer.Option(
+    DisparitySetting.FILTERED, "--disparity", case_sensitive=False,
+    help="filtered: the matcher, a left-right check, hole filling and a 5x5 median; raw: the matcher alone, "
+    "no filter (the papers' noisy maps, e.g. for fuzzy against fuzzy:denoise). See docs/methods/stereo.md.",
+)
 NUM_DISPARITIES_OPTION = typer.Option(
     128, "--num-disparities", min=16, help="Disparity range of the matcher, px, a multiple of 16."
 )
@@ -249,6 +255,8 @@ class PipelineOptions:
     Attributes
     ----------
     matcher : Matcher
+    disparity : DisparitySetting
+        ``--disparity``: the matcher's output filtered (default) or raw (:meth:`StereoParams.raw`).
     calibration : Path or None
         ``--calibration``: a calibration file for every session; None = each session's own.
     num_disparities : int
@@ -262,6 +270,7 @@ class PipelineOptions:
     """
 
     matcher: Matcher = Matcher.SGBM
+    disparity: DisparitySetting = DisparitySetting.FILTERED
     calibration: Path | None = None
     num_disparities: int = NUM_DISPARITIES_OPTION.default
     camera_height_m: float = CAMERA_HEIGHT_OPTION.default
@@ -276,7 +285,8 @@ class PipelineOptions:
 
     @property
     def stereo(self) -> StereoParams:
-        return StereoParams(matcher=self.matcher, num_disparities=self.num_disparities)
+        """The disparity stage's settings: ``--disparity``'s named setting of ``--matcher`` and ``--num-disparities``."""
+        return StereoParams.of(self.disparity, matcher=self.matcher, num_disparities=self.num_disparities)
 
     @property
     def smoothing(self) -> TemporalParams | None:
@@ -297,6 +307,7 @@ class PipelineOptions:
 #: The parameters :func:`pipeline_options` declares: (name, type, option); the last two only with `carried`.
 _PIPELINE_PARAMETERS = (
     ("matcher", Matcher, MATCHER_OPTION),
+    ("disparity", DisparitySetting, DISPARITY_OPTION),
     ("calibration", Path | None, CALIBRATION_OPTION),
     ("num_disparities", int, NUM_DISPARITIES_OPTION),
     ("camera_height_m", float, CAMERA_HEIGHT_OPTION),
@@ -311,7 +322,7 @@ def pipeline_options(*, carried: bool = False) -> Callable[[Callable], Callable]
     """Declare the pipeline's options on a command, in place of its parameter ``pipeline: PipelineOptions``.
 
     Typer reads a command's options from its signature: the decorated
-    command's signature has ``--matcher``, ``--calibration``,
+    command's signature has ``--matcher``, ``--disparity``, ``--calibration``,
     ``--num-disparities``, ``--camera-height-m`` and ``--params`` (with
     `carried`, for runs whose frames carry state, also
     ``--tracking/--no-tracking`` and ``--temporal``) where ``pipeline`` stood,

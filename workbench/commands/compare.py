@@ -38,7 +38,7 @@ from rich.table import Table
 import freepath
 from freepath import metrics
 from freepath.errors import FreepathWarning
-from freepath.stereo import Matcher, StereoParams, rectification_maps
+from freepath.stereo import DisparitySetting, Matcher, StereoParams, rectification_maps
 from freepath.temporal import TemporalParams
 
 from workbench.store import files as _files
@@ -68,6 +68,8 @@ from workbench.store.session import SessionReader
 
 METRIC_KEYS = metrics.METRIC_KEYS
 LOWER_IS_BETTER = frozenset({"mse", "fpr", "fnr"})
+#: The rows of each metric in the tables: the per-frame mean, min and max, and the pooled value.
+SUMMARY_STATS = ("mean", "min", "max", "pooled")
 #: Frames per task sent to a worker process.
 CHUNK_FRAMES = 4
 
@@ -98,6 +100,12 @@ class Settings:
     tracking: bool = True
     temporal: TemporalParams | None = None
     params: ParamsFile | None = None
+    disparity: DisparitySetting = DisparitySetting.FILTERED
+
+    @property
+    def stereo(self) -> StereoParams:
+        """The disparity stage: ``--disparity``'s setting of the matcher (as :attr:`PipelineOptions.stereo`)."""
+        return StereoParams.of(self.disparity, matcher=self.matcher, num_disparities=self.num_disparities)
 
     def rig_params(self, calib) -> RigParams:
         """The detectors' settings for a session's rig, with the parameter file's overrides."""
@@ -184,7 +192,7 @@ def compare(
     selection = None if frames is None else parse_frames(frames)
     settings = Settings(
         specs=specs, matcher=pipeline.matcher, num_disparities=pipeline.num_disparities,
-        camera_height_m=pipeline.camera_height_m,
+        disparity=pipeline.disparity, camera_height_m=pipeline.camera_height_m,
         calibration_path=None if pipeline.calibration is None else str(pipeline.calibration),
         annotations_root=str(annotations), tracking=pipeline.tracking, temporal=pipeline.smoothing,
         params=None if pipeline.params is None else read_params_file(pipeline.params),
@@ -311,8 +319,7 @@ def _score_chunk(task: _Task, settings: Settings) -> list[FrameOutcome]:
     calibration = None if settings.calibration_path is None else Path(settings.calibration_path)
     calib = session_calibration(reader, calibration)
     params = settings.rig_params(calib)
-    stereo = StereoParams(matcher=settings.matcher, num_disparities=settings.num_disparities)
-    pipeline = Pipeline(maps=rectification_maps(calib), stereo=stereo, methods=settings.specs, params=params)
+    pipeline = Pipeline(maps=rectification_maps(calib), stereo=settings.stereo, methods=settings.specs, params=params)
     store = AnnotationStore.for_session(settings.annotations_root, task.session_path)
     wanted = set(task.frames)
     tracker = Tracker(tracking=settings.tracking, temporal=settings.temporal)
@@ -387,10 +394,13 @@ class Results:
     rows: list[tuple[str, int, dict[str, metrics.FrameMetrics]]]
     curves: dict[str, metrics.CurveResult]
 
+    def frames(self, label: str, stem: str | None = None) -> list[metrics.FrameMetrics]:
+        """Method `label`'s scores of every frame, or of one session's, in order."""
+        return [scores[label] for s, _, scores in self.rows if stem is None or s == stem]
+
     def per_method(self, stem: str | None = None) -> dict[str, metrics.MetricSummary]:
-        """Mean/min/max per method over every frame, or over one session's."""
-        chosen = [scores for s, _, scores in self.rows if stem is None or s == stem]
-        return {label: metrics.summarize([scores[label] for scores in chosen]) for label in self.labels}
+        """Mean/min/max and the pooled measures per method over every frame, or over one session's."""
+        return {label: metrics.summarize(self.frames(label, stem)) for label in self.labels}
 
     def means(self) -> dict[str, dict[str, float]]:
         return {label: summary.mean for label, summary in self.per_method().items()}
@@ -402,7 +412,7 @@ class Results:
         for label in self.labels:
             summary, curve = overall[label], self.curves[label]
             methods[label] = {
-                "mean": summary.mean, "min": summary.min, "max": summary.max,
+                **_summary_dict(summary, metrics.pool(self.frames(label))),
                 "maxf": curve.max_f, "ap": curve.average_precision,
                 "per_frame": [
                     {"session": stem, "frame": frame, **_frame_dict(scores[label])} for stem, frame, scores in self.rows
@@ -410,12 +420,18 @@ class Results:
             }
         per_session = {
             stem: {
-                label: {"frames": s.n_frames, "mean": s.mean, "min": s.min, "max": s.max}
+                label: {"frames": s.n_frames, **_summary_dict(s, metrics.pool(self.frames(label, stem)))}
                 for label, s in self.per_method(stem).items()
             }
             for stem in self.stems
         }
         return _nulls({"sessions": self.stems, "frames": len(self.rows), "methods": methods, "per_session": per_session})
+
+
+def _summary_dict(summary: metrics.MetricSummary, pooled: metrics.FrameMetrics) -> dict:
+    """The per-frame mean/min/max, the pooled counts and measures, and how many frames each mean averages."""
+    return {"mean": summary.mean, "min": summary.min, "max": summary.max, "pooled": _frame_dict(pooled),
+            "frames_in_mean": summary.n_contributing}
 
 
 def _frame_dict(scores: metrics.FrameMetrics) -> dict:
@@ -476,14 +492,15 @@ def _progress(total: int) -> Iterator:
 
 
 def _rows(summaries: dict[str, metrics.MetricSummary], curves: dict[str, metrics.CurveResult] | None):
-    """(metric, statistic, values, lower is better) rows of the papers' tables, MaxF and AP last."""
+    """(metric, statistic, values, lower is better) rows of the papers' tables, each metric's per-frame
+    mean, min and max and its pooled value (counts summed over the frames), MaxF and AP (pooled) last."""
     labels = list(summaries)
     for key in METRIC_KEYS:
-        for stat in ("mean", "min", "max"):
+        for stat in SUMMARY_STATS:
             yield key, stat, [getattr(summaries[m], stat)[key] for m in labels], key in LOWER_IS_BETTER
     if curves is not None:
-        yield "maxf", "all", [curves[m].max_f for m in labels], False
-        yield "ap", "all", [curves[m].average_precision for m in labels], False
+        yield "maxf", "pooled", [curves[m].max_f for m in labels], False
+        yield "ap", "pooled", [curves[m].average_precision for m in labels], False
 
 
 def _formatted(values: list[float], lower_is_better: bool, mark: tuple[str, str]) -> list[str]:
@@ -511,7 +528,8 @@ def _print_tables(results: Results) -> None:
         for key, stat, values, lower in _rows(summaries, curves):
             if previous is not None and key != previous:
                 table.add_section()
-            table.add_row(key if stat in ("mean", "all") else "", stat, *_formatted(values, lower, ("[bold]", "[/bold]")))
+            shown = key if key != previous else ""
+            table.add_row(shown, stat, *_formatted(values, lower, ("[bold]", "[/bold]")))
             previous = key
         console.print(table)
 
@@ -524,15 +542,20 @@ def report_markdown(results: Results, settings: Settings, sessions: Sequence[Pat
     for title, summaries, curves in blocks:
         lines += [f"## {title}", "", "| metric | | " + " | ".join(results.labels) + " |",
                   "|---|---|" + "---:|" * len(results.labels)]
+        previous = None
         for key, stat, values, lower in _rows(summaries, curves):
-            lines.append(f"| {key} | {stat} | " + " | ".join(_formatted(values, lower, ("**", "**"))) + " |")
+            shown = key if key != previous else ""
+            lines.append(f"| {shown} | {stat} | " + " | ".join(_formatted(values, lower, ("**", "**"))) + " |")
+            previous = key
         lines.append("")
     specs = ", ".join(f"`{s.label}`" + (" (denoised disparity)" if s.denoise else "") for s in settings.specs)
     lines += [
         "## Parameters", "",
         "- sessions: " + ", ".join(f"`{p}`" for p in sessions),
         f"- annotations: `{settings.annotations_root}`", f"- methods: {specs}",
-        f"- matcher: {settings.matcher.value}, {settings.num_disparities} disparities",
+        f"- matcher: {settings.matcher.value}, {settings.num_disparities} disparities; disparity "
+        + ("raw: the matcher alone, no filter (the papers' noisy maps)" if settings.disparity is DisparitySetting.RAW
+           else "filtered: left-right check, hole filling, 5x5 median"),
         f"- camera height: {settings.camera_height_m} m",
         f"- tracking (the state of {_stateful(settings)} carried over consecutive scored frames): "
         f"{'on' if settings.tracking else 'off'}",
@@ -542,6 +565,11 @@ def report_markdown(results: Results, settings: Settings, sessions: Sequence[Pat
         "- scored region: every labelled pixel of the frame (label 255 ignored); outside a method's roi "
         "a pixel counts as not free",
         "- decision: the method's free mask; MaxF and AP pooled over all frames, 256 thresholds (KITTI devkit)",
+        "- mean, min, max: over frames, each frame weighing the same; pooled: the measure of the counts summed "
+        "over the frames (each labelled pixel weighing the same, as the KITTI devkit). A frame with free path "
+        "and nothing detected free has precision 0 (PACC half its accuracy); a frame without a pixel labelled "
+        "free is left out of the means of precision, pacc, fnr, iou and f1 whatever is detected (it counts "
+        "in accuracy, fpr, mse and in every pooled value)",
         "- detector settings: `rig_params` of workbench detect (paper units on the matcher's range)"
         + ("" if settings.params is None else f", overridden by `{settings.params.source}`: {settings.params.to_json()['methods']}"),
     ]
@@ -554,20 +582,38 @@ def _stateful(settings: Settings) -> str:
     return ", ".join(f"`{name}`" for name in names) or "no compared detector"
 
 
-CSV_FIELDS = ("session", "frame", "method", "tp", "tn", "fp", "fn", "n_labelled", *METRIC_KEYS)
+CSV_FIELDS = ("session", "frame", "method", "row", "tp", "tn", "fp", "fn", "n_labelled", *METRIC_KEYS, "maxf", "ap")
 
 
 def _csv_text(document: dict) -> str:
-    """One row per frame and method, frames in (session, frame) order; empty cells for null."""
+    """One row per frame and method, frames in (session, frame) order; then per method its mean, min, max
+    and pooled rows over all frames (session and frame empty), and with several sessions over each
+    session's; empty cells for null and for what a row does not have (counts of a mean, MaxF of a frame)."""
     buffer = io.StringIO()
-    writer = csv.DictWriter(buffer, fieldnames=CSV_FIELDS, lineterminator="\n")
+    writer = csv.DictWriter(buffer, fieldnames=CSV_FIELDS, lineterminator="\n", restval="")
     writer.writeheader()
     rows = []
     for label, block in document["methods"].items():
-        rows += [{"method": label, **entry} for entry in block["per_frame"]]
+        rows += [{"row": "frame", "method": label, **entry} for entry in block["per_frame"]]
     order = {stem: i for i, stem in enumerate(document["sessions"])}
     methods = list(document["methods"])
     rows.sort(key=lambda r: (order[r["session"]], r["frame"], methods.index(r["method"])))
+    rows += _csv_summary_rows("", document["methods"])
+    if len(document["sessions"]) > 1:
+        for stem in document["sessions"]:
+            rows += _csv_summary_rows(stem, document["per_session"][stem])
     for row in rows:
-        writer.writerow({key: ("" if row[key] is None else row[key]) for key in CSV_FIELDS})
+        writer.writerow({key: ("" if row.get(key) is None else row[key]) for key in CSV_FIELDS})
     return buffer.getvalue()
+
+
+def _csv_summary_rows(session: str, blocks: dict) -> list[dict]:
+    """The mean, min, max and pooled rows of each method of `blocks` (the JSON's), for `session` ("" = all)."""
+    rows = []
+    for label, block in blocks.items():
+        for stat in SUMMARY_STATS:
+            row = {"row": stat, "session": session, "frame": "", "method": label, **block[stat]}
+            if stat == "pooled" and not session:  # the KITTI curve is pooled over every frame
+                row.update(maxf=block["maxf"], ap=block["ap"])
+            rows.append(row)
+    return rows

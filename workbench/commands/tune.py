@@ -15,8 +15,9 @@ automatically, over the search space each detector was registered with
 * for each method, coordinate descent: for each of its tunable fields in
   turn, every value of the field's grid is tried with the others fixed and
   the best is kept if it improves the objective (mean MSE over the training
-  frames, or mean PACC); rounds repeat until a whole round changes nothing
-  (or ``--max-rounds``);
+  frames, or mean PACC, by the definitions of :mod:`freepath.metrics`, which
+  an empty detection cannot win: :func:`objective_value`); rounds repeat
+  until a whole round changes nothing (or ``--max-rounds``);
 * the objective on the held-apart frames is reported before and after, and
   the settings are written as a parameter file (:mod:`workbench.store.params_file`)
   that detect, compare and annotate accept with ``--params``.
@@ -69,6 +70,11 @@ class Objective(str, enum.Enum):
 
     MSE = "mse"  # mean square error of the certainty, minimised (the fuzzy paper's)
     PACC = "pacc"  # (precision + accuracy) / 2 of the decision, maximised (the linear paper's)
+
+    @property
+    def minimise(self) -> bool:
+        """Lower is better (MSE), or higher is (PACC)."""
+        return self is Objective.MSE
 
 
 class TooFewFramesError(WorkbenchError):
@@ -159,25 +165,50 @@ def split_frames(indices: Sequence[int], *, holdout: float, seed: int) -> tuple[
     return tuple(train), tuple(held)
 
 
+def objective_value(scores: Sequence[metrics.FrameMetrics], objective: Objective) -> float:
+    """The objective over frames: the mean of its per-frame measure (:func:`freepath.metrics.summarize`).
+
+    Parameters
+    ----------
+    scores : sequence of FrameMetrics
+        One per frame, at least one.
+    objective : Objective
+
+    Returns
+    -------
+    float
+        The mean MSE or the mean PACC over the frames where it is defined; NaN when it is defined in
+        none.
+
+    Notes
+    -----
+    Which frames a measure is defined on depends on their ground truth alone (no labelled pixel;
+    for PACC, no pixel labelled free), never on the detection: a frame with free path where nothing
+    is detected free has precision 0 and PACC half its accuracy, so it lowers the mean instead of
+    dropping out of it, and an empty detection cannot beat one that finds free path (Ortigosa et
+    al. 2010, Sect. 4.1: the mean PACC over the training images; Ortigosa & Morillas 2014,
+    Sect. 5.1: the mean square error).
+    """
+    return metrics.summarize(scores).mean[objective.value]
+
+
 def score(
     name: str, settings: object, frames: Sequence[TuningFrame], objective: Objective, *, denoise: bool = False
 ) -> float:
-    """Mean of the objective over `frames` for detector `name` with `settings` (NaN frames skipped).
+    """:func:`objective_value` over `frames` for detector `name` with `settings`.
 
     The decision is the method's ``free & roi``, as ``workbench compare`` scores it; with `denoise`
     the detector sees each frame's denoised disparity (``NAME:denoise``). Returns NaN when no
-    frame has a value (no labelled pixel).
+    frame has a value (e.g. no labelled pixel).
     """
-    values = []
+    scores = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FreepathWarning)
         for frame in frames:
             disparity = frame.denoised if denoise else frame.disparity
             result = freepath.detect(name, disparity, params=settings, image=frame.grey)
-            scores = metrics.frame_metrics(result.certainty, frame.labels, free=result.free & result.roi)
-            values.append(getattr(scores, objective.value))
-    finite = [v for v in values if math.isfinite(v)]
-    return float(np.mean(finite)) if finite else math.nan
+            scores.append(metrics.frame_metrics(result.certainty, frame.labels, free=result.free & result.roi))
+    return objective_value(scores, objective)
 
 
 # --------------------------------------------------------------------------
@@ -359,7 +390,7 @@ def tune_method(
         return value
 
     best, train_after, rounds, evaluations = coordinate_descent(
-        start, search_space(name), evaluate, minimise=objective is Objective.MSE, max_rounds=max_rounds,
+        start, search_space(name), evaluate, minimise=objective.minimise, max_rounds=max_rounds,
         on_round=on_round, on_candidate=on_candidate,
     )
     return MethodTuning(
@@ -576,7 +607,7 @@ def _overrides(rig: RigParams, outcomes: Sequence[MethodTuning], start: Path | N
 
 
 def _print_report(outcomes: Sequence[MethodTuning], objective: Objective, train, held) -> None:
-    better = "lower" if objective is Objective.MSE else "higher"
+    better = "lower" if objective.minimise else "higher"
     table = Table(title=f"mean {objective.value} ({better} is better): {len(train)} training, {len(held)} held-apart frame(s)")
     for column in ("method", "train before", "train after", "held apart before", "held apart after", "rounds", "changed"):
         table.add_column(column, justify="left" if column in ("method", "changed") else "right")

@@ -21,7 +21,7 @@ from tests.workbench.commands.test_detect import rig_calibration
 from workbench import cli
 from workbench.viz import entities as ent
 from workbench.store.annotations import AnnotationStore, FrameStatus
-from workbench.commands.compare import CSV_FIELDS, _Task, _chunks
+from workbench.commands.compare import CSV_FIELDS, SUMMARY_STATS, _Task, _chunks
 from freepath.rig import calibration_rig_params
 from workbench.viz.rerun_log import ErrorClass
 from workbench.store.session import SessionInfo, SessionReader, SessionWriter
@@ -77,17 +77,19 @@ def serial(world):
     return folder
 
 
-def expected_counts(session: Path, labels: list[np.ndarray]):
-    """TP, FP, FN, TN per frame of each method, by freepath on the same disparity, counted with numpy;
-    and each method's KITTI curve over the frames' float certainties (freepath.metrics.curve)."""
+def expected_counts(session: Path, labels: list[np.ndarray], *, stereo: StereoParams | None = None):
+    """TP, FP, FN, TN per frame of each method, by freepath on the same disparity (`stereo`, default the
+    filtered one), counted with numpy; and each method's KITTI curve over the frames' float certainties
+    (freepath.metrics.curve)."""
     reader = SessionReader(session)
     params = calibration_rig_params(reader.calibration, height_m=HEIGHT_M, num_disparities=NUM_DISPARITIES)
     maps = rectification_maps(reader.calibration)
+    stereo = StereoParams(num_disparities=NUM_DISPARITIES) if stereo is None else stereo
     counts = {"fuzzy": [], "linear": [], "vdisparity": [], "fuzzy:denoise": []}
     certainties = {label: [] for label in counts}
     for frame, truth in zip(reader.frames(), labels):
         left, right = rectify(maps, frame.left, frame.right)
-        disparity = freepath.compute_disparity(left, right, params=StereoParams(num_disparities=NUM_DISPARITIES))
+        disparity = freepath.compute_disparity(left, right, params=stereo)
         denoised = freepath.remove_noise(disparity, params=params.denoise)
         for label, name, disp in (("fuzzy", "fuzzy", disparity), ("linear", "linear", disparity),
                                   ("vdisparity", "vdisparity", disparity), ("fuzzy:denoise", "fuzzy", denoised)):
@@ -124,6 +126,14 @@ def test_metrics_equal_a_direct_count_on_the_same_disparity(world, serial):
         assert block["mean"]["iou"] == pytest.approx(np.mean(ious))
         assert block["min"]["iou"] == min(ious) and block["max"]["iou"] == max(ious)
         assert block["maxf"] == curves[label].max_f and block["ap"] == curves[label].average_precision
+        # pooled: the ratios of the counts summed over the frames, beside the per-frame means
+        tp, fp, fn, tn = np.sum(frames, axis=0)
+        pooled = block["pooled"]
+        assert (pooled["tp"], pooled["fp"], pooled["fn"], pooled["tn"]) == (tp, fp, fn, tn)
+        assert pooled["iou"] == pytest.approx(tp / (tp + fp + fn)) and pooled["fpr"] == pytest.approx(fp / (fp + tn))
+        assert pooled["precision"] == pytest.approx(tp / (tp + fp) if tp + fp else 0.0)
+        assert pooled["mse"] == pytest.approx(np.mean([f["mse"] for f in per_frame]))  # frames of one size
+        assert block["frames_in_mean"] == {key: N_FRAMES for key in metrics.METRIC_KEYS}
 
 
 def test_two_workers_give_the_same_json_as_one(serial):
@@ -143,10 +153,20 @@ def test_csv_has_a_row_per_frame_and_method(serial):
     with open(serial / "w1.csv", newline="") as file:
         rows = list(csv.DictReader(file))
     assert tuple(rows[0]) == CSV_FIELDS
-    assert len(rows) == N_FRAMES * 4
-    assert {(r["frame"], r["method"]) for r in rows} == {
-        (str(i), m) for i in range(N_FRAMES) for m in ("fuzzy", "linear", "vdisparity", "fuzzy:denoise")
-    }
+    methods = ("fuzzy", "linear", "vdisparity", "fuzzy:denoise")
+    frames = [r for r in rows if r["row"] == "frame"]
+    assert len(frames) == N_FRAMES * 4 and rows[: len(frames)] == frames
+    assert {(r["frame"], r["method"]) for r in frames} == {(str(i), m) for i in range(N_FRAMES) for m in methods}
+    # then each method's mean, min, max and pooled rows over all frames, as in the JSON
+    summaries = rows[len(frames):]
+    assert [(r["row"], r["method"]) for r in summaries] == [(stat, m) for m in methods for stat in SUMMARY_STATS]
+    document = json.loads((serial / "w1.json").read_text())
+    for row in summaries:
+        block = document["methods"][row["method"]]
+        assert float(row["iou"]) == block[row["row"]]["iou"] and row["session"] == row["frame"] == ""
+        assert (row["maxf"] != "") == (row["row"] == "pooled") and (row["tp"] != "") == (row["row"] == "pooled")
+    pooled = [r for r in summaries if r["row"] == "pooled"]
+    assert [float(r["ap"]) for r in pooled] == [document["methods"][m]["ap"] for m in methods]
 
 
 def test_the_terminal_table_has_the_papers_rows(world):
@@ -154,7 +174,7 @@ def test_the_terminal_table_has_the_papers_rows(world):
     result = run(folder / "walk.mcap", "--annotations", folder / "ann", "--methods", "linear,vdisparity",
                  "-o", folder / "table.rrd", *COMMON)
     assert result.exit_code == 0, result.output
-    for word in ("iou", "mean", "min", "max", "maxf", "ap", "linear", "vdisparity"):
+    for word in ("iou", "mean", "min", "max", "pooled", "maxf", "ap", "linear", "vdisparity"):
         assert word in result.output
 
 
@@ -163,7 +183,7 @@ def test_several_sessions_aggregate_per_session_and_overall(tmp_path):
     write_session(tmp_path / "a.mcap", root, n_frames=2, rng=1)
     write_session(tmp_path / "b.mcap", root, n_frames=3, rng=2)
     result = run(tmp_path / "a.mcap", tmp_path / "b.mcap", "--annotations", root, "--methods", "linear",
-                 "-o", tmp_path / "r.rrd", "--json", tmp_path / "m.json", *COMMON)
+                 "-o", tmp_path / "r.rrd", "--json", tmp_path / "m.json", "--csv", tmp_path / "m.csv", *COMMON)
     assert result.exit_code == 0, result.output
     document = json.loads((tmp_path / "m.json").read_text())
     assert document["sessions"] == ["a", "b"] and document["frames"] == 5
@@ -176,16 +196,42 @@ def test_several_sessions_aggregate_per_session_and_overall(tmp_path):
         assert block["max"]["accuracy"] == max(values)
     every = [f["accuracy"] for f in per_frame]
     assert document["methods"]["linear"]["mean"]["accuracy"] == pytest.approx(np.mean(every))
+    for stem in ("a", "b"):
+        pooled = document["per_session"][stem]["linear"]["pooled"]
+        assert pooled["tp"] == sum(f["tp"] for f in per_frame if f["session"] == stem)
+    assert document["methods"]["linear"]["pooled"]["tp"] == sum(f["tp"] for f in per_frame)
+    with open(tmp_path / "m.csv", newline="") as file:
+        summaries = [(r["row"], r["session"]) for r in csv.DictReader(file) if r["row"] != "frame"]
+    assert summaries == [(stat, stem) for stem in ("", "a", "b") for stat in SUMMARY_STATS]
 
 
 def test_proposals_count_only_when_asked(tmp_path):
     write_session(tmp_path / "p.mcap", tmp_path / "ann", n_frames=2, status=FrameStatus.PROPOSED)
     refused = run(tmp_path / "p.mcap", "--annotations", tmp_path / "ann", "-o", tmp_path / "r.rrd", *COMMON)
-    assert refused.exit_code != 0 and "no ground truth" in refused.output and "workbench import kitti" in refused.output
+    assert_refused(refused, 3, "no ground truth", "workbench import kitti")
     taken = run(tmp_path / "p.mcap", "--annotations", tmp_path / "ann", "-o", tmp_path / "r.rrd", "--methods", "linear",
                 "--include-proposals", "--json", tmp_path / "m.json", *COMMON)
     assert taken.exit_code == 0, taken.output
     assert json.loads((tmp_path / "m.json").read_text())["frames"] == 2
+
+
+def test_the_raw_disparity_is_the_matcher_alone(world, serial, tmp_path):
+    """--disparity raw: every method on one unfiltered matcher run (the papers' noisy maps), and the report says so."""
+    folder, labels = world
+    result = run(folder / "walk.mcap", "--annotations", folder / "ann", "--methods", "fuzzy,linear,vdisparity,fuzzy:denoise",
+                 "--disparity", "raw", "-o", tmp_path / "raw.rrd", "--json", tmp_path / "raw.json", *COMMON)
+    assert result.exit_code == 0, result.output
+    document = json.loads((tmp_path / "raw.json").read_text())
+    counts, _ = expected_counts(folder / "walk.mcap", labels, stereo=StereoParams.raw(num_disparities=NUM_DISPARITIES))
+    for label, frames in counts.items():
+        assert [(f["tp"], f["fp"], f["fn"], f["tn"]) for f in document["methods"][label]["per_frame"]] == frames
+    filtered = json.loads((serial / "w1.json").read_text())
+    assert document["methods"]["fuzzy"]["per_frame"] != filtered["methods"]["fuzzy"]["per_frame"]
+    from rerun.chunk import RrdReader
+
+    texts = [str(chunk.to_record_batch().column("TextDocument:text").to_pylist())
+             for chunk in RrdReader(tmp_path / "raw.rrd").stream() if chunk.entity_path == ent.COMPARE_REPORT]
+    assert any("disparity raw: the matcher alone" in text for text in texts), texts
 
 
 # -- the report ----------------------------------------------------------------------------------
@@ -229,9 +275,13 @@ def test_the_report_verifies_and_holds_every_part(world, serial):
 # -- bad input -----------------------------------------------------------------------------------
 
 
-def assert_refused(result, *words):
-    assert result.exit_code != 0, result.output
-    assert "Traceback" not in result.output and result.exception is None or isinstance(result.exception, SystemExit)
+def assert_refused(result, code: int, *words: str) -> None:
+    """Exit `code` through the command's guard: one line ``error: ...`` on stderr naming `words`, no traceback."""
+    assert isinstance(result.exception, SystemExit), repr(result.exception)
+    assert result.exit_code == code, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    assert "Traceback" not in result.output, result.output
     for word in words:
         assert word in result.output, result.output
 
@@ -239,16 +289,16 @@ def assert_refused(result, *words):
 def test_no_annotations_says_where_it_looked_and_how_to_make_them(world, tmp_path):
     folder, _ = world
     result = run(folder / "walk.mcap", "--annotations", tmp_path / "empty", "-o", tmp_path / "r.rrd", *COMMON)
-    assert_refused(result, "no ground truth", str(tmp_path / "empty" / "walk"), "workbench import kitti", "workbench annotate")
+    assert_refused(result, 3, "no ground truth", str(tmp_path / "empty" / "walk"), "workbench import kitti", "workbench annotate")
     assert not (tmp_path / "r.rrd").exists()
 
 
 def test_unknown_method_lists_the_known(world, tmp_path):
     folder, _ = world
     result = run(folder / "walk.mcap", "--annotations", folder / "ann", "--methods", "fuzzy,nope", "-o", tmp_path / "r.rrd")
-    assert_refused(result, "nope", "fuzzy", "linear", "vdisparity")
+    assert_refused(result, 3, "nope", "fuzzy", "linear", "vdisparity")
     bad_variant = run(folder / "walk.mcap", "--annotations", folder / "ann", "--methods", "fuzzy:blur", "-o", tmp_path / "r.rrd")
-    assert_refused(bad_variant, "fuzzy:blur", "denoise")
+    assert_refused(bad_variant, 2, "fuzzy:blur", "denoise")
 
 
 def test_ground_truth_of_another_size_is_refused(tmp_path):
@@ -258,14 +308,14 @@ def test_ground_truth_of_another_size_is_refused(tmp_path):
     store.write(0, np.zeros((10, 12), np.uint8), status="edited", capture_time_ns=0, force=True)
     assert store.get(0).shape == (10, 12)
     result = run(tmp_path / "s.mcap", "--annotations", tmp_path / "ann", "-o", tmp_path / "r.rrd", *COMMON)
-    assert_refused(result, store.mask_path(0).name, "12x10", "320x240")
+    assert_refused(result, 3, store.mask_path(0).name, "12x10", "320x240")
     assert store.mask_path(0).name.startswith("000000.")
 
 
 def test_a_session_without_calibration_points_to_the_option(tmp_path):
     write_session(tmp_path / "bare.mcap", tmp_path / "ann", n_frames=1, calibration=False)
     result = run(tmp_path / "bare.mcap", "--annotations", tmp_path / "ann", "-o", tmp_path / "r.rrd", *COMMON)
-    assert_refused(result, "no stereo calibration", "--calibration")
+    assert_refused(result, 3, "no stereo calibration", "--calibration")
 
 
 def test_an_empty_session_is_refused(tmp_path):
@@ -273,7 +323,7 @@ def test_an_empty_session_is_refused(tmp_path):
     with SessionWriter(tmp_path / "empty.mcap", info=info, calibration=rig_calibration(synthetic.Rig(shape=SHAPE))):
         pass
     result = run(tmp_path / "empty.mcap", "--annotations", tmp_path / "ann", "-o", tmp_path / "r.rrd", *COMMON)
-    assert_refused(result, "no frames")
+    assert_refused(result, 3, "no frames")
 
 
 def test_existing_outputs_are_kept_without_overwrite(world, serial, tmp_path):
@@ -281,16 +331,26 @@ def test_existing_outputs_are_kept_without_overwrite(world, serial, tmp_path):
     (tmp_path / "m.json").write_text("keep")
     result = run(folder / "walk.mcap", "--annotations", folder / "ann", "-o", tmp_path / "r.rrd",
                  "--json", tmp_path / "m.json", *COMMON)
-    assert_refused(result, "m.json", "--overwrite")
+    assert_refused(result, 4, "m.json", "--overwrite")
     assert (tmp_path / "m.json").read_text() == "keep" and not (tmp_path / "r.rrd").exists()
     again = run(folder / "walk.mcap", "--annotations", folder / "ann", "-o", serial / "w1.rrd", *COMMON)
-    assert_refused(again, "w1.rrd", "--overwrite")
+    assert_refused(again, 4, "w1.rrd", "--overwrite")
 
 
 # -- real data -----------------------------------------------------------------------------------
 
 
-def test_kitti_training_frames_give_plausible_metrics(tmp_path):
+#: The KITTI table's headline values (docs/compare.md), measured with the default methods and pipeline:
+#: method -> (mean IoU over the frames, AP, MaxF). Re-measure and update them when a detector changes.
+KITTI_HEADLINE = {
+    "fuzzy": (0.4472, 0.4399, 0.6269),
+    "linear": (0.4412, 0.4292, 0.6175),
+    "vdisparity": (0.4827, 0.5869, 0.6437),
+}
+KITTI_TOLERANCE = 0.005
+
+
+def test_kitti_training_frames_give_the_tables_headline_values(tmp_path):
     root = data_path("kitti_road_train")
     imported = runner.invoke(cli.app, ["import", "kitti", str(root), "-o", str(tmp_path / "kitti.mcap"),
                                        "--annotations", str(tmp_path / "ann")])
@@ -300,9 +360,10 @@ def test_kitti_training_frames_give_plausible_metrics(tmp_path):
     assert result.exit_code == 0, result.output
     document = json.loads((tmp_path / "k.json").read_text())
     assert document["frames"] == 28
-    for name, block in document["methods"].items():
-        assert 0 < block["mean"]["iou"] < 1 and block["mean"]["accuracy"] > 0.5, (name, block["mean"])
-        assert 0 < block["maxf"] < 1 and 0 < block["ap"] < 1, name
+    measured = {name: (block["mean"]["iou"], block["ap"], block["maxf"]) for name, block in document["methods"].items()}
+    assert set(measured) == set(KITTI_HEADLINE)
+    for name, values in measured.items():
+        assert values == pytest.approx(KITTI_HEADLINE[name], abs=KITTI_TOLERANCE), (name, values)
 
 
 # -- ransac and curb, tracking and temporal smoothing ---------------------------------------------

@@ -17,7 +17,11 @@ import freepath
 from freepath.rig import calibration_rig_params
 from workbench.store.params_file import load_params, tunable_fields
 from workbench.store.session import SessionReader
-from workbench.commands.tune import Objective, TooFewFramesError, Tunable, coordinate_descent, split_frames, tunable_methods
+from freepath import metrics
+from workbench.commands.tune import (
+    Objective, TooFewFramesError, TuningFrame, Tunable, coordinate_descent, objective_value, score, split_frames,
+    tune_method, tunable_methods,
+)
 
 runner = CliRunner()
 N_FRAMES = 6
@@ -117,6 +121,67 @@ def test_coordinate_descent_keeps_the_start_on_ties_and_counts_nan_as_worst():
     assert best.x == 0.5 and rounds == 1
     nan_elsewhere = lambda s: 1.0 if s.x == 0.5 else math.nan  # noqa: E731
     assert coordinate_descent(Settings(), (Tunable("x", 0.0, 1.0, 0.25),), nan_elsewhere, minimise=False, max_rounds=5)[0].x == 0.5
+
+
+# -- the objective cannot be won by detecting nothing -------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class NearParams:
+    min_disparity_px: float = 10.0
+
+
+def detect_near(disparity, *, params: NearParams, image=None) -> freepath.DetectionResult:
+    """Free where the disparity is at least `min_disparity_px`: a detector that finds nothing when set high."""
+    free = np.isfinite(disparity) & (disparity >= params.min_disparity_px)
+    return freepath.DetectionResult(method="tune_near", certainty=free.astype(np.float32), free=free,
+                                    roi=np.ones(free.shape, dtype=bool))
+
+
+NEAR = freepath.Method("tune_near", detect_near, NearParams, "free where near", "a test",
+                       search_space={"min_disparity_px": (2.5, 5.0, 10.0)})
+
+
+def near_frames() -> list[TuningFrame]:
+    """An easy frame (free path at 20 px, the rest at 2 px) and a hard one, all 6 x 8 with the bottom half
+    free: on the hard one the left half of the free path is at 6 px, its right half at 3 px, the top at 4 px."""
+    labels = np.zeros((6, 8), dtype=np.uint8)
+    labels[3:] = 1
+    easy = np.where(labels == 1, 20.0, 2.0).astype(np.float32)
+    hard = np.full((6, 8), 4.0, dtype=np.float32)
+    hard[3:, :4], hard[3:, 4:] = 6.0, 3.0
+    grey = np.zeros((6, 8), dtype=np.uint8)
+    return [TuningFrame(0, easy, grey, labels), TuningFrame(1, hard, grey, labels)]
+
+
+@pytest.fixture()
+def near():
+    freepath.register(NEAR)
+    try:
+        yield near_frames()
+    finally:
+        freepath.unregister(NEAR.name)
+
+
+def test_detecting_nothing_on_the_hard_frame_does_not_win_the_pacc_objective(near):
+    empty, real = NearParams(10.0), NearParams(5.0)  # 10 px: perfect on the easy frame, nothing on the hard one
+    assert not detect_near(near[1].disparity, params=empty).free.any()
+    # the hard frame, nothing detected: precision 0, accuracy 1/2; half its free path found: 1 and 3/4
+    assert score("tune_near", empty, near, Objective.PACC) == (1.0 + 0.25) / 2
+    assert score("tune_near", real, near, Objective.PACC) == (1.0 + 0.875) / 2
+    assert score("tune_near", real, near, Objective.MSE) < score("tune_near", empty, near, Objective.MSE)
+    tuned = tune_method("tune_near", empty, near, near, objective=Objective.PACC, max_rounds=3)
+    assert tuned.after == real and tuned.train_after > tuned.train_before
+
+
+def test_the_objective_is_the_mean_of_the_frames_measure():
+    labels = np.ones((3, 4), dtype=np.uint8)
+    labels[0] = 0
+    perfect = metrics.frame_metrics(labels.astype(np.float64), labels)
+    nothing = metrics.frame_metrics(np.zeros((3, 4)), labels)  # precision 0, accuracy 1/3
+    assert objective_value([perfect, nothing], Objective.PACC) == pytest.approx((1.0 + 1 / 6) / 2, rel=1e-15)
+    assert objective_value([perfect, nothing], Objective.MSE) == pytest.approx((0.0 + 8 / 12) / 2, rel=1e-15)
+    assert Objective.MSE.minimise and not Objective.PACC.minimise
 
 
 @pytest.mark.parametrize("method", ["fuzzy", "linear", "vdisparity", "ransac", "curb"])
