@@ -37,7 +37,8 @@ class DenoiseParams:
         occluded pixels, which its matcher marks with 0. Non-finite values are
         always removed.
     units : PaperUnits
-        Conversion of grey levels and paper rows to pixels.
+        Conversion of grey levels and paper rows to pixels (a rig's: the
+        jump follows its ground, see :mod:`freepath.units`).
     """
 
     jump_grey: float = 15.0
@@ -73,11 +74,17 @@ def denoise_mask(disparity, *, params: DenoiseParams | None = None) -> np.ndarra
     Notes
     -----
     With ``J = jump_grey / g`` the jump threshold in disparity pixels (see
-    :mod:`freepath.units`), the jump indicator between rows ``r`` and ``r+1``
-    of column ``c`` is ``j(r, c) = |D(r+1, c) - D(r, c)| > J`` (False where
-    either pixel is invalid). A pixel is removed when
-    ``sum_{|t - r| <= h} j(t, c) >= min_jumps`` with ``h`` half the window in
-    pixel rows.
+    :mod:`freepath.units`; with a rig's units, the disparity its flat ground
+    gains over ``jump_grey`` paper rows), rows ``r`` and ``r + 1`` of a column
+    are joined when both are valid and ``|D(r+1) - D(r)| <= J``, and
+    separated otherwise: by an abrupt change when both are valid, by an
+    invalid pixel when not. The column thus falls into runs of joined valid
+    pixels. A run's two ends are each an abrupt change or not (an invalid
+    neighbour or the image border is not); a pixel is removed when its run
+    is shorter than ``L = round(window_paper_rows * H / 240)`` rows and at
+    least ``min_jumps`` of its ends are abrupt changes. Runs are found
+    without loops: each row carries the start and end row of its run by a
+    running maximum down and a running minimum up the column.
 
     References
     ----------
@@ -114,7 +121,7 @@ def remove_noise(disparity, *, params: DenoiseParams | None = None) -> np.ndarra
 def _short_jumpy_runs(disp: np.ndarray, valid: np.ndarray, params: DenoiseParams) -> np.ndarray:
     """True on pixels of short column runs bounded by abrupt changes."""
     n_rows = disp.shape[0]
-    threshold_px = params.units.grey_to_px(params.jump_grey)
+    threshold_px = params.units.grey_to_px(params.jump_grey, n_rows)
     both = valid[1:] & valid[:-1]
     with np.errstate(invalid="ignore"):
         jump = both & (np.abs(disp[1:] - disp[:-1]) > threshold_px)

@@ -2,7 +2,9 @@
 
 The papers state their thresholds in grey levels of a 255-level disparity image of their own rig; here
 each detector's settings follow from the rig the session was recorded with, through the ``for_rig`` hook
-it was registered with (:class:`freepath.detectors.Method`).
+it was registered with (:class:`freepath.detectors.Method`). The grey levels of the fuzzy and linear
+papers come from the rig's flat ground (:mod:`freepath.units`), so that they mean the same on any rig,
+image size and disparity range.
 """
 
 from __future__ import annotations
@@ -32,17 +34,20 @@ class Rig:
     height_m : float
         Height of the cameras above the ground, metres, > 0.
     num_disparities : int
-        The matcher's disparity range, px: the papers' 255 grey levels.
+        The matcher's disparity range, px (recorded in the units; it does not
+        change what a paper threshold means).
     pitch_rad : float
-        Downward tilt of the cameras, radians.
+        Downward tilt of the cameras, radians, in (-pi/2, pi/2).
     units : PaperUnits
-        The papers' grey levels on the matcher's range (derived; one instance
+        The papers' grey levels from the rig's flat ground, whose disparity
+        grows by :attr:`ground_px_per_row` per row (derived; one instance
         shared by every stage's settings).
 
     Raises
     ------
     InvalidParameterError
-        A range the paper units refuse, a focal length, baseline or height that is not > 0.
+        A range the paper units refuse, a focal length, baseline or height that is not > 0, a pitch
+        outside (-pi/2, pi/2).
     """
 
     focal_px: float
@@ -53,9 +58,16 @@ class Rig:
     units: PaperUnits = field(init=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "units", PaperUnits(max_disparity_px=float(self.num_disparities)))
         for name in ("focal_px", "baseline_m", "height_m"):
             check_range(name, getattr(self, name), 0.0, math.inf, low_open=True, high_open=True)
+        check_range("pitch_rad", self.pitch_rad, -math.pi / 2, math.pi / 2, low_open=True, high_open=True)
+        units = PaperUnits(max_disparity_px=float(self.num_disparities), ground_px_per_row=self.ground_px_per_row)
+        object.__setattr__(self, "units", units)
+
+    @property
+    def ground_px_per_row(self) -> float:
+        """Disparity the flat ground gains per pixel row downwards, px: ``B cos(pitch) / h``, at any focal length."""
+        return self.baseline_m * math.cos(self.pitch_rad) / self.height_m
 
 
 @dataclass(frozen=True)
@@ -65,7 +77,7 @@ class RigParams:
     Attributes
     ----------
     units : PaperUnits
-        The papers' grey levels on the matcher's disparity range.
+        The papers' grey levels from the rig's flat ground.
     denoise : DenoiseParams
     settings : mapping of str to settings
         Each detector's settings by registered name, as its ``for_rig``
@@ -123,7 +135,7 @@ def params_for(rig: Rig) -> RigParams:
 def rig_params(
     *, focal_px: float, baseline_m: float, height_m: float, num_disparities: int, pitch_rad: float = 0.0
 ) -> RigParams:
-    """Each stage's settings for a rig: paper units on the matcher's range, every detector set for the rig.
+    """Each stage's settings for a rig: paper units from its ground, every detector set for the rig.
 
     Parameters
     ----------
@@ -135,7 +147,7 @@ def rig_params(
     height_m : float
         Height of the cameras above the ground, metres, > 0.
     num_disparities : int
-        The matcher's disparity range, px: the papers' 255 grey levels.
+        The matcher's disparity range, px.
     pitch_rad : float
         Downward tilt of the cameras, radians.
 

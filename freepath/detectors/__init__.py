@@ -236,11 +236,7 @@ def _register_builtins() -> None:
             "fuzzy certainty from weighted least-squares plane fits of 10x10 blocks",
             "Ortigosa & Morillas, J. Intell. Robot. Syst. 75(2), 2014",
             for_rig=fuzzy.params_for_rig,
-            search_space={
-                "sigma_paper_px": value_grid(1.0, 15.0, 1.0),  # Gaussian weighting of the 30 x 30 window
-                "min_valid_weight": value_grid(0.05, 0.8, 0.05),  # share of valid weight a block needs
-                "free_threshold": value_grid(0.1, 0.9, 0.05),  # certainty of the decision
-            },
+            search_space=fuzzy.SEARCH_SPACE,  # the weighting, the decision and the trapezoids' corners (fuzzy.py)
         )
     )
     register(

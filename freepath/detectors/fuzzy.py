@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -10,6 +11,7 @@ import cv2
 import numpy as np
 
 from freepath._checks import as_disparity, check_disparity, check_range, warn_no_valid
+from freepath.detectors import value_grid
 from freepath.errors import InvalidParameterError
 from freepath.result import DetectionResult, Product, ProductKind
 from freepath.roi import RegionOfInterest, first_roi_row
@@ -49,6 +51,14 @@ class Trapezoid:
         mu = np.clip(np.minimum(rise, fall), 0.0, 1.0)
         return np.where(np.isnan(x), 0.0, mu)
 
+    def as_fields(self, name: str) -> dict[str, float]:
+        """The corners as :class:`FuzzyParams` fields of fuzzy set `name`: ``{"smooth_g1": g1, ...}``."""
+        return {f"{name}_g{i}": float(getattr(self, f"g{i}")) for i in (1, 2, 3, 4)}
+
+
+#: The six fuzzy sets of Fuzzy Rule 1: two of I(k), two of a1, two of a2.
+FUZZY_SETS = ("large", "medium", "smooth", "very_smooth", "small", "very_small")
+
 
 @dataclass(frozen=True)
 class FuzzyParams:
@@ -56,7 +66,9 @@ class FuzzyParams:
 
     Lengths are in pixels of the paper's 240-row maps, gradients in grey
     levels per paper pixel with the row axis pointing up; `units` converts
-    them for maps of any size (see :mod:`freepath.units`).
+    them for maps of any size (see :mod:`freepath.units`). With a rig's units
+    the flat ground's row gradient is -1 grey level per paper row on any
+    rig, image size and disparity range.
 
     Parameters
     ----------
@@ -69,32 +81,69 @@ class FuzzyParams:
         block. The weights are 1 over the block (paper); the fall-off is shown
         only in the paper's Fig. 3, so 5 is our choice (weight 0.14 at the
         window's edge).
-    large, medium : Trapezoid
-        Memberships of the coefficient of determination I(k).
-    smooth, very_smooth : Trapezoid
-        Memberships of the row gradient a1 (grey levels per paper row, up).
-    small, very_small : Trapezoid
-        Memberships of the column gradient a2 (grey levels per paper column).
+    large_g1, large_g2, large_g3, large_g4 : float
+        Corners of *large*, a membership of the coefficient of determination
+        I(k) (paper: 0, 0.6, 1, 1).
+    medium_g1, medium_g2, medium_g3, medium_g4 : float
+        *medium*, of I(k) (paper: 0, 0.3, 0.9, 1).
+    smooth_g1, smooth_g2, smooth_g3, smooth_g4 : float
+        *smooth*, of the row gradient a1, grey levels per paper row, up
+        (paper: -5.5, -4, -0.4, 0).
+    very_smooth_g1, very_smooth_g2, very_smooth_g3, very_smooth_g4 : float
+        *very smooth*, of a1 (paper: -3.5, -3, -0.2, 0).
+    small_g1, small_g2, small_g3, small_g4 : float
+        *small*, of the column gradient a2, grey levels per paper column
+        (paper: -1.1, -0.6, 0.6, 1.1).
+    very_small_g1, very_small_g2, very_small_g3, very_small_g4 : float
+        *very small*, of a2 (paper: -0.8, -0.3, 0.3, 0.8).
     roi : RegionOfInterest
-        Rows processed (paper: the bottom quarter).
+        Rows processed (paper: the bottom quarter); the windows read no row
+        outside them.
     min_valid_weight : float
         Fraction of a window's weight that must fall on valid disparity for a
         fit; blocks with less get certainty 0 and NaN fits (our choice).
     free_threshold : float
-        Certainty at or above which a pixel is called free.
+        Certainty at or above which a pixel is called free (our addition:
+        the paper's output is the certainty itself, with no decision; 0.5).
     units : PaperUnits
-        Conversion between pixels and the paper's units.
+        Conversion between pixels and the paper's units (the rig's, from
+        :func:`params_for_rig`).
+
+    Attributes
+    ----------
+    large, medium, smooth, very_smooth, small, very_small : Trapezoid
+        The memberships made of those corners. ``g1 <= g2 <= g3 <= g4`` is
+        checked for each; ``Trapezoid(...).as_fields("smooth")`` gives the
+        fields of a whole trapezoid.
     """
 
     block_paper_px: int = 10
     window_paper_px: int = 30
     sigma_paper_px: float = 5.0
-    large: Trapezoid = Trapezoid(0.0, 0.6, 1.0, 1.0)
-    medium: Trapezoid = Trapezoid(0.0, 0.3, 0.9, 1.0)
-    smooth: Trapezoid = Trapezoid(-5.5, -4.0, -0.4, 0.0)
-    very_smooth: Trapezoid = Trapezoid(-3.5, -3.0, -0.2, 0.0)
-    small: Trapezoid = Trapezoid(-1.1, -0.6, 0.6, 1.1)
-    very_small: Trapezoid = Trapezoid(-0.8, -0.3, 0.3, 0.8)
+    large_g1: float = 0.0
+    large_g2: float = 0.6
+    large_g3: float = 1.0
+    large_g4: float = 1.0
+    medium_g1: float = 0.0
+    medium_g2: float = 0.3
+    medium_g3: float = 0.9
+    medium_g4: float = 1.0
+    smooth_g1: float = -5.5
+    smooth_g2: float = -4.0
+    smooth_g3: float = -0.4
+    smooth_g4: float = 0.0
+    very_smooth_g1: float = -3.5
+    very_smooth_g2: float = -3.0
+    very_smooth_g3: float = -0.2
+    very_smooth_g4: float = 0.0
+    small_g1: float = -1.1
+    small_g2: float = -0.6
+    small_g3: float = 0.6
+    small_g4: float = 1.1
+    very_small_g1: float = -0.8
+    very_small_g2: float = -0.3
+    very_small_g3: float = 0.3
+    very_small_g4: float = 0.8
     roi: RegionOfInterest = RegionOfInterest.BOTTOM_QUARTER
     min_valid_weight: float = 0.2
     free_threshold: float = 0.5
@@ -106,18 +155,82 @@ class FuzzyParams:
         check_range("sigma_paper_px", self.sigma_paper_px, 0.0, low_open=True)
         check_range("min_valid_weight", self.min_valid_weight, 0.0, 1.0)
         check_range("free_threshold", self.free_threshold, 0.0, 1.0)
-        for name in ("large", "medium", "smooth", "very_smooth", "small", "very_small"):
-            if not isinstance(getattr(self, name), Trapezoid):
-                raise InvalidParameterError(name, "a Trapezoid", getattr(self, name))
+        for name in FUZZY_SETS:
+            self._trapezoid(name)  # finite corners, in order
         if not isinstance(self.roi, RegionOfInterest):
             raise InvalidParameterError("roi", f"one of {[r.value for r in RegionOfInterest]}", self.roi)
         if not isinstance(self.units, PaperUnits):
             raise InvalidParameterError("units", "a PaperUnits instance", self.units)
 
+    def _trapezoid(self, name: str) -> Trapezoid:
+        corners = [getattr(self, f"{name}_g{i}") for i in (1, 2, 3, 4)]
+        fields = ", ".join(f"{name}_g{i}" for i in (1, 2, 3, 4))
+        for i, value in enumerate(corners, 1):
+            check_range(f"{name}_g{i}", value, -math.inf, math.inf, low_open=True, high_open=True)
+        if not corners[0] <= corners[1] <= corners[2] <= corners[3]:
+            raise InvalidParameterError(fields, f"{name}_g1 <= {name}_g2 <= {name}_g3 <= {name}_g4", tuple(corners))
+        return Trapezoid(*corners)
+
+    @property
+    def large(self) -> Trapezoid:
+        return self._trapezoid("large")
+
+    @property
+    def medium(self) -> Trapezoid:
+        return self._trapezoid("medium")
+
+    @property
+    def smooth(self) -> Trapezoid:
+        return self._trapezoid("smooth")
+
+    @property
+    def very_smooth(self) -> Trapezoid:
+        return self._trapezoid("very_smooth")
+
+    @property
+    def small(self) -> Trapezoid:
+        return self._trapezoid("small")
+
+    @property
+    def very_small(self) -> Trapezoid:
+        return self._trapezoid("very_small")
+
 
 def params_for_rig(rig: Rig) -> FuzzyParams:
-    """The paper's settings with its grey levels on the rig's matcher range (``rig.units``)."""
+    """The paper's settings with its grey levels from the rig's flat ground (``rig.units``)."""
     return FuzzyParams(units=rig.units)
+
+
+#: What ``workbench tune`` tries, field by field (the paper's section 5.1 adjusts the settings one at a time
+#: the same way). Each corner's grid lies between its neighbours' (``g1`` below ``g2``'s grid, and so on),
+#: so any combination of grid values keeps every trapezoid ordered. Corners at the end of a domain stay:
+#: *large* is 1 up to I = 1 (g3 = g4 = 1), and a1 >= 0 is never *smooth* or *very smooth* (g4 = 0, the
+#: rule's "negative" gradient). Sizes the paper fixes (block, window) are left alone.
+SEARCH_SPACE = {
+    "sigma_paper_px": value_grid(1.0, 15.0, 1.0),  # Gaussian weighting of the 30 x 30 window
+    "min_valid_weight": value_grid(0.05, 0.8, 0.05),  # share of valid weight a block needs
+    "free_threshold": value_grid(0.1, 0.9, 0.05),  # certainty of the decision
+    "large_g1": value_grid(0.0, 0.3, 0.1),
+    "large_g2": value_grid(0.3, 0.9, 0.1),
+    "medium_g1": value_grid(0.0, 0.2, 0.1),
+    "medium_g2": value_grid(0.2, 0.5, 0.05),
+    "medium_g3": value_grid(0.6, 0.9, 0.05),
+    "medium_g4": value_grid(0.9, 1.0, 0.05),
+    "smooth_g1": value_grid(-8.0, -4.5, 0.5),
+    "smooth_g2": value_grid(-4.5, -1.5, 0.5),
+    "smooth_g3": value_grid(-1.0, -0.1, 0.1),
+    "very_smooth_g1": value_grid(-6.0, -3.0, 0.5),
+    "very_smooth_g2": value_grid(-3.0, -1.0, 0.5),
+    "very_smooth_g3": value_grid(-0.8, -0.1, 0.1),
+    "small_g1": value_grid(-2.0, -0.8, 0.3),
+    "small_g2": value_grid(-0.8, -0.2, 0.1),
+    "small_g3": value_grid(0.2, 0.8, 0.1),
+    "small_g4": value_grid(0.8, 2.0, 0.3),
+    "very_small_g1": value_grid(-1.4, -0.5, 0.15),
+    "very_small_g2": value_grid(-0.5, 0.0, 0.1),
+    "very_small_g3": value_grid(0.0, 0.5, 0.1),
+    "very_small_g4": value_grid(0.5, 1.4, 0.15),
+}
 
 
 @dataclass(frozen=True)
@@ -197,18 +310,21 @@ def detect_fuzzy(disparity, *, params: FuzzyParams | None = None) -> FuzzyResult
     -------
     FuzzyResult
         ``certainty`` (H, W) float32 in [0, 1], constant over each block and
-        0 outside the region of interest; ``free`` = certainty >=
-        free_threshold; ``fits`` and ``memberships`` per block.
+        0 outside the region of interest (the paper's output); ``free`` =
+        certainty >= free_threshold (our addition: the paper makes no crisp
+        decision); ``fits`` and ``memberships`` per block.
 
     Notes
     -----
     Each block ``k`` of ``b x b`` pixels is fitted over the ``w x w`` window
-    around it by weighted least squares to the plane (eq. 2)
+    around it (cut at the region of interest's first row and at the image's
+    border) by weighted least squares to the plane (eq. 2)
 
     .. math:: \\hat D(i, j) = a_{0k} + a_{1k} i + a_{2k} j
 
     with ``i`` the row (up) and ``j`` the column in paper units, ``D`` in grey
-    levels, and weights ``W(i, j) = w_r(i) w_c(j)``, 1 over the block and
+    levels (:mod:`freepath.units`: with a rig's units the flat ground has
+    ``a_1k = -1``), and weights ``W(i, j) = w_r(i) w_c(j)``, 1 over the block and
     ``exp(-t^2 / 2 sigma^2)`` at a distance ``t`` outside it. The coefficient
     of determination (eq. 3, weighted like the fit) is
 
@@ -234,8 +350,9 @@ def detect_fuzzy(disparity, *, params: FuzzyParams | None = None) -> FuzzyResult
     block = params.units.length_px(params.block_paper_px, shape[0])
     check_disparity(disparity, min_shape=(block, block))
     geometry = _BlockGeometry.build(shape, params)
-    # Rows no window reaches are neither read nor copied.
-    top = max(0, geometry.first_row - geometry.margin_px)
+    # The paper processes the region's rows only: windows reaching above it are cut there, as at the
+    # image's border, and the rows above are neither read nor copied.
+    top = geometry.roi_row
     disp = as_disparity(disparity, first_row=top)
     fits = _fit_planes(disp, geometry, params, top)
     memberships = _memberships(fits, params)
@@ -437,7 +554,7 @@ def _paper_fits(beta, r2, ok, shape, geometry: _BlockGeometry, units: PaperUnits
     """Convert pixel-unit plane coefficients to the paper's units (row axis up)."""
     n_rows = shape[0]
     nan = np.float32(np.nan)
-    a0 = np.where(ok, units.grey_per_px * beta[..., 0], nan).astype(np.float32)
+    a0 = np.where(ok, units.grey_per_px(n_rows) * beta[..., 0], nan).astype(np.float32)
     a1 = np.where(ok, -units.gradient_to_paper(beta[..., 1], n_rows), nan).astype(np.float32)
     a2 = np.where(ok, units.gradient_to_paper(beta[..., 2], n_rows), nan).astype(np.float32)
     row_edges, col_edges = geometry.edges(*shape)

@@ -32,14 +32,18 @@ class LinearParams:
     gradient_threshold : float
         a_T, grey levels per paper row with the row axis up: a group is free
         only where its gradient a_k < a_T (paper: -0.2), i.e. disparity falls
-        towards the top of the image as it does on the ground.
+        towards the top of the image as it does on the ground. With a rig's
+        units the ground is at -1 grey level per paper row, so -0.2 asks for
+        a fall of at least a fifth of the ground's, on any rig, image size
+        and disparity range (see :mod:`freepath.units`).
     roi : RegionOfInterest
         Rows processed (paper: the bottom quarter).
     min_valid_rows : float
         Fraction of the region's rows that must have a valid averaged value for
         a group to be fitted; other groups are not free (our choice).
     units : PaperUnits
-        Conversion between pixels and the paper's units.
+        Conversion between pixels and the paper's units (the rig's, from
+        :func:`params_for_rig`).
     """
 
     group_paper_px: int = 4
@@ -61,7 +65,7 @@ class LinearParams:
 
 
 def params_for_rig(rig: Rig) -> LinearParams:
-    """The paper's settings with its grey levels on the rig's matcher range (``rig.units``)."""
+    """The paper's settings with its grey levels from the rig's flat ground (``rig.units``)."""
     return LinearParams(units=rig.units)
 
 
@@ -185,7 +189,7 @@ def _fit_lines(averaged: np.ndarray, shape: tuple[int, int], group: int, params:
     units = params.units
     # Paper coordinates: the row axis points up, 0 at the bottom row of the region.
     i = ((n_region_rows - 1 - np.arange(n_region_rows)) / units.scale(shape[0]))[:, None]
-    y = averaged * units.grey_per_px
+    y = averaged * units.grey_per_px(shape[0])
     valid = np.isfinite(y)
     w = valid.astype(np.float64)
     y0 = np.where(valid, y, 0.0)

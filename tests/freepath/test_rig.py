@@ -23,14 +23,33 @@ RIG = dict(focal_px=525.0, baseline_m=0.12, height_m=1.5, num_disparities=64)
 
 def test_the_rig_derives_its_paper_units_and_checks_its_geometry():
     rig = Rig(**RIG)
-    assert rig.units == PaperUnits(max_disparity_px=64.0) and rig.pitch_rad == 0.0
+    assert rig.units == PaperUnits(max_disparity_px=64.0, ground_px_per_row=0.12 / 1.5) and rig.pitch_rad == 0.0
+    assert rig.units.from_ground and rig.ground_px_per_row == pytest.approx(0.08)
     for name in ("focal_px", "baseline_m", "height_m"):
         with pytest.raises(InvalidParameterError, match=name):
             Rig(**{**RIG, name: 0.0})
     with pytest.raises(InvalidParameterError, match="max_disparity_px"):
         Rig(**{**RIG, "num_disparities": 0})
+    with pytest.raises(InvalidParameterError, match="pitch_rad"):
+        Rig(**RIG, pitch_rad=2.0)
     with pytest.raises(dataclasses.FrozenInstanceError):
         rig.focal_px = 1.0
+
+
+def test_the_rig_s_ground_is_the_synthetic_ground_and_its_units_ignore_range_and_focal_length():
+    from freepath import synthetic
+
+    world_rig = synthetic.Rig(shape=(300, 500), focal_px=400.0, pitch_rad=0.2)
+    rows = np.array([250.0, 251.0])
+    measured = float(np.diff(world_rig.ground_disparity_px(rows, np.array([250.0, 250.0])))[0])
+    rig = Rig(focal_px=400.0, baseline_m=world_rig.baseline_m, height_m=world_rig.height_m, num_disparities=64,
+              pitch_rad=0.2)
+    assert rig.ground_px_per_row == pytest.approx(measured, rel=1e-9)
+    assert rig.units.gradient_to_paper(measured, 300) == pytest.approx(1.0)
+    others = [Rig(**{**RIG, "num_disparities": r, "focal_px": f}).units for r in (64, 128, 256) for f in (300.0, 900.0)]
+    for units in others:
+        assert units.gradient_to_paper(0.05, 480) == pytest.approx(others[0].gradient_to_paper(0.05, 480))
+        assert units.grey_to_px(15.0, 480) == pytest.approx(others[0].grey_to_px(15.0, 480))
 
 
 def test_rig_params_hold_each_registered_detector_s_hook_settings():

@@ -12,8 +12,9 @@ its entries replace top-level fields of its registered settings dataclass
 after the rig's own settings are made (:func:`freepath.rig_params`), so that
 everything not named keeps the rig's value. Only
 scalar fields (int, float, bool, str, an Enum by its value, or null where the
-field may be None) can be set; nested settings (membership trapezoids, the
-curb's plane fit, the paper units) cannot. The values are checked by the
+field may be None) can be set (the fuzzy trapezoids' corners are such
+fields, ``smooth_g1`` ... ``very_small_g4``); nested settings (the curb's
+plane fit, the paper units) cannot. The values are checked by the
 dataclass itself. See docs/tune.md.
 """
 

@@ -45,7 +45,7 @@ def test_params_of_another_method_are_refused():
 
 def test_params_reach_the_detector():
     scene = ground_with_boxes((240, 400), slope_px_per_row=0.5, horizon_row=60.0, boxes=())
-    strict = FuzzyParams(free_threshold=1.0, smooth=freepath.detectors.fuzzy.Trapezoid(-9, -8, -7, -6))
+    strict = FuzzyParams(free_threshold=1.0, **freepath.detectors.fuzzy.Trapezoid(-9, -8, -7, -6).as_fields("smooth"))
     assert not freepath.detect("fuzzy", scene.disparity, params=strict).free.any()
 
 
@@ -158,9 +158,9 @@ def test_the_built_ins_describe_their_products_and_planes():
                   ("fits/r2", ProductKind.TENSOR), ("grid", ProductKind.GRID)},
         "linear": {("fits/gradient", ProductKind.BAR_CHART), ("fits/r2", ProductKind.BAR_CHART)},
         "vdisparity": {("vdisparity", ProductKind.COUNTS), ("lines", ProductKind.LINE_STRIPS),
-                       ("ground_profile", ProductKind.LINE_STRIPS)},
+                       ("ground_profile", ProductKind.LINE_STRIPS), ("obstacles", ProductKind.BOXES_2D)},
         "ransac": {("departure", ProductKind.SEGMENTATION), ("plane/a", ProductKind.SCALAR),
-                   ("plane/b", ProductKind.SCALAR), ("plane/c", ProductKind.SCALAR)},
+                   ("plane/b", ProductKind.SCALAR), ("plane/c", ProductKind.SCALAR), ("tracks", ProductKind.POINTS_2D)},
         "curb": {("edges", ProductKind.SEGMENTATION)},
     }
     for name, products in expected.items():
