@@ -1,13 +1,17 @@
 """Ground plane by RANSAC with Kalman tracking, obstacles by departure from it (Se & Brady).
 
-Each frame the ground plane ``d = a col + b row + c`` of the disparity map is
-fitted by RANSAC under an orientation prior that keeps walls out; a Kalman
-filter tracks ``(a, b, c)`` across frames (the paper's dynamic ground plane
-recalibration); pixels whose disparity departs from the plane by more than a
-threshold are obstacles, single-pixel obstacles are discarded, and the
-detection and false-alarm probabilities of the paper's normal model are
-exposed, the latter as the certainty. Optionally the obstacles' side edges
-are paired into objects (the paper's section 5).
+Each frame the ground plane ``d = a col + b row + c`` of the disparity map (in
+left-image coordinates, equivalent to the paper's cyclopean ones) is fitted
+by RANSAC under an orientation prior that keeps walls out; a Kalman filter
+tracks ``(a, b, c)`` across frames (the paper's dynamic ground plane
+recalibration); pixels that stand above the plane by more than a threshold
+are obstacles (optionally those below it too: drop-offs), single-pixel
+obstacles are discarded, and the detection and false-alarm probabilities of
+the paper's normal model are exposed, the latter as the certainty, with the
+detection probability of a whole vertical edge. The obstacles' side edges are
+tracked across frames as features (nearest-neighbour Mahalanobis
+association, track start and end; section 4.2) and optionally paired into
+objects (section 5).
 
 Units: everything is in disparity pixels of the map processed, as in the
 paper; no conversion to grey levels (:mod:`.units`) is involved.
@@ -18,7 +22,7 @@ from __future__ import annotations
 import enum
 import math
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, NamedTuple
 
 import cv2
@@ -33,6 +37,11 @@ if TYPE_CHECKING:
     from freepath.rig import Rig
 
 __all__ = [
+    "DepartureClass",
+    "EdgeFeatures",
+    "FeatureParams",
+    "FeatureTracks",
+    "ObstacleTest",
     "PairedObject",
     "PairingParams",
     "Plane",
@@ -40,9 +49,12 @@ __all__ = [
     "PlaneState",
     "RansacParams",
     "RansacResult",
-    "DepartureClass",
+    "RansacState",
+    "TrackClass",
     "departure_classes",
     "detect_ransac",
+    "edge_features",
+    "edge_string_probability",
     "fit_ground_plane",
     "initial_state",
     "normal_cdf",
@@ -50,10 +62,32 @@ __all__ = [
     "predict",
     "track_ransac",
     "update",
+    "update_tracks",
 ]
 
 
 # ------------------------------------------------------------------ settings
+
+
+class ObstacleTest(enum.Enum):
+    """Which departures from the ground plane make an obstacle.
+
+    With the plane ``g = a col + b row + c`` and the departure ``r = d - g``,
+    a surface nearer than the ground behind it has the larger disparity, so
+    ``r > 0`` stands above the plane and ``r < 0`` lies below it.
+
+    ABOVE
+        ``r > t``: obstacles stand above the plane, as in the paper, whose
+        detection and false-alarm integrals run from the threshold to
+        infinity (section 3, eq. 3). Pits and drop-offs are free.
+    ABOVE_OR_BELOW
+        ``|r| > t``: drop-offs, holes and steps down are obstacles too (our
+        option for a mobility aid); the false-alarm probability counts both
+        tails.
+    """
+
+    ABOVE = "above"
+    ABOVE_OR_BELOW = "above_or_below"
 
 
 @dataclass(frozen=True)
@@ -120,6 +154,79 @@ class PairingParams:
 
 
 @dataclass(frozen=True)
+class FeatureParams:
+    """Settings of the tracking of obstacle edge features across frames (paper, section 4.2).
+
+    The features are the obstacle mask's vertical side edges (the strings
+    that :class:`PairingParams` pairs), each measured as ``z = (col, row,
+    d)``: its mean column, its middle row and its mean disparity, px. Each
+    track is a Kalman filter on ``z`` with a random-walk model, measurements
+    are associated by nearest neighbour under the Mahalanobis distance
+    behind a gate, and tracks start and end as below. The paper names the
+    technique but gives no numbers: every default is our choice. Positions
+    are in fractions of the map's rows and disparities in fractions of the
+    feature's own, so that a setting means the same on any rig and map size.
+
+    Parameters
+    ----------
+    min_edge_rows : int
+        Edge strings shorter than this, in rows of the paper's images, are
+        no feature (3).
+    max_features : int
+        Only the longest this many strings of a frame are features (100).
+    reference_rows : int
+        Rows of the paper's images (128).
+    position_sigma_frac : float
+        Measurement standard deviation of a feature's column and row, as a
+        fraction of the map's rows (0.01: 4.8 px at 480 rows).
+    disparity_sigma_frac : float
+        Measurement standard deviation of its disparity, as a fraction of it
+        (0.05).
+    motion_frac : float
+        Process noise: standard deviation of a feature's image motion from
+        one frame to the next, column and row, as a fraction of the rows
+        (0.02: 9.6 px at 480 rows, a walk's sway and bob at 30 fps).
+    disparity_motion_frac : float
+        Process noise: standard deviation of its disparity's change per
+        frame, as a fraction of it (0.05: walking at 1.5 m/s towards a
+        feature 1 m away at 30 fps).
+    gate_chi2 : float
+        A measurement is a candidate for a track when their squared
+        Mahalanobis distance is at most this (11.34, chi-square with 3
+        degrees of freedom at 0.99).
+    min_hits : int
+        A track is confirmed (reported) once this many measurements have
+        been associated with it (2); a track not yet confirmed ends at its
+        first miss.
+    max_misses : int
+        A confirmed track ends at its `max_misses`-th frame in a row without
+        a measurement (3); before that it coasts on its prediction (a
+        temporary occlusion of up to 2 frames).
+    """
+
+    min_edge_rows: int = 3
+    max_features: int = 100
+    reference_rows: int = 128
+    position_sigma_frac: float = 0.01
+    disparity_sigma_frac: float = 0.05
+    motion_frac: float = 0.02
+    disparity_motion_frac: float = 0.05
+    gate_chi2: float = 11.34
+    min_hits: int = 2
+    max_misses: int = 3
+
+    def __post_init__(self) -> None:
+        check_int("min_edge_rows", self.min_edge_rows, 1)
+        check_int("max_features", self.max_features, 1, 100_000)
+        check_int("reference_rows", self.reference_rows, 1)
+        for name in ("position_sigma_frac", "disparity_sigma_frac", "motion_frac", "disparity_motion_frac"):
+            check_range(name, getattr(self, name), 0.0, math.inf, low_open=True, high_open=True)
+        check_range("gate_chi2", self.gate_chi2, 0.0, math.inf, low_open=True)
+        check_int("min_hits", self.min_hits, 1)
+        check_int("max_misses", self.max_misses, 1)
+
+
+@dataclass(frozen=True)
 class RansacParams:
     """Settings of the ransac detector.
 
@@ -130,9 +237,12 @@ class RansacParams:
     Parameters
     ----------
     threshold_px : float
-        A pixel is an obstacle where ``|d - (a col + b row + c)|`` exceeds
-        this (paper: 1.7 px, a 10 cm object at 5 m on its 128 x 128 rig; see
-        :meth:`for_rig` for the same object on another rig).
+        A pixel is an obstacle where its departure ``r = d - (a col + b row
+        + c)`` exceeds this (paper: 1.7 px, a 10 cm object at 5 m on its 128
+        x 128 rig; see :meth:`for_rig` for the same object on another rig).
+    obstacle_test : ObstacleTest
+        ``ABOVE`` (default, the paper's one-sided test): ``r > threshold_px``;
+        ``ABOVE_OR_BELOW``: ``|r| > threshold_px``, drop-offs included.
     iterations : int
         RANSAC hypotheses drawn per frame (200: a 29 % inlier share is found
         with probability 0.99).
@@ -168,7 +278,8 @@ class RansacParams:
         Standard deviation of the image coordinates in the plane's uncertainty
         (paper: unit variance).
     obstacle_height_m, camera_height_m : float
-        The obstacle whose detection probability ``p_detection`` maps: its
+        The obstacle whose detection probabilities ``p_detection`` and
+        ``p_detection_edge`` map: its
         height over the camera height, ``S / H`` (0.10 m, the paper's
         example, over 1.5 m, the synthetic rig's height; only the ratio
         counts).
@@ -193,9 +304,13 @@ class RansacParams:
         `sample_rows_frac` whatever the roi.
     pairing : PairingParams or None
         Pair obstacle edges into objects (section 5); None (default) = not.
+    features : FeatureParams or None
+        Track the obstacle edges across frames (section 4.2; the defaults);
+        None = not.
     """
 
     threshold_px: float = 1.7
+    obstacle_test: ObstacleTest = ObstacleTest.ABOVE
     iterations: int = 200
     inlier_tolerance_px: float = 1.0
     max_points: int = 1000
@@ -216,9 +331,12 @@ class RansacParams:
     max_misses: int = 3
     roi: RegionOfInterest = RegionOfInterest.WHOLE_IMAGE
     pairing: PairingParams | None = None
+    features: FeatureParams | None = field(default_factory=FeatureParams)
 
     def __post_init__(self) -> None:
         check_range("threshold_px", self.threshold_px, 0.0, math.inf, low_open=True, high_open=True)
+        if not isinstance(self.obstacle_test, ObstacleTest):
+            raise InvalidParameterError("obstacle_test", f"one of {[t.value for t in ObstacleTest]}", self.obstacle_test)
         check_int("iterations", self.iterations, 1, 100_000)
         check_range("inlier_tolerance_px", self.inlier_tolerance_px, 0.0, math.inf, low_open=True, high_open=True)
         check_int("max_points", self.max_points, 3, 1_000_000)
@@ -247,6 +365,8 @@ class RansacParams:
             raise InvalidParameterError("roi", f"one of {[r.value for r in RegionOfInterest]}", self.roi)
         if self.pairing is not None and not isinstance(self.pairing, PairingParams):
             raise InvalidParameterError("pairing", "a PairingParams or None", self.pairing)
+        if self.features is not None and not isinstance(self.features, FeatureParams):
+            raise InvalidParameterError("features", "a FeatureParams or None", self.features)
 
     @classmethod
     def for_rig(
@@ -284,10 +404,12 @@ class RansacParams:
 
 
 class Plane(NamedTuple):
-    """The plane ``d = a col + b row + c`` in disparity pixels.
+    """The plane ``d = a col + b row + c`` in disparity pixels, in left-image coordinates.
 
     `a` in px per column, `b` in px per row (row index growing downwards),
-    `c` in px at pixel (row 0, col 0).
+    `c` in px at pixel (row 0, col 0). The paper's eq. 1 has cyclopean
+    coordinates instead; a plane in one is a plane in the other (see
+    :func:`detect_ransac`, Notes), so the fit finds the same ground.
     """
 
     a: float
@@ -376,6 +498,115 @@ class PlaneState:
         return Plane(*(float(v) for v in self.mean))
 
 
+class EdgeFeatures(NamedTuple):
+    """One frame's obstacle edge features (section 4.2), each (n,), longest strings first.
+
+    Attributes
+    ----------
+    side : int8 ndarray
+        -1 a left side of an obstacle, +1 a right side.
+    col, row, disparity : float64 ndarray, px
+        The measurement ``z``: the string's mean column, middle row and mean
+        disparity.
+    top, bottom : int64 ndarray
+        First and last row of the string.
+    """
+
+    side: np.ndarray
+    col: np.ndarray
+    row: np.ndarray
+    disparity: np.ndarray
+    top: np.ndarray
+    bottom: np.ndarray
+
+    @property
+    def z(self) -> np.ndarray:
+        """(n, 3) float64 ``(col, row, disparity)``."""
+        return np.stack([self.col, self.row, self.disparity], axis=1).reshape(-1, 3)
+
+
+@dataclass(frozen=True, eq=False)
+class FeatureTracks:
+    """The tracked edge features after a frame (section 4.2); arrays (n,) in increasing `ids`.
+
+    Attributes
+    ----------
+    ids : int64 ndarray
+        Track ids, unique, given in increasing order as tracks start.
+    side : int8 ndarray
+        -1 left, +1 right side of an obstacle (a track keeps its side).
+    mean : (n, 3) float64 ndarray, px
+        Filtered ``(col, row, disparity)``.
+    variance : (n, 3) float64 ndarray, px^2
+        Their variances (the three filters are independent: diagonal
+        covariances throughout).
+    hits : int64 ndarray
+        Measurements associated with the track so far.
+    misses : int64 ndarray
+        Frames in a row without one, up to this frame.
+    measurement : int64 ndarray
+        Index into this frame's :class:`EdgeFeatures` of the measurement
+        associated with the track, -1 = none (the track coasts).
+    confirmed : bool ndarray
+        At least ``min_hits`` hits: reported.
+    next_id : int
+        The id the next track to start will get.
+    ended : int64 ndarray
+        Ids of the tracks that ended at this frame.
+    """
+
+    ids: np.ndarray
+    side: np.ndarray
+    mean: np.ndarray
+    variance: np.ndarray
+    hits: np.ndarray
+    misses: np.ndarray
+    measurement: np.ndarray
+    confirmed: np.ndarray
+    next_id: int
+    ended: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.ids)
+        for name, dtype, shape in (
+            ("ids", np.int64, (n,)), ("side", np.int8, (n,)), ("mean", np.float64, (n, 3)),
+            ("variance", np.float64, (n, 3)), ("hits", np.int64, (n,)), ("misses", np.int64, (n,)),
+            ("measurement", np.int64, (n,)), ("confirmed", bool, (n,)), ("ended", np.int64, None),
+        ):
+            array = np.array(getattr(self, name), dtype=dtype)
+            if shape is not None and array.shape != shape:
+                raise InvalidInputError(f"tracks.{name}", f"shape {shape}", str(array.shape))
+            array.setflags(write=False)
+            object.__setattr__(self, name, array)
+        check_int("next_id", self.next_id, 0)
+        if n and (np.any(np.diff(self.ids) <= 0) or self.ids[-1] >= self.next_id or self.ids[0] < 0):
+            raise InvalidInputError("tracks.ids", "increasing ids in [0, next_id)", str(self.ids))
+
+    @classmethod
+    def empty(cls, next_id: int = 0) -> FeatureTracks:
+        """No track; the next to start gets `next_id`."""
+        none = np.zeros(0)
+        return cls(none, none, np.zeros((0, 3)), np.zeros((0, 3)), none, none, none, none, next_id, none)
+
+
+@dataclass(frozen=True, eq=False)
+class RansacState(PlaneState):
+    """What the ransac detector carries from a frame to the next: the plane's Kalman state and the feature tracks.
+
+    A :class:`PlaneState` (``mean``, ``covariance``, ``misses`` of the
+    plane) with `tracks`: the :class:`FeatureTracks` after the frame, None
+    without feature tracking. :func:`detect_ransac` takes either as its
+    `state`; a plain PlaneState starts the feature tracks afresh.
+    """
+
+    tracks: FeatureTracks | None = None
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.tracks is not None and not isinstance(self.tracks, FeatureTracks):
+            raise InvalidInputError("state.tracks", "a FeatureTracks or None", type(self.tracks).__name__)
+
+
 class PairedObject(NamedTuple):
     """Two obstacle edges paired as the sides of one object (section 5).
 
@@ -402,33 +633,49 @@ class RansacResult(DetectionResult):
         frame's fit without tracking); NaN when there is none.
     fit : PlaneFit
         This frame's fit.
-    state : PlaneState or None
-        The tracked state after this frame, to pass to the next frame.
+    state : RansacState or None
+        The tracked state after this frame (the plane's and the feature
+        tracks), to pass to the next frame.
     departure : (H, W) float32 ndarray, pixels; NaN = invalid
         Measured disparity minus the plane's.
     p_detection : (H, W) float32 ndarray; NaN above the horizon and outside the roi
-        Probability that an obstacle of ``obstacle_height_m / camera_height_m``
-        standing at this pixel is detected (eq. 3).
+        Probability that this pixel, the top of an obstacle of
+        ``obstacle_height_m / camera_height_m``, is detected (eq. 3).
+    p_detection_edge : (H, W) float32 ndarray; NaN above the horizon and outside the roi
+        Probability that the vertical edge of an obstacle of that height
+        standing with its foot at this pixel is detected: at least one of its
+        pixels is, ``1 - prod(1 - p_i)`` (section 3,
+        :func:`edge_string_probability`).
     p_false_alarm : (H, W) float32 ndarray; NaN where not classified
         Probability that this pixel is reported an obstacle, single-pixel
         obstacles excluded (section 3); NaN on invalid pixels, above the
         horizon and outside the roi.
     objects : tuple of PairedObject or None
         Paired obstacle edges when ``params.pairing`` is set, else None.
+    features : EdgeFeatures or None
+        This frame's obstacle edge features when ``params.features`` is set,
+        else None.
+    tracks : FeatureTracks or None
+        The feature tracks after this frame (also in `state`), likewise.
     """
 
     method: str = "ransac"
     plane: Plane
     fit: PlaneFit
-    state: PlaneState | None
+    state: RansacState | None
     departure: np.ndarray
     p_detection: np.ndarray
+    p_detection_edge: np.ndarray
     p_false_alarm: np.ndarray
     objects: tuple[PairedObject, ...] | None
+    features: EdgeFeatures | None = None
+    tracks: FeatureTracks | None = None
 
     def products(self, params: object = None) -> tuple[Product, ...]:
-        """The departure from the plane as classes at the settings' ``threshold_px`` (``departure``), and
-        the plane's coefficients as series (``plane/a``, ``plane/b``, ``plane/c``; NaN, a gap, without a plane)."""
+        """The departure from the plane as classes at the settings' ``threshold_px`` (``departure``), the
+        plane's coefficients as series (``plane/a``, ``plane/b``, ``plane/c``; NaN, a gap, without a plane),
+        and with feature tracking the confirmed tracks as points over the left image, labelled with their
+        ids (``tracks``)."""
         settings = params if isinstance(params, RansacParams) else RansacParams()
         departure = Product(
             "departure", ProductKind.SEGMENTATION, departure_classes(self.departure, settings.threshold_px),
@@ -438,7 +685,9 @@ class RansacResult(DetectionResult):
             Product(f"plane/{name}", ProductKind.SCALAR, float(value), label=f"ransac plane {name}", group="ransac plane")
             for name, value in zip(Plane._fields, self.plane)
         )
-        return (departure, *series)
+        if self.tracks is None:
+            return (departure, *series)
+        return (departure, *series, _track_points(self.tracks))
 
     def ground_plane(self) -> tuple[float, float, float]:
         """The plane used (the tracked one when tracking)."""
@@ -462,6 +711,30 @@ DEPARTURE_LEGEND = (
 )
 
 
+class TrackClass(enum.IntEnum):
+    """Class ids of the logged feature tracks (``tracks``): measured at this frame or coasting on the prediction."""
+
+    MEASURED = 1
+    COASTING = 2
+
+
+TRACK_LEGEND = (
+    ProductClass(TrackClass.MEASURED, "edge track, measured", (255, 200, 0, 255)),
+    ProductClass(TrackClass.COASTING, "edge track, predicted (not seen)", (160, 160, 160, 255)),
+)
+
+
+def _track_points(tracks: FeatureTracks) -> Product:
+    """The confirmed tracks' filtered (col, row) as POINTS_2D, each labelled with its id."""
+    keep = tracks.confirmed
+    points = tracks.mean[keep][:, :2].astype(np.float32)  # (x, y) = (col, row)
+    classes = np.where(tracks.measurement[keep] >= 0, TrackClass.MEASURED, TrackClass.COASTING).astype(np.uint8)
+    return Product(
+        "tracks", ProductKind.POINTS_2D, points, label="ransac: edge feature tracks",
+        class_ids=classes, legend=TRACK_LEGEND, labels=tuple(str(i) for i in tracks.ids[keep]),
+    )
+
+
 def departure_classes(departure: np.ndarray, threshold_px: float) -> np.ndarray:
     """(H, W) uint8 :class:`DepartureClass` ids of a departure map (px, NaN = invalid) at `threshold_px`."""
     classes = np.full(departure.shape, DepartureClass.ON_PLANE, dtype=np.uint8)
@@ -479,8 +752,12 @@ def params_for_rig(rig: Rig) -> RansacParams:
 
 def track_ransac(
     disparity, params: RansacParams, image, state: PlaneState | None
-) -> tuple[RansacResult, PlaneState | None]:
-    """One frame of the Kalman plane track (the registry's ``track`` hook): the result and the state after it."""
+) -> tuple[RansacResult, RansacState | None]:
+    """One frame of the Kalman plane track and the feature tracks (the registry's ``track`` hook).
+
+    Returns the result and the state after it (a :class:`RansacState`, None
+    without any plane).
+    """
     result = detect_ransac(disparity, params=params, state=state, image=image)
     return result, result.state
 
@@ -773,6 +1050,192 @@ def _measurement_covariance(fit: PlaneFit, params: RansacParams) -> np.ndarray:
     return fit.covariance * (n / min(n, params.effective_points))
 
 
+# ---------------------------------------------------------- feature tracking
+
+
+def edge_features(obstacle, disparity, *, params: FeatureParams | None = None) -> EdgeFeatures:
+    """The obstacle mask's vertical side edges as features (section 4.2).
+
+    Parameters
+    ----------
+    obstacle : (H, W) bool ndarray
+        The obstacle mask (``~free`` of the classified pixels, or the
+        detector's own).
+    disparity : (H, W) float ndarray, pixels; NaN = invalid
+        The disparity map the mask comes from.
+    params : FeatureParams, optional
+        String length and count limits; the defaults when omitted.
+
+    Returns
+    -------
+    EdgeFeatures
+        The 8-connected strings of left and right boundary pixels of the
+        mask at least ``min_edge_rows`` rows of the paper's images long, the
+        ``max_features`` longest.
+    """
+    params = FeatureParams() if params is None else params
+    if not isinstance(params, FeatureParams):
+        raise InvalidParameterError("params", "a FeatureParams or None", type(params).__name__)
+    disp = as_disparity(disparity, min_shape=(2, 2))
+    mask = np.asarray(obstacle)
+    if mask.dtype != bool:
+        raise InvalidInputError("obstacle", "a bool mask", str(mask.dtype))
+    check_same_shape(disp, mask, names=("disparity", "obstacle"))
+    return _edge_features(mask, disp, params)
+
+
+def _edge_features(obstacle: np.ndarray, disp: np.ndarray, params: FeatureParams) -> EdgeFeatures:
+    """Edge strings found at the paper's resolution: a map of more rows is sampled down to `reference_rows`.
+
+    The paper's features came from 128 x 128 images; sampling the mask and
+    the disparity (nearest pixel centres) to that many rows leaves the
+    connected components 1/14 of the pixels at 480 rows, and the positions,
+    mapped back to the map's pixels, are within half a block (``H / 128``
+    px) of the full-size ones, under the features' measurement noise.
+    """
+    n_rows, n_cols = obstacle.shape
+    small = (n_rows, n_cols)
+    if n_rows > params.reference_rows:
+        small = (params.reference_rows, max(2, round(n_cols * params.reference_rows / n_rows)))
+        size = (small[1], small[0])
+        obstacle = cv2.resize(obstacle.view(np.uint8), size, interpolation=cv2.INTER_NEAREST_EXACT).view(bool)
+        disp = cv2.resize(disp, size, interpolation=cv2.INTER_NEAREST_EXACT)
+    edges = _edge_strings(
+        obstacle, disp, None, min_rows=params.min_edge_rows, max_edges=params.max_features,
+        reference_rows=params.reference_rows, side_offset_px=1,
+    )
+    row_scale, col_scale = n_rows / small[0], n_cols / small[1]
+    top = np.floor(edges.top * row_scale).astype(np.int64)
+    bottom = np.ceil((edges.bottom + 1.0) * row_scale).astype(np.int64) - 1
+    col = (edges.col + 0.5) * col_scale - 0.5
+    return EdgeFeatures(edges.side.astype(np.int8), col, 0.5 * (top + bottom), edges.disparity, top, bottom)
+
+
+def update_tracks(
+    tracks: FeatureTracks | None, features: EdgeFeatures, *, n_rows: int, params: FeatureParams | None = None
+) -> FeatureTracks:
+    """One frame of the feature tracks: predict, associate, update, start and end (section 4.2).
+
+    Parameters
+    ----------
+    tracks : FeatureTracks or None
+        The tracks after the previous frame; None = none yet.
+    features : EdgeFeatures
+        This frame's measurements.
+    n_rows : int
+        Rows of the map, the scale of the positions' noise.
+    params : FeatureParams, optional
+        The defaults when omitted.
+
+    Returns
+    -------
+    FeatureTracks
+        Surviving tracks in id order, then the tracks started at this frame.
+
+    Notes
+    -----
+    Each coordinate of a track is a Kalman filter with a random walk: the
+    prediction adds ``q^2`` to the variance ``P`` (``q = motion_frac H`` for
+    column and row, ``disparity_motion_frac d`` for the disparity), a
+    measurement has variance ``r^2`` (``position_sigma_frac H``,
+    ``disparity_sigma_frac d``). The squared Mahalanobis distance of
+    measurement ``z`` to track ``x`` is ``sum (z - x)^2 / (P + r^2)``, over
+    all pairs at once; pairs of different sides or beyond ``gate_chi2`` are
+    no candidates. Association is nearest neighbour: the pair nearest of
+    all is taken, then the nearest of the rest, and so on (as rounds of
+    mutual nearest neighbours, each track and measurement used once). An
+    associated track is updated, ``K = P / (P + r^2)``, ``x += K (z - x)``,
+    ``P = (1 - K) P``; a track without a measurement coasts, and ends when
+    not yet confirmed or at its ``max_misses``-th miss in a row; a
+    measurement without a track starts one, ``x = z``, ``P = r^2``, with
+    the next id. A track that coasts keeps its prediction's grown variance,
+    so that its gate widens until it ends.
+
+    References
+    ----------
+    S. Se, M. Brady, section 4.2; Y. Bar-Shalom, T. E. Fortmann, "Tracking
+    and data association", Academic Press, 1988.
+    """
+    params = FeatureParams() if params is None else params
+    if not isinstance(params, FeatureParams):
+        raise InvalidParameterError("params", "a FeatureParams or None", type(params).__name__)
+    check_int("n_rows", n_rows, 1)
+    if tracks is None:
+        tracks = FeatureTracks.empty()
+    if not isinstance(tracks, FeatureTracks):
+        raise InvalidInputError("tracks", "a FeatureTracks or None", type(tracks).__name__)
+    if not isinstance(features, EdgeFeatures):
+        raise InvalidInputError("features", "an EdgeFeatures", type(features).__name__)
+    return _update_tracks(tracks, features, n_rows, params)
+
+
+def _update_tracks(tracks: FeatureTracks, features: EdgeFeatures, n_rows: int, params: FeatureParams) -> FeatureTracks:
+    z = features.z
+    variance = tracks.variance + _feature_noise(tracks.mean, n_rows, params.motion_frac, params.disparity_motion_frac)
+    noise = _feature_noise(tracks.mean, n_rows, params.position_sigma_frac, params.disparity_sigma_frac)
+    innovation = variance + noise  # (T, 3) diagonal of S
+    distance = np.sum((z[None, :, :] - tracks.mean[:, None, :]) ** 2 / innovation[:, None, :], axis=2)
+    distance[(tracks.side[:, None] != features.side[None, :]) | ~(distance <= params.gate_chi2)] = np.inf
+    measurement = _nearest_neighbours(distance)
+    seen = measurement >= 0
+    gain = variance[seen] / innovation[seen]
+    mean = tracks.mean.copy()
+    mean[seen] += gain * (z[measurement[seen]] - mean[seen])
+    variance[seen] *= 1.0 - gain
+    hits = tracks.hits + seen
+    misses = np.where(seen, 0, tracks.misses + 1)
+    confirmed = hits >= params.min_hits
+    alive = seen | (confirmed & (misses < params.max_misses))
+    new = np.setdiff1d(np.arange(len(z)), measurement[seen])
+    first = _feature_noise(z[new], n_rows, params.position_sigma_frac, params.disparity_sigma_frac)
+    ids = np.arange(tracks.next_id, tracks.next_id + len(new))
+    return FeatureTracks(
+        ids=np.concatenate([tracks.ids[alive], ids]),
+        side=np.concatenate([tracks.side[alive], features.side[new]]),
+        mean=np.concatenate([mean[alive], z[new]]),
+        variance=np.concatenate([variance[alive], first]),
+        hits=np.concatenate([hits[alive], np.ones(len(new), np.int64)]),
+        misses=np.concatenate([misses[alive], np.zeros(len(new), np.int64)]),
+        measurement=np.concatenate([measurement[alive], new]),
+        confirmed=np.concatenate([confirmed[alive], np.full(len(new), params.min_hits <= 1)]),
+        next_id=tracks.next_id + len(new),
+        ended=tracks.ids[~alive],
+    )
+
+
+def _feature_noise(z: np.ndarray, n_rows: int, position_frac: float, disparity_frac: float) -> np.ndarray:
+    """(n, 3) variances: ``(position_frac H)^2`` for column and row, ``(disparity_frac d)^2`` for the disparity."""
+    noise = np.empty((len(z), 3))
+    noise[:, :2] = (position_frac * n_rows) ** 2
+    noise[:, 2] = (disparity_frac * z[:, 2]) ** 2 + 1e-12  # a feature at 0 px still has some noise
+    return noise
+
+
+def _nearest_neighbours(distance: np.ndarray) -> np.ndarray:
+    """(T,) the measurement associated with each track (-1: none), nearest pairs first.
+
+    Rounds of mutual nearest neighbours: a pair that is each other's nearest
+    among the unused is taken. The nearest pair left is always mutual, so
+    this is the greedy assignment, in at most ``min(T, M)`` rounds of one
+    vectorised pass each.
+    """
+    n_tracks, n_measurements = distance.shape
+    chosen = np.full(n_tracks, -1, dtype=np.int64)
+    if n_tracks == 0 or n_measurements == 0:
+        return chosen
+    distance = distance.copy()
+    tracks = np.arange(n_tracks)
+    while True:
+        best = np.argmin(distance, axis=1)  # each track's nearest measurement
+        back = np.argmin(distance, axis=0)  # each measurement's nearest track
+        mutual = np.isfinite(distance[tracks, best]) & (back[best] == tracks)
+        if not mutual.any():
+            return chosen
+        chosen[mutual] = best[mutual]
+        distance[mutual] = np.inf
+        distance[:, best[mutual]] = np.inf
+
+
 # ------------------------------------------------------------------ detector
 
 
@@ -794,8 +1257,10 @@ def detect_ransac(
     params : RansacParams, optional
         Settings; the defaults when omitted.
     state : PlaneState, optional
-        The track after the previous frame (``result.state``); None starts a
-        new track from this frame's fit.
+        The state after the previous frame (``result.state``, a
+        :class:`RansacState`: the plane's track and the feature tracks); None
+        starts new tracks from this frame (a plain PlaneState: the plane's
+        track goes on, the feature tracks start afresh).
     rng : None, int or numpy.random.Generator
         Source of RANSAC's draws; None = ``params.seed``.
     image : (H, W) or (H, W, 3) ndarray, optional
@@ -807,31 +1272,50 @@ def detect_ransac(
         ``certainty`` in [0, 1], 0 on invalid pixels, above the plane's
         horizon and outside the roi; ``free`` where the pixel is valid, below
         the horizon, in the roi and not an obstacle; the plane, fit, state,
-        departure and probability maps. Without any plane (no fit, no track)
-        a FreepathWarning is issued and nothing is free.
+        departure and probability maps, the edge features and their tracks.
+        Without any plane (no fit, no track) a FreepathWarning is issued,
+        nothing is free and the state is None.
 
     Notes
     -----
-    With the plane ``g = a col + b row + c`` and departure ``r = d - g``, a
-    pixel is an obstacle when ``|r| > t`` (``t = threshold_px``) and it or
-    its upper or lower neighbour is one too (single-pixel obstacles along
-    the column are discarded, the paper's vertical edge strings). The normal
-    model of eq. 3 has, per pixel,
+    The plane ``g = a col + b row + c`` is in the left image's pixel
+    coordinates, origin at pixel (row 0, col 0), where the paper's eq. 1 uses
+    cyclopean ones ``(u, v)``: with ``u = col - u0 - d / 2`` (the midpoint
+    of the left and right columns, ``u_r = col - d``) and ``v = row - v0``,
+    ``d = a u + b v + c`` becomes ``d = (a col + b row + c - a u0 - b v0) /
+    (1 + a / 2)``, again a plane, so fitting the coefficients in left
+    coordinates finds the same ground and the same departures; only the
+    coefficients differ (by the factor ``1 + a / 2``, 1 without roll, and
+    the origin).
+
+    With the departure ``r = d - g`` (a surface nearer than the ground behind
+    it has the larger disparity: ``r > 0`` is above the plane), a pixel is
+    an obstacle when ``r > t`` (``t = threshold_px``; ``|r| > t`` with
+    ``ObstacleTest.ABOVE_OR_BELOW``) and it or its upper or lower neighbour
+    is one too (single-pixel obstacles along the column are discarded,
+    section 3). The normal model of eq. 3 has, per pixel,
 
     .. math:: \\sigma^2 = \\sigma_d^2 + x^T \\Sigma x + \\sigma_u^2 (a^2 + b^2),
               \\qquad x = (col, row, 1)
 
     (``sigma_d`` the measurement noise, ``Sigma`` the plane's covariance,
     ``sigma_u`` the coordinate noise). The probability that the pixel is
-    reported an obstacle is ``P = P(|Δ| > t)``, ``Δ ~ N(r, σ²)``; excluding
-    single-pixel obstacles (section 3) ``P_FA = P_i - (1 - P_{i-1}) P_i (1 -
+    reported an obstacle is ``P = P(Δ > t)``, ``Δ ~ N(r, σ²)``, the paper's
+    false-alarm integral with ``LSFE = r`` (``P(|Δ| > t)`` two-sided);
+    excluding single-pixel obstacles ``P_FA = P_i - (1 - P_{i-1}) P_i (1 -
     P_{i+1})`` with the vertical neighbours, and ``certainty = 1 - P_FA``.
-    An obstacle of relative height ``s = S / H`` standing at the pixel
-    departs by ``μ = g s / (1 - s)`` (eq. 2) and is detected with ``p_det =
-    P(Δ > t)``, ``Δ ~ N(μ, σ²)`` (eq. 3). ``Φ`` is evaluated with the
-    logistic approximation of Bowling et al. (2009), absolute error below
-    1.5e-4. ``1 / σ`` and ``p_det``, smooth in (row, col), are exact on a
-    grid of nodes and bilinear in between (adding at most 2e-5).
+    An obstacle of relative height ``s = S / H`` whose top is at the pixel
+    departs there by ``μ = g s / (1 - s)`` (eq. 2) and is detected with
+    ``p_det = P(Δ > t)``, ``Δ ~ N(μ, σ²)`` (eq. 3); its vertical edge, from
+    its foot, with ``1 - prod(1 - p_i)`` over the edge's pixels
+    (``p_detection_edge``). ``Φ`` is evaluated with the logistic
+    approximation of Bowling et al. (2009), absolute error below 1.5e-4.
+    ``1 / σ``, ``p_det`` and the edge's probability, smooth in (row, col),
+    are exact on a grid of nodes and bilinear in between.
+
+    The obstacle mask's side edges are the features tracked across frames
+    (:func:`edge_features`, :func:`update_tracks`, section 4.2); they are
+    reported, not used in the decision.
 
     References
     ----------
@@ -861,6 +1345,13 @@ def detect_ransac(
     objects = None
     if params.pairing is not None:
         objects = _pair_objects(maps.obstacle, disp, grey, params.pairing)
+    features = tracks = None
+    if params.features is not None:
+        features = _edge_features(maps.obstacle, disp, params.features)
+        previous = state.tracks if isinstance(state, RansacState) else None
+        previous = FeatureTracks.empty() if previous is None else previous
+        tracks = _update_tracks(previous, features, disp.shape[0], params.features)
+    posterior = RansacState(posterior.mean, posterior.covariance, posterior.misses, tracks=tracks)
     return RansacResult(
         certainty=maps.certainty,
         free=maps.free,
@@ -870,8 +1361,11 @@ def detect_ransac(
         state=posterior,
         departure=maps.departure,
         p_detection=maps.p_detection,
+        p_detection_edge=maps.p_detection_edge,
         p_false_alarm=maps.p_false_alarm,
         objects=objects,
+        features=features,
+        tracks=tracks,
     )
 
 
@@ -887,6 +1381,7 @@ def _empty_result(disp: np.ndarray, params: RansacParams, fit: PlaneFit) -> Rans
         state=None,
         departure=nan_map,
         p_detection=nan_map.copy(),
+        p_detection_edge=nan_map.copy(),
         p_false_alarm=nan_map.copy(),
         objects=None if params.pairing is None else (),
     )
@@ -899,6 +1394,7 @@ class _Maps(NamedTuple):
     obstacle: np.ndarray
     p_detection: np.ndarray
     p_false_alarm: np.ndarray
+    p_detection_edge: np.ndarray
 
 
 def _classify(disp: np.ndarray, plane: Plane, covariance: np.ndarray, fit: PlaneFit, params: RansacParams) -> _Maps:
@@ -910,14 +1406,16 @@ def _classify(disp: np.ndarray, plane: Plane, covariance: np.ndarray, fit: Plane
     """
     n_rows, n_cols = disp.shape
     shape = (n_rows, n_cols)
-    departure, certainty, p_detection, p_false_alarm, free, obstacle = _carve([(shape, np.float32)] * 4 + [(shape, bool)] * 2)
+    departure, certainty, p_detection, p_false_alarm, p_edge, free, obstacle = _carve(
+        [(shape, np.float32)] * 5 + [(shape, bool)] * 2
+    )
     ground_row = np.float32(plane.b) * np.arange(n_rows, dtype=np.float32)[:, None] + np.float32(plane.c)
     ground_col = np.float32(plane.a) * np.arange(n_cols, dtype=np.float32)[None, :]
     np.subtract(disp, ground_col, out=departure)
     departure -= ground_row
     top = max(first_roi_row(n_rows, params.roi), _horizon_top(plane, n_rows, n_cols))
-    maps = _Maps(departure, certainty, free, obstacle, p_detection, p_false_alarm)
-    for array, value in zip(maps[1:], (0.0, False, False, np.nan, np.nan)):
+    maps = _Maps(departure, certainty, free, obstacle, p_detection, p_false_alarm, p_edge)
+    for array, value in zip(maps[1:], (0.0, False, False, np.nan, np.nan, np.nan)):
         array[:top] = value
     if top < n_rows:
         _classify_rows(maps, plane, covariance, fit, params, top)
@@ -966,15 +1464,17 @@ def _classify_rows(maps: _Maps, plane: Plane, covariance, fit: PlaneFit, params:
     band, below = _below_horizon(plane, maps.departure.shape, top)
     kept[band] &= below
     inv_sigma = grid.spread(grid.nodes, grid.row_step, grid.col_step, out=work.b)
-    flagged = _flag_probability(dep, inv_sigma, params.threshold_px, work)
+    flagged = _flag_probability(dep, inv_sigma, params.threshold_px, params.obstacle_test, work)
     p_fa = _exclude_single_pixels(flagged, out=maps.p_false_alarm[top:], scratch=work.a)
     certainty = np.subtract(np.float32(1.0), p_fa, out=maps.certainty[top:])
     certainty *= kept
     p_fa += _nan_unless(kept, out=work.flagged)
-    obstacle = _obstacles(dep, params.threshold_px, out=maps.obstacle[top:], scratch=work)
+    obstacle = _obstacles(dep, params.threshold_px, params.obstacle_test, out=maps.obstacle[top:], scratch=work)
     np.greater(kept, obstacle, out=maps.free[top:])  # kept and not an obstacle
     p_det = _detection_probability(plane, grid, params, out=maps.p_detection[top:])
     p_det[band] += _nan_unless(below)
+    p_edge = _edge_detection_probability(plane, grid, params, out=maps.p_detection_edge[top:])
+    p_edge[band] += _nan_unless(below)
 
 
 _NAN_UNLESS = np.zeros((1, 256), dtype=np.float32)
@@ -1039,8 +1539,11 @@ class _SigmaGrid:
 
     def at(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """(len(rows), len(cols)) float64 ``1 / σ`` at those rows and columns, exactly."""
+        return self.inverse(rows[:, None], cols[None, :])
+
+    def inverse(self, r: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """float64 ``1 / σ`` at rows `r` and columns `c` (broadcast together), exactly."""
         cov = self._cov
-        r, c = rows[:, None], cols[None, :]
         variance = (cov[1, 1] * r + 2 * cov[1, 2]) * r + cov[2, 2] + self._base + (cov[0, 0] * c + 2 * cov[0, 2] + 2 * cov[0, 1] * r) * c
         return 1.0 / np.sqrt(np.maximum(variance, max(self._base, 1e-12)))  # x^T Σ x >= 0, whatever the rounding
 
@@ -1072,18 +1575,100 @@ def _detection_probability(plane: Plane, grid: _SigmaGrid, params: RansacParams,
 _DETECTION_ARGUMENT_STEP = 0.026
 
 
+def _edge_detection_probability(plane: Plane, grid: _SigmaGrid, params: RansacParams, *, out: np.ndarray) -> np.ndarray:
+    """Detection of an obstacle's vertical edge from its foot (section 3): exact on nodes, bilinear between.
+
+    An obstacle of relative height ``s`` with its foot at ground disparity
+    ``g0`` keeps that disparity up its face, while the ground behind it
+    loses ``b`` per row: its pixel ``k`` rows above the foot departs by ``b
+    k``, up to the top's ``g0 s`` at ``m = g0 s / b`` rows (eq. 2). With
+    ``p_k = Φ((min(b k, g0 s) - t) / σ)`` (eq. 3) the edge is detected with
+    ``1 - prod_k (1 - p_k)^{w_k}``, ``k = 1 .. ceil(m)``, the top pixel
+    weighted by the fraction ``w`` of it that the face covers (1 for the
+    others), so that the probability grows continuously with ``g0``; pixels
+    above the first row do not count. ``σ`` is the top's, whose term
+    dominates (σ changes by a few percent over a whole map). Where the top's
+    argument is beyond +-5 the result is 1 or 0 (to 1e-5) without the
+    product. The top's argument changes by ``b s / σ`` per row: the nodes'
+    spacing keeps that under 0.026 between nodes (twice over, for the change
+    of σ), as for ``p_detection`` (measured against the exact product with
+    ``math.erf``: within 2.5e-4, Φ's own error included).
+    """
+    ratio = params.obstacle_height_m / params.camera_height_m
+    scale = 2.0 * ratio * grid.high
+    row_step, col_step = (_node_step(_DETECTION_ARGUMENT_STEP / (abs(v) * scale + 1e-12)) for v in (plane.b, plane.a))
+    rows, cols = grid.node_rows(row_step), grid.node_cols(col_step)
+    rows, cols = np.broadcast_arrays(rows[:, None], cols[None, :])
+    top = np.maximum(plane.a * cols + plane.b * rows + plane.c, 0.0) * ratio  # the top's departure g0 s
+    height = top / plane.b  # m, rows (b > 0 by the prior)
+    inv_sigma = grid.inverse(np.maximum(rows - height, 0.0), cols)
+    z_top = (top - params.threshold_px) * inv_sigma
+    nodes = (z_top >= _EDGE_SATURATED).astype(np.float64)
+    unsure = np.abs(z_top) < _EDGE_SATURATED
+    if unsure.any():
+        nodes[unsure] = _edge_product(top[unsure], height[unsure], rows[unsure], inv_sigma[unsure], plane.b, params.threshold_px)
+    return grid.spread(nodes, row_step, col_step, out=out)
+
+
+_EDGE_SATURATED = 5.0  # |Φ argument| of the top beyond which the edge probability is 0 or 1
+_EDGE_SIGMA_STEP = 0.005  # relative spacing of the levels of 1 / σ the edge's sums are tabulated at
+
+
+def _edge_product(top, height, foot_row, inv_sigma, b: float, threshold: float) -> np.ndarray:
+    """``1 - prod_k (1 - p_k)^{w_k}`` for (n,) edges given by their top's departure, rows, foot row and ``1 / σ``.
+
+    The whole pixels ``k = 1 .. floor(m)`` depart by ``b k`` whatever the
+    edge: their sums ``F(n) = sum_{k <= n} log(1 - Φ((b k - t) / σ))`` are
+    tabulated once per frame for a few levels of ``1 / σ`` (0.5 % apart,
+    linear between them) and looked up; the partial top pixel adds ``w
+    log(1 - Φ((g0 s - t) / σ))``. Pixels above the first row are left out.
+    """
+    whole = np.minimum(np.floor(height), foot_row).astype(np.intp)  # whole pixels on the map
+    low, high = float(inv_sigma.min()), float(inv_sigma.max())
+    spread = math.log(high / low)
+    n_levels = 1 if not spread > 0 else min(256, math.ceil(spread / _EDGE_SIGMA_STEP) + 1)
+    k = np.arange(1, int(whole.max()) + 1)
+    z = ((b * k[None, :] - threshold) * np.linspace(low, high, n_levels)[:, None]).astype(np.float32)
+    table = np.zeros((n_levels, len(k) + 1))
+    table[:, 1:] = np.cumsum(_log_missed(z), axis=1)
+    position = np.zeros(len(whole)) if n_levels == 1 else (inv_sigma - low) / (high - low) * (n_levels - 1)
+    level = np.minimum(position.astype(np.intp), max(n_levels - 2, 0))
+    blend = position - level
+    total = (1.0 - blend) * table[level, whole] + blend * table[np.minimum(level + 1, n_levels - 1), whole]
+    fraction = (height - np.floor(height)) * (foot_row - np.floor(height) >= 1)  # the top pixel, if on the map
+    total += fraction * _log_missed(((top - threshold) * inv_sigma).astype(np.float32))
+    return -np.expm1(total)
+
+
+def _log_missed(z: np.ndarray) -> np.ndarray:
+    """float64 ``log(1 - Φ(z))`` (float32 ``z``), -69 where ``Φ(z)`` rounds to 1."""
+    missed = np.subtract(np.float32(1.0), normal_cdf(z))
+    return np.log(np.maximum(missed, np.float32(1e-30))).astype(np.float64)
+
+
 def _node_step(limit: float) -> int:
     """The largest power of 2 up to 32 that is at most `limit` (1 at least)."""
     return 1 << int(np.clip(math.floor(math.log2(max(limit, 1.0))), 0, 5))
 
 
-def _flag_probability(departure: np.ndarray, inv_sigma: np.ndarray, threshold: float, work: _Scratch) -> np.ndarray:
-    """``P(|Δ| > t)`` for ``Δ ~ N(r, σ²)``: ``2 - Φ((t - |r|)/σ) - Φ((t + |r|)/σ)``; 0 where r is NaN.
+def _flag_probability(
+    departure: np.ndarray, inv_sigma: np.ndarray, threshold: float, test: ObstacleTest, work: _Scratch
+) -> np.ndarray:
+    """Probability that the pixel is reported an obstacle, ``Δ ~ N(r, σ²)``; 0 where r is NaN.
 
-    Into ``work.flagged``; ``work.a`` is overwritten.
+    ``ABOVE``: ``P(Δ > t) = 1 - Φ((t - r)/σ)`` (the paper's integral from
+    the threshold to infinity); ``ABOVE_OR_BELOW``: ``P(|Δ| > t) = 2 -
+    Φ((t - |r|)/σ) - Φ((t + |r|)/σ)``. Into ``work.flagged``; ``work.a`` is
+    overwritten.
     """
-    magnitude = np.abs(departure, out=work.a)
     t = np.float32(threshold)
+    if test is ObstacleTest.ABOVE:
+        near = np.subtract(t, departure, out=work.flagged)
+        near *= inv_sigma
+        normal_cdf(near, out=near)
+        flagged = np.subtract(np.float32(1.0), near, out=near)
+        return np.fmax(flagged, np.float32(0.0), out=flagged)  # fmax turns NaN (invalid: never reported) into 0
+    magnitude = np.abs(departure, out=work.a)
     near = np.subtract(t, magnitude, out=work.flagged)
     near *= inv_sigma
     normal_cdf(near, out=near)
@@ -1092,7 +1677,7 @@ def _flag_probability(departure: np.ndarray, inv_sigma: np.ndarray, threshold: f
     normal_cdf(far, out=far)
     near += far
     flagged = np.subtract(np.float32(2.0), near, out=near)
-    return np.fmax(flagged, np.float32(0.0), out=flagged)  # fmax turns NaN (invalid: never reported) into 0
+    return np.fmax(flagged, np.float32(0.0), out=flagged)
 
 
 def _exclude_single_pixels(flagged: np.ndarray, *, out: np.ndarray, scratch: np.ndarray) -> np.ndarray:
@@ -1109,17 +1694,55 @@ def _exclude_single_pixels(flagged: np.ndarray, *, out: np.ndarray, scratch: np.
     return out
 
 
-def _obstacles(departure: np.ndarray, threshold: float, *, out: np.ndarray, scratch: _Scratch) -> np.ndarray:
-    """``|r| > t`` with single pixels along the column discarded, into `out` (the crisp counterpart of P_FA).
+def _obstacles(departure: np.ndarray, threshold: float, test: ObstacleTest, *, out: np.ndarray, scratch: _Scratch) -> np.ndarray:
+    """``r > t`` (``|r| > t`` for ``ABOVE_OR_BELOW``) with single pixels along the column discarded, into `out`.
 
-    ``scratch.flagged`` and ``scratch.raw`` are overwritten.
+    The crisp counterpart of P_FA. ``scratch.flagged`` and ``scratch.raw``
+    are overwritten.
     """
-    raw = np.greater(np.abs(departure, out=scratch.flagged), np.float32(threshold), out=scratch.raw)  # NaN compares False
+    departs = departure if test is ObstacleTest.ABOVE else np.abs(departure, out=scratch.flagged)
+    raw = np.greater(departs, np.float32(threshold), out=scratch.raw)  # NaN compares False
     out[0] = False
     out[1:] = raw[:-1]
     out[:-1] |= raw[1:]
     out &= raw
     return out
+
+
+def edge_string_probability(p, *, axis: int = -1) -> np.ndarray:
+    """Probability that a vertical edge string is detected: at least one of its pixels is (section 3).
+
+    Parameters
+    ----------
+    p : float ndarray, probabilities in [0, 1]; NaN = a pixel without measurement
+        The detection probability of each pixel of the string (eq. 3), the
+        pixels along `axis`. A NaN pixel detects nothing (counts as 0).
+    axis : int
+        The axis along the string.
+
+    Returns
+    -------
+    float64 ndarray
+        ``1 - prod_i (1 - p_i)`` (the pixels taken as independent), `p`'s
+        shape without `axis`; 0 for an empty string.
+
+    Raises
+    ------
+    InvalidInputError
+        A probability outside [0, 1] or an axis `p` does not have.
+
+    References
+    ----------
+    S. Se, M. Brady, "Stereo Vision-based Obstacle Detection for Partially
+    Sighted People", section 3.
+    """
+    values = np.asarray(p, dtype=np.float64)
+    if values.ndim == 0 or not -values.ndim <= axis < values.ndim:
+        raise InvalidInputError("axis", f"an axis of p's {values.ndim} dimensions", axis)
+    values = np.nan_to_num(values, nan=0.0)
+    if np.any((values < 0.0) | (values > 1.0)):
+        raise InvalidInputError("p", "probabilities in [0, 1] (NaN: no measurement)", "values outside")
+    return 1.0 - np.prod(1.0 - values, axis=axis)
 
 
 _CDF_CUBIC = np.float32(-0.07056)
@@ -1167,40 +1790,58 @@ class _Edges(NamedTuple):
 
 def _pair_objects(obstacle: np.ndarray, disp: np.ndarray, grey: np.ndarray | None, params: PairingParams) -> tuple[PairedObject, ...]:
     """Pair the obstacles' left and right side edges by mutual admiration (section 5.1)."""
-    edges = _edge_strings(obstacle, disp, grey, params)
+    edges = _edge_strings(
+        obstacle, disp, grey, min_rows=params.min_edge_rows, max_edges=params.max_edges,
+        reference_rows=params.reference_rows, side_offset_px=params.side_offset_px,
+    )
     if len(edges.col) < 2:
         return ()
     score = _pair_scores(edges, grey, obstacle.shape[0], params)
     return _mutual_admiration(edges, score, params.threshold)
 
 
-def _edge_strings(obstacle: np.ndarray, disp: np.ndarray, grey: np.ndarray | None, params: PairingParams) -> _Edges:
-    """Connected strings of the obstacle mask's left and right boundary pixels, longest first."""
+def _edge_strings(
+    obstacle: np.ndarray, disp: np.ndarray, grey: np.ndarray | None, *,
+    min_rows: int, max_edges: int, reference_rows: int, side_offset_px: int,
+) -> _Edges:
+    """Connected strings of the obstacle mask's left and right boundary pixels, longest first.
+
+    Strings shorter than `min_rows` rows of `reference_rows`-row images are
+    dropped; the `max_edges` longest are kept.
+    """
     n_rows, n_cols = obstacle.shape
-    scale = params.reference_rows / n_rows
+    scale = reference_rows / n_rows
     inside = np.zeros((n_rows, n_cols + 2), dtype=bool)
     inside[:, 1:-1] = obstacle
     strings = []
     for side, boundary in ((-1, inside[:, 1:-1] & ~inside[:, :-2]), (1, inside[:, 1:-1] & ~inside[:, 2:])):
-        count, labels, stats, _ = cv2.connectedComponentsWithStats(boundary.view(np.uint8), connectivity=8)
-        keep = np.flatnonzero(stats[1:, cv2.CC_STAT_HEIGHT] * scale >= params.min_edge_rows) + 1
+        boundary = boundary.view(np.uint8)
+        points = cv2.findNonZero(boundary)  # (col, row) pairs, row by row; 6 times faster than np.nonzero here
+        if points is None or points.size == 0:
+            continue
+        points = points.reshape(-1, 2)
+        # Without stats: connectedComponentsWithStats is 10 times slower on these sparse masks.
+        count, labels = cv2.connectedComponents(boundary, connectivity=8)
+        cols, rows = points[:, 0], points[:, 1]
+        label = labels[rows, cols]
+        top = np.full(count, n_rows, dtype=np.int64)
+        np.minimum.at(top, label, rows)
+        bottom = np.full(count, -1, dtype=np.int64)
+        np.maximum.at(bottom, label, rows)
+        keep = np.flatnonzero((bottom[1:] - top[1:] + 1) * scale >= min_rows) + 1
         if len(keep) == 0:
             continue
-        rows, cols = np.nonzero(labels)
-        label = labels[rows, cols]
         weight = np.bincount(label, minlength=count).astype(np.float64)
         mean_col = np.bincount(label, cols, minlength=count) / np.maximum(weight, 1)
         mean_disp = np.bincount(label, np.nan_to_num(disp[rows, cols]), minlength=count) / np.maximum(weight, 1)
-        grey_l, grey_r = _side_intensities(grey, rows, cols, label, count, weight, params.side_offset_px)
-        top = stats[:, cv2.CC_STAT_TOP]
-        bottom = top + stats[:, cv2.CC_STAT_HEIGHT] - 1
+        grey_l, grey_r = _side_intensities(grey, rows, cols, label, count, weight, side_offset_px)
         strings.append(
             np.stack([np.full(len(keep), side), mean_col[keep], top[keep], bottom[keep], mean_disp[keep], grey_l[keep], grey_r[keep]], 1)
         )
     if not strings:
         return _Edges(*(np.zeros(0) for _ in range(7)))
     table = np.concatenate(strings)
-    order = np.argsort(-(table[:, 3] - table[:, 2]), kind="stable")[: params.max_edges]
+    order = np.argsort(-(table[:, 3] - table[:, 2]), kind="stable")[:max_edges]
     return _Edges(*table[order].T)
 
 

@@ -1,7 +1,8 @@
-"""The ransac detector: plane fit, orientation prior, Kalman tracking, probabilities, objects, bad input."""
+"""The ransac detector: plane fit, orientation prior, Kalman tracking, one- and two-sided tests, probabilities, edge strings, feature tracks, objects, bad input."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import warnings
@@ -11,12 +12,35 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import freepath
 from freepath import synthetic
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
-from freepath.detectors.ransac import PairingParams, Plane, PlaneFit, PlaneState, RansacParams, detect_ransac, fit_ground_plane, initial_state, normal_cdf, predict, update
-from freepath.roi import RegionOfInterest
+from freepath.result import ProductKind
+from freepath.detectors.ransac import (
+    EdgeFeatures,
+    FeatureParams,
+    FeatureTracks,
+    ObstacleTest,
+    PairingParams,
+    Plane,
+    PlaneFit,
+    PlaneState,
+    RansacParams,
+    RansacState,
+    TrackClass,
+    detect_ransac,
+    edge_features,
+    edge_string_probability,
+    fit_ground_plane,
+    initial_state,
+    normal_cdf,
+    predict,
+    update,
+    update_tracks,
+)
+from freepath.roi import RegionOfInterest, roi_mask
 
-from tests.freepath.scenes import ground_with_boxes
+from tests.freepath.scenes import ground_with_boxes, iou
 
 # Lopsided (rows != cols) and small, so that axis swaps show and tests stay fast.
 RIG = synthetic.Rig(shape=(240, 320), focal_px=262.5)
@@ -78,6 +102,41 @@ def test_fit_on_a_noiseless_plane_with_boxes():
     assert not fit.inliers[true_departure > 1.5].any()
     np.testing.assert_array_equal(fit.inliers, np.abs(fit.points[:, 2] - fit.plane(rows, cols)) <= 1.0)
     assert fit.n_inliers == fit.inliers.sum() and fit.n_points == len(fit.points) <= 5000
+
+
+def test_the_easy_world_is_free_through_the_whole_chain():
+    # The pipeline's easy scene (tests/freepath/test_pipeline.py): rendered, SGBM at 64 disparities, the rig's settings.
+    rig = synthetic.Rig(shape=(300, 500))
+    frame = synthetic.render(synthetic.easy_world(), rig)
+    disparity = freepath.compute_disparity(frame.left, frame.right, params=freepath.StereoParams(num_disparities=64))
+    params = freepath.rig_params(
+        focal_px=rig.focal_px, baseline_m=rig.baseline_m, height_m=rig.height_m, num_disparities=64, pitch_rad=rig.pitch_rad
+    ).ransac
+    region = roi_mask(rig.shape, RegionOfInterest.BOTTOM_QUARTER)
+    one = freepath.detect("ransac", disparity, params=params, image=frame.left)
+    two = freepath.detect("ransac", disparity, params=dataclasses.replace(params, obstacle_test=ObstacleTest.ABOVE_OR_BELOW))
+    # IoU over the bottom quarter, measured: 0.990 one-sided (the default), 0.989 two-sided.
+    assert iou(one.free, frame.free, region) >= 0.96 and iou(two.free, frame.free, region) >= 0.96
+    # No pit in this world: the drops the two-sided test adds are false alarms (measured: 1.04 % of the free ground, 0.79 %).
+    assert np.all(one.free >= two.free) and np.count_nonzero(one.free & ~two.free & frame.free) > 0
+    box_face = (frame.labels == synthetic.Label.NOT_FREE) & (frame.depth_m < 3.2) & region
+    box_face[-15:] = False  # its foot is within the threshold of the ground
+    assert one.free[box_face].mean() < 0.05
+
+
+def test_a_plane_in_cyclopean_coordinates_is_one_in_left_image_coordinates():
+    # The paper's eq. 1 is in cyclopean coordinates u = col - u0 - d / 2, v = row - v0 (the midpoint of the left and
+    # right columns); solved for d it is d = (a col + b row + c - a u0 - b v0) / (1 + a / 2), a plane in (col, row).
+    a, b, c, u0, v0 = 0.05, 0.3, 8.0, 150.0, 60.0
+    rows, cols = np.mgrid[0:130, 0:300].astype(np.float64)
+    disparity = (a * (cols - u0) + b * (rows - v0) + c) / (1.0 + a / 2.0)
+    np.testing.assert_allclose(a * (cols - u0 - disparity / 2.0) + b * (rows - v0) + c, disparity, atol=1e-12)  # eq. 1
+    disparity[disparity <= 0] = np.nan
+    result = detect_ransac(disparity.astype(np.float32), params=RansacParams(max_tilt_deg=20.0))
+    expected = Plane(a / (1 + a / 2), b / (1 + a / 2), (c - a * u0 - b * v0) / (1 + a / 2))
+    np.testing.assert_allclose(tuple(result.plane), tuple(expected), rtol=1e-4, atol=1e-3)
+    valid = np.isfinite(disparity)
+    assert np.nanmax(np.abs(result.departure[valid])) < 1e-3 and result.free[valid].mean() > 0.99
 
 
 def test_a_wall_covering_more_pixels_is_not_taken_for_the_ground():
@@ -256,27 +315,37 @@ def test_normal_cdf_is_accurate():
     assert normal_cdf(np.float32([np.nan]))[0] != normal_cdf(np.float32([np.nan]))[0]  # NaN stays NaN
 
 
-def test_probabilities_follow_the_normal_model():
+def _flag(departure: float, sigma: float, test: ObstacleTest, t: float = 1.7) -> float:
+    """The exact probability that a pixel departing by `departure` is reported an obstacle."""
+    above = 1.0 - _phi((t - departure) / sigma)  # the paper's integral from t to infinity
+    if test is ObstacleTest.ABOVE:
+        return above
+    return above + _phi((-t - departure) / sigma)
+
+
+@pytest.mark.parametrize("test", list(ObstacleTest))
+def test_probabilities_follow_the_normal_model(test):
     scene = ground_with_boxes(shape=(150, 400), horizon_row=40.0, boxes=())
     disparity = scene.disparity.copy()
-    disparity[100:104, 200] += np.float32([1.0, 1.5, 2.0, 2.5])
-    params = RansacParams(disparity_sigma_px=1.0)
+    disparity[100:104, 200] += np.float32([1.0, 1.5, 2.0, 2.5])  # above the plane
+    disparity[120:124, 300] -= np.float32([1.0, 1.5, 2.0, 2.5])  # below it
+    params = RansacParams(disparity_sigma_px=1.0, obstacle_test=test)
     result = detect_ransac(disparity, params=params)
     cov = result.state.covariance
     a, b, _ = result.plane
-    for row in range(99, 105):
-        x = np.array([200.0, row, 1.0])
+    for row, col in [(row, 200) for row in range(99, 105)] + [(row, 300) for row in range(119, 125)]:
+        x = np.array([col, row, 1.0])
         sigma = math.sqrt(1.0 + x @ cov @ x + a * a + b * b)
-        flagged = []
-        for r in (row - 1, row, row + 1):
-            dep = float(result.departure[r, 200])
-            flagged.append(2.0 - _phi((1.7 - abs(dep)) / sigma) - _phi((1.7 + abs(dep)) / sigma))
+        flagged = [_flag(float(result.departure[r, col]), sigma, test) for r in (row - 1, row, row + 1)]
         expected = flagged[1] - (1 - flagged[0]) * flagged[1] * (1 - flagged[2])
-        assert result.p_false_alarm[row, 200] == pytest.approx(expected, abs=3e-4)
-        assert result.certainty[row, 200] == pytest.approx(1.0 - expected, abs=3e-4)
+        assert result.p_false_alarm[row, col] == pytest.approx(expected, abs=3e-4)
+        assert result.certainty[row, col] == pytest.approx(1.0 - expected, abs=3e-4)
         s = 0.10 / 1.5
-        mean = result.plane(row, 200) * s / (1 - s)
-        assert result.p_detection[row, 200] == pytest.approx(1.0 - _phi((1.7 - mean) / sigma), abs=3e-4)
+        mean = result.plane(row, col) * s / (1 - s)
+        assert result.p_detection[row, col] == pytest.approx(1.0 - _phi((1.7 - mean) / sigma), abs=3e-4)
+    # The pit's pixels are reported only by the two-sided test.
+    below = result.p_false_alarm[121:124, 300]
+    assert np.all(below > 0.3) if test is ObstacleTest.ABOVE_OR_BELOW else np.all(below < 1e-3)
 
 
 def test_the_roi_and_the_horizon_bound_the_classification():
@@ -289,6 +358,95 @@ def test_the_roi_and_the_horizon_bound_the_classification():
     assert np.all(result.certainty[:120] == 0) and np.isnan(result.p_false_alarm[:120]).all()
     whole = detect_ransac(disparity)
     assert not whole.free[:50].any() and np.isnan(whole.p_detection[:50]).all()
+
+
+def _pit_and_box() -> tuple[synthetic.Frame, np.ndarray, np.ndarray, np.ndarray]:
+    """A box standing on the ground and a 30 cm pit; the frame, its disparity, and where each departs beyond t."""
+    box = synthetic.Box(forward_m=3.0, lateral_m=0.8, width_m=0.5, depth_m=0.4, height_m=0.3)
+    hole = synthetic.Hole(forward_m=2.6, lateral_m=-0.8, width_m=0.8, depth_m=0.8, depth_below_m=0.3)
+    frame = synthetic.render(synthetic.World(boxes=(box,), hole=hole), RIG, supersample=1)
+    disparity = _disparity(frame)
+    departure = disparity - RIG.ground_disparity_px(*np.mgrid[0 : RIG.shape[0], 0 : RIG.shape[1]])
+    margin = PARAMS.threshold_px + 0.05
+    with np.errstate(invalid="ignore"):
+        return frame, disparity, departure > margin, departure < -margin
+
+
+def test_the_paper_s_test_is_one_sided_and_the_two_sided_one_finds_drops():
+    frame, disparity, above, below = _pit_and_box()
+    assert above.sum() > 500 and below.sum() > 500  # the premise: both stand out of the plane by more than t
+    assert PARAMS.obstacle_test is ObstacleTest.ABOVE  # the paper's, by default
+    one = detect_ransac(disparity, params=PARAMS)
+    two = detect_ransac(disparity, params=dataclasses.replace(PARAMS, obstacle_test=ObstacleTest.ABOVE_OR_BELOW))
+    for result in (one, two):
+        assert not result.free[above].any()  # the box, nearer than the ground behind it: r > 0
+        assert result.free[frame.free].all()
+    assert one.free[below].all() and np.all(one.p_false_alarm[below] < 1e-3)  # the pit is farther: r < 0
+    assert two.free[below].mean() < 0.01 and np.mean(two.p_false_alarm[below]) > 0.95
+
+
+def test_the_one_sided_test_quarters_the_false_alarms_on_noisy_ground():
+    scene = ground_with_boxes(shape=(150, 400), horizon_row=40.0, boxes=(), noise_px=0.8, rng=5)
+    params = RansacParams(disparity_sigma_px=0.8)
+    one = detect_ransac(scene.disparity, params=params)
+    two = detect_ransac(scene.disparity, params=dataclasses.replace(params, obstacle_test=ObstacleTest.ABOVE_OR_BELOW))
+    free = scene.free & np.isfinite(one.p_false_alarm)
+    ratio = np.mean(one.p_false_alarm[free]) / np.mean(two.p_false_alarm[free])
+    # One tail of two (the noise is symmetric about the plane) halves each pixel's P; two pixels in a row
+    # must be flagged (single pixels excluded), so P_FA ~ P_i (P_{i-1} + P_{i+1}) falls to about a quarter.
+    assert 0.15 < ratio < 0.35, ratio
+    ground = scene.free.copy()
+    ground[:50] = False  # clear of the horizon, where the fitted and the true plane disagree on g > 0
+    assert np.count_nonzero(~one.free[ground]) < 0.4 * np.count_nonzero(~two.free[ground])
+
+
+# ---------------------------------------------------------- edge strings
+
+
+def test_the_edge_string_probability_on_hand_computed_values():
+    assert edge_string_probability([0.1, 0.2, 0.5]) == pytest.approx(1.0 - 0.9 * 0.8 * 0.5)  # 0.64
+    assert edge_string_probability([0.3]) == pytest.approx(0.3)
+    assert edge_string_probability([0.0, 0.0]) == 0.0 and edge_string_probability([0.2, 1.0]) == 1.0
+    assert edge_string_probability(np.zeros(0)) == 0.0  # an empty string detects nothing
+    assert edge_string_probability([0.5, np.nan, 0.5]) == pytest.approx(0.75)  # no measurement: counts 0
+    strings = np.array([[0.1, 0.5], [0.2, 0.5], [0.5, 0.0]])  # two strings down the rows
+    np.testing.assert_allclose(edge_string_probability(strings, axis=0), [0.64, 0.75])
+    with pytest.raises(InvalidInputError, match="p"):
+        edge_string_probability([0.5, 1.5])
+    with pytest.raises(InvalidInputError, match="axis"):
+        edge_string_probability([0.5], axis=1)
+
+
+def test_the_edge_probability_map_follows_its_pixels():
+    # On a noisy plane with a side slope: the map against the product over the edge's pixels, each exact.
+    rows, cols = np.mgrid[0:160, 0:300].astype(np.float64)
+    truth = 0.3 * rows + 0.04 * cols - 12.0
+    disparity = (truth + np.random.default_rng(4).normal(0.0, 0.3, truth.shape)).astype(np.float32)
+    disparity[truth < 0] = np.nan
+    params = RansacParams(disparity_sigma_px=0.5, threshold_px=1.0, obstacle_height_m=0.2)
+    result = detect_ransac(disparity, params=params)
+    (a, b, c), cov = result.plane, result.state.covariance
+    s = 0.2 / 1.5
+    rng = np.random.default_rng(8)
+    checked = 0
+    for row, col in zip(rng.integers(0, 160, 200), rng.integers(0, 300, 200)):
+        foot = a * col + b * row + c
+        if foot <= 0:
+            assert np.isnan(result.p_detection_edge[row, col])
+            continue
+        height = foot * s / b  # rows of the obstacle's face
+        p, w = [], []
+        for k in range(1, math.ceil(height) + 1):
+            x = np.array([col, row - k, 1.0])
+            sigma = math.sqrt(0.25 + x @ cov @ x + a * a + b * b)
+            p.append(1.0 - _phi((1.0 - min(b * k, foot * s)) / sigma))
+            w.append(min(1.0, height - (k - 1)))
+        expected = 1.0 - np.prod([(1.0 - pk) ** wk for pk, wk in zip(p, w)])
+        assert result.p_detection_edge[row, col] == pytest.approx(expected, abs=1e-3), (row, col)
+        # The edge is detected at least as often as any of its whole pixels.
+        assert result.p_detection_edge[row, col] >= max([pk for pk, wk in zip(p, w) if wk == 1.0], default=0.0) - 1e-3
+        checked += 1
+    assert checked > 100
 
 
 # -------------------------------------------------------------------- objects
@@ -313,6 +471,197 @@ def test_pairing_reads_the_image_when_given():
     assert len(detect_ransac(scene.disparity, params=params, image=image).objects) == 1
     # A patch between the edges as grey as the background makes k7 / |G - I_av| explode: no pair.
     assert detect_ransac(scene.disparity, params=params, image=np.full_like(image, 100)).objects == ()
+
+
+# ------------------------------------------------------------ feature tracking
+
+TRACK_SHAPE = (200, 330)  # more rows than the paper's 128: the features are found on the reduced map
+
+
+def _boxes_scene(boxes, shape=TRACK_SHAPE):
+    return ground_with_boxes(shape, horizon_row=40.0 * shape[0] / 200, slope_px_per_row=0.3 * 200 / shape[0], boxes=boxes)
+
+
+def _run(frames_boxes, params: RansacParams | None = None, shape=TRACK_SHAPE):
+    """Each frame's result, the state carried from one to the next."""
+    state, results = None, []
+    for boxes in frames_boxes:
+        result = detect_ransac(_boxes_scene(boxes, shape).disparity, params=params, state=state)
+        state = result.state
+        results.append(result)
+    return results
+
+
+def test_the_features_are_the_obstacles_sides():
+    scene = _boxes_scene(((120, 60, 200, 110), (130, 250, 190, 290)))
+    result = detect_ransac(scene.disparity)
+    features = result.features
+    order = np.argsort(features.col)
+    block = TRACK_SHAPE[0] / 128  # the reduced map's pixel, in rows and (about) columns
+    np.testing.assert_array_equal(features.side[order], [-1, 1, -1, 1])
+    np.testing.assert_allclose(features.col[order], [60, 109, 250, 289], atol=block)
+    np.testing.assert_allclose(features.top[order], [120, 120, 130, 130], atol=block)
+    # a box's lowest rows are within t = 1.7 px of the ground behind them (0.3 px per row): 6 rows are no obstacle
+    np.testing.assert_allclose(features.bottom[order], [193, 193, 183, 183], atol=block)
+    np.testing.assert_array_equal(features.row, 0.5 * (features.top + features.bottom))
+    np.testing.assert_allclose(features.disparity[order], 0.3 * (np.array([199, 199, 189, 189]) - 40.0), atol=1e-4)
+    # At most 128 rows the map's own pixels: exact.
+    small = ground_with_boxes((100, 150), horizon_row=10.0, boxes=((50, 30, 90, 60),))
+    exact = edge_features(~detect_ransac(small.disparity).free & np.isfinite(small.disparity), small.disparity)
+    np.testing.assert_array_equal(np.sort(exact.col), [30, 59])
+    np.testing.assert_array_equal(exact.top, [50, 50])
+    np.testing.assert_array_equal(exact.bottom, [89 - 6, 89 - 6])  # 0.327 px per row: 6 rows within t of the ground
+
+
+def test_tracks_follow_a_known_motion():
+    shift = 4  # px per frame, to the right
+    frames = [((120, 60 + shift * k, 200, 110 + shift * k), (130, 250 - shift * k, 190, 290 - shift * k)) for k in range(7)]
+    results = _run(frames)
+    truth = np.array([[60, 109, 250, 289]]) + shift * np.arange(7)[:, None] * np.array([[1, 1, -1, -1]])
+    for k, result in enumerate(results):
+        tracks = result.tracks
+        np.testing.assert_array_equal(tracks.ids, [0, 1, 2, 3])  # every feature kept its track
+        assert np.all(tracks.measurement >= 0) and np.all(tracks.misses == 0)
+        # the measurement associated with each track is its own edge: same side, nearest to it
+        np.testing.assert_array_equal(result.features.side[tracks.measurement], tracks.side)
+        order = np.argsort(tracks.mean[:, 0])
+        np.testing.assert_allclose(tracks.mean[order, 0], np.sort(truth[k]), atol=3.0)  # the random walk lags a little
+        assert tracks.confirmed.all() == (k >= 1)  # confirmed at the second hit
+    assert np.all(results[-1].tracks.hits == 7)
+
+
+def test_a_new_feature_starts_a_track_confirmed_at_its_second_hit():
+    first = (120, 60, 200, 110)
+    later = (130, 250, 190, 290)
+    results = _run([(first,), (first,), (first, later), (first, later)])
+    np.testing.assert_array_equal(results[1].tracks.ids, [0, 1])
+    started = results[2].tracks
+    np.testing.assert_array_equal(started.ids, [0, 1, 2, 3])  # the next ids, in increasing order
+    assert started.next_id == 4
+    np.testing.assert_array_equal(started.confirmed, [True, True, False, False])
+    np.testing.assert_array_equal(started.hits, [3, 3, 1, 1])
+    # only confirmed tracks are reported
+    assert {p.name: p for p in results[2].products()}["tracks"].labels == ("0", "1")
+    assert {p.name: p for p in results[3].products()}["tracks"].labels == ("0", "1", "2", "3")
+
+
+def test_a_track_ends_at_its_max_misses_th_miss_and_coasts_before():
+    box, other = (120, 60, 200, 110), (130, 250, 190, 290)
+    params = RansacParams(features=FeatureParams(max_misses=3))
+    results = _run([(box, other), (box, other), (box,), (box,), (box,), (box,)], params=params)
+    for k, misses in ((2, 1), (3, 2)):  # coasting: kept, not measured, reported as predicted
+        tracks = results[k].tracks
+        np.testing.assert_array_equal(tracks.ids, [0, 1, 2, 3])
+        np.testing.assert_array_equal(tracks.misses, [0, 0, misses, misses])
+        np.testing.assert_array_equal(tracks.measurement[2:], [-1, -1])
+        classes = {p.name: p for p in results[k].products()}["tracks"].class_ids
+        np.testing.assert_array_equal(classes, [TrackClass.MEASURED] * 2 + [TrackClass.COASTING] * 2)
+        np.testing.assert_array_equal(tracks.mean[2:], results[1].tracks.mean[2:])  # a random walk predicts no motion
+    ended = results[4].tracks
+    np.testing.assert_array_equal(ended.ids, [0, 1])
+    np.testing.assert_array_equal(ended.ended, [2, 3])
+    assert results[5].tracks.ended.size == 0 and results[5].tracks.next_id == 4
+
+
+def _features(*rows) -> EdgeFeatures:
+    """Hand-made features from (side, col, row, disparity) rows."""
+    table = np.array(rows, dtype=np.float64).reshape(-1, 4)
+    return EdgeFeatures(
+        table[:, 0].astype(np.int8), table[:, 1], table[:, 2], table[:, 3],
+        np.floor(table[:, 2]).astype(np.int64) - 5, np.floor(table[:, 2]).astype(np.int64) + 5,
+    )
+
+
+def test_a_far_feature_is_gated_out_and_starts_its_own_track():
+    params = FeatureParams(position_sigma_frac=0.01, motion_frac=0.02, disparity_sigma_frac=0.05, disparity_motion_frac=0.05)
+    n_rows = 100  # measurement sigma 1 px, motion sigma 2 px: S = 4 + 1 + 1 = 6 px^2 per position after a start
+    tracks = update_tracks(None, _features((-1, 50.0, 60.0, 20.0)), n_rows=n_rows, params=params)
+    sigma = math.sqrt(1.0 + 4.0 + 1.0)
+    gate = math.sqrt(params.gate_chi2) * sigma  # along the columns alone
+    near = update_tracks(tracks, _features((-1, 50.0 + 0.9 * gate, 60.0, 20.0)), n_rows=n_rows, params=params)
+    np.testing.assert_array_equal(near.ids, [0])
+    np.testing.assert_array_equal(near.measurement, [0])
+    far = update_tracks(tracks, _features((-1, 50.0 + 1.1 * gate, 60.0, 20.0)), n_rows=n_rows, params=params)
+    np.testing.assert_array_equal(far.ids, [1])  # the tentative track 0 missed and ended; 1 started
+    np.testing.assert_array_equal(far.ended, [0])
+    other_side = update_tracks(tracks, _features((1, 50.0, 60.0, 20.0)), n_rows=n_rows, params=params)
+    np.testing.assert_array_equal(other_side.ids, [1])  # a right side is never a left side's measurement
+    # the update: gain P / (P + r^2) = 5 / 6 of the innovation
+    np.testing.assert_allclose(near.mean[0, 0], 50.0 + 5.0 / 6.0 * 0.9 * gate)
+    np.testing.assert_allclose(near.variance[0, 0], 5.0 / 6.0)
+
+
+def test_association_takes_the_nearest_pair_first():
+    params = FeatureParams(gate_chi2=100.0)
+    tracks = update_tracks(None, _features((-1, 100.0, 60.0, 20.0), (-1, 106.0, 60.0, 20.0)), n_rows=100, params=params)
+    # Track 1 (at 106) is nearest of all to 103.5; track 0 takes what is left, 109, though 103.5 was nearer to it.
+    paired = update_tracks(tracks, _features((-1, 103.5, 60.0, 20.0), (-1, 109.0, 60.0, 20.0)), n_rows=100, params=params)
+    np.testing.assert_array_equal(paired.ids, [0, 1])
+    np.testing.assert_array_equal(paired.measurement, [1, 0])
+
+
+_FEATURE = st.tuples(st.sampled_from([-1, 1]), st.floats(0, 300), st.floats(0, 200), st.floats(0.5, 60))
+
+
+@settings(max_examples=60, deadline=None)
+@given(frames=st.lists(st.lists(_FEATURE, max_size=6), min_size=1, max_size=8), min_hits=st.integers(1, 3),
+       max_misses=st.integers(1, 3))
+def test_track_ids_are_unique_and_monotone(frames, min_hits, max_misses):
+    params = FeatureParams(min_hits=min_hits, max_misses=max_misses, motion_frac=0.1)
+    tracks = None
+    for rows in frames:
+        features = _features(*rows)
+        before = FeatureTracks.empty() if tracks is None else tracks
+        tracks = update_tracks(tracks, features, n_rows=200, params=params)
+        assert np.all(np.diff(tracks.ids) > 0)  # unique, increasing
+        assert tracks.next_id >= before.next_id and (tracks.ids.size == 0 or tracks.ids[-1] < tracks.next_id)
+        kept, started = tracks.ids[tracks.ids < before.next_id], tracks.ids[tracks.ids >= before.next_id]
+        np.testing.assert_array_equal(started, np.arange(before.next_id, tracks.next_id))  # new ids follow on
+        # every old track either goes on or ended; no id comes back
+        np.testing.assert_array_equal(np.sort(np.concatenate([kept, tracks.ended])), before.ids)
+        used = tracks.measurement[tracks.measurement >= 0]
+        assert len(np.unique(used)) == len(used) == len(features.col)  # each feature once: a track or a new one
+        np.testing.assert_array_equal(features.side[tracks.measurement[tracks.measurement >= 0]], tracks.side[tracks.measurement >= 0])
+
+
+def test_the_registry_s_track_hook_carries_the_feature_tracks():
+    import freepath
+    from freepath.tracking import Tracker
+
+    boxes = ((120, 60, 200, 110), (130, 250, 190, 290))
+    scene = _boxes_scene(boxes)
+    first, state = freepath.track("ransac", scene.disparity)
+    assert isinstance(state, RansacState) and state.tracks is first.tracks
+    second, state = freepath.track("ransac", scene.disparity, state=state)
+    np.testing.assert_array_equal(second.tracks.ids, [0, 1, 2, 3])
+    assert second.tracks.confirmed.all()
+    tracker = Tracker()
+    for index in range(3):
+        tracker.start_frame(index)
+        result = tracker.detect("ransac", "ransac", scene.disparity, params=None, image=None)
+    np.testing.assert_array_equal(result.tracks.ids, [0, 1, 2, 3])
+    np.testing.assert_array_equal(result.tracks.hits, 3)
+    assert freepath.detect("ransac", scene.disparity).tracks.next_id == 4  # no state: every frame starts afresh
+
+
+def test_the_tracks_product_is_the_confirmed_tracks_labelled_by_id():
+    results = _run([((120, 60, 200, 110),)] * 2)
+    product = {p.name: p for p in results[1].products()}["tracks"]
+    assert product.kind is ProductKind.POINTS_2D and product.data.dtype == np.float32
+    np.testing.assert_allclose(product.data, results[1].tracks.mean[:, :2])  # (x, y) = (col, row)
+    assert product.labels == ("0", "1") and {c.id for c in product.legend} == {c.value for c in TrackClass}
+    untracked = detect_ransac(_boxes_scene(((120, 60, 200, 110),)).disparity, params=RansacParams(features=None))
+    assert untracked.features is None and untracked.tracks is None and untracked.state.tracks is None
+    assert "tracks" not in {p.name for p in untracked.products()}
+
+
+def test_the_features_mean_the_same_on_a_map_twice_the_size():
+    boxes = ((120, 60, 200, 110), (130, 250, 190, 290))
+    small = detect_ransac(_boxes_scene(boxes).disparity).features
+    large = detect_ransac(_boxes_scene(tuple(tuple(2 * v for v in box) for box in boxes), shape=(400, 660)).disparity).features
+    np.testing.assert_array_equal(np.sort(small.side), np.sort(large.side))
+    np.testing.assert_allclose(np.sort(large.col), 2 * np.sort(small.col) + 0.5, atol=2 * 400 / 128)
+    np.testing.assert_allclose(np.sort(large.disparity), np.sort(small.disparity), rtol=0.02)
 
 
 # ------------------------------------------------------------------ bad input
@@ -365,11 +714,43 @@ def test_bad_companions_are_refused():
         ("max_misses", 0),
         ("roi", "bottom_quarter"),
         ("pairing", True),
+        ("obstacle_test", "above"),
+        ("features", True),
     ],
 )
 def test_params_are_checked(field, value):
     with pytest.raises(InvalidParameterError, match=field):
         RansacParams(**{field: value})
+
+
+@pytest.mark.parametrize(
+    "field, value",
+    [
+        ("min_edge_rows", 0),
+        ("max_features", 0),
+        ("position_sigma_frac", 0.0),
+        ("disparity_motion_frac", -0.1),
+        ("gate_chi2", 0.0),
+        ("min_hits", 0),
+        ("max_misses", 0),
+    ],
+)
+def test_feature_params_are_checked(field, value):
+    with pytest.raises(InvalidParameterError, match=field):
+        FeatureParams(**{field: value})
+
+
+def test_bad_feature_inputs_are_refused():
+    with pytest.raises(InvalidInputError, match="obstacle"):
+        edge_features(np.zeros((20, 30)), np.ones((20, 30), np.float32))
+    with pytest.raises(InvalidInputError, match="obstacle"):
+        edge_features(np.zeros((20, 31), bool), np.ones((20, 30), np.float32))
+    with pytest.raises(InvalidInputError, match="tracks"):
+        update_tracks("tracks", _features(), n_rows=10)
+    with pytest.raises(InvalidInputError, match="state.tracks"):
+        RansacState(np.zeros(3), np.eye(3), tracks="tracks")
+    with pytest.raises(InvalidInputError, match="tracks.ids"):
+        FeatureTracks([1, 0], [1, 1], np.zeros((2, 3)), np.ones((2, 3)), [1, 1], [0, 0], [0, 1], [True, True], 2, [])
 
 
 def test_params_for_a_rig_scale_the_paper_obstacle():
@@ -395,30 +776,33 @@ def test_all_invalid_gives_nothing_free_with_a_warning():
     seed=st.integers(0, 2**16),
     nan_fraction=st.floats(0, 1),
     slope=st.floats(-0.5, 0.5),
+    test=st.sampled_from(list(ObstacleTest)),
 )
-def test_result_shapes_and_ranges(rows, cols, seed, nan_fraction, slope):
+def test_result_shapes_and_ranges(rows, cols, seed, nan_fraction, slope, test):
     rng = np.random.default_rng(seed)
     grid = np.arange(rows, dtype=np.float32)[:, None]
     disparity = (slope * grid + 5.0 + rng.normal(0, 1.0, (rows, cols))).astype(np.float32)
     disparity[rng.random((rows, cols)) < nan_fraction] = np.nan
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FreepathWarning)
-        result = detect_ransac(disparity, rng=seed, params=RansacParams(pairing=PairingParams()))
+        result = detect_ransac(disparity, rng=seed, params=RansacParams(pairing=PairingParams(), obstacle_test=test))
     shape = (rows, cols)
-    for name in ("certainty", "free", "roi", "departure", "p_detection", "p_false_alarm"):
+    for name in ("certainty", "free", "roi", "departure", "p_detection", "p_detection_edge", "p_false_alarm"):
         assert getattr(result, name).shape == shape, name
     assert result.certainty.dtype == np.float32 and result.free.dtype == bool
     assert np.all((result.certainty >= 0) & (result.certainty <= 1))
     valid = np.isfinite(disparity)
     assert not result.free[~valid].any() and np.all(result.certainty[~valid] == 0)
-    for name in ("p_detection", "p_false_alarm"):
+    for name in ("p_detection", "p_detection_edge", "p_false_alarm"):
         p = getattr(result, name)
         finite = np.isfinite(p)
         assert np.all((p[finite] >= 0) & (p[finite] <= 1)), name
     assert np.isfinite(result.p_false_alarm[result.free]).all()
+    np.testing.assert_array_equal(np.isnan(result.p_detection_edge), np.isnan(result.p_detection))  # the horizon
     assert isinstance(result.objects, tuple)
     if result.state is not None:
         assert np.all(np.linalg.eigvalsh(result.state.covariance) > -1e-12)
+        assert result.state.tracks is result.tracks and len(result.tracks.ids) == len(result.features.col)
 
 
 def test_probabilities_follow_the_normal_model_everywhere_on_a_tilted_plane():
@@ -446,7 +830,7 @@ def test_probabilities_follow_the_normal_model_everywhere_on_a_tilted_plane():
 
     def flagged(r):
         dep = result.departure[r, sample_c].astype(np.float64)
-        value = 2.0 - phi((1.7 - np.abs(dep)) / sigma) - phi((1.7 + np.abs(dep)) / sigma)
+        value = 1.0 - phi((1.7 - dep) / sigma)
         return np.where(np.isfinite(dep) & (a * sample_c + b * r + c > 0), value, 0.0)
 
     here, up, down = flagged(sample_r), flagged(sample_r - 1), flagged(sample_r + 1)
