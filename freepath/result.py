@@ -37,6 +37,14 @@ class ProductKind(enum.Enum):
     GRID
         ``data``: ``(row_edges, col_edges)``, block boundaries drawn over the
         left image; static (logged again only when it changes).
+    BOXES_2D
+        ``data``: (n, 4) float32 ``(x_min, y_min, x_max, y_max)`` in
+        disparity-map pixels, drawn over the left image; ``class_ids``
+        optional, one per box (with ``legend``); ``labels`` one text per box.
+    POINTS_2D
+        ``data``: (n, 2) float32 ``(x, y)`` in disparity-map pixels, drawn
+        over the left image; ``class_ids`` optional, one per point (with
+        ``legend``); ``labels`` one text per point (e.g. a track id).
     """
 
     TENSOR = "tensor"
@@ -46,6 +54,13 @@ class ProductKind(enum.Enum):
     COUNTS = "counts"
     LINE_STRIPS = "line_strips"
     GRID = "grid"
+    BOXES_2D = "boxes_2d"
+    POINTS_2D = "points_2d"
+
+
+#: Kinds drawn over the left image, at ``/stereo/left/image/<method>_<name>``, with no view of their own.
+OVERLAY_KINDS = frozenset({ProductKind.GRID, ProductKind.BOXES_2D, ProductKind.POINTS_2D})
+_COLUMNS = {ProductKind.BOXES_2D: 4, ProductKind.POINTS_2D: 2}  # values per box or point
 
 
 @dataclass(frozen=True)
@@ -65,8 +80,9 @@ class Product:
     """An intermediate product of a detector, described for logging (:meth:`DetectionResult.products`).
 
     The workbench logs every product of a result generically: at
-    ``/methods/<method>/<name>`` (a GRID at ``/stereo/left/image/<method>_<name>``,
-    over the left image), with the static parts (legends, series names) once.
+    ``/methods/<method>/<name>`` (a GRID, BOXES_2D or POINTS_2D at
+    ``/stereo/left/image/<method>_<name>``, over the left image), with the
+    static parts (legends, series names) once.
 
     Attributes
     ----------
@@ -91,13 +107,24 @@ class Product:
     abscissa, widths : ndarray or None
         BAR_CHART: each bar's centre and width.
     class_ids : ndarray or None
-        LINE_STRIPS: one class id per strip.
+        LINE_STRIPS: one class id per strip; BOXES_2D, POINTS_2D: one per
+        box or point (optional).
     legend : tuple of ProductClass
-        SEGMENTATION and LINE_STRIPS: the classes.
+        SEGMENTATION, LINE_STRIPS, BOXES_2D and POINTS_2D: the classes.
     legend_at : str or None
         Where the legend is logged, a path below the method's root (``""``:
         the root itself, shared by the products under it); None: at the
-        product's own path.
+        product's own path. The kinds drawn over the left image
+        (:data:`OVERLAY_KINDS`) log theirs at their own path.
+    labels : tuple of str
+        BOXES_2D and POINTS_2D: one text per box or point (e.g. a distance or
+        a track id); empty: none.
+
+    Raises
+    ------
+    InvalidParameterError
+        A malformed name or `legend_at`; BOXES_2D or POINTS_2D `data` that is
+        not (n, 4) or (n, 2), or `labels` or `class_ids` of another length.
     """
 
     name: str
@@ -113,6 +140,7 @@ class Product:
     class_ids: np.ndarray | None = None
     legend: tuple[ProductClass, ...] = ()
     legend_at: str | None = None
+    labels: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str) or not _NAME.fullmatch(self.name):
@@ -121,6 +149,25 @@ class Product:
             raise InvalidParameterError("kind", "a ProductKind", self.kind)
         if self.legend_at not in (None, "") and not _NAME.fullmatch(str(self.legend_at)):
             raise InvalidParameterError("legend_at", "None, '' or a path below the method's root", self.legend_at)
+        if isinstance(self.labels, str) or not all(isinstance(label, str) for label in self.labels):
+            raise InvalidParameterError("labels", "a tuple of str, one per box or point", self.labels)
+        object.__setattr__(self, "labels", tuple(self.labels))
+        if self.kind in _COLUMNS:
+            self._check_geometry(_COLUMNS[self.kind])
+
+    def _check_geometry(self, columns: int) -> None:
+        """BOXES_2D and POINTS_2D: `data` as an (n, `columns`) float32 array, one label and class id per row."""
+        data = np.asarray(self.data, dtype=np.float32)
+        if data.size == 0:
+            data = data.reshape(0, columns)
+        if data.ndim != 2 or data.shape[1] != columns:
+            raise InvalidParameterError("data", f"an (n, {columns}) array for {self.kind.name}", data.shape)
+        object.__setattr__(self, "data", data)
+        n = len(data)
+        if self.labels and len(self.labels) != n:
+            raise InvalidParameterError("labels", f"{n} texts, one per row of data, or none", len(self.labels))
+        if self.class_ids is not None and np.shape(self.class_ids) != (n,):
+            raise InvalidParameterError("class_ids", f"{n} class ids, one per row of data, or None", np.shape(self.class_ids))
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -269,6 +269,8 @@ def _register_builtins() -> None:
             },
         )
     )
+    # the same detector with OpenCV's HoughLinesP for the paper's peak picking: both in compare
+    register(vdisparity.houghp_method(get_method("vdisparity")))
     register(
         Method(
             "ransac",

@@ -5,14 +5,20 @@ row have each disparity. A planar road shows up in it as an oblique line (its
 disparity grows towards the bottom of the image), an upright obstacle as a
 near-vertical line (constant disparity over the rows it covers). The lines are
 found as the paper on vision/sonar fusion (section 3.3) describes: binarise,
-Canny edges, Hough transform, merge near-collinear segments; the ground
-profile is the strongest oblique line, extended piecewise by further oblique
-lines that join it (Labayrade's non-flat road). A pixel is free where its
-disparity lies within a tolerance of the ground profile at its row.
+Canny edges, a Hough accumulator whose peaks are picked one by one with their
+neighbourhood suppressed, each peak's line cut into segments by a median
+filter along it and a re-binarisation, and near-collinear segments merged
+(or, as a named setting, cv2.HoughLinesP's segments); the ground profile is
+the strongest oblique line, extended piecewise by further oblique lines that
+join it (Labayrade's non-flat road). A pixel is free where its disparity lies
+within a tolerance of the ground profile at its row. The obstacle lines are
+clustered into obstacles, each with its box in the image, its distance,
+height and width (section 3, figure 8).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import functools
 import math
@@ -29,6 +35,7 @@ from freepath.result import DetectionResult, Product, ProductClass, ProductKind
 from freepath.roi import RegionOfInterest, first_roi_row, roi_mask
 
 if TYPE_CHECKING:
+    from freepath.detectors import Method
     from freepath.rig import Rig
 
 
@@ -44,6 +51,20 @@ class LineKind(enum.Enum):
     GROUND = "ground"
     OBSTACLE = "obstacle"
     OTHER = "other"
+
+
+class LineFinder(enum.Enum):
+    """How the lines of the binarised v-disparity image are found.
+
+    PEAKS is the paper's (section 3.3, steps 2 to 5): a Hough accumulator,
+    its peaks picked one by one with their neighbourhood suppressed, each
+    peak's line drawn over the image, median-filtered along its length and
+    re-binarised into segments. HOUGH_P is ours: OpenCV's probabilistic
+    Hough transform (cv2.HoughLinesP), which returns segments directly.
+    """
+
+    PEAKS = "peaks"
+    HOUGH_P = "hough_p"
 
 
 class CertaintyShape(enum.Enum):
@@ -79,6 +100,10 @@ class GroundLine(NamedTuple):
         return self.slope_px_per_row * np.asarray(rows, dtype=np.float64) + self.intercept_px
 
 
+_KITTI_SLOPE_PX_PER_ROW = 0.54 / 1.65  # the ground's slope on the rig the defaults were tuned on
+_MAX_BINS_PER_PX = 64
+
+
 @dataclass(frozen=True)
 class VDisparityParams:
     """Settings of the v-disparity detector.
@@ -97,7 +122,8 @@ class VDisparityParams:
         at or above ``max_disparity_px - 0.5 / bins_per_px`` are not counted.
         Default 128, the matcher's range (``StereoParams.num_disparities``).
     bins_per_px : int
-        Histogram columns per disparity pixel (default 1).
+        Histogram columns per disparity pixel (default 1; :meth:`for_rig`
+        sets it from the rig's ground slope).
     roi : RegionOfInterest
         Rows classified (default the whole image). The histogram is always
         built from the whole map, since the ground line needs the far rows too.
@@ -113,18 +139,34 @@ class VDisparityParams:
     canny_low, canny_high : float
         Hysteresis thresholds of cv2.Canny on the 0/255 binary image (50,
         150; any pair below the step response of ~1000 behaves the same).
+    line_finder : LineFinder
+        The paper's peak picking (PEAKS, the default) or cv2.HoughLinesP
+        (HOUGH_P, ours; registered as ``vdisparity_houghp``).
     hough_rho_bins : float
         Distance resolution of the Hough accumulator, histogram pixels (1).
     hough_theta_deg : float
         Angle resolution of the Hough accumulator, degrees (1).
     hough_votes_frac : float
-        Accumulator threshold of cv2.HoughLinesP as a fraction of H (0.04;
-        at least 2 votes).
+        Accumulator threshold as a fraction of H (0.04; at least 2 votes):
+        PEAKS sets the cells below it to zero (section 3.3, step 3), HOUGH_P
+        passes it to cv2.HoughLinesP.
+    peak_rho_bins, peak_theta_deg : float
+        PEAKS: half-widths of the neighbourhood taken out of the accumulator
+        around each picked peak (step 4), histogram pixels and degrees (3,
+        3: the two Canny edges of a one-bin-wide line, two bins apart, give
+        one peak; the same tolerances as the merge).
+    max_peaks : int
+        PEAKS: at most this many peaks are picked (64); the paper goes on
+        until the accumulator is zero, which a noisy map can take hundreds
+        of peaks to reach.
+    median_cells : int
+        PEAKS: odd length, in cells along the line, of the median filter run
+        along each peak's line before it is re-binarised into segments
+        (step 5; 5: fills gaps and removes specks of up to 2 cells).
     min_line_length_frac : float
-        Shortest segment kept by cv2.HoughLinesP, fraction of H (0.04; at
-        least 2 pixels).
+        Shortest segment kept, fraction of H (0.04; at least 2 pixels).
     max_line_gap_frac : float
-        Largest gap bridged by cv2.HoughLinesP, fraction of H (0.03).
+        Largest gap bridged within a segment, fraction of H (0.03).
     merge_angle_tol_deg : float
         Segments are merged when their directions in the histogram image
         differ by at most this (3 degrees)...
@@ -149,6 +191,11 @@ class VDisparityParams:
     ground_max_angle_deg : float
         Oblique lines steeper than this from the row axis cannot be ground
         (60 degrees: 1.7 px per row, a baseline longer than the camera height).
+    ground_min_coverage : float
+        An oblique line can be ground only when at least this share of its
+        rows has a set cell within ``fit_band_bins`` of it (0.5): a merged
+        line that bridges two structures (a diagonal between two walls) is
+        not. On the 28 KITTI frames 0.5 changes neither line finder's result.
     join_tol_px : float
         A further oblique line extends the ground profile when it meets the
         profile's end line within this disparity at the junction (2 px)...
@@ -169,6 +216,32 @@ class VDisparityParams:
     free_threshold : float
         Certainty at or above which a pixel is free, in (0, 1] (0.5, which
         with either shape is exactly the tolerance test).
+    obstacle_cluster_px : float
+        Obstacle lines whose disparities differ by at most this, px, and whose
+        rows overlap or lie at most ``join_gap_frac * H`` apart are clustered
+        into one group (section 3.3, step 6; 1.5 px).
+    obstacle_tolerance_px : float
+        The "similar level search" (section 3): a pixel of a group's rows
+        belongs to it when its disparity is within this of the group's,
+        px, and it is not free (1 px).
+    obstacle_min_fill : float
+        A column belongs to an obstacle when at least this share of the
+        group's rows belong to it; a row, when this share of the obstacle's
+        columns do (0.5).
+    obstacle_min_width_frac, obstacle_max_gap_frac : float
+        Narrowest obstacle and widest gap between columns within one
+        obstacle, fractions of W (0.01, 0.01); a group's columns split into
+        obstacles at wider gaps (two cartons side by side).
+    obstacle_min_disparity_px : float
+        Obstacle lines at smaller disparities (the sky, the far background)
+        make no obstacle (1 px).
+    focal_px : float or None
+        Focal length of the rectified cameras, px; with `baseline_m` it gives
+        each obstacle's distance ``focal_px * baseline_m / d``. None (default):
+        distances are NaN (the disparity is always given).
+    baseline_m : float or None
+        Stereo baseline, metres: gives the obstacles' height and width in
+        metres (``size_px * baseline_m / d``); None (default): NaN.
     """
 
     max_disparity_px: float = 128.0
@@ -180,7 +253,12 @@ class VDisparityParams:
     canny_high: float = 150.0
     hough_rho_bins: float = 1.0
     hough_theta_deg: float = 1.0
+    line_finder: LineFinder = LineFinder.PEAKS
     hough_votes_frac: float = 0.04
+    peak_rho_bins: float = 3.0
+    peak_theta_deg: float = 3.0
+    max_peaks: int = 64
+    median_cells: int = 5
     min_line_length_frac: float = 0.04
     max_line_gap_frac: float = 0.03
     merge_angle_tol_deg: float = 3.0
@@ -188,6 +266,7 @@ class VDisparityParams:
     fit_band_bins: float = 1.5
     obstacle_max_angle_deg: float = 5.0
     ground_max_angle_deg: float = 60.0
+    ground_min_coverage: float = 0.5
     join_tol_px: float = 2.0
     join_gap_frac: float = 0.1
     piecewise: bool = True
@@ -195,10 +274,18 @@ class VDisparityParams:
     tolerance_rel: float = 0.05
     certainty_shape: CertaintyShape = CertaintyShape.TRIANGULAR
     free_threshold: float = 0.5
+    obstacle_cluster_px: float = 1.5
+    obstacle_tolerance_px: float = 1.0
+    obstacle_min_fill: float = 0.5
+    obstacle_min_width_frac: float = 0.01
+    obstacle_max_gap_frac: float = 0.01
+    obstacle_min_disparity_px: float = 1.0
+    focal_px: float | None = None
+    baseline_m: float | None = None
 
     def __post_init__(self) -> None:
         check_range("max_disparity_px", self.max_disparity_px, 0.0, low_open=True)
-        check_int("bins_per_px", self.bins_per_px, 1, 64)
+        check_int("bins_per_px", self.bins_per_px, 1, _MAX_BINS_PER_PX)
         if self.n_bins < 2:
             raise InvalidParameterError(
                 "max_disparity_px", "at least 2 histogram bins (max_disparity_px * bins_per_px >= 2)", self.max_disparity_px
@@ -219,6 +306,7 @@ class VDisparityParams:
         check_range("obstacle_max_angle_deg", self.obstacle_max_angle_deg, 0.0, 90.0, high_open=True)
         check_range("ground_max_angle_deg", self.ground_max_angle_deg, self.obstacle_max_angle_deg, 90.0, low_open=True)
         check_range("join_tol_px", self.join_tol_px, 0.0)
+        check_range("ground_min_coverage", self.ground_min_coverage, 0.0, 1.0)
         check_range("tolerance_px", self.tolerance_px, 0.0, low_open=True)
         check_range("tolerance_rel", self.tolerance_rel, 0.0)
         if not isinstance(self.piecewise, bool):
@@ -228,6 +316,22 @@ class VDisparityParams:
         if not isinstance(self.certainty_shape, CertaintyShape):
             allowed = f"one of {[s.value for s in CertaintyShape]}"
             raise InvalidParameterError("certainty_shape", allowed, self.certainty_shape)
+        if not isinstance(self.line_finder, LineFinder):
+            raise InvalidParameterError("line_finder", f"one of {[f.value for f in LineFinder]}", self.line_finder)
+        check_range("peak_rho_bins", self.peak_rho_bins, 0.0)
+        check_range("peak_theta_deg", self.peak_theta_deg, 0.0, 90.0)
+        check_int("max_peaks", self.max_peaks, 1, 4096)
+        check_int("median_cells", self.median_cells, 1, 255)
+        if self.median_cells % 2 == 0:
+            raise InvalidParameterError("median_cells", "an odd number of cells", self.median_cells)
+        for name in ("obstacle_cluster_px", "obstacle_tolerance_px", "obstacle_min_disparity_px"):
+            check_range(name, getattr(self, name), 0.0)
+        check_range("obstacle_min_fill", self.obstacle_min_fill, 0.0, 1.0, low_open=True)
+        for name in ("obstacle_min_width_frac", "obstacle_max_gap_frac"):
+            check_range(name, getattr(self, name), 0.0, 1.0)
+        for name in ("focal_px", "baseline_m"):
+            if getattr(self, name) is not None:
+                check_range(name, getattr(self, name), 0.0, math.inf, low_open=True, high_open=True)
 
     @property
     def n_bins(self) -> int:
@@ -245,27 +349,91 @@ class VDisparityParams:
         ``k`` of 0.04 to 0.08, below the default 5 degree obstacle angle, so
         their ground would be taken for an obstacle. This sets
         ``obstacle_max_angle_deg = atan(0.27 k)``: 0.27 reproduces the default
-        5 degrees on KITTI's rig (B = 0.54 m, h = 1.65 m), where it was tuned.
-        Any other field can be given in `overrides`.
+        5 degrees on KITTI's rig (B = 0.54 m, h = 1.65 m), where it was tuned;
+        ``bins_per_px = round(k_KITTI / k)`` (at least 1), so that the
+        ground line has about KITTI's 0.33 columns per row in the histogram
+        image, whose angles, widths and distances the other settings (Hough,
+        merge, refit) were tuned in: a head-mounted pair's 0.08 px per row
+        gets 4 bins per px (with 1 the paper's peak picking finds a ground 8 %
+        too shallow at 240 rows, and its free mask moves by 9 % between 240
+        and 480 rows); and ``baseline_m`` (the obstacles' sizes in metres).
+        Any other field (``focal_px`` for their distances) can be given in
+        `overrides`.
         """
         check_range("baseline_m", baseline_m, 0.0, low_open=True)
         check_range("height_m", height_m, 0.0, low_open=True)
         check_range("pitch_rad", pitch_rad, -math.pi / 2, math.pi / 2, low_open=True, high_open=True)
         slope = baseline_m * math.cos(pitch_rad) / height_m
         overrides.setdefault("obstacle_max_angle_deg", math.degrees(math.atan(0.27 * slope)))
+        overrides.setdefault("bins_per_px", int(min(_MAX_BINS_PER_PX, max(1, round(_KITTI_SLOPE_PX_PER_ROW / slope)))))
+        overrides.setdefault("baseline_m", float(baseline_m))
         return cls(**overrides)
+
+
+@dataclass(frozen=True)
+class VDisparityHoughPParams(VDisparityParams):
+    """:class:`VDisparityParams` whose line finder is cv2.HoughLinesP by default: the settings of ``vdisparity_houghp``.
+
+    Every field means the same as in :class:`VDisparityParams`; only the
+    default of `line_finder` differs (HOUGH_P, ours, instead of the
+    paper's PEAKS), so that the two registrations can be compared side by
+    side (``workbench compare --methods vdisparity,vdisparity_houghp``).
+    """
+
+    line_finder: LineFinder = LineFinder.HOUGH_P
 
 
 _DEFAULT_PARAMS = VDisparityParams()  # frozen, so one shared instance is safe
 
 
 def params_for_rig(rig: Rig) -> VDisparityParams:
-    """The obstacle/ground split of the rig's expected ground slope, on its matcher range
-    (:meth:`VDisparityParams.for_rig`)."""
-    return VDisparityParams.for_rig(
+    """The obstacle/ground split of the rig's expected ground slope, on its matcher range, with its
+    focal length and baseline for the obstacles' distances and sizes (:meth:`VDisparityParams.for_rig`)."""
+    return _for_rig(VDisparityParams, rig)
+
+
+def params_for_rig_houghp(rig: Rig) -> VDisparityHoughPParams:
+    """:func:`params_for_rig` for ``vdisparity_houghp`` (the HOUGH_P line finder)."""
+    return _for_rig(VDisparityHoughPParams, rig)
+
+
+def _for_rig(cls: type[VDisparityParams], rig: Rig):
+    return cls.for_rig(
         baseline_m=rig.baseline_m, height_m=rig.height_m, pitch_rad=rig.pitch_rad,
-        max_disparity_px=float(rig.num_disparities),
+        max_disparity_px=float(rig.num_disparities), focal_px=float(rig.focal_px),
     )
+
+
+#: The registered name of the HOUGH_P variant (:func:`houghp_method`).
+HOUGHP_NAME = "vdisparity_houghp"
+
+
+def houghp_method(base: Method) -> Method:
+    """The registration of ``vdisparity_houghp``: `base` (the ``vdisparity`` one) with the HOUGH_P line finder.
+
+    The same detector, search space and paper, with
+    :class:`VDisparityHoughPParams` as settings (its results are named
+    ``vdisparity_houghp``), so that ``workbench compare --methods
+    vdisparity,vdisparity_houghp`` scores the paper's peak picking against
+    cv2.HoughLinesP. Registered after ``vdisparity`` by
+    :mod:`freepath.detectors`.
+    """
+    return dataclasses.replace(
+        base,
+        name=HOUGHP_NAME,
+        function=_detect_houghp,
+        params_type=VDisparityHoughPParams,
+        summary=base.summary + " (cv2.HoughLinesP instead of the paper's peak picking)",
+        for_rig=params_for_rig_houghp,
+    )
+
+
+def _detect_houghp(disparity, *, params: VDisparityHoughPParams | None = None, image=None) -> VDisparityResult:
+    """:func:`detect_vdisparity` with :class:`VDisparityHoughPParams` (the image is not used)."""
+    params = VDisparityHoughPParams() if params is None else params
+    if not isinstance(params, VDisparityHoughPParams):
+        raise InvalidParameterError("params", "a VDisparityHoughPParams or None", params)
+    return detect_vdisparity(disparity, params=params)
 
 
 class LineClass(enum.IntEnum):
@@ -296,6 +464,56 @@ def profile_pieces(profile: np.ndarray, bins_per_px: float) -> list[np.ndarray]:
     return [piece for piece in pieces if len(piece) > 1]  # a strip needs two points
 
 
+@dataclass(frozen=True)
+class Obstacle:
+    """One obstacle: a cluster of obstacle lines and the pixels of its disparity (section 3, figure 8).
+
+    Attributes
+    ----------
+    box_px : (float, float, float, float)
+        ``(x_min, y_min, x_max, y_max)`` in disparity-map pixels, at pixel
+        edges: it covers columns ``x_min .. x_max - 1`` and rows ``y_min ..
+        y_max - 1``.
+    disparity_px : float
+        Mean disparity of its pixels, px.
+    distance_m : float
+        Depth along the optical axis, ``focal_px * baseline_m /
+        disparity_px``, metres; NaN when the settings lack either.
+    width_px, height_px : float
+        Size of the box, pixels.
+    width_m, height_m : float
+        Its size facing the camera, ``size_px * baseline_m / disparity_px``
+        (metres at the obstacle's depth); NaN without ``baseline_m``.
+    pixels : int
+        Pixels of the box within ``obstacle_tolerance_px`` of its disparity.
+    """
+
+    box_px: tuple[float, float, float, float]
+    disparity_px: float
+    distance_m: float
+    width_px: float
+    height_px: float
+    width_m: float
+    height_m: float
+    pixels: int
+
+    @property
+    def label(self) -> str:
+        """Its distance (``"4.50 m"``), or its disparity (``"d 23.1 px"``) without a rig."""
+        if math.isfinite(self.distance_m):
+            return f"{self.distance_m:.2f} m"
+        return f"d {self.disparity_px:.1f} px"
+
+
+class ObstacleClass(enum.IntEnum):
+    """Class id of the logged obstacle boxes (``/stereo/left/image/vdisparity_obstacles``)."""
+
+    OBSTACLE = 1
+
+
+OBSTACLE_LEGEND = (ProductClass(ObstacleClass.OBSTACLE, "obstacle", (255, 120, 0, 255)),)
+
+
 @dataclass(frozen=True, kw_only=True)
 class VDisparityResult(DetectionResult):
     """Result of :func:`detect_vdisparity`: the mask plus the v-disparity products.
@@ -320,6 +538,8 @@ class VDisparityResult(DetectionResult):
         found or where the profile reaches zero (above the horizon).
     ground_line : GroundLine or None
         The strongest ground line (the one the profile starts from).
+    obstacles : tuple of Obstacle
+        The obstacles, nearest (largest disparity) first.
     """
 
     method: str = "vdisparity"
@@ -330,10 +550,12 @@ class VDisparityResult(DetectionResult):
     line_support: np.ndarray
     ground_profile: np.ndarray
     ground_line: GroundLine | None
+    obstacles: tuple[Obstacle, ...] = ()
 
     def products(self, params: object = None) -> tuple[Product, ...]:
         """The v-disparity image (``vdisparity``), its lines (``lines``) and the ground profile
-        (``ground_profile``) in its coordinates, placed with the settings' ``bins_per_px``."""
+        (``ground_profile``) in its coordinates, placed with the settings' ``bins_per_px``; the
+        obstacles' boxes over the left image (``obstacles``), labelled with their distance."""
         settings = params if isinstance(params, VDisparityParams) else _DEFAULT_PARAMS
         # (row0, col0, row1, col1) -> strips of (x, y) points, at the centres of the cells.
         strips = np.asarray(self.lines, dtype=np.float32).reshape(-1, 2, 2)[:, :, ::-1] + np.float32(0.5)
@@ -346,6 +568,9 @@ class VDisparityResult(DetectionResult):
                     class_ids=kinds, legend=LINE_LEGEND, legend_at=""),
             Product("ground_profile", ProductKind.LINE_STRIPS, pieces, label="ground profile", group=_VIEW,
                     class_ids=profile_ids, legend=LINE_LEGEND, legend_at=""),
+            Product("obstacles", ProductKind.BOXES_2D, np.array([o.box_px for o in self.obstacles], np.float32),
+                    label="obstacles", labels=tuple(o.label for o in self.obstacles),
+                    class_ids=np.full(len(self.obstacles), ObstacleClass.OBSTACLE, np.uint16), legend=OBSTACLE_LEGEND),
         )
 
 
@@ -367,7 +592,9 @@ def detect_vdisparity(disparity, *, params: VDisparityParams | None = None) -> V
         ``certainty`` (H, W) float32 in [0, 1], 0 outside the region of
         interest, on invalid pixels and on rows without ground profile;
         ``free = certainty >= free_threshold``; the v-disparity image, its
-        binarisation, the lines, their kinds, the ground profile and line.
+        binarisation, the lines, their kinds, the ground profile and line,
+        and the obstacles (:func:`find_obstacles`). Its ``method`` is
+        ``vdisparity_houghp`` with :class:`VDisparityHoughPParams`.
         Without a valid pixel in the region, or without a ground line, the
         certainty is 0 everywhere and a FreepathWarning is issued.
 
@@ -382,7 +609,13 @@ def detect_vdisparity(disparity, *, params: VDisparityParams | None = None) -> V
     (v - v_0)`` below the horizon row ``v_0``: an oblique line. A fronto-
     parallel obstacle at disparity ``d_o`` gives the vertical line ``c = b
     d_o``. Cells with ``V >= max(1, f_W W)`` and ``V >= f_r max_c V(v, c)`` are
-    set; Canny edges of that binary image go to cv2.HoughLinesP; segments whose
+    set; the Canny edges of that binary image vote in a Hough accumulator
+    whose peaks are picked with their neighbourhood suppressed
+    (:func:`hough_accumulator`, :func:`pick_peaks`), each peak's line is
+    median-filtered along its length over the binary image and re-binarised
+    into segments (:func:`median_rebinarise`, :func:`line_runs`; section
+    3.3, steps 2 to 5), or (``line_finder = HOUGH_P``) cv2.HoughLinesP gives
+    the segments; segments whose
     angles differ by at most ``merge_angle_tol_deg`` and whose ends lie within
     ``merge_distance_tol_bins`` of each other's line are merged (section 3.3),
     and each merged line is refitted by weighted least squares ``c = a v + e``
@@ -390,7 +623,8 @@ def detect_vdisparity(disparity, *, params: VDisparityParams | None = None) -> V
     (weights ``V``, capped near their median so that a crossing line cannot
     tilt the fit); a second merge joins the refitted duplicates. A line is an
     obstacle when ``atan |a / b| <= obstacle_max_angle_deg``; the ground
-    profile ``g(v)`` starts from the oblique line with ``a > 0`` and the
+    profile ``g(v)`` starts from the oblique line with ``a > 0``, a set cell
+    near at least ``ground_min_coverage`` of its rows and the
     largest support, is extended by oblique lines that meet its ends (each
     piece then refitted over the rows it rules), and is linear between
     junctions and beyond its ends; ``g <= 0`` is undefined.
@@ -435,6 +669,7 @@ def detect_vdisparity(disparity, *, params: VDisparityParams | None = None) -> V
             )
     certainty, free = _certainty(disp, profile if ground is not None else None, top, params)
     return VDisparityResult(
+        method=HOUGHP_NAME if isinstance(params, VDisparityHoughPParams) else "vdisparity",
         certainty=certainty,
         free=free,
         roi=roi_mask(disp.shape, params.roi),
@@ -445,6 +680,7 @@ def detect_vdisparity(disparity, *, params: VDisparityParams | None = None) -> V
         line_support=support,
         ground_profile=profile,
         ground_line=ground,
+        obstacles=find_obstacles(disp, free, lines, kinds, support, profile, params=params),
     )
 
 
@@ -565,7 +801,7 @@ class _Weights(NamedTuple):
 
 
 def _find_lines(weights: _Weights, binary: np.ndarray, params: VDisparityParams) -> tuple[np.ndarray, np.ndarray]:
-    """Canny + HoughLinesP on the binary image, then merge, refit, merge.
+    """Canny, then segments by the chosen line finder, then merge, refit, merge.
 
     The second merge joins lines the first left apart because Hough's
     quantised angles put them just outside the tolerances; a merged line keeps
@@ -573,19 +809,13 @@ def _find_lines(weights: _Weights, binary: np.ndarray, params: VDisparityParams)
     support and their (n,) float32 support. `weights` is the v-disparity
     image masked by `binary`.
     """
-    n_rows = binary.shape[0]
     edges = cv2.Canny(binary.view(np.uint8) * np.uint8(255), params.canny_low, params.canny_high)
-    found = cv2.HoughLinesP(
-        edges,
-        rho=params.hough_rho_bins,
-        theta=math.radians(params.hough_theta_deg),
-        threshold=max(2, int(round(params.hough_votes_frac * n_rows))),
-        minLineLength=max(2.0, params.min_line_length_frac * n_rows),
-        maxLineGap=params.max_line_gap_frac * n_rows,
-    )
-    if found is None or found.size == 0:
+    if params.line_finder is LineFinder.HOUGH_P:
+        segments = _segments_houghp(edges, params)
+    else:
+        segments = _segments_peaks(edges, binary, params)
+    if len(segments) == 0:
         return np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
-    segments = found.reshape(-1, 4)[:, [1, 0, 3, 2]].astype(np.float64)  # (row0, col0, row1, col1)
     segments, _ = _merge(segments, params, np.hypot(segments[:, 2] - segments[:, 0], segments[:, 3] - segments[:, 1]))
     segments, support = _refit(segments, weights, params.merge_distance_tol_bins)
     segments, support = _refit(segments, weights, params.fit_band_bins)
@@ -597,6 +827,263 @@ def _find_lines(weights: _Weights, binary: np.ndarray, params: VDisparityParams)
     np.maximum.at(merged_support, labels, support[keep])
     order = np.argsort(-merged_support, kind="stable")
     return lines[order].astype(np.float32), merged_support[order].astype(np.float32)
+
+
+def _votes_threshold(n_rows: int, params: VDisparityParams) -> int:
+    return max(2, round(params.hough_votes_frac * n_rows))
+
+
+def _segments_houghp(edges: np.ndarray, params: VDisparityParams) -> np.ndarray:
+    """(n, 4) float64 segments ``(row0, col0, row1, col1)`` of cv2.HoughLinesP on the edge image (ours)."""
+    n_rows = edges.shape[0]
+    found = cv2.HoughLinesP(
+        edges,
+        rho=params.hough_rho_bins,
+        theta=math.radians(params.hough_theta_deg),
+        threshold=_votes_threshold(n_rows, params),
+        minLineLength=max(2.0, params.min_line_length_frac * n_rows),
+        maxLineGap=params.max_line_gap_frac * n_rows,
+    )
+    if found is None or found.size == 0:
+        return np.zeros((0, 4))
+    return found.reshape(-1, 4)[:, [1, 0, 3, 2]].astype(np.float64)
+
+
+def _segments_peaks(edges: np.ndarray, binary: np.ndarray, params: VDisparityParams) -> np.ndarray:
+    """(n, 4) float64 segments of the paper's line finder (section 3.3, steps 2 to 5).
+
+    The Hough accumulator of the edge image, its cells below the threshold
+    set to zero, its peaks picked one by one with their neighbourhood taken
+    out (:func:`pick_peaks`), each peak's line median-filtered along its
+    length over the binary image and re-binarised (:func:`median_rebinarise`),
+    its runs of set cells the segments (:func:`line_runs`).
+    """
+    n_rows = edges.shape[0]
+    accumulator, rho_step, theta_step = hough_accumulator(
+        edges, rho_step=params.hough_rho_bins, theta_step_rad=math.radians(params.hough_theta_deg)
+    )
+    peaks = pick_peaks(
+        accumulator,
+        threshold=_votes_threshold(n_rows, params),
+        rho_radius=round(params.peak_rho_bins / rho_step),
+        theta_radius=round(math.radians(params.peak_theta_deg) / theta_step),
+        max_peaks=params.max_peaks,
+    )
+    if len(peaks) == 0:
+        return np.zeros((0, 4))
+    rho, theta = _peak_lines(peaks, accumulator.shape, rho_step, theta_step)
+    on, x, y = median_rebinarise(binary, rho, theta, size=params.median_cells)
+    return line_runs(
+        on, x, y,
+        min_length=max(2.0, params.min_line_length_frac * n_rows),
+        max_gap=params.max_line_gap_frac * n_rows,
+    )
+
+
+def hough_accumulator(edges: np.ndarray, *, rho_step: float = 1.0, theta_step_rad: float = math.pi / 180):
+    """The Hough accumulator of the set pixels of `edges` (section 3.3, steps 2 and 3), by vectorised voting.
+
+    Parameters
+    ----------
+    edges : (H, W) ndarray
+        Non-zero = an edge pixel, at ``x = column``, ``y = row``.
+    rho_step : float
+        Distance resolution, pixels.
+    theta_step_rad : float
+        Angle resolution, radians.
+
+    Returns
+    -------
+    accumulator : (n_theta, n_rho) int32 ndarray
+        Votes of the line ``x cos(theta) + y sin(theta) = rho`` with
+        ``theta = -pi/2 + i theta_step`` (i < n_theta = round(pi / step),
+        so theta in [-pi/2, pi/2): vertical lines, the obstacles, lie in
+        the middle, away from the wrap-around) and ``rho = (j - c) rho_step``,
+        ``c = (n_rho - 1) / 2``: the accumulator's size follows from the
+        image's diagonal, as the paper's step 2 says.
+    rho_step, theta_step : float
+        The resolutions actually used (theta_step = pi / n_theta).
+    """
+    n_rows, n_cols = edges.shape
+    n_theta = max(1, round(math.pi / theta_step_rad))
+    theta_step = math.pi / n_theta
+    half = math.ceil(math.hypot(n_rows - 1, n_cols - 1) / rho_step)
+    n_rho = 2 * half + 1
+    theta = -math.pi / 2 + theta_step * np.arange(n_theta)
+    y, x = np.nonzero(edges)
+    accumulator = np.zeros(n_theta * n_rho, np.intp)
+    cos, sin = (np.cos(theta) / rho_step).astype(np.float32), (np.sin(theta) / rho_step).astype(np.float32)
+    # each angle's row of cells, and + 0.5 so that truncating the (positive) sum rounds it
+    offsets = (np.arange(n_theta) * n_rho + half + 0.5).astype(np.float32)
+    for start in range(0, len(x), _VOTE_BLOCK):  # in blocks of points: the (points, n_theta) votes stay small
+        xs = x[start : start + _VOTE_BLOCK, None].astype(np.float32)
+        ys = y[start : start + _VOTE_BLOCK, None].astype(np.float32)
+        cells = xs * cos
+        cells += ys * sin
+        cells += offsets
+        accumulator += np.bincount(cells.astype(np.int32).ravel(), minlength=n_theta * n_rho)
+    return accumulator.astype(np.int32).reshape(n_theta, n_rho), rho_step, theta_step
+
+
+_VOTE_BLOCK = 4096  # edge points voting at once
+
+
+def pick_peaks(
+    accumulator: np.ndarray, *, threshold: float, rho_radius: int, theta_radius: int, max_peaks: int = 64
+) -> np.ndarray:
+    """The paper's peak picking with neighbourhood suppression (section 3.3, steps 3 and 4).
+
+    Cells below `threshold` are set to zero; then, repeatedly, the largest
+    cell is recorded and the cells within `theta_radius` rows and
+    `rho_radius` columns of it are set to zero, until the accumulator is
+    zero or `max_peaks` are recorded.
+
+    Parameters
+    ----------
+    accumulator : (n_theta, n_rho) ndarray
+        As :func:`hough_accumulator` lays it out: theta from -pi/2, rho
+        symmetric about the middle column. A neighbourhood that wraps past
+        either end of theta continues at the other end with rho mirrored
+        (the line ``(theta + pi, -rho)`` is the line ``(theta, rho)``).
+    threshold : float
+        Votes below it are no line.
+    rho_radius, theta_radius : int
+        Half-widths of the neighbourhood, cells.
+    max_peaks : int
+
+    Returns
+    -------
+    (n, 3) intp ndarray
+        ``(theta index, rho index, votes)`` of each peak, in the order picked
+        (most votes first; ties in row-major order).
+    """
+    acc = np.where(accumulator >= threshold, accumulator, 0)
+    n_theta, n_rho = acc.shape
+    # each row's largest cell, updated for the rows a suppression touches: the largest
+    # cell of the accumulator is then found in two short argmax (first row, then first
+    # column on ties, as a row-major argmax of the whole accumulator would)
+    row_max = acc.max(axis=1)
+    peaks = []
+    while len(peaks) < max_peaks:
+        t = int(row_max.argmax())
+        votes = int(row_max[t])
+        if votes <= 0:
+            break
+        r = int(acc[t].argmax())
+        peaks.append((t, r, votes))
+        touched = set()
+        for shifted in range(t - theta_radius, t + theta_radius + 1):  # the rows of the neighbourhood
+            row, centre = shifted % n_theta, r if 0 <= shifted < n_theta else n_rho - 1 - r
+            acc[row, max(0, centre - rho_radius) : centre + rho_radius + 1] = 0
+            touched.add(row)
+        touched = np.fromiter(touched, np.intp)
+        row_max[touched] = acc[touched].max(axis=1)
+    return np.array(peaks, dtype=np.intp).reshape(-1, 3)
+
+
+def _peak_lines(peaks: np.ndarray, shape: tuple[int, int], rho_step: float, theta_step: float):
+    """(rho px, theta rad) of each peak of an accumulator of `shape` laid out as :func:`hough_accumulator`'s."""
+    half = (shape[1] - 1) // 2
+    return (peaks[:, 1] - half) * rho_step, -math.pi / 2 + peaks[:, 0] * theta_step
+
+
+def median_rebinarise(binary: np.ndarray, rho: np.ndarray, theta: np.ndarray, *, size: int = 5):
+    """Each line drawn over the binary image, median-filtered along it and re-binarised (section 3.3, step 5).
+
+    Every line ``x cos(theta) + y sin(theta) = rho`` is sampled at unit
+    steps over the image, the lines in the order given (the peaks' order,
+    most votes first); a sample is set when a set cell of `binary` lies
+    within one cell of it across the line (the peak's line lies on one Canny
+    edge of a line that may be a cell or two wide; along the line nothing
+    is widened, so that the median sees specks and gaps at their size) and
+    no earlier line has drawn that cell. A median of `size` samples along the line
+    then removes specks and fills gaps of up to ``size // 2`` samples; on
+    0/1 values the median is 0 or 1 itself, the re-binarised image.
+
+    The paper gives neither the median's shape nor what the drawn lines
+    share. A square median would erase a line one cell wide, hence the
+    median along the line. Without the first-come rule the infinite line of
+    a weaker peak, a few degrees off a stronger one, reads the stronger
+    line's cells as its own and bridges it to a third structure (in the
+    analytic scene with sky at zero disparity, the sky column and the
+    road's far end became one false ground piece). Taking every set cell
+    near a drawn line instead (not only the cells drawn) does worse on
+    KITTI's thick road bands (mean IoU 0.455 against 0.520): a strong line
+    across the band takes the road's cells.
+
+    Parameters
+    ----------
+    binary : (H, W) bool ndarray
+    rho : (n,) float ndarray, pixels
+    theta : (n,) float ndarray, radians
+    size : int
+        Odd length of the median, samples.
+
+    Returns
+    -------
+    on : (n, m) bool ndarray
+        The re-binarised samples of each line (False outside the image).
+    x, y : (n, m) float64 ndarray
+        Where the samples lie (column, row).
+    """
+    n_rows, n_cols = binary.shape
+    half = math.ceil(math.hypot(n_rows, n_cols)) + 1
+    t = np.arange(-half, half + 1, dtype=np.float64)
+    cos, sin = np.cos(theta)[:, None], np.sin(theta)[:, None]
+    x = rho[:, None] * cos - t * sin
+    y = rho[:, None] * sin + t * cos
+    col, row = np.rint(x).astype(np.intp), np.rint(y).astype(np.intp)
+    inside = (col >= 0) & (col < n_cols) & (row >= 0) & (row < n_rows)
+    samples = np.zeros(x.shape, np.int32)
+    for step in (-1.0, 0.0, 1.0):  # one cell either side, across the line (normal (cos, sin))
+        c, r = np.rint(x + step * cos).astype(np.intp), np.rint(y + step * sin).astype(np.intp)
+        ok = (c >= 0) & (c < n_cols) & (r >= 0) & (r < n_rows) & inside
+        samples[ok] |= binary[r[ok], c[ok]]
+    _first_line_draws(samples, row * n_cols + col)
+    # the median of 0/1 samples is their majority: a running sum
+    pad = size // 2
+    running = np.cumsum(np.pad(samples, ((0, 0), (pad + 1, pad))), axis=1)
+    window = running[:, size:] - running[:, :-size]
+    on = (2 * window > size) & inside
+    return on, x, y
+
+
+def _first_line_draws(samples: np.ndarray, cells: np.ndarray) -> None:
+    """Clear, in place, the set samples of a cell that an earlier line (row of `samples`) has set too.
+
+    `cells` (n, m) is each sample's flat cell index. np.nonzero runs in row
+    order, so the first occurrence of a cell belongs to the earliest line.
+    """
+    line, position = np.nonzero(samples)
+    _, first, inverse = np.unique(cells[line, position], return_index=True, return_inverse=True)
+    later = line[first][inverse] != line
+    samples[line[later], position[later]] = 0
+
+
+def line_runs(on: np.ndarray, x: np.ndarray, y: np.ndarray, *, min_length: float, max_gap: float) -> np.ndarray:
+    """The runs of set samples along each line as segments: gaps up to `max_gap` bridged, shorter than `min_length` dropped.
+
+    `on`, `x`, `y` are (n, m), as :func:`median_rebinarise` returns them
+    (samples one unit apart). Returns (k, 4) float64 ``(row0, col0, row1,
+    col1)`` at the runs' first and last samples.
+    """
+    line, start, stop = _runs(on, max_gap)
+    keep = stop - start >= min_length
+    line, start, stop = line[keep], start[keep], stop[keep]
+    return np.stack([y[line, start], x[line, start], y[line, stop], x[line, stop]], axis=1).reshape(-1, 4)
+
+
+def _runs(on: np.ndarray, max_gap: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(row, first, last) index of each run of True along the rows of the 2-D `on`, across gaps of at most `max_gap`."""
+    edges = np.diff(np.pad(on.view(np.int8), ((0, 0), (1, 1))), axis=1)
+    line, start = np.nonzero(edges == 1)
+    stop = np.nonzero(edges == -1)[1] - 1  # the last set sample; runs come in the same (row, start) order
+    # a run continues the previous one on its row across a gap of at most max_gap
+    joined = np.zeros(len(line), bool)
+    joined[1:] = (line[1:] == line[:-1]) & (start[1:] - stop[:-1] - 1 <= max_gap)
+    first = np.flatnonzero(~joined)
+    last = np.append(first[1:], len(line))[: len(first)] - 1  # none without runs
+    return line[first], start[first], stop[last]
 
 
 _SWAP = [1, 0, 3, 2]  # (row0, col0, row1, col1) <-> (col0, row0, col1, row1)
@@ -833,6 +1320,8 @@ def _ground_profile(lines: np.ndarray, weights: _Weights, params: VDisparityPara
     angle = np.degrees(np.arctan2(np.abs(d_px), d_row))  # from the row axis; 90 for horizontal
     obstacle = angle <= params.obstacle_max_angle_deg
     candidate = ~obstacle & (d_px > 0) & (d_row > 0) & (angle <= params.ground_max_angle_deg)
+    if candidate.any() and params.ground_min_coverage > 0:
+        candidate[candidate] = _coverage(lines[candidate], weights, params.fit_band_bins) >= params.ground_min_coverage
     kinds = [LineKind.OBSTACLE if o else LineKind.OTHER for o in obstacle]
     profile = np.full(n_rows, np.nan, dtype=np.float32)
     if not candidate.any():
@@ -855,6 +1344,13 @@ def _ground_profile(lines: np.ndarray, weights: _Weights, params: VDisparityPara
     profile[:] = _profile_from_pieces(geometry[chain], _spans(geometry[chain]), n_rows)
     profile[~(profile > 0)] = np.nan
     return tuple(kinds), profile, GroundLine(float(geometry[main, 2]), float(geometry[main, 3]))
+
+
+def _coverage(lines: np.ndarray, weights: _Weights, band: float) -> np.ndarray:
+    """(n,) share of each (steep) line's rows with a set cell within `band` of it."""
+    line, _, _, _, w, _, _ = _band_cells(weights, lines.astype(np.float64), band, np.zeros(len(lines), bool))
+    covered = (w > 0).any(axis=0)
+    return np.bincount(line, covered, len(lines)) / np.maximum(np.bincount(line, minlength=len(lines)), 1)
 
 
 def _refit_pieces(pieces: np.ndarray, weights: _Weights, params: VDisparityParams) -> np.ndarray:
@@ -980,3 +1476,138 @@ def _certainty(disp: np.ndarray, profile: np.ndarray | None, top: int, params: V
     # rows above start have certainty 0, below any threshold in (0, 1]
     np.greater_equal(block, np.float32(params.free_threshold), out=free[start:])
     return certainty, free
+
+
+def find_obstacles(
+    disparity: np.ndarray,
+    free: np.ndarray,
+    lines: np.ndarray,
+    kinds: tuple[LineKind, ...],
+    support: np.ndarray,
+    ground_profile: np.ndarray,
+    *,
+    params: VDisparityParams,
+) -> tuple[Obstacle, ...]:
+    """The obstacles of a v-disparity result: its obstacle lines clustered, each cluster's pixels found in the map.
+
+    Section 3.3, step 6 ("the obstacle line segment group clustering get
+    different obstacles") and section 3 (the obstacles' height from the
+    v-disparity, their width by a "similar level search" of disparity,
+    their distance from focal length and baseline).
+
+    Parameters
+    ----------
+    disparity : (H, W) float32 ndarray, pixels; NaN = invalid
+    free : (H, W) bool ndarray
+        The free mask (its pixels belong to no obstacle's columns).
+    lines, kinds, support, ground_profile
+        As :class:`VDisparityResult` holds them.
+    params : VDisparityParams
+
+    Returns
+    -------
+    tuple of Obstacle
+        Nearest (largest disparity) first.
+
+    Notes
+    -----
+    Obstacle lines at disparity ``d_i`` (their mean column over
+    ``bins_per_px``) over rows ``[a_i, b_i]`` join one cluster when
+    ``|d_i - d_j| <= obstacle_cluster_px`` and their rows overlap or lie at
+    most ``join_gap_frac H`` apart (transitively). A cluster has the
+    support-weighted disparity ``d`` and the union of the rows, extended
+    down to the point of contact with the ground, the last row where the
+    ground profile is within ``obstacle_tolerance_px`` of ``d``. A pixel of
+    those rows matches when ``|disparity - d| <= obstacle_tolerance_px``;
+    the columns where at least ``obstacle_min_fill`` of the rows match (and
+    are not free) are split at gaps wider than ``obstacle_max_gap_frac W``
+    into obstacles at least ``obstacle_min_width_frac W`` wide; each keeps
+    the rows where at least ``obstacle_min_fill`` of its columns match.
+    Distance ``Z = f B / d`` (m), size ``s_px B / d`` (m).
+
+    References
+    ----------
+    "Mobile Robot Obstacle Avoidance Algorithms Based on Information Fusion of
+    Vision and Sonar", section 3 (obstacle height, width by disparity search,
+    distance), section 3.3 step 6 (clustering of obstacle lines), figure 8.
+    """
+    clusters = _cluster_obstacle_lines(lines, kinds, support, ground_profile, params)
+    found = [o for disp_px, top, bottom in clusters for o in _cluster_obstacles(disparity, free, disp_px, top, bottom, params)]
+    return tuple(sorted(found, key=lambda o: -o.disparity_px))
+
+
+def _cluster_obstacle_lines(lines, kinds, support, profile, params: VDisparityParams) -> list[tuple[float, int, int]]:
+    """(disparity px, top row, bottom row) of each cluster of obstacle lines, down to its ground contact."""
+    n_rows = len(profile)
+    chosen = np.array([kind is LineKind.OBSTACLE for kind in kinds], dtype=bool)
+    if not chosen.any():
+        return []
+    obstacle = lines[chosen].astype(np.float64)
+    d = 0.5 * (obstacle[:, 1] + obstacle[:, 3]) / params.bins_per_px
+    far = d >= params.obstacle_min_disparity_px
+    if not far.any():
+        return []
+    obstacle, d, weight = obstacle[far], d[far], np.maximum(support[chosen][far].astype(np.float64), 1e-9)
+    top, bottom = obstacle[:, 0], obstacle[:, 2]
+    gap = params.join_gap_frac * n_rows
+    linked = (np.abs(d[:, None] - d[None, :]) <= params.obstacle_cluster_px) & (
+        (top[:, None] <= bottom[None, :] + gap) & (top[None, :] <= bottom[:, None] + gap)
+    )
+    label = _components(linked)
+    rows = np.arange(n_rows)
+    out = []
+    for k in np.unique(label):
+        member = label == k
+        mean_d = float(np.average(d[member], weights=weight[member]))
+        with np.errstate(invalid="ignore"):  # NaN profile rows: no contact
+            contact = rows[np.abs(profile - mean_d) <= params.obstacle_tolerance_px]
+        low = max(bottom[member].max(), contact.max(initial=-1))
+        out.append((mean_d, max(0, math.floor(top[member].min())), min(n_rows - 1, math.ceil(low))))
+    return out
+
+
+def _components(linked: np.ndarray) -> np.ndarray:
+    """(n,) label of each node's connected component (its smallest member) in the symmetric bool adjacency `linked`."""
+    reach = linked | np.eye(len(linked), dtype=bool)
+    while True:  # squaring doubles the path length covered: log2(n) rounds
+        wider = (reach.astype(np.float32) @ reach.astype(np.float32)) > 0
+        if np.array_equal(wider, reach):
+            return np.argmax(reach, axis=1)
+        reach = wider
+
+
+def _cluster_obstacles(disparity, free, disp_px: float, top: int, bottom: int, params: VDisparityParams) -> list[Obstacle]:
+    """The obstacles of one cluster: its matching columns split into runs, each with its matching rows."""
+    n_cols = disparity.shape[1]
+    band = disparity[top : bottom + 1]
+    with np.errstate(invalid="ignore"):
+        match = np.abs(band - np.float32(disp_px)) <= params.obstacle_tolerance_px  # NaN: False
+    # counts, not means: a bool mean converts to float64 first
+    taken = np.count_nonzero(match > free[top : bottom + 1], axis=0)  # matching and not free
+    columns = taken >= params.obstacle_min_fill * len(band)
+    _, first, last = _runs(columns[None, :], params.obstacle_max_gap_frac * n_cols)
+    wide = last - first + 1 >= max(1.0, params.obstacle_min_width_frac * n_cols)
+    out = []
+    for c0, c1 in zip(first[wide].tolist(), last[wide].tolist()):
+        box = match[:, c0 : c1 + 1]
+        rows = np.flatnonzero(np.count_nonzero(box, axis=1) >= params.obstacle_min_fill * (c1 + 1 - c0))
+        if len(rows) == 0:
+            continue
+        r0, r1 = int(rows[0]), int(rows[-1])
+        inside = box[r0 : r1 + 1]
+        mean_d = float(band[r0 : r1 + 1, c0 : c1 + 1][inside].mean(dtype=np.float64))
+        out.append(_obstacle((c0, top + r0, c1 + 1, top + r1 + 1), mean_d, int(inside.sum()), params))
+    return out
+
+
+def _obstacle(box: tuple[int, int, int, int], disp_px: float, pixels: int, params: VDisparityParams) -> Obstacle:
+    """An Obstacle of pixel-edge `box` at `disp_px`, sized in metres when the settings know the rig."""
+    width_px, height_px = float(box[2] - box[0]), float(box[3] - box[1])
+    baseline, focal = params.baseline_m, params.focal_px
+    per_px_m = baseline / disp_px if baseline is not None else math.nan  # metres per pixel at that depth
+    distance = focal * baseline / disp_px if baseline is not None and focal is not None else math.nan
+    return Obstacle(
+        box_px=tuple(float(v) for v in box), disparity_px=disp_px, distance_m=distance,
+        width_px=width_px, height_px=height_px, width_m=width_px * per_px_m, height_m=height_px * per_px_m,
+        pixels=pixels,
+    )

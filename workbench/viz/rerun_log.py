@@ -48,7 +48,7 @@ from freepath.detectors.curb import EdgeClass  # noqa: F401
 from freepath.detectors.ransac import DepartureClass, departure_classes  # noqa: F401
 from freepath.detectors.vdisparity import LineClass  # noqa: F401
 from freepath.proposal import Proposal, SeedLabel
-from freepath.result import DetectionResult, Product, ProductClass, ProductKind
+from freepath.result import OVERLAY_KINDS, DetectionResult, Product, ProductClass, ProductKind
 from freepath.stereo import RectificationMaps, StereoCalibration, rectify
 
 from workbench.viz import entities as ent
@@ -464,7 +464,8 @@ def detect_blueprint(
     """The default layout of a ``workbench detect`` recording.
 
     Left: the rectified cameras (tabs; the left one with the overlays of
-    GRID products, e.g. the fuzzy block grid), the disparity and the
+    GRID, BOXES_2D and POINTS_2D products, e.g. the fuzzy block grid and
+    the v-disparity obstacles), the disparity and the
     denoising mask. Middle: one row per method, its certainty and its
     free-path mask over the disparity. Right: the views of each method's
     products (:func:`product_views`: the fuzzy fits, the v-disparity image
@@ -527,14 +528,14 @@ def product_views(method: str, products: Sequence[Product]) -> list[rrb.Containe
     TENSOR: a TensorView; BAR_CHART: a BarChartView; SCALAR: a
     TimeSeriesView; SEGMENTATION: a 2-D view of it over the disparity;
     COUNTS and LINE_STRIPS: one 2-D view per group (named after the group)
-    at the method's root; GRID: none (it is drawn over the left image, in
-    the camera's view). The views of one group are tabs named after it
-    (its ``active`` product's tab shown first); a group of one view, or a
-    product without a group, stands alone.
+    at the method's root; GRID, BOXES_2D and POINTS_2D: none (they are
+    drawn over the left image, in the camera's view). The views of one
+    group are tabs named after it (its ``active`` product's tab shown
+    first); a group of one view, or a product without a group, stands alone.
     """
     groups: dict[object, list] = {}  # a group's name, or (None, product name) for a product on its own
     for product in products:
-        if product.kind is ProductKind.GRID:
+        if product.kind in OVERLAY_KINDS:
             continue
         path = ent.product(method, product.name)
         label = product.label or f"{method}: {product.name}"
@@ -724,6 +725,14 @@ class DetectLog:
                 rec.log(path, _grid_strips(rows, cols), static=True)
                 self._grids[path] = grid
             return
+        if kind in OVERLAY_KINDS:  # BOXES_2D, POINTS_2D: over the left image, every frame (none clears the last)
+            path = ent.product_overlay(method, product.name)
+            if path not in self._static:
+                self._static.add(path)
+                if product.legend:
+                    rec.log(path, _context(product.legend), static=True)
+            rec.log(path, _overlay(product))
+            return
         path = ent.product(method, product.name)
         if path not in self._static:
             self._static.add(path)
@@ -769,6 +778,15 @@ def _grid_strips(row_edges: np.ndarray, col_edges: np.ndarray) -> rr.LineStrips2
     vertical = np.stack([cols, np.full_like(cols, rows[0]), cols, np.full_like(cols, rows[-1])], axis=1)
     strips = np.concatenate([horizontal, vertical]).reshape(-1, 2, 2)
     return rr.LineStrips2D(strips, colors=(255, 210, 0, 160), radii=rr.Radius.ui_points(1.0))
+
+
+def _overlay(product: Product) -> rr.Boxes2D | rr.Points2D:
+    """A BOXES_2D or POINTS_2D product as Rerun's archetype, in the left image's pixel coordinates."""
+    labels = list(product.labels) or None
+    class_ids = None if product.class_ids is None else np.asarray(product.class_ids)
+    if product.kind is ProductKind.BOXES_2D:
+        return rr.Boxes2D(array=product.data, array_format=rr.Box2DFormat.XYXY, labels=labels, class_ids=class_ids)
+    return rr.Points2D(product.data, labels=labels, class_ids=class_ids)
 
 
 def _log_counts(counts: np.ndarray) -> np.ndarray:

@@ -15,7 +15,11 @@ from hypothesis import strategies as st
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
 from freepath.result import DetectionResult
 from freepath.roi import RegionOfInterest, first_roi_row
-from freepath.detectors.vdisparity import CertaintyShape, GroundLine, LineKind, VDisparityParams, VDisparityResult, detect_vdisparity
+from freepath.detectors.vdisparity import (
+    HOUGHP_NAME, CertaintyShape, GroundLine, LineFinder, LineKind, Obstacle, VDisparityHoughPParams, VDisparityParams,
+    VDisparityResult, detect_vdisparity, find_obstacles, hough_accumulator, houghp_method, line_runs,
+    median_rebinarise, params_for_rig, params_for_rig_houghp, pick_peaks,
+)
 from tests.conftest import data_path
 
 
@@ -72,18 +76,23 @@ SCENES = {
 }
 
 
-@pytest.fixture(scope="module", params=sorted(SCENES))
+FINDERS = {finder: VDisparityParams(line_finder=finder) for finder in LineFinder}
+
+
+@pytest.fixture(scope="module", params=[(name, finder) for name in sorted(SCENES) for finder in LineFinder],
+                ids=lambda p: f"{p[0]}-{p[1].value}")
 def easy(request):
-    n_rows, n_cols, horizon, slope, boxes = SCENES[request.param]
+    name, finder = request.param
+    n_rows, n_cols, horizon, slope, boxes = SCENES[name]
     disp, truth, profile = _scene(n_rows, n_cols, horizon=horizon, slope=slope, boxes=boxes)
-    return disp, truth, profile, (horizon, slope, boxes), detect_vdisparity(disp)
+    return disp, truth, profile, (horizon, slope, boxes), detect_vdisparity(disp, params=FINDERS[finder])
 
 
 def test_easy_scene_free_matches_truth(easy):
-    # measured: IoU 0.965 on both maps; the misses are the 2 % holes and the
-    # bottom rows of each box, which lie within the tolerance of the road
+    # measured: IoU 0.965 on both maps with either line finder; the misses are the 2 % holes
+    # and the bottom rows of each box, which lie within the tolerance of the road
     disp, truth, _, _, result = easy
-    assert _iou(result.free, truth) >= 0.9
+    assert _iou(result.free, truth) >= 0.94
 
 
 def test_easy_scene_ground_line(easy):
@@ -189,13 +198,14 @@ def test_histogram_counts_each_row(n_rows, n_cols, bins_per_px, max_px):
     np.testing.assert_array_equal(result.vdisparity, expected)
 
 
+@pytest.mark.parametrize("finder", list(LineFinder), ids=lambda f: f.value)
 @pytest.mark.parametrize("name", sorted(SCENES))
-def test_robust_to_outliers(name):
+def test_robust_to_outliers(name, finder):
     n_rows, n_cols, horizon, slope, boxes = SCENES[name]
     disp, truth, _ = _scene(n_rows, n_cols, horizon=horizon, slope=slope, boxes=boxes, outliers=0.05)
-    result = detect_vdisparity(disp)
-    # measured IoU 0.919: the 5 % outliers on the road are (rightly) not free
-    assert _iou(result.free, truth) >= 0.88
+    result = detect_vdisparity(disp, params=FINDERS[finder])
+    # measured IoU 0.919 / 0.920 with either finder: the 5 % outliers on the road are (rightly) not free
+    assert _iou(result.free, truth) >= 0.9
     assert result.ground_line.slope_px_per_row == pytest.approx(slope, abs=0.005)
     assert result.ground_line.horizon_row == pytest.approx(horizon, abs=1.0)
 
@@ -212,23 +222,27 @@ def test_bins_per_px_scales_columns_not_pixels():
     assert _iou(fine.free, truth) >= 0.9
 
 
-def test_sky_at_zero_disparity_is_an_obstacle_line_not_ground():
+@pytest.mark.parametrize("finder", list(LineFinder), ids=lambda f: f.value)
+def test_sky_at_zero_disparity_is_an_obstacle_line_not_ground(finder):
+    # with PEAKS this needs the first-come rule of median_rebinarise (IoU 0.88 without: the sky
+    # column and the road's far end made one false ground piece); measured 0.962 with either
     disp, truth, _ = _scene(240, 400, horizon=60, slope=0.3, boxes=SCENES["240x400"][4], sky=0.0)
-    result = detect_vdisparity(disp)
-    assert _iou(result.free, truth) >= 0.9
+    result = detect_vdisparity(disp, params=FINDERS[finder])
+    assert _iou(result.free, truth) >= 0.94
     assert result.ground_line.slope_px_per_row == pytest.approx(0.3, abs=0.005)
 
 
+@pytest.mark.parametrize("finder", list(LineFinder), ids=lambda f: f.value)
 @pytest.mark.parametrize("slope_above", [0.15, 0.5])
-def test_piecewise_profile_on_non_flat_road(slope_above):
+def test_piecewise_profile_on_non_flat_road(slope_above, finder):
     # the road's slope in v-disparity changes at row 260 (a change of grade)
     disp, truth, profile = _scene(
         375, 1242, horizon=150, slope=0.33, boxes=[(100, 300, 330, 60)], bend=260, slope_above=slope_above
     )
-    piecewise = detect_vdisparity(disp)
-    single = detect_vdisparity(disp, params=VDisparityParams(piecewise=False))
-    # measured: IoU 0.97 piecewise against 0.72 / 0.68 with a single line
-    assert _iou(piecewise.free, truth) >= 0.9
+    piecewise = detect_vdisparity(disp, params=FINDERS[finder])
+    single = detect_vdisparity(disp, params=VDisparityParams(piecewise=False, line_finder=finder))
+    # measured with either finder: IoU 0.971 / 0.969 piecewise against 0.72 / 0.67 with a single line
+    assert _iou(piecewise.free, truth) >= 0.94
     assert _iou(single.free, truth) < 0.85
     assert piecewise.line_kinds.count(LineKind.GROUND) == 2
     defined = profile > 1.0
@@ -380,13 +394,26 @@ def test_all_nan_in_roi_warns_even_when_rows_above_are_valid():
     assert not result.free.any()
 
 
-def test_only_obstacles_gives_no_ground_line():
+@pytest.mark.parametrize("finder", list(LineFinder), ids=lambda f: f.value)
+def test_only_obstacles_gives_no_ground_line(finder):
     disp = np.full((120, 300), 20.0, np.float32)  # one fronto-parallel wall
     disp[:, 150:] = 35.0
     with pytest.warns(FreepathWarning, match="no ground line"):
-        result = detect_vdisparity(disp)
+        result = detect_vdisparity(disp, params=FINDERS[finder])
     assert not result.free.any()
     assert LineKind.OBSTACLE in result.line_kinds and LineKind.GROUND not in result.line_kinds
+
+
+def test_a_line_bridging_two_walls_is_not_ground():
+    # PEAKS finds the diagonal between the walls (two short runs, merged); it covers a third of
+    # its rows, below ground_min_coverage, so that it cannot be ground
+    disp = np.full((120, 300), 20.0, np.float32)
+    disp[:, 150:] = 35.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FreepathWarning)
+        bridged = detect_vdisparity(disp, params=VDisparityParams(ground_min_coverage=0.0))
+    assert bridged.ground_line is not None  # what the coverage test prevents
+    assert LineKind.GROUND in bridged.line_kinds
 
 
 @pytest.mark.parametrize(
@@ -415,6 +442,22 @@ def test_only_obstacles_gives_no_ground_line():
         ("ground_max_angle_deg", 2.0),  # below obstacle_max_angle_deg
         ("join_tol_px", -1.0),
         ("join_gap_frac", 1.5),
+        ("ground_min_coverage", 1.5),
+        ("line_finder", "peaks"),
+        ("peak_rho_bins", -1.0),
+        ("peak_theta_deg", 91.0),
+        ("max_peaks", 0),
+        ("median_cells", 4),
+        ("median_cells", 0),
+        ("obstacle_cluster_px", -0.5),
+        ("obstacle_tolerance_px", math.nan),
+        ("obstacle_min_fill", 0.0),
+        ("obstacle_min_width_frac", 1.5),
+        ("obstacle_max_gap_frac", -0.1),
+        ("obstacle_min_disparity_px", -1.0),
+        ("focal_px", 0.0),
+        ("baseline_m", -0.1),
+        ("baseline_m", math.inf),
         ("piecewise", 1),
         ("tolerance_px", 0.0),
         ("tolerance_rel", -0.01),
@@ -515,3 +558,221 @@ def test_for_rig_finds_the_shallow_ground_of_a_small_rig():
     assert inter / (result.free | truth).sum() >= 0.9
     with pytest.raises(InvalidParameterError, match="height_m"):
         VDisparityParams.for_rig(baseline_m=0.12, height_m=0.0)
+
+
+def test_for_rig_gives_a_shallow_rig_more_bins_per_px():
+    # the ground's slope in the histogram image, k * bins_per_px columns per row, stays near KITTI's 0.33
+    small = VDisparityParams.for_rig(baseline_m=0.12, height_m=1.5)
+    assert small.bins_per_px == round((0.54 / 1.65) / 0.08) == 4
+    kitti = VDisparityParams.for_rig(baseline_m=0.54, height_m=1.65)
+    assert kitti.bins_per_px == 1 and kitti.baseline_m == 0.54 and kitti.focal_px is None
+    assert VDisparityParams.for_rig(baseline_m=0.12, height_m=1.5, bins_per_px=2).bins_per_px == 2
+
+
+# -- the paper's line finder (section 3.3, steps 2 to 5) ----------------------------------------------
+
+
+def test_hough_accumulator_counts_the_points_of_each_line():
+    edges = np.zeros((50, 70), np.uint8)
+    edges[5:45, 30] = 255  # the vertical line x = 30: theta 0, rho 30
+    edges[48, 40:52] = 255  # the horizontal line y = 48: theta -90 degrees, rho -48
+    acc, rho_step, theta_step = hough_accumulator(edges, rho_step=1.0, theta_step_rad=math.radians(1.0))
+    n_theta, n_rho = acc.shape
+    centre = (n_rho - 1) // 2
+    assert (n_theta, rho_step, theta_step) == (180, 1.0, pytest.approx(math.pi / 180))
+    assert n_rho == 2 * math.ceil(math.hypot(49, 69)) + 1  # from the image's size (step 2)
+    assert acc.sum() == 52 * 180  # each point votes once per angle
+    assert acc[90, centre + 30] == 40 and acc[0, centre - 48] == 12
+    assert np.unravel_index(acc.argmax(), acc.shape) == (90, centre + 30)
+
+
+def test_pick_peaks_takes_each_peak_s_neighbourhood_out():
+    acc = np.zeros((180, 201), np.int32)
+    acc[90, 100] = 50  # the strongest
+    acc[92, 102] = 40  # within (3, 3) of it: taken out with it
+    acc[90, 110] = 30  # 10 rho cells away: a peak of its own
+    acc[120, 50] = 20
+    acc[60, 60] = 5  # below the threshold: no line (step 3)
+    peaks = pick_peaks(acc, threshold=10, rho_radius=3, theta_radius=3)
+    assert peaks.tolist() == [[90, 100, 50], [90, 110, 30], [120, 50, 20]]
+    assert acc[92, 102] == 40  # the input is not changed
+    # without a neighbourhood the close one is a peak too; picked in order of votes until none is left
+    assert pick_peaks(acc, threshold=10, rho_radius=0, theta_radius=0)[:, 2].tolist() == [50, 40, 30, 20]
+    assert pick_peaks(acc, threshold=10, rho_radius=3, theta_radius=3, max_peaks=2)[:, 2].tolist() == [50, 30]
+    assert pick_peaks(acc, threshold=60, rho_radius=3, theta_radius=3).shape == (0, 3)
+
+
+def test_pick_peaks_neighbourhood_wraps_around_theta_with_rho_mirrored():
+    acc = np.zeros((180, 201), np.int32)
+    acc[1, 100 + 20] = 50  # theta -89 degrees, rho 20
+    acc[178, 100 - 21] = 40  # theta 88 degrees, rho -21: theta -92, rho 21, next to it
+    acc[178, 100 + 21] = 30  # theta 88 degrees, rho 21: another line
+    assert pick_peaks(acc, threshold=1, rho_radius=2, theta_radius=3)[:, 2].tolist() == [50, 30]
+
+
+def test_median_along_a_line_fills_gaps_removes_specks_and_keeps_a_thin_line():
+    binary = np.zeros((60, 40), bool)
+    binary[5:50, 20] = True  # an obstacle line one cell wide...
+    binary[30:32, 20] = False  # ... with a gap of 2 cells
+    binary[55, 20] = True  # a speck on its line
+    binary[56:58, 20] = False
+    # the peak's line lies on a Canny edge of the line, one cell beside it
+    on, x, y = median_rebinarise(binary, np.array([21.0]), np.array([0.0]), size=5)
+    assert np.all(np.rint(x[on]) == 21)
+    assert np.array_equal(np.rint(y[on]).astype(int), np.arange(5, 50))  # gap filled, speck gone
+    np.testing.assert_allclose(line_runs(on, x, y, min_length=5, max_gap=0), [[5, 21, 49, 21]], atol=1e-9)
+    # a square median would erase a diagonal line one cell wide; along the line it stays
+    diagonal = np.eye(40, dtype=bool)[:, ::-1][:, :40].copy()  # x + y = 39
+    assert not cv2.medianBlur(diagonal.view(np.uint8) * np.uint8(255), 3)[1:-1, 1:-1].any()  # all but the corners
+    on, x, y = median_rebinarise(diagonal, np.array([39.0 / math.sqrt(2)]), np.array([math.pi / 4]), size=5)
+    assert on.sum() >= 36
+
+
+def test_a_weaker_line_does_not_read_the_cells_a_stronger_one_drew():
+    binary = np.zeros((40, 40), bool)
+    binary[:, 10] = True
+    # the same line twice: the second draws nothing, as it would read only the first one's cells
+    on, _, _ = median_rebinarise(binary, np.array([10.0, 10.0]), np.array([0.0, 0.0]), size=3)
+    assert on[0].sum() == 40 and not on[1].any()
+
+
+def test_line_runs_bridge_short_gaps_and_drop_short_runs():
+    on = np.zeros((2, 30), bool)
+    on[0, 2:8], on[0, 10:20], on[0, 25:27] = True, True, True
+    on[1, 5:7] = True
+    x = np.broadcast_to(np.arange(30.0), on.shape)
+    y = np.zeros(on.shape)
+    segments = line_runs(on, x, y, min_length=4, max_gap=2)
+    np.testing.assert_allclose(segments, [[0, 2, 0, 19]])  # 2:8 and 10:20 joined; 25:27 and 5:7 too short
+
+
+# -- obstacles (sections 3 and 3.3, step 6) ---------------------------------------------------------------
+
+
+def _two_boxes(*, noise_px: float = 0.1):
+    """A rendered scene (pitch 0, so depth = forward distance) with two boxes of known size and distance."""
+    from freepath import synthetic
+
+    rig = synthetic.Rig(shape=(360, 600), focal_px=500.0, baseline_m=0.3, height_m=1.2, pitch_rad=0.0)
+    boxes = (
+        synthetic.Box(forward_m=4.0, lateral_m=-1.0, width_m=0.8, depth_m=0.5, height_m=0.9),
+        synthetic.Box(forward_m=7.0, lateral_m=1.2, width_m=1.2, depth_m=0.5, height_m=1.5),
+    )
+    frame = synthetic.render(synthetic.World(boxes=boxes), rig, supersample=1)
+    disp = np.where(frame.disparity > 0, frame.disparity, np.nan)
+    disp = (disp + np.random.default_rng(0).normal(0.0, noise_px, disp.shape)).astype(np.float32)
+    return disp, rig, boxes
+
+
+@pytest.mark.parametrize("finder", list(LineFinder), ids=lambda f: f.value)
+def test_two_boxes_give_two_obstacles_of_their_size_and_distance(finder):
+    from freepath.rig import Rig
+
+    disp, rig, boxes = _two_boxes()
+    params = dataclasses.replace(
+        params_for_rig(Rig(focal_px=rig.focal_px, baseline_m=rig.baseline_m, height_m=rig.height_m, num_disparities=64)),
+        line_finder=finder,
+    )
+    assert params.focal_px == 500.0 and params.baseline_m == 0.3
+    result = detect_vdisparity(disp, params=params)
+    assert len(result.obstacles) == 2 and all(isinstance(o, Obstacle) for o in result.obstacles)
+    # measured: 4.00 and 7.00 m; 0.82 x 0.94 and 1.23 x 1.54 m (the box's top face and the road at its
+    # foot lie within the tolerance of its disparity for a few rows)
+    for obstacle, box in zip(result.obstacles, boxes):  # nearest first
+        assert obstacle.distance_m == pytest.approx(box.forward_m, rel=0.01)
+        assert obstacle.disparity_px == pytest.approx(500.0 * 0.3 / box.forward_m, abs=0.05)
+        assert obstacle.width_m == pytest.approx(box.width_m, rel=0.06)
+        assert obstacle.height_m == pytest.approx(box.height_m, rel=0.08)
+        # the box in pixels: its near face projected
+        x_min, y_min, x_max, y_max = obstacle.box_px
+        left = rig.col_px + rig.focal_px * (box.lateral_m - box.width_m / 2) / box.forward_m
+        top = rig.row_px + rig.focal_px * (rig.height_m - box.height_m) / box.forward_m
+        foot = rig.row_px + rig.focal_px * rig.height_m / box.forward_m
+        assert x_min == pytest.approx(left, abs=3) and x_max - x_min == pytest.approx(obstacle.width_px)
+        assert y_min == pytest.approx(top, abs=3) and y_max == pytest.approx(foot, abs=6)
+        assert obstacle.label == f"{obstacle.distance_m:.2f} m"
+
+
+def test_obstacles_without_a_rig_are_in_pixels():
+    disp, _, boxes = _two_boxes()
+    result = detect_vdisparity(disp, params=VDisparityParams(max_disparity_px=64.0))
+    assert len(result.obstacles) == 2
+    for obstacle, box in zip(result.obstacles, boxes):
+        assert math.isnan(obstacle.distance_m) and math.isnan(obstacle.width_m) and math.isnan(obstacle.height_m)
+        assert obstacle.disparity_px == pytest.approx(150.0 / box.forward_m, abs=0.05)
+        assert obstacle.label == f"d {obstacle.disparity_px:.1f} px"
+        assert obstacle.width_px == pytest.approx(500.0 * box.width_m / box.forward_m, abs=4)
+
+
+def test_a_cluster_splits_into_obstacles_side_by_side_and_lines_join_into_one_cluster():
+    # two boxes at the same disparity with a gap between them: one v-disparity line, two obstacles
+    disp, truth, _ = _scene(240, 400, horizon=60, slope=0.3, boxes=[(50, 110, 200, 60), (200, 260, 200, 60)])
+    result = detect_vdisparity(disp)
+    near = sorted((o for o in result.obstacles if abs(o.disparity_px - 42.0) < 1.0), key=lambda o: o.box_px[0])
+    assert [o.box_px[0] for o in near] == [50.0, 200.0] and [o.box_px[2] for o in near] == [110.0, 260.0]
+    # obstacle lines of close disparity and overlapping rows are one cluster
+    lines = np.array([[140.0, 42.0, 200.0, 42.0], [150.0, 42.8, 190.0, 42.8]], np.float32)
+    found = find_obstacles(disp, result.free, lines, (LineKind.OBSTACLE,) * 2, np.array([3.0, 1.0], np.float32),
+                           result.ground_profile, params=VDisparityParams())
+    assert len(found) == 2 and all(abs(o.disparity_px - 42.0) < 0.1 for o in found)
+    apart = find_obstacles(disp, result.free, lines, (LineKind.OBSTACLE,) * 2, np.array([3.0, 1.0], np.float32),
+                           result.ground_profile, params=VDisparityParams(obstacle_cluster_px=0.5))
+    assert len(apart) == 4  # two clusters, each finding both boxes
+
+
+def test_no_obstacle_lines_no_obstacles():
+    disp, _, _ = _scene(240, 400, horizon=60, slope=0.3)
+    result = detect_vdisparity(disp)
+    assert result.obstacles == ()
+    assert find_obstacles(disp, result.free, np.zeros((0, 4), np.float32), (), np.zeros(0, np.float32),
+                          result.ground_profile, params=VDisparityParams()) == ()
+
+
+def test_obstacles_are_a_boxes_product_labelled_with_their_distance():
+    from freepath.result import ProductKind
+
+    disp, _, _ = _two_boxes()
+    result = detect_vdisparity(disp, params=VDisparityParams(max_disparity_px=64.0, focal_px=500.0, baseline_m=0.3))
+    (boxes,) = [p for p in result.products(None) if p.name == "obstacles"]
+    assert boxes.kind is ProductKind.BOXES_2D and boxes.data.dtype == np.float32
+    np.testing.assert_array_equal(boxes.data, [o.box_px for o in result.obstacles])
+    assert boxes.labels == ("4.00 m", "7.00 m") and len(boxes.class_ids) == 2 and boxes.legend
+
+
+# -- the HoughLinesP variant, registered as vdisparity_houghp ----------------------------------------------
+
+
+@pytest.fixture
+def houghp_registered():
+    import freepath.detectors as registry
+
+    added = HOUGHP_NAME not in registry.method_names()
+    if added:  # until freepath.detectors registers it after vdisparity
+        registry.register(houghp_method(registry.get_method("vdisparity")))
+    yield registry.get_method(HOUGHP_NAME)
+    if added:
+        registry.unregister(HOUGHP_NAME)
+
+
+def test_the_houghp_variant_is_vdisparity_with_the_other_line_finder(houghp_registered):
+    import freepath
+    from freepath.rig import Rig
+    from workbench.commands._options import parse_methods
+
+    entry, base = houghp_registered, freepath.get_method("vdisparity")
+    assert entry.params_type is VDisparityHoughPParams and entry.params_type().line_finder is LineFinder.HOUGH_P
+    assert base.params_type().line_finder is LineFinder.PEAKS  # the paper's, by default
+    assert dict(entry.search_space) == dict(base.search_space) and entry.reference == base.reference
+    rig = Rig(focal_px=525.0, baseline_m=0.12, height_m=1.5, num_disparities=64)
+    settings = entry.settings_for_rig(rig)
+    assert settings == params_for_rig_houghp(rig) and isinstance(settings, VDisparityHoughPParams)
+    assert dataclasses.asdict(settings) == {**dataclasses.asdict(params_for_rig(rig)), "line_finder": LineFinder.HOUGH_P}
+    disp, truth, _ = _scene(240, 400, horizon=60, slope=0.3, boxes=SCENES["240x400"][4])
+    result = freepath.detect(HOUGHP_NAME, disp)
+    assert result.method == HOUGHP_NAME and _iou(result.free, truth) >= 0.94
+    direct = detect_vdisparity(disp, params=VDisparityParams(line_finder=LineFinder.HOUGH_P))
+    np.testing.assert_array_equal(result.lines, direct.lines)
+    with pytest.raises(InvalidParameterError, match="VDisparityHoughPParams"):
+        freepath.detect(HOUGHP_NAME, disp, params=VDisparityParams())
+    specs = parse_methods(f"vdisparity,{HOUGHP_NAME},{HOUGHP_NAME}:denoise")
+    assert [(s.base, s.denoise) for s in specs] == [("vdisparity", False), (HOUGHP_NAME, False), (HOUGHP_NAME, True)]

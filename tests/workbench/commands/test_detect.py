@@ -20,7 +20,7 @@ from freepath.detectors.curb import CurbParams
 from freepath.detectors.fuzzy import FuzzyParams
 from freepath.detectors.ransac import RansacParams
 from freepath.detectors.linear import LinearParams
-from freepath.result import DetectionResult
+from freepath.result import DetectionResult, Product, ProductClass, ProductKind
 from freepath.stereo import StereoCalibration, rectification_maps
 from freepath.detectors.vdisparity import VDisparityParams
 from tests.conftest import data_path
@@ -28,7 +28,7 @@ from workbench import cli
 from workbench.commands._options import parse_methods
 from workbench.viz import entities as ent
 from workbench.store.calibration_file import write_calibration
-from workbench.viz.rerun_log import CERTAINTY_SCALE, DISPARITY_SCALE, FreeClass, KeptClass, LineClass
+from workbench.viz.rerun_log import CERTAINTY_SCALE, DISPARITY_SCALE, DetectLog, FreeClass, KeptClass, LineClass
 from workbench.store.session import SessionInfo, SessionReader, SessionWriter
 from freepath.rig import calibration_rig_params, rig_params
 from freepath.tracking import Tracker
@@ -265,7 +265,10 @@ def test_v_disparity_lines_and_profile_are_in_image_coordinates_of_the_v_dispari
     pieces = cell_of(contents, ent.VDISPARITY_GROUND_PROFILE, "LineStrips2D:strips", 2)
     points = np.concatenate([np.array(piece, dtype=np.float32) for piece in pieces])
     rows = (points[:, 1] - 0.5).astype(int)
-    np.testing.assert_allclose(points[:, 0], result.ground_profile[rows] + 0.5, atol=1e-4)  # bins_per_px 1
+    params = calibration_rig_params(SessionReader(session).calibration, height_m=1.5, num_disparities=128)
+    bins_per_px = params.vdisparity.bins_per_px
+    assert bins_per_px == 4  # the rig's shallow ground (0.08 px per row): 4 bins per px
+    np.testing.assert_allclose(points[:, 0], result.ground_profile[rows] * bins_per_px + 0.5, atol=1e-4)
 
 
 def test_the_fuzzy_grid_lies_on_the_block_edges(recorded, session):
@@ -275,6 +278,69 @@ def test_the_fuzzy_grid_lies_on_the_block_edges(recorded, session):
     assert len(strips) == len(rows) + len(cols)
     np.testing.assert_array_equal(strips[: len(rows), 0, 1], rows)  # horizontal lines at the row edges
     np.testing.assert_array_equal(strips[len(rows) :, 0, 0], cols)  # vertical lines at the column edges
+
+
+OVERLAY_CELLS = ("Boxes2D:centers", "Boxes2D:half_sizes", "Boxes2D:labels", "Boxes2D:class_ids",
+                 "Points2D:positions", "Points2D:labels", "Points2D:class_ids")
+
+
+def test_the_v_disparity_obstacles_are_boxes_over_the_left_image(recorded, session):
+    out, _, contents = recorded
+    overlays = read_rrd(out, keep=OVERLAY_CELLS)
+    path = ent.product_overlay("vdisparity", "obstacles")
+    assert path.startswith(ent.LEFT_IMAGE + "/")  # drawn over the left image, in the camera's view
+    assert sorted(overlays.frames[path]) == list(range(N_FRAMES))  # every frame: none clears the last
+    assert "AnnotationContext:context" in overlays.static[path]
+    assert path not in contents.origins  # no view of its own: it is in the left camera's
+    found = 0
+    for index in (0, 2, 4):
+        result = {r.method: r for r in _expected_products(session, index, denoise=False).results}["vdisparity"]
+        boxes = np.array([o.box_px for o in result.obstacles], np.float32).reshape(-1, 4)
+        centers = np.array(cell_of(overlays, path, "Boxes2D:centers", index), np.float32).reshape(-1, 2)
+        half = np.array(cell_of(overlays, path, "Boxes2D:half_sizes", index), np.float32).reshape(-1, 2)
+        np.testing.assert_allclose(np.concatenate([centers - half, centers + half], axis=1), boxes, atol=1e-3)
+        assert cell_of(overlays, path, "Boxes2D:labels", index) == [o.label for o in result.obstacles]
+        found += len(boxes)
+    assert found > 0  # the walk's boxes are found
+
+
+class _Marks(DetectionResult):
+    """A result of a detector of this test's own, with points and boxes to draw over the left image."""
+
+    def products(self, params=None):
+        legend = (ProductClass(1, "marked", (255, 0, 0, 255)), ProductClass(2, "other", (0, 0, 255, 255)))
+        points = np.array([[10.5, 20.0], [30.0, 40.25]], np.float32)
+        return (
+            Product("tracks", ProductKind.POINTS_2D, points, labels=("id 7", "id 9"), class_ids=np.array([1, 2]),
+                    legend=legend),
+            Product("boxes", ProductKind.BOXES_2D, [[1.0, 2.0, 11.0, 32.0]], labels=("3.00 m",)),
+        )
+
+
+def test_points_and_boxes_products_are_logged_over_the_left_image(tmp_path):
+    from workbench.viz.rerun_log import product_views, recording_file
+
+    result = _Marks(method="marks", certainty=np.zeros(SHAPE, np.float32), free=np.zeros(SHAPE, bool),
+                    roi=np.ones(SHAPE, bool))
+    assert product_views("marks", result.products()) == []  # both are drawn in the camera's view
+    out = tmp_path / "marks.rrd"
+    with recording_file(out) as rec:
+        calibration = rig_calibration(synthetic.Rig(shape=SHAPE))
+        log = DetectLog(rec, methods=["marks"], calibration=calibration, num_disparities=64)
+        for index in range(2):
+            log.set_frame(index, capture_time_ns=START_NS + index)
+            log.log_detection(result)
+    contents = read_rrd(out, keep=OVERLAY_CELLS)
+    points, boxes = ent.product_overlay("marks", "tracks"), ent.product_overlay("marks", "boxes")
+    assert sorted(contents.frames[points]) == [0, 1] and sorted(contents.frames[boxes]) == [0, 1]
+    np.testing.assert_allclose(cell_of(contents, points, "Points2D:positions", 1), [[10.5, 20.0], [30.0, 40.25]])
+    assert cell_of(contents, points, "Points2D:labels", 1) == ["id 7", "id 9"]
+    assert cell_of(contents, points, "Points2D:class_ids", 1) == [1, 2]
+    assert contents.static[points] == {"AnnotationContext:context"}  # its legend, once
+    assert boxes not in contents.static  # no legend, nothing static
+    np.testing.assert_allclose(cell_of(contents, boxes, "Boxes2D:centers", 0), [[6.0, 17.0]])
+    np.testing.assert_allclose(cell_of(contents, boxes, "Boxes2D:half_sizes", 0), [[5.0, 15.0]])
+    assert cell_of(contents, boxes, "Boxes2D:labels", 0) == ["3.00 m"]
 
 
 # -- options -------------------------------------------------------------------------------------
@@ -341,7 +407,7 @@ def test_rig_params_scale_the_papers_units_and_split_the_v_disparity_for_the_rig
     assert params.units.max_disparity_px == 64.0 and params.denoise.units == params.units
     assert isinstance(params.for_method("fuzzy"), FuzzyParams) and params.fuzzy.units == params.units
     assert isinstance(params.for_method("linear"), LinearParams) and params.linear.units == params.units
-    expected = VDisparityParams.for_rig(baseline_m=0.12, height_m=1.5, max_disparity_px=64.0)
+    expected = VDisparityParams.for_rig(baseline_m=0.12, height_m=1.5, max_disparity_px=64.0, focal_px=525.0)
     assert params.for_method("vdisparity") == expected
     assert params.for_method("ransac") == RansacParams.for_rig(focal_px=525.0, baseline_m=0.12, height_m=1.5)
     assert params.ransac.threshold_px == pytest.approx(525.0 * 0.12 * 0.10 / (5.0 * 1.5))  # 10 cm at 5 m
