@@ -297,7 +297,7 @@ def _register_builtins() -> None:
             for_rig=curb.params_for_rig,
             search_space={
                 "edge_threshold": value_grid(0.1, 2.0, 0.1),
-                "near_ground_px": value_grid(0.25, 4.0, 0.25),
+                "near_ground_paper_rows": value_grid(2.0, 24.0, 2.0),  # in ground rows: the same at any rig (curb.py)
                 "min_disparity_px": value_grid(0.0, 40.0, 2.0),
             },
         )

@@ -7,6 +7,14 @@ the edges that matter to someone on the ground: strong, not next to a pixel
 without disparity, near the ground plane, near the camera, and not on
 saturated intensity. As a detector, the ground beyond the first such edge
 seen from the camera (from the bottom row up) is not free.
+
+Two additions to the paper make a setting mean the same at any image size,
+disparity range and rig (docs/methods/curb.md): the matcher's sub-pixel bias
+(*pixel locking*, a sawtooth of the disparity's fractional part whose jumps
+the median keeps, as it keeps every step) is measured on the ground plane's
+inliers and subtracted first; and the near-ground tolerance and the median's
+resolution are disparities the fitted ground gains over a number of paper
+rows, not pixels.
 """
 
 from __future__ import annotations
@@ -41,7 +49,12 @@ class CurbParams:
 
     The paper gives the 21 x 21 window on 240 x 320 maps and the saturation
     level; it states its four tests without numbers, so the thresholds
-    below are our choices.
+    below are our choices. Disparities are given as *ground rows*: the
+    disparity ``u = |(a, b)| H / 240`` px that the fitted ground plane
+    ``g = a col + b row + c`` gains over one paper row (a row of a 240-row
+    map), so that a setting means the same on a map of any size, from a
+    matcher of any range, on any rig (the disparity of the ground ``n``
+    paper rows lower in the image).
 
     Parameters
     ----------
@@ -58,11 +71,16 @@ class CurbParams:
         half the time of the full-size median at 375 and 480 rows; the
         lowest edge moves by up to about one block, ``H / 240`` rows, towards
         the camera). False filters at full size.
-    median_quantum_px : float
+    median_quantum_paper_rows : float
         Resolution at which the departure from the ground plane is median
-        filtered, pixels (1/16, the SGBM matcher's own step); departures
-        beyond +-126 quanta (+-7.9 px) are clipped there, which only touches
-        pixels far off the ground.
+        filtered, ground rows (0.25: 0.018 px at 240 rows on the synthetic
+        rig, 0.13 px on KITTI). The median runs on 8-bit codes, so the
+        departures it can tell apart span +-125 quanta (+-31 ground rows);
+        the quantum is coarsened where the near-ground tolerance needs more.
+        Relative to the ground, a step of one quantum is a quarter of the
+        ground's own gradient at most, whatever the rig's gradient: a fixed
+        pixel quantum (1/16 px) is half the edge threshold on a 240-row map
+        of the synthetic rig and above it on a rig of a flatter ground.
     edge_threshold : float
         Edge strength test: the gradient magnitude of the filtered departure
         must be at least this fraction of the ground plane's gradient
@@ -70,45 +88,68 @@ class CurbParams:
         disparity of its distance, so its departure grows at the ground's
         own rate ``|(a, b)|`` (ratio 1); a drop-off is a jump (ratio >> 1);
         flat ground gives 0.
-    near_ground_px : float
-        Near-ground test: ``|filtered departure| <= near_ground_px`` (2.0 px;
-        an object ``S`` high at ground disparity ``g`` departs by about ``g S
-        / H``, 2 px is 10 cm at ``g = 30`` px with the camera at 1.5 m). The
-        free test uses it on the unfiltered departure.
+    near_ground_paper_rows : float
+        Near-ground test: ``|filtered departure| <= near_ground_paper_rows u``
+        (8 ground rows: 0.6 px at 240 rows and 1.2 px at 480 on the
+        synthetic rig, 4.0 px on KITTI). A level surface ``S`` above the
+        ground seen ``n`` paper rows below the horizon departs by ``n S /
+        (h - S)`` ground rows (``h`` the camera height): 8 is ``S = h / 16``
+        at 120 paper rows below the horizon (the bottom row of a level
+        camera), ``h / 8`` at 56, below the paper's 10 to 15 cm curbs near
+        the camera (section 3.2). The free test uses it on the unfiltered
+        departure.
+    near_ground_px : float or None
+        The near-ground tolerance in pixels instead, > 0 (None: from
+        `near_ground_paper_rows`; a number means a different thing at
+        another image size or on another rig).
     min_disparity_px : float
         Near-camera test: the ground's disparity at the pixel is at least
         this (10 px: 6.3 m on the synthetic rig; see :meth:`for_rig`).
     saturation_level : int
         With an image, pixels of this grey level or brighter are no edge
         (255, an 8-bit camera's saturation).
+    pixel_locking : bool
+        Subtract the matcher's sub-pixel bias, measured per frame on the
+        ground plane's inliers as a function of the disparity's fractional
+        part, before the median (True). False filters the disparity as
+        measured, as the paper does.
+    pixel_locking_bins : int
+        Classes of the fractional part the bias is measured in, 1 to 256
+        (16: one per value of a matcher with a 1/16 px step, such as SGBM).
     plane : RansacParams
         Settings of the robust ground plane fit (:func:`freepath.detectors.ransac.fit_ground_plane`).
     roi : RegionOfInterest
         Rows classified (the whole image).
     units : PaperUnits
-        Gives the paper's 240 reference rows for the window.
+        Gives the paper's 240 reference rows for the window and the ground rows.
     """
 
     window_paper_px: int = 21
     paper_resolution: bool = True
-    median_quantum_px: float = 1.0 / 16.0
+    median_quantum_paper_rows: float = 0.25
     edge_threshold: float = 0.5
-    near_ground_px: float = 2.0
+    near_ground_paper_rows: float = 8.0
+    near_ground_px: float | None = None
     min_disparity_px: float = 10.0
     saturation_level: int = 255
+    pixel_locking: bool = True
+    pixel_locking_bins: int = 16
     plane: RansacParams = field(default_factory=RansacParams)
     roi: RegionOfInterest = RegionOfInterest.WHOLE_IMAGE
     units: PaperUnits = field(default_factory=PaperUnits)
 
     def __post_init__(self) -> None:
         check_int("window_paper_px", self.window_paper_px, 1, 1001)
-        if not isinstance(self.paper_resolution, bool):
-            raise InvalidParameterError("paper_resolution", "True or False", self.paper_resolution)
-        check_range("median_quantum_px", self.median_quantum_px, 0.0, math.inf, low_open=True, high_open=True)
-        check_range("edge_threshold", self.edge_threshold, 0.0, math.inf, low_open=True, high_open=True)
-        check_range("near_ground_px", self.near_ground_px, 0.0, _MAX_CODE * self.median_quantum_px, low_open=True)
+        for name in ("paper_resolution", "pixel_locking"):
+            if not isinstance(getattr(self, name), bool):
+                raise InvalidParameterError(name, "True or False", getattr(self, name))
+        for name in ("median_quantum_paper_rows", "edge_threshold", "near_ground_paper_rows"):
+            check_range(name, getattr(self, name), 0.0, math.inf, low_open=True, high_open=True)
+        if self.near_ground_px is not None:
+            check_range("near_ground_px", self.near_ground_px, 0.0, math.inf, low_open=True, high_open=True)
         check_range("min_disparity_px", self.min_disparity_px, 0.0, math.inf, high_open=True)
         check_int("saturation_level", self.saturation_level, 1, 255)
+        check_int("pixel_locking_bins", self.pixel_locking_bins, 1, 256)
         if not isinstance(self.plane, RansacParams):
             raise InvalidParameterError("plane", "a RansacParams", self.plane)
         if not isinstance(self.roi, RegionOfInterest):
@@ -128,6 +169,21 @@ class CurbParams:
         if not self.paper_resolution or n_rows <= rows:
             return n_rows, n_cols
         return rows, max(3, round(n_cols * rows / n_rows))
+
+    def ground_row_px(self, n_rows: int, ground_gradient_px: float) -> float:
+        """One ground row on a map of `n_rows` rows, px: ``u = |(a, b)| n_rows / 240``."""
+        return ground_gradient_px * self.units.scale(n_rows)
+
+    def near_ground_for(self, n_rows: int, ground_gradient_px: float) -> float:
+        """Near-ground tolerance, px, on a map of `n_rows` rows whose ground has the gradient ``|(a, b)|``."""
+        if self.near_ground_px is not None:
+            return float(self.near_ground_px)
+        return self.near_ground_paper_rows * self.ground_row_px(n_rows, ground_gradient_px)
+
+    def quantum_for(self, n_rows: int, ground_gradient_px: float) -> float:
+        """The median's resolution, px: `median_quantum_paper_rows` ground rows, coarser if the tolerance needs it."""
+        quantum = self.median_quantum_paper_rows * self.ground_row_px(n_rows, ground_gradient_px)
+        return max(quantum, self.near_ground_for(n_rows, ground_gradient_px) / (_MAX_CODE - 1))
 
     @classmethod
     def for_rig(cls, *, focal_px: float, baseline_m: float, max_distance_m: float = 5.0, **overrides) -> CurbParams:
@@ -153,9 +209,10 @@ class CurbResult(DetectionResult):
         disparity map (that of the reduced map's block with
         `paper_resolution`).
     departure : (H, W) float32 ndarray, pixels; NaN = invalid
-        Measured disparity minus the ground plane's.
+        Measured disparity, less its sub-pixel bias (`pixel_locking`),
+        minus the ground plane's.
     filtered_departure : (H, W) float32 ndarray, pixels; NaN = invalid
-        The median-filtered departure, at ``median_quantum_px`` resolution
+        The median-filtered departure, at `median_quantum_px` resolution
         (that of the reduced map's block with `paper_resolution`).
     plane : PlaneFit
         The robust ground plane.
@@ -164,6 +221,16 @@ class CurbResult(DetectionResult):
     filter_shape : (int, int)
         (rows, cols) of the map filtered: the disparity map's, or the
         reduced one's (:meth:`CurbParams.filter_shape`).
+    near_ground_px : float
+        The near-ground tolerance used, px (:meth:`CurbParams.near_ground_for`;
+        NaN without a plane).
+    median_quantum_px : float
+        The median's resolution used, px (:meth:`CurbParams.quantum_for`;
+        NaN without a plane).
+    pixel_locking : (pixel_locking_bins,) float32 ndarray, pixels
+        The sub-pixel bias subtracted, per class ``k`` of the fractional
+        part ``[k, k + 1) / pixel_locking_bins`` of the disparity (zeros when
+        off, without a plane, or for a class of too few inliers).
     """
 
     method: str = "curb"
@@ -175,6 +242,9 @@ class CurbResult(DetectionResult):
     plane: PlaneFit
     window_px: int
     filter_shape: tuple[int, int]
+    near_ground_px: float
+    median_quantum_px: float
+    pixel_locking: np.ndarray
 
     def products(self, params: object = None) -> tuple[Product, ...]:
         """The curb and drop-off edges as classes (``edges``), over the disparity."""
@@ -231,30 +301,46 @@ def detect_curb(disparity, *, params: CurbParams | None = None, image=None, rng=
     Returns
     -------
     CurbResult
-        ``certainty = max(0, 1 - |r| / (2 near_ground_px))`` on valid pixels
-        below the plane's horizon, in the roi and not blocked, 0 elsewhere
-        (``r`` the unfiltered departure); ``free = certainty >= 0.5``, i.e.
-        ``|r| <= near_ground_px`` and not beyond an edge. Without a ground
-        plane a FreepathWarning is issued, nothing is free and there is no
-        edge.
+        ``certainty = max(0, 1 - |r| / (2 t))`` on valid pixels below the
+        plane's horizon, in the roi and not blocked, 0 elsewhere (``r`` the
+        unfiltered departure, ``t`` the near-ground tolerance in px);
+        ``free = certainty >= 0.5``, i.e. ``|r| <= t`` and not beyond an
+        edge. Without a ground plane a FreepathWarning is issued, nothing is
+        free and there is no edge.
 
     Notes
     -----
-    With the ground plane ``g = a col + b row + c`` fitted by RANSAC on the
-    raw disparity and ``r = d - g``, the filtered departure is ``f = med_k(r)``
-    over the valid pixels of the ``k x k`` window (:func:`median_filter`).
-    The paper filters ``d`` itself; on the plane both agree, and filtering
-    ``r`` lets the median run on 8-bit codes at 1/16 px. With
-    `paper_resolution` a map of more than 240 rows is first reduced to 240
-    rows (the paper's maps were 240 x 320), bilinear over its valid
-    pixels, ``k`` is the paper's 21, and ``f``, its gradient (per pixel of
-    the full map) and tests 1 and 2 are computed there and spread back over
-    each reduced pixel's block (nearest neighbour). A pixel is an edge when
+    The ground plane ``g = a col + b row + c`` is fitted by RANSAC on the
+    raw disparity ``d``. A matcher that interpolates its integer-disparity
+    costs is biased towards whole pixels (pixel locking): its error is a
+    sawtooth of the fractional part of ``d`` with jumps of about 0.3 px
+    (SGBM), a step every time the ground's disparity passes a half pixel,
+    which the median keeps as it keeps every step. With `pixel_locking` the
+    bias ``e_k`` of each class ``k = floor(frac(d) n)`` of the fractional
+    part (``n = pixel_locking_bins``) is the median, over the plane's
+    inliers of that class, of ``d - g`` less its mean over a square of one
+    period ``P = 1 / |(a, b)|`` px (where the ground gains 1 px, so that the
+    plane's own misfit and the terrain drop out); 0 for a class of fewer
+    than 10 inliers, clipped to +-0.5 px. Then ``r = d - e_k - g``; else
+    ``r = d - g``.
+
+    The filtered departure is ``f = med_k(r)`` over the valid pixels of the
+    ``k x k`` window (:func:`median_filter`) at a resolution of
+    `median_quantum_paper_rows` ground rows. The paper filters ``d``
+    itself; on the plane both agree, and filtering ``r`` lets the median
+    run on 8-bit codes. With `paper_resolution` a map of more than 240 rows
+    is first reduced to 240 rows (the paper's maps were 240 x 320),
+    bilinear over its valid pixels, ``k`` is the paper's 21, and ``f``, its
+    gradient (per pixel of the full map) and tests 1 and 2 are computed
+    there and spread back over each reduced pixel's block (nearest
+    neighbour). With the ground row ``u = |(a, b)| H / 240`` px and the
+    tolerance ``t = near_ground_paper_rows u`` (or `near_ground_px`), a
+    pixel is an edge when
 
     1. ``|grad f| >= edge_threshold |(a, b)|`` (3 x 3 Sobel) and none of its
        8 neighbours is invalid or outside the map (at both sizes when
        reduced);
-    2. ``|f| <= near_ground_px``;
+    2. ``|f| <= t``;
     3. ``g >= min_disparity_px``;
     4. its grey level is below ``saturation_level`` (with an image).
 
@@ -264,11 +350,19 @@ def detect_curb(disparity, *, params: CurbParams | None = None, image=None, rng=
     running maximum of `edges` from the bottom row up each column: every
     row at or above the column's lowest edge.
 
+    Deviations from the paper: the pixel-locking correction; the median of
+    the departure, not of the disparity; thresholds relative to the fitted
+    ground (``|(a, b)|``, ground rows); the free path (the paper reports
+    edges).
+
     References
     ----------
     J. Coughlan, H. Shen, "Terrain Analysis for Blind Wheelchair Users:
     Computer Vision Algorithms for Finding Curbs and Other Negative
-    Obstacles", section 3.3.
+    Obstacles", section 3.3. The periodic sub-pixel error of area-based
+    matching: M. Shimizu, M. Okutomi, "Sub-Pixel Estimation Error
+    Cancellation on Area-Based Matching", IJCV 63(3), 2005 (not among
+    ../shared/papers).
     """
     params = _DEFAULT_PARAMS if params is None else params
     if not isinstance(params, CurbParams):
@@ -286,6 +380,9 @@ def detect_curb(disparity, *, params: CurbParams | None = None, image=None, rng=
         return _no_plane(disp, fit, params, window, small_shape)
     a, b, c = fit.plane
     shape = disp.shape
+    ground_gradient = math.hypot(a, b)
+    near_ground = params.near_ground_for(shape[0], ground_gradient)
+    quantum = params.quantum_for(shape[0], ground_gradient)
     # One block for the maps returned (huge pages: far fewer page faults), one for the work maps.
     departure, filtered, gradient, certainty, edges, blocked, free = _carve([(shape, np.float32)] * 4 + [(shape, bool)] * 3)
     ground, valid, below = _carve([(shape, np.float32), (shape, bool), (shape, bool)])
@@ -293,11 +390,18 @@ def detect_curb(disparity, *, params: CurbParams | None = None, image=None, rng=
     np.add(ground_row, np.float32(a) * np.arange(shape[1], dtype=np.float32)[None, :], out=ground)
     np.subtract(disp, ground, out=departure)
     np.isfinite(departure, out=valid)
-    strong = _filtered_maps(departure, valid, small_shape, window, math.hypot(a, b), params, out=(filtered, gradient))
+    locking = _no_locking(params)
+    if params.pixel_locking:
+        locking = _locking_bias(departure, valid, disp, fit, params.pixel_locking_bins, ground_gradient)
+        departure -= _bias_map(disp, valid, locking)
+    strong = _filtered_maps(
+        departure, valid, small_shape, window, quantum,
+        edge_floor=params.edge_threshold * ground_gradient, near_ground=near_ground, out=(filtered, gradient),
+    )
     np.logical_and(strong, _pixel_tests(valid, ground, grey, params), out=edges)
     _beyond_lowest(edges, out=blocked)
     np.greater(ground, np.float32(0.0), out=below)
-    _certainty(departure, below, blocked, params, out=certainty)
+    _certainty(departure, below, blocked, near_ground, params.roi, out=certainty)
     return CurbResult(
         certainty=certainty,
         free=np.greater_equal(certainty, np.float32(0.5), out=free),
@@ -310,6 +414,9 @@ def detect_curb(disparity, *, params: CurbParams | None = None, image=None, rng=
         plane=fit,
         window_px=window,
         filter_shape=small_shape,
+        near_ground_px=near_ground,
+        median_quantum_px=quantum,
+        pixel_locking=locking,
     )
 
 
@@ -499,25 +606,25 @@ def _exact_medians(sentinel: np.ndarray, where: tuple[np.ndarray, np.ndarray], w
     return out
 
 
-def _filtered_maps(departure, valid, small_shape, window: int, ground_gradient: float, params: CurbParams, *, out) -> np.ndarray:
+def _filtered_maps(departure, valid, small_shape, window: int, quantum: float, *, edge_floor: float, near_ground: float,
+                   out) -> np.ndarray:
     """Tests 1 and 2 on the filtered departure, at full size; the filtered map and its gradient into `out`.
 
     With a reduced `small_shape` all three are computed there and spread
     back over the blocks.
     """
-    quantum = params.median_quantum_px
     filtered_out, gradient_out = out
     if small_shape == departure.shape:
         filtered = _median_nan(departure, window, quantum)
         gradient = _gradient(filtered, 1.0, 1.0)
         np.copyto(filtered_out, filtered)
         np.copyto(gradient_out, gradient)
-        return _filtered_tests(filtered, gradient, ground_gradient, params)
+        return _filtered_tests(filtered, gradient, edge_floor, near_ground, quantum)
     n_rows, n_cols = departure.shape
     small = _reduce(departure, valid, small_shape)
     filtered = _median_nan(small, window, quantum)
     gradient = _gradient(filtered, n_rows / small_shape[0], n_cols / small_shape[1])
-    strong = _filtered_tests(filtered, gradient, ground_gradient, params)
+    strong = _filtered_tests(filtered, gradient, edge_floor, near_ground, quantum)
     _spread(filtered, valid, out=filtered_out)
     _spread(gradient, valid, out=gradient_out)
     return _spread(strong.view(np.uint8), valid).view(bool)
@@ -573,11 +680,15 @@ def _inner(valid: np.ndarray) -> np.ndarray:
 _CROSS_3X3 = np.ones((3, 3), np.uint8)
 
 
-def _filtered_tests(filtered, gradient, ground_gradient: float, params: CurbParams) -> np.ndarray:
-    """Tests 1 and 2 on the filtered map: strong, no invalid neighbour there, near the ground."""
+def _filtered_tests(filtered, gradient, edge_floor: float, near_ground: float, quantum: float) -> np.ndarray:
+    """Tests 1 and 2 on the filtered map: strong, no invalid neighbour there, near the ground.
+
+    A value clipped at the median's range is beyond the tolerance however
+    far it was (:meth:`CurbParams.quantum_for` keeps the tolerance inside).
+    """
     edges = _inner(np.isfinite(filtered))
-    edges &= gradient >= params.edge_threshold * ground_gradient
-    edges &= np.abs(filtered) <= params.near_ground_px
+    edges &= gradient >= edge_floor
+    edges &= np.abs(filtered) <= min(near_ground, (_MAX_CODE - 0.5) * quantum)
     return edges
 
 
@@ -597,19 +708,82 @@ def _beyond_lowest(edges: np.ndarray, *, out: np.ndarray) -> np.ndarray:
     return np.less_equal(np.arange(n_rows)[:, None], lowest[None, :], out=out)
 
 
-def _certainty(departure, below, blocked, params: CurbParams, *, out: np.ndarray) -> np.ndarray:
+def _certainty(departure, below, blocked, near_ground: float, roi: RegionOfInterest, *, out: np.ndarray) -> np.ndarray:
     """``max(0, 1 - |r| / 2 tol)`` where valid, `below` the horizon, in the roi and not blocked, into `out`.
 
     `below` is overwritten.
     """
     certainty = np.abs(departure, out=out)
-    certainty *= np.float32(-0.5 / params.near_ground_px)
+    certainty *= np.float32(-0.5 / near_ground)
     certainty += np.float32(1.0)
     np.fmax(certainty, np.float32(0.0), out=certainty)  # fmax: NaN (invalid) becomes 0
     np.greater(below, blocked, out=below)  # below and not blocked
     certainty *= below
-    certainty[: first_roi_row(departure.shape[0], params.roi)] = 0.0
+    certainty[: first_roi_row(departure.shape[0], roi)] = 0.0
     return certainty
+
+
+_MIN_LOCKING_POINTS = 10  # inliers a class of the fractional part needs for its bias to be measured
+_MAX_LOCKING_PX = 0.5  # a sub-pixel bias is less than half a pixel
+
+
+def _fraction_class(values: np.ndarray, valid: np.ndarray, bins: int) -> np.ndarray:
+    """Class ``floor(frac(v) bins)`` of each valid value (>= 0), uint8, 0 where invalid.
+
+    One rule for the plane's inliers and the map, so that both fall in the same classes.
+    """
+    scaled = np.multiply(values, np.float32(bins), dtype=np.float32)
+    np.copyto(scaled, np.float32(0.0), where=~valid)
+    whole = scaled.astype(np.int32)  # truncation: the floor of a value >= 0
+    if bins & (bins - 1) == 0:
+        whole &= bins - 1
+    else:
+        whole %= bins
+    return whole.astype(np.uint8)
+
+
+def _locking_bias(departure: np.ndarray, valid: np.ndarray, disp: np.ndarray, fit: PlaneFit, bins: int,
+                  ground_gradient: float) -> np.ndarray:
+    """Per class of the fractional part, the median of ``r - mean(r)`` over the plane's inliers (the matcher's bias).
+
+    ``mean(r)`` is the departure's mean over a square of one period ``P =
+    1 / |(a, b)|`` px, the pixels over which the ground gains 1 px: it
+    keeps the departure's slow part (the plane's own error, the terrain),
+    and the sawtooth, periodic over ``P``, averages out of it. What is
+    left follows the fractional part.
+    """
+    bias = np.zeros(bins, dtype=np.float32)
+    points = fit.points[fit.inliers]
+    if len(points) == 0:
+        return bias
+    rows, cols = points[:, 0].astype(np.intp), points[:, 1].astype(np.intp)
+    side = 2 * max(1, min(127, round((1.0 / ground_gradient - 1) / 2))) + 1
+    weight = cv2.boxFilter(valid.view(np.uint8), cv2.CV_32F, (side, side), normalize=False)
+    total = cv2.boxFilter(cv2.patchNaNs(departure.copy(), 0.0), -1, (side, side), normalize=False)
+    residual = departure[rows, cols] - total[rows, cols] / np.maximum(weight[rows, cols], np.float32(1.0))
+    keep = np.abs(residual) < _MAX_LOCKING_PX
+    residual, values = residual[keep], disp[rows[keep], cols[keep]]
+    classes = _fraction_class(values, np.ones(values.shape, dtype=bool), bins)
+    if len(residual) == 0:
+        return bias
+    order = np.lexsort((residual, classes))
+    counts = np.bincount(classes, minlength=bins)
+    lower = np.cumsum(counts) - counts + np.maximum(counts - 1, 0) // 2  # lower median of each class
+    medians = residual[order][np.minimum(lower, len(order) - 1)]
+    measured = counts >= _MIN_LOCKING_POINTS
+    bias[measured] = np.clip(medians[measured], -_MAX_LOCKING_PX, _MAX_LOCKING_PX)
+    return bias
+
+
+def _no_locking(params: CurbParams) -> np.ndarray:
+    return np.zeros(params.pixel_locking_bins, dtype=np.float32)
+
+
+def _bias_map(disp: np.ndarray, valid: np.ndarray, bias: np.ndarray) -> np.ndarray:
+    """The bias of each pixel's class, float32 (that of class 0 where invalid: the departure stays NaN there)."""
+    table = np.zeros((1, 256), dtype=np.float32)
+    table[0, : len(bias)] = bias
+    return cv2.LUT(_fraction_class(disp, valid, len(bias)), table)
 
 
 def _no_plane(disp: np.ndarray, fit: PlaneFit, params: CurbParams, window: int, small_shape: tuple[int, int]) -> CurbResult:
@@ -629,6 +803,9 @@ def _no_plane(disp: np.ndarray, fit: PlaneFit, params: CurbParams, window: int, 
         plane=fit,
         window_px=window,
         filter_shape=small_shape,
+        near_ground_px=math.nan,
+        median_quantum_px=math.nan,
+        pixel_locking=_no_locking(params),
     )
 
 

@@ -1,7 +1,9 @@
-"""The curb detector: NaN-aware median, step edges up and down, the ground beyond, the four tests, bad input."""
+"""The curb detector: NaN-aware median, step edges up and down, the ground beyond, the four tests, bad input,
+the pixel-locking correction and settings in ground rows."""
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import warnings
 
@@ -168,9 +170,10 @@ def test_the_easy_world_is_free_through_the_whole_chain():
     ).curb
     region = roi_mask(rig.shape, RegionOfInterest.BOTTOM_QUARTER)
     result = freepath.detect("curb", disparity, params=params, image=frame.left)
-    # IoU over the bottom quarter, measured 0.890: the ground behind the near box is blocked by design (not free
-    # beyond the first edge of its column), which the ground truth counts free.
-    assert iou(result.free, frame.free, region) >= 0.86
+    # IoU over the bottom quarter, measured 0.970 (0.890 with a 1/16 px median and no pixel-locking correction):
+    # the ground behind the near box is blocked by design (not free beyond the first edge of its column), which the
+    # ground truth counts free.
+    assert iou(result.free, frame.free, region) >= 0.94
     box_face = (frame.labels == synthetic.Label.NOT_FREE) & (frame.depth_m < 3.2) & region
     assert result.free[box_face].mean() < 0.05
 
@@ -208,11 +211,14 @@ def test_bad_companions_are_refused():
     "field, value",
     [
         ("window_paper_px", 0),
-        ("median_quantum_px", 0.0),
+        ("median_quantum_paper_rows", 0.0),
         ("edge_threshold", 0.0),
-        ("near_ground_px", 9.0),  # beyond the median's +-126 quanta
+        ("near_ground_paper_rows", -1.0),
+        ("near_ground_px", 0.0),
         ("min_disparity_px", -1.0),
         ("saturation_level", 256),
+        ("pixel_locking", 1),
+        ("pixel_locking_bins", 0),
         ("plane", None),
         ("roi", "whole_image"),
     ],
@@ -318,3 +324,107 @@ def test_paper_resolution_is_checked_and_leaves_small_maps_alone():
     assert CurbParams().filter_shape((240, 320)) == (240, 320)
     assert CurbParams().filter_shape((375, 1242)) == (240, 795)
     assert CurbParams(paper_resolution=False).filter_shape((375, 1242)) == (375, 1242)
+
+
+# ------------------------------------------------- pixel locking, ground rows
+
+
+def _locked(true: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """`true` as a matcher biased towards whole pixels sees it: a sawtooth of the fractional part, 1/16 px steps."""
+    frac = true - np.floor(true)
+    bias = np.where(frac < 0.5, -0.4 * frac, 0.4 * (1.0 - frac))  # jumps 0.4 px at every half pixel
+    return (np.round((true + bias + rng.normal(0.0, 0.05, true.shape)) * 16) / 16).astype(np.float32)
+
+
+def test_the_pixel_locking_bias_is_measured_per_class_of_the_fraction():
+    frame = _frame(3.0, 0.12)
+    true = _disparity(frame)
+    measured = _locked(true, np.random.default_rng(1))
+    result = detect_curb(measured, params=PARAMS)
+    plain = detect_curb(measured, params=dataclasses.replace(PARAMS, pixel_locking=False))
+    assert result.pixel_locking.shape == (16,) and not plain.pixel_locking.any()
+    # Against the matcher's actual error on the ground: the median of (measured - true) per class of the fraction.
+    ground = frame.free & np.isfinite(true)
+    classes = np.floor((measured[ground] % 1.0) * 16).astype(int)
+    error = (measured - true)[ground]
+    counts = np.bincount(classes, minlength=16)
+    actual = np.array([np.median(error[classes == k]) if counts[k] >= 50 else np.nan for k in range(16)])
+    well_sampled = np.isfinite(actual)
+    assert well_sampled.sum() >= 8
+    np.testing.assert_allclose(result.pixel_locking[well_sampled], actual[well_sampled], atol=0.03)
+    corrected = measured[ground] - result.pixel_locking[classes]
+    # RMS error against the truth, measured 0.083 px after, 0.126 before (what is left varies within a class)
+    assert np.sqrt(np.mean((corrected - true[ground]) ** 2)) < 0.75 * np.sqrt(np.mean(error**2))
+    assert np.nanstd(result.departure[ground]) < 0.75 * np.nanstd(plain.departure[ground])
+    assert result.free[ground].all()
+
+
+def test_flat_ground_through_the_matcher_is_free_at_the_papers_size():
+    # At 240 rows the matcher's sawtooth jumps (about 0.3 px) are steps that the median keeps; the correction removes
+    # them. Measured: 97 % free (11 % without the correction; 22 % before it and the settings in ground rows).
+    rig = synthetic.Rig(shape=(240, 320), focal_px=262.5)
+    frame = synthetic.render(synthetic.World(), rig)
+    disparity = freepath.compute_disparity(frame.left, frame.right, params=freepath.StereoParams(num_disparities=64))
+    params = freepath.rig_params(
+        focal_px=rig.focal_px, baseline_m=rig.baseline_m, height_m=rig.height_m, num_disparities=64
+    ).curb
+    result = detect_curb(disparity, params=params, image=frame.left)
+    ground = frame.free & np.isfinite(disparity)
+    assert result.free[ground].mean() >= 0.9
+
+
+def test_the_median_resolves_a_fraction_of_the_grounds_gradient():
+    # A flat ground of 0.026 px per row (a 4 cm baseline at 1.5 m): one step of 1/16 px in the filtered map is
+    # 1.2 times the ground's gradient, above the edge threshold; the default quantum is a quarter of a ground row.
+    rig = synthetic.Rig(shape=(240, 320), focal_px=262.5, baseline_m=0.04, height_m=1.5, pitch_rad=0.2)
+    frame = synthetic.render(synthetic.World(), rig, supersample=1)
+    true = frame.disparity.copy()
+    true[~np.isfinite(frame.depth_m)] = np.nan
+    measured = (np.round((true + np.random.default_rng(2).normal(0.0, 0.1, true.shape)) * 16) / 16).astype(np.float32)
+    params = freepath.rig_params(
+        focal_px=rig.focal_px, baseline_m=0.04, height_m=1.5, num_disparities=64, pitch_rad=0.2
+    ).curb
+    result = detect_curb(measured, params=params)
+    assert not result.edges.any() and not result.blocked.any()
+    ground_row = result.near_ground_px / params.near_ground_paper_rows
+    assert result.median_quantum_px == pytest.approx(0.25 * ground_row)
+    coarse = detect_curb(measured, params=dataclasses.replace(params, median_quantum_paper_rows=(1 / 16) / ground_row))
+    assert coarse.median_quantum_px == pytest.approx(1 / 16) and coarse.edges.any()
+
+
+def test_the_tolerance_is_in_ground_rows_at_any_size():
+    # The same scene at 240 and 480 rows (same field of view): the ground gains the same disparity per pixel row, so
+    # a ground row (that gain over one paper row, H / 240 pixel rows) doubles, and the tolerance with it.
+    small = detect_curb(_disparity(_frame(3.0, 0.12)), params=PARAMS)
+    params_480 = CurbParams.for_rig(focal_px=RIG_480.focal_px, baseline_m=RIG_480.baseline_m)
+    large = detect_curb(_disparity(_frame_480(3.0, 0.12)), params=params_480)
+    assert large.near_ground_px / small.near_ground_px == pytest.approx(2.0, rel=0.02)
+    assert large.median_quantum_px / small.median_quantum_px == pytest.approx(2.0, rel=0.02)
+    fixed = detect_curb(_disparity(_frame(3.0, 0.12)), params=dataclasses.replace(PARAMS, near_ground_px=2.5))
+    assert fixed.near_ground_px == 2.5 and fixed.median_quantum_px >= 2.5 / 125
+
+
+@settings(max_examples=20, deadline=None)
+@given(slope=st.floats(0.05, 0.4), scale=st.floats(0.5, 4.0), seed=st.integers(0, 2**16))
+def test_scaling_the_disparity_scales_the_tolerances_and_keeps_the_answer(slope, scale, seed):
+    # A k times longer baseline multiplies every disparity by k: the tolerance and the quantum follow, the answer stays.
+    # The plane fit's own pixel tolerances are scaled with it, so that both fits keep the same inliers.
+    scene = ground_with_boxes(
+        shape=(150, 210), slope_px_per_row=slope, horizon_row=20.0, boxes=((60, 40, 110, 90),), noise_px=0.05, rng=seed
+    )
+    plane = RansacParams()
+    params = CurbParams(min_disparity_px=0.0, pixel_locking=False, plane=plane)
+    scaled_plane = dataclasses.replace(
+        plane,
+        inlier_tolerance_px=plane.inlier_tolerance_px * scale,
+        min_row_gradient_px=plane.min_row_gradient_px * scale,
+    )
+    base = detect_curb(scene.disparity, params=params)
+    scaled = detect_curb(scene.disparity * np.float32(scale), params=dataclasses.replace(params, plane=scaled_plane))
+    assert scaled.near_ground_px / base.near_ground_px == pytest.approx(scale, rel=1e-3)
+    assert scaled.median_quantum_px / base.median_quantum_px == pytest.approx(scale, rel=1e-3)
+    for result in (base, scaled):  # in ground rows, both the same
+        gradient = np.hypot(result.plane.plane.a, result.plane.plane.b)
+        assert result.near_ground_px / gradient == pytest.approx(params.near_ground_paper_rows * 150 / 240)
+        assert result.median_quantum_px / gradient == pytest.approx(params.median_quantum_paper_rows * 150 / 240)
+    assert np.mean(scaled.free == base.free) >= 0.999 and np.mean(scaled.edges == base.edges) >= 0.999
