@@ -342,10 +342,10 @@ def test_existing_outputs_are_kept_without_overwrite(world, serial, tmp_path):
 
 #: The KITTI table's headline values (docs/compare.md), measured with the default methods and pipeline:
 #: method -> (mean IoU over the frames, AP, MaxF). Re-measure and update them when a detector changes.
-KITTI_HEADLINE = {
-    "fuzzy": (0.4472, 0.4399, 0.6269),
+KITTI_HEADLINE = {  # mean IoU, AP, MaxF of docs/compare.md's KITTI table (issue 14's settings and metrics)
+    "fuzzy": (0.4473, 0.4400, 0.6268),
     "linear": (0.4412, 0.4292, 0.6175),
-    "vdisparity": (0.4827, 0.5869, 0.6437),
+    "vdisparity": (0.5019, 0.5833, 0.6633),
 }
 KITTI_TOLERANCE = 0.005
 
