@@ -44,3 +44,20 @@ def iou(predicted: np.ndarray, truth: np.ndarray, region: np.ndarray) -> float:
     """Intersection over union of two masks within `region`."""
     p, t = predicted & region, truth & region
     return float((p & t).sum() / max(1, (p | t).sum()))
+
+
+def easy_world_scene(method: str):
+    """The pipeline's easy scene (tests/freepath/test_pipeline.py), rendered at 300 x 500, SGBM at 64 disparities.
+
+    Returns (frame, disparity, the rig's settings of `method`, the bottom-quarter region).
+    """
+    import freepath
+    from freepath import synthetic
+    from freepath.roi import RegionOfInterest, roi_mask
+
+    rig = synthetic.Rig(shape=(300, 500))
+    frame = synthetic.render(synthetic.easy_world(), rig)
+    disparity = freepath.compute_disparity(frame.left, frame.right, params=freepath.StereoParams(num_disparities=64))
+    params = freepath.rig_params(focal_px=rig.focal_px, baseline_m=rig.baseline_m, height_m=rig.height_m,
+                                 num_disparities=64, pitch_rad=rig.pitch_rad).for_method(method)
+    return frame, disparity, params, roi_mask(rig.shape, RegionOfInterest.BOTTOM_QUARTER)

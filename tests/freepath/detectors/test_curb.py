@@ -17,9 +17,9 @@ from freepath import synthetic
 from freepath.detectors.curb import CurbParams, detect_curb, median_filter
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
 from freepath.detectors.ransac import RansacParams
-from freepath.roi import RegionOfInterest, roi_mask
+from freepath.roi import RegionOfInterest
 
-from tests.freepath.scenes import ground_with_boxes, iou
+from tests.freepath.scenes import easy_world_scene, ground_with_boxes, iou
 
 # A wheelchair-height camera looking down (rows != cols so that axis swaps show); it sees the ground from 1 m.
 RIG = synthetic.Rig(shape=(240, 320), focal_px=262.5, height_m=1.0, pitch_rad=0.35)
@@ -161,14 +161,7 @@ def test_boxes_block_their_columns_above_their_foot():
 
 
 def test_the_easy_world_is_free_through_the_whole_chain():
-    # The pipeline's easy scene (tests/freepath/test_pipeline.py): rendered, SGBM at 64 disparities, the rig's settings.
-    rig = synthetic.Rig(shape=(300, 500))
-    frame = synthetic.render(synthetic.easy_world(), rig)
-    disparity = freepath.compute_disparity(frame.left, frame.right, params=freepath.StereoParams(num_disparities=64))
-    params = freepath.rig_params(
-        focal_px=rig.focal_px, baseline_m=rig.baseline_m, height_m=rig.height_m, num_disparities=64, pitch_rad=rig.pitch_rad
-    ).curb
-    region = roi_mask(rig.shape, RegionOfInterest.BOTTOM_QUARTER)
+    frame, disparity, params, region = easy_world_scene("curb")
     result = freepath.detect("curb", disparity, params=params, image=frame.left)
     # IoU over the bottom quarter, measured 0.970 (0.890 with a 1/16 px median and no pixel-locking correction):
     # the ground behind the near box is blocked by design (not free beyond the first edge of its column), which the

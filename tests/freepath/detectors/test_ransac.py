@@ -38,9 +38,9 @@ from freepath.detectors.ransac import (
     update,
     update_tracks,
 )
-from freepath.roi import RegionOfInterest, roi_mask
+from freepath.roi import RegionOfInterest
 
-from tests.freepath.scenes import ground_with_boxes, iou
+from tests.freepath.scenes import easy_world_scene, ground_with_boxes, iou
 
 # Lopsided (rows != cols) and small, so that axis swaps show and tests stay fast.
 RIG = synthetic.Rig(shape=(240, 320), focal_px=262.5)
@@ -105,14 +105,7 @@ def test_fit_on_a_noiseless_plane_with_boxes():
 
 
 def test_the_easy_world_is_free_through_the_whole_chain():
-    # The pipeline's easy scene (tests/freepath/test_pipeline.py): rendered, SGBM at 64 disparities, the rig's settings.
-    rig = synthetic.Rig(shape=(300, 500))
-    frame = synthetic.render(synthetic.easy_world(), rig)
-    disparity = freepath.compute_disparity(frame.left, frame.right, params=freepath.StereoParams(num_disparities=64))
-    params = freepath.rig_params(
-        focal_px=rig.focal_px, baseline_m=rig.baseline_m, height_m=rig.height_m, num_disparities=64, pitch_rad=rig.pitch_rad
-    ).ransac
-    region = roi_mask(rig.shape, RegionOfInterest.BOTTOM_QUARTER)
+    frame, disparity, params, region = easy_world_scene("ransac")
     one = freepath.detect("ransac", disparity, params=params, image=frame.left)
     two = freepath.detect("ransac", disparity, params=dataclasses.replace(params, obstacle_test=ObstacleTest.ABOVE_OR_BELOW))
     # IoU over the bottom quarter, measured: 0.990 one-sided (the default), 0.989 two-sided.
