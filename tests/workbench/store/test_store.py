@@ -475,7 +475,9 @@ def test_eight_processes_of_fifty_stroke_writes_lose_no_stroke(tmp_path):
     root = tmp_path / "ann"
     assert runner.invoke(app, ["annotate", "--batch", str(session), "--annotations", str(root), "--methods", "vdisparity",
                                "--num-disparities", "16"]).exit_code == 0
-    context = multiprocessing.get_context("fork")
+    # spawned, not forked: a child forked from this process (which has run OpenCV's thread pool) can inherit
+    # one of OpenCV's mutexes locked and hang in its first cv2 call (seen in CI)
+    context = multiprocessing.get_context("spawn")
     barrier = context.Barrier(N_WRITERS)
     writers = [context.Process(target=_stroke_writer, args=(str(session), str(root), str(tmp_path), w, barrier))
                for w in range(N_WRITERS)]
