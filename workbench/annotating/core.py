@@ -30,7 +30,7 @@ from freepath.proposal import Proposal, ProposalParams, propose
 
 from workbench.pipeline import FrameProducts, MethodSpec, Pipeline
 from workbench.store.annotations import AnnotationStore, FrameRecord, FrameStatus, MaskKind, write_conflict
-from workbench.store.strokes import StrokeRecord, check_point_count, parse_strokes
+from workbench.store.strokes import StrokeRecord, parse_strokes
 
 #: The previous frame's mask seeds a frame only when it is at most this many frames back.
 PREVIOUS_MAX_GAP = 3
@@ -104,7 +104,6 @@ class Annotator:
               previous: Previous | None, strokes: Sequence[StrokeRecord], *, status: FrameStatus | None = None,
               expected_version: int | None, force: bool = False) -> FrameRecord:
         """Store `proposal` as frame `index`'s mask (edited with strokes, else proposed, unless `status`)."""
-        check_point_count(sum(len(s.points_xy) for s in strokes), f"frame {index}'s strokes")
         if status is None:
             status = FrameStatus.EDITED if strokes else FrameStatus.PROPOSED
         return self.store.write(

@@ -43,6 +43,7 @@ AHEAD_FRAMES = 3
 #: A pause longer than this on one frame counts as this much work on it (the person went away).
 MAX_ACTIVE_GAP_S = 60.0
 
+_LOOK_UP = object()  # a caller that has not found the previous frame already: find it
 _LAYER_DISPARITY = "disparity"
 _LAYER_SEEDS = "seeds"
 _CERTAINTY = "certainty:"
@@ -207,7 +208,7 @@ class LabellingSession:
             return self._mask_png(index, outline=outline)
 
     def _mask_png(self, index: int, *, outline: bool) -> bytes:
-        mask, key = self._shown_mask(index)
+        mask, key = self._shown_mask(index, self.store.get(index))
         return self._png(index, ("outline" if outline else "mask", key),
                          lambda: _outline_rgba(mask) if outline else _mask_rgba(mask))
 
@@ -219,7 +220,7 @@ class LabellingSession:
             if name == _LAYER_DISPARITY:
                 return self._png(index, (name,), lambda: _disparity_rgba(frame.products.disparity))
             if name == _LAYER_SEEDS:
-                proposal, key = self._current_proposal(index)
+                proposal, key = self._current_proposal(index, self.store.get(index))
                 return self._png(index, (name, key), lambda: _seeds_rgba(proposal.seeds))
             label = name[len(_CERTAINTY):]
             result = frame.products.results[list(frame.products.labels).index(label)]
@@ -235,9 +236,9 @@ class LabellingSession:
             record = self._checked_base(index, expected_version, replace=replace, action="correct")
             if strokes and not replace and rebuild_conflict(record) is not None:
                 raise ProtectedFrameError(rebuild_conflict(record))
-            before = self._shown_mask(index)[0]
-            frame = self._frame(index)
             previous = self._previous(index, record)
+            before = self._shown_mask(index, record, previous)[0]
+            frame = self._frame(index)
             proposal = self._proposal(frame, previous, strokes)
             # removing every stroke is an explicit action: the proposal may replace the frame's edits
             written = self._write(index, frame, proposal, previous, strokes, record, force=replace or not strokes)
@@ -249,10 +250,10 @@ class LabellingSession:
         self._check_index(index)
         with self._working(), self._frame_lock(index):
             record = self._checked_base(index, expected_version, replace=True, action="accept")
-            mask = self._shown_mask(index)[0]
+            previous = self._previous(index, None) if record is None else None
+            mask = self._shown_mask(index, record, previous)[0]
             if record is None:
                 frame = self._frame(index)
-                previous = self._previous(index, None)
                 proposal = self._proposal(frame, previous, ())
                 written = self._write(index, frame, proposal, previous, (), None, status=FrameStatus.REVIEWED)
             elif record.status is FrameStatus.REVIEWED:
@@ -271,7 +272,7 @@ class LabellingSession:
             previous = self.annotator.chosen_previous(index)
             if previous is None:
                 raise NoPreviousError(f"no frame before {index} has a mask in {self.store.folder} to start from")
-            before = self._shown_mask(index)[0]
+            before = self._shown_mask(index, record)[0]
             frame = self._frame(index)
             strokes = stored_strokes(record)
             proposal = self._proposal(frame, previous, strokes)
@@ -354,18 +355,23 @@ class LabellingSession:
                 frame.proposals[key] = found
         return found
 
-    def _current_proposal(self, index: int) -> tuple[Proposal, str]:
-        """The proposal behind what is shown: its inputs as the store holds them now."""
-        record = self.store.get(index)
-        proposal = self._proposal(self._frame(index), self._previous(index, record), stored_strokes(record))
+    def _current_proposal(self, index: int, record: FrameRecord | None,
+                          previous: Previous | None | object = _LOOK_UP) -> tuple[Proposal, str]:
+        """The proposal behind what is shown: its inputs as `record` (the store's now) holds them."""
+        if previous is _LOOK_UP:
+            previous = self._previous(index, record)
+        proposal = self._proposal(self._frame(index), previous, stored_strokes(record))
         return proposal, _version_key(record) + "-" + _digest(proposal.seeds)
 
-    def _shown_mask(self, index: int) -> tuple[np.ndarray, str]:
-        """The stored mask, or the unsaved proposal where nothing is stored; with a key that changes with it."""
-        record = self.store.get(index)
+    def _shown_mask(self, index: int, record: FrameRecord | None,
+                    previous: Previous | None | object = _LOOK_UP) -> tuple[np.ndarray, str]:
+        """The stored mask, or the unsaved proposal where nothing is stored; with a key that changes with it.
+
+        `previous`, where the caller has it, saves looking the previous frame up again.
+        """
         if record is not None:
             return self.store.read_mask(index), _version_key(record)
-        proposal, key = self._current_proposal(index)
+        proposal, key = self._current_proposal(index, None, previous)
         return proposal.mask, key
 
     def _png(self, index: int, key: tuple, render: Callable[[], np.ndarray]) -> bytes:
@@ -485,8 +491,8 @@ class LabellingSession:
 
     def _state(self, index: int) -> dict:
         record = self.store.get(index)
-        mask, key = self._shown_mask(index)
         previous = self._previous(index, record)
+        mask, key = self._shown_mask(index, record, previous)
         labelled = mask != IGNORE
         item = _item(index, self.times[index], record)
         base = f"/api/frames/{index}"

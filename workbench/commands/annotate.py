@@ -205,26 +205,16 @@ def run_annotate(request: AnnotateRequest) -> list[AnnotatedFrame]:
     list of AnnotatedFrame
         One per frame processed or accepted, by increasing index.
     """
-    reader = SessionReader(request.session)
-    times = {index: pair.left_time_ns for index, pair in reader.frame_times().items()}  # no image read
-    if not times:
-        raise AnnotateError(f"{reader.path} has no frames to annotate")
-    calib = session_calibration(reader, request.pipeline.calibration)
-    check_strokes_fit(request.strokes, frames=times, shape=calib.image_shape)
-    store = AnnotationStore.for_session(request.annotations, request.session)
-    records = {record.index: record for record in store.frames()}  # an unreadable index stops us here
+    reader, times, calib, store, records = _open_inputs(request)
     selected = _selection(request, times)
     accepted = _accepted(request, selected, records, known=times)
     new_strokes = _by_frame(request.strokes)
     _check_rebuildable(new_strokes, records, force=request.force)
-    params = request.pipeline.rig_params(calib)
     # the inputs checked first (above), then the output, before any frame is processed
     inputs = (request.session, request.strokes_file, *request.pipeline.inputs)
     report = None if request.report is None else check_recording_path(
         request.report, overwrite=request.overwrite, option="--report", inputs=inputs)
-    pipeline = Pipeline(
-        maps=rectification_maps(calib), stereo=request.pipeline.stereo, methods=request.methods, params=params
-    )
+    pipeline = _pipeline(request, calib)
     context = _Context(request, store, pipeline, new_strokes, accepted, times, annotated=set(records))
     if report is None:
         return context.run(reader, selected, log=None)
@@ -274,17 +264,31 @@ def run_page(request: AnnotateRequest, page: PageOptions) -> list[FrameWork]:
 
 def open_labelling(request: AnnotateRequest) -> tuple[LabellingSession, Path]:
     """The page's session, every input checked, and the report's path, checked too."""
-    reader = SessionReader(request.session)
-    if not reader.frame_times():
-        raise AnnotateError(f"{reader.path} has no frames to annotate")
-    calib = session_calibration(reader, request.pipeline.calibration)
-    store = AnnotationStore.for_session(request.annotations, request.session)
-    store.frames()  # an unreadable index stops us here
+    _, _, calib, store, _ = _open_inputs(request)
     report = check_recording_path(request.report or _default_report(request.session), overwrite=request.overwrite,
                                   option="--report", inputs=(request.session, *request.pipeline.inputs))
-    pipeline = Pipeline(maps=rectification_maps(calib), stereo=request.pipeline.stereo, methods=request.methods,
-                        params=request.pipeline.rig_params(calib))
-    return LabellingSession(request.session, _annotator(request, store, pipeline)), report
+    return LabellingSession(request.session, _annotator(request, store, _pipeline(request, calib))), report
+
+
+def _open_inputs(request: AnnotateRequest):
+    """The session (with frames), its calibration, the strokes checked against them, the store and its records.
+
+    The batch and the page check their inputs alike, in this order, before any output.
+    """
+    reader = SessionReader(request.session)
+    times = {index: pair.left_time_ns for index, pair in reader.frame_times().items()}  # no image read
+    if not times:
+        raise AnnotateError(f"{reader.path} has no frames to annotate")
+    calib = session_calibration(reader, request.pipeline.calibration)
+    check_strokes_fit(request.strokes, frames=times, shape=calib.image_shape)
+    store = AnnotationStore.for_session(request.annotations, request.session)
+    records = {record.index: record for record in store.frames()}  # an unreadable index stops us here
+    return reader, times, calib, store, records
+
+
+def _pipeline(request: AnnotateRequest, calib) -> Pipeline:
+    return Pipeline(maps=rectification_maps(calib), stereo=request.pipeline.stereo, methods=request.methods,
+                    params=request.pipeline.rig_params(calib))
 
 
 def _annotator(request: AnnotateRequest, store: AnnotationStore, pipeline: Pipeline) -> Annotator:

@@ -63,7 +63,7 @@ def click(mask: np.ndarray, label: int, *, radius_px: float = 3) -> dict:
 
 
 def shown_mask(labelling, index: int) -> np.ndarray:
-    return labelling._shown_mask(index)[0]
+    return labelling._shown_mask(index, labelling.store.get(index))[0]
 
 
 # -- the token, the origin, the host -------------------------------------------------------------
