@@ -217,7 +217,7 @@ def track(
 
 
 def _register_builtins() -> None:
-    from freepath.detectors import curb, fuzzy, linear, ransac, vdisparity
+    from freepath.detectors import curb, fused, fuzzy, linear, ransac, vdisparity
 
     def drop_image(fn: Callable[..., DetectionResult]) -> Callable[..., DetectionResult]:
         def run(disparity, *, params, image=None):
@@ -300,6 +300,18 @@ def _register_builtins() -> None:
                 "near_ground_paper_rows": value_grid(2.0, 24.0, 2.0),  # in ground rows: the same at any rig (curb.py)
                 "min_disparity_px": value_grid(0.0, 40.0, 2.0),
             },
+        )
+    )
+    register(
+        Method(
+            "fused",
+            fused.detect_fused,
+            fused.FusedParams,
+            "tracked ground plane, curb edges and an appearance model trained online on the geometry",
+            "beyond the papers: Se & Brady's plane, Coughlan & Shen's edges, Sanberg et al. 2015's online colour model",
+            for_rig=fused.params_for_rig,
+            search_space=fused.SEARCH_SPACE,  # tolerances, edges, the model's weight and the decision (fused.py)
+            track=fused.track_fused,
         )
     )
 

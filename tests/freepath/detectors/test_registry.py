@@ -94,13 +94,13 @@ def test_every_built_in_is_tunable_and_derives_its_settings_for_a_rig():
     from freepath.rig import Rig
 
     rig = Rig(focal_px=525.0, baseline_m=0.12, height_m=1.5, num_disparities=64)
-    for name in ("fuzzy", "linear", "vdisparity", "ransac", "curb"):
+    for name in ("fuzzy", "linear", "vdisparity", "ransac", "curb", "fused"):
         entry = freepath.get_method(name)
         assert entry.tunable and entry.for_rig is not None
         assert isinstance(entry.settings_for_rig(rig), entry.params_type)
         fields = {f.name for f in dataclasses.fields(entry.params_type)}
         assert set(entry.search_space) <= fields and all(len(v) >= 3 for v in entry.search_space.values())
-    assert [n for n in freepath.method_names() if freepath.get_method(n).track is not None] == ["ransac"]
+    assert [n for n in freepath.method_names() if freepath.get_method(n).track is not None] == ["ransac", "fused"]
 
 
 def test_a_registration_s_search_space_is_read_only_and_checked():
