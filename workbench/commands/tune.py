@@ -18,9 +18,17 @@ automatically, over the search space each detector was registered with
   frames, or mean PACC, by the definitions of :mod:`freepath.metrics`, which
   an empty detection cannot win: :func:`objective_value`); rounds repeat
   until a whole round changes nothing (or ``--max-rounds``);
-* the objective on the held-apart frames is reported before and after, and
-  the settings are written as a parameter file (:mod:`workbench.store.params_file`)
-  that detect, compare and annotate accept with ``--params``.
+* a numeric field whose best value is the first or last of its grid has the
+  grid widened beyond that edge by the grid's own step, while that improves
+  the objective, the settings accept the value and ``--widen-steps`` allows
+  (:func:`descend`, :class:`GridEdge`); the report says which fields were
+  widened and which still sit on an edge or on a validity bound;
+* the objective, MaxF and mean IoU on the training and the held-apart frames
+  are reported before and after, with a verdict per method: its gain *holds*
+  when the tuned settings are better on both; the settings are written as a
+  parameter file (:mod:`workbench.store.params_file`) that detect, compare and
+  annotate accept with ``--params`` (with ``--require-held-gain``, a method
+  whose gain does not hold keeps its starting settings there).
 
 Each frame is scored on its own (no plane tracking, no temporal
 smoothing): the training frames are not consecutive. See docs/tune.md.
@@ -31,9 +39,11 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
+import json
 import math
 import sys
 import time
+import types
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -47,10 +57,10 @@ from rich.table import Table
 
 import freepath
 from freepath import metrics
-from freepath.errors import FreepathWarning, InvalidParameterError
+from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
 from freepath.stereo import StereoParams, rectification_maps
 
-from workbench.store.files import check_output
+from workbench.store.files import check_output, write_atomic
 from workbench.store.annotations import AnnotationStore
 from workbench.scoring import TRUTH_STATUSES, NoAnnotationsError, no_ground_truth_message
 from freepath.detectors import value_grid
@@ -201,19 +211,67 @@ def score(
     the detector sees each frame's denoised disparity (``NAME:denoise``). Returns NaN when no
     frame has a value (e.g. no labelled pixel).
     """
-    scores = []
+    scores = [metrics.frame_metrics(result.certainty, frame.labels, free=result.free & result.roi)
+              for frame, result in _detections(name, settings, frames, denoise=denoise)]
+    return objective_value(scores, objective)
+
+
+@dataclass(frozen=True)
+class Assessment:
+    """How one method's settings do on a set of frames, as ``workbench compare`` scores them.
+
+    Attributes
+    ----------
+    objective : float
+        :func:`objective_value` of the tuning objective (NaN: defined on no frame).
+    max_f : float
+        KITTI MaxF of the certainty, pooled over the frames' labelled pixels, 256 thresholds
+        (:class:`freepath.metrics.CurveAccumulator`); NaN when no pixel is labelled free.
+    iou, fpr : float
+        Mean over the frames of the decision's IoU and false-positive rate (NaN frames left out).
+    """
+
+    objective: float
+    max_f: float
+    iou: float
+    fpr: float
+
+    def as_json(self) -> dict[str, float | None]:
+        """The four figures, NaN as None (JSON has no NaN)."""
+        return {k: (v if math.isfinite(v) else None) for k, v in dataclasses.asdict(self).items()}
+
+
+def assess(
+    name: str, settings: object, frames: Sequence[TuningFrame], objective: Objective, *, denoise: bool = False
+) -> Assessment:
+    """The objective (as :func:`score`), MaxF, mean IoU and mean FPR of `settings` on `frames`."""
+    scores, curve = [], metrics.CurveAccumulator()
+    for frame, result in _detections(name, settings, frames, denoise=denoise):
+        scores.append(metrics.frame_metrics(result.certainty, frame.labels, free=result.free & result.roi))
+        curve.add(result.certainty, frame.labels)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FreepathWarning)  # no pixel labelled free: MaxF NaN, shown as such
+        max_f = curve.result().max_f
+    mean = metrics.summarize(scores).mean
+    return Assessment(objective=mean[objective.value], max_f=float(max_f), iou=mean["iou"], fpr=mean["fpr"])
+
+
+def _detections(name: str, settings: object, frames: Sequence[TuningFrame], *, denoise: bool):
+    """``(frame, detection)`` of each frame, the detectors' warnings silenced (a frame's own business here)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FreepathWarning)
         for frame in frames:
             disparity = frame.denoised if denoise else frame.disparity
-            result = freepath.detect(name, disparity, params=settings, image=frame.grey)
-            scores.append(metrics.frame_metrics(result.certainty, frame.labels, free=result.free & result.roi))
-    return objective_value(scores, objective)
+            yield frame, freepath.detect(name, disparity, params=settings, image=frame.grey)
 
 
 # --------------------------------------------------------------------------
 # Coordinate descent
 # --------------------------------------------------------------------------
+
+
+#: Most steps a grid is widened beyond one of its edges, per field and edge (``--widen-steps``).
+WIDEN_STEPS = 10
 
 
 @dataclass(frozen=True)
@@ -231,6 +289,8 @@ class RoundReport:
         it changed nothing (the descent has converged).
     evaluations : int
         Settings scored in the round.
+    widened : dict
+        ``{field: (edge the round started from, farthest value it added)}`` of the grids the round widened.
     """
 
     round: int
@@ -238,6 +298,300 @@ class RoundReport:
     after: float
     changed: dict[str, tuple[object, object]]
     evaluations: int
+    widened: dict[str, tuple[object, object]] = dataclasses.field(default_factory=dict)
+
+
+class EdgeStatus(str, enum.Enum):
+    """Where a field's best value ends, against the edges of its (widened) grid."""
+
+    INSIDE = "inside"  # inside the widened grid: the optimum was found beyond the registered edge
+    EDGE = "edge"  # on the widened grid's edge: --widen-steps ran out (or widening is off)
+    BOUND = "bound"  # on a validity bound: the settings refuse the next step
+
+
+@dataclass(frozen=True)
+class GridEdge:
+    """A field whose grid was widened, or whose best value sits on an edge of its grid.
+
+    Attributes
+    ----------
+    field : str
+    side : str
+        ``"low"`` (before the grid's first value) or ``"high"`` (after its last).
+    edge : int or float
+        The registered grid's value at that edge.
+    reached : int or float
+        The widened grid's value at that edge (`edge` when not widened).
+    steps, step : int, int or float
+        How many values were added beyond `edge`, each `step` from the last (signed: negative
+        on the low side of an increasing grid).
+    best : int or float
+        The field's value in the tuned settings.
+    status : EdgeStatus
+    refused : str or None
+        With ``BOUND``: the next value and why the settings refuse it.
+    """
+
+    field: str
+    side: str
+    edge: float
+    reached: float
+    steps: int
+    step: float
+    best: float
+    status: EdgeStatus
+    refused: str | None = None
+
+    def describe(self) -> str:
+        """One line: what was widened, from what edge to what value, and where the best value sits."""
+        if self.steps:
+            what = (f"{self.field}: widened beyond its {self.side} edge {_short(self.edge)} to {_short(self.reached)} "
+                    f"({self.steps} step(s) of {_short(abs(self.step))}); best {_short(self.best)}")
+        else:
+            what = f"{self.field}: best {_short(self.best)} on its grid's {self.side} edge"
+        if self.status is EdgeStatus.INSIDE:
+            return f"{what}, inside the widened grid"
+        if self.status is EdgeStatus.BOUND:
+            return f"{what}, on a validity bound ({self.refused})"
+        if not self.steps:
+            return f"{what}, not widened (--widen-steps 0)"
+        return f"{what}, still on the edge of the widened grid (--widen-steps reached)"
+
+    def as_json(self) -> dict[str, object]:
+        """The record's fields, the status by value."""
+        return {**dataclasses.asdict(self), "status": self.status.value}
+
+
+@dataclass(frozen=True)
+class Descent:
+    """The outcome of :func:`descend`.
+
+    Attributes
+    ----------
+    best : frozen dataclass
+        The best settings found.
+    objective : float
+        Their objective (NaN: none had a value).
+    rounds, evaluations : int
+        Rounds run; settings scored (the start included).
+    edges : tuple of GridEdge
+        The fields whose grids were widened or whose best value sits on an edge, in the order of the space.
+    """
+
+    best: object
+    objective: float
+    rounds: int
+    evaluations: int
+    edges: tuple[GridEdge, ...] = ()
+
+
+def coordinate_descent(
+    start: object,
+    space: Sequence[Tunable | Candidates],
+    evaluate: Callable[[object], float],
+    *,
+    minimise: bool,
+    max_rounds: int,
+    widen_steps: int = WIDEN_STEPS,
+    on_round: Callable[[RoundReport], None] | None = None,
+    on_candidate: Callable[[], None] | None = None,
+) -> tuple[object, float, int, int]:
+    """``(best settings, best objective, rounds run, evaluations)`` of :func:`descend` (same parameters)."""
+    done = descend(start, space, evaluate, minimise=minimise, max_rounds=max_rounds, widen_steps=widen_steps,
+                   on_round=on_round, on_candidate=on_candidate)
+    return done.best, done.objective, done.rounds, done.evaluations
+
+
+def descend(
+    start: object,
+    space: Sequence[Tunable | Candidates],
+    evaluate: Callable[[object], float],
+    *,
+    minimise: bool,
+    max_rounds: int,
+    widen_steps: int = WIDEN_STEPS,
+    on_round: Callable[[RoundReport], None] | None = None,
+    on_candidate: Callable[[], None] | None = None,
+) -> Descent:
+    """Tune `start`'s fields in `space` one at a time over their grids, round after round, widening grids at their edges.
+
+    Parameters
+    ----------
+    start : frozen dataclass
+        The initial settings.
+    space : sequence of Tunable or Candidates
+    evaluate : callable
+        Settings -> objective (NaN counts as the worst).
+    minimise : bool
+        Lower is better (MSE) or higher is (PACC).
+    max_rounds : int
+        Stop after this many rounds even if the last changed something.
+    widen_steps : int
+        Most values added beyond each edge of each field's grid, over the whole descent; 0: no widening.
+    on_round : callable, optional
+        Called with a :class:`RoundReport` at the end of every round.
+    on_candidate : callable, optional
+        Called once per grid value of every round, scored or skipped (the current value, a value the
+        settings refuse), and once per value added by widening, so that a progress bar over
+        ``rounds x sum(grid sizes)`` moves evenly.
+
+    Returns
+    -------
+    Descent
+
+    Notes
+    -----
+    A candidate replaces the current value only when strictly better, so
+    that ties keep the initial value and the descent ends. Candidates the
+    settings class refuses (e.g. a combination out of range) are skipped.
+
+    Widening: after a field's grid is tried, if its best value is the grid's
+    first or last and the field is an int or a float, the value one step
+    beyond (the step between the two values at that edge) is tried; it joins
+    the grid (for later rounds too) and, if strictly better, is kept and the
+    next step is tried. It stops at the first step that does not improve, at
+    a value the settings refuse (:class:`InvalidParameterError` or
+    :class:`InvalidInputError` from their ``__post_init__``: a validity
+    bound) or after `widen_steps` values beyond that edge. Bools and enums
+    have no edge.
+    """
+    check_widen_steps(widen_steps)
+    sign = 1.0 if minimise else -1.0
+
+    def cost(settings) -> float:
+        value = evaluate(settings)
+        return sign * value if math.isfinite(value) else math.inf
+
+    def objective(c: float) -> float:
+        return sign * c if math.isfinite(c) else math.nan
+
+    kinds = {t.field: _field_kind(type(start), t.field) for t in space}
+    grids = {t.field: list(t.grid(kinds[t.field] or float)) for t in space}
+    steps: dict[tuple[str, str], int] = {}
+    best, best_cost, evaluations, rounds = start, cost(start), 1, 0
+    while rounds < max_rounds:
+        rounds += 1
+        improved = False
+        round_start, round_cost, round_evaluations = best, best_cost, evaluations
+        widened: dict[str, tuple[object, object]] = {}
+        for tunable in space:
+            field = tunable.field
+            for value in grids[field]:
+                if on_candidate is not None:
+                    on_candidate()
+                if value == getattr(best, field):
+                    continue
+                try:
+                    candidate = dataclasses.replace(best, **{field: value})
+                except (InvalidParameterError, InvalidInputError):
+                    continue
+                candidate_cost = cost(candidate)
+                evaluations += 1
+                if candidate_cost < best_cost:
+                    best, best_cost, improved = candidate, candidate_cost, True
+            if kinds[field] is not None and widen_steps > 0:
+                field_cost = best_cost
+                wider, best, best_cost, tried = _widen(best, best_cost, field, kinds[field], grids[field], steps,
+                                                       widen_steps=widen_steps, cost=cost, on_candidate=on_candidate)
+                evaluations += tried
+                improved = improved or best_cost < field_cost
+                if wider is not None:
+                    widened[field] = (widened.get(field, wider)[0], wider[1])
+        if on_round is not None:
+            changed = {
+                t.field: (getattr(round_start, t.field), getattr(best, t.field))
+                for t in space
+                if getattr(round_start, t.field) != getattr(best, t.field)
+            }
+            on_round(RoundReport(rounds, objective(round_cost), objective(best_cost), changed,
+                                 evaluations - round_evaluations, widened))
+        if not improved:
+            break
+    edges = _grid_edges(best, space, kinds, grids, steps)
+    return Descent(best, objective(best_cost), rounds, evaluations, edges)
+
+
+def _widen(best, best_cost: float, field: str, kind: type, grid: list, steps: dict, *, widen_steps: int,
+           cost: Callable[[object], float], on_candidate: Callable[[], None] | None):
+    """Widen `grid` (in place) beyond the edge `best`'s value sits on, step by step, while it improves.
+
+    Returns ``(widened, best, best_cost, evaluations)``: `widened` is ``(the edge it started from, the last
+    value added)`` or None when nothing was added; `steps` counts the values added per ``(field, side)``.
+    """
+    edge, widened, evaluations = _edge_of(grid, getattr(best, field)), None, 0
+    while edge is not None and steps.get((field, edge), 0) < widen_steps:
+        value = _beyond(grid, edge, kind)
+        try:
+            candidate = dataclasses.replace(best, **{field: value})
+        except (InvalidParameterError, InvalidInputError):
+            break  # a validity bound
+        if on_candidate is not None:
+            on_candidate()
+        widened = ((_grid_end(grid, edge, 1) if widened is None else widened[0]), value)
+        grid.insert(0 if edge == "low" else len(grid), value)
+        steps[(field, edge)] = steps.get((field, edge), 0) + 1
+        candidate_cost = cost(candidate)
+        evaluations += 1
+        if not candidate_cost < best_cost:
+            break  # the best value is now inside the widened grid
+        best, best_cost = candidate, candidate_cost
+    return widened, best, best_cost, evaluations
+
+
+def check_widen_steps(widen_steps: int) -> int:
+    """`widen_steps`, an int >= 0 (``--widen-steps``)."""
+    if isinstance(widen_steps, bool) or not isinstance(widen_steps, int) or widen_steps < 0:
+        raise InvalidParameterError("widen_steps", "an int >= 0", widen_steps)
+    return widen_steps
+
+
+def _edge_of(grid: Sequence[object], value: object) -> str | None:
+    """``"low"`` / ``"high"`` when `value` is the grid's first / last value (a grid of 2 values at least)."""
+    if len(grid) < 2 or grid[0] == grid[1] or grid[-1] == grid[-2]:
+        return None
+    return "high" if value == grid[-1] else "low" if value == grid[0] else None
+
+
+def _grid_end(grid: Sequence[object], side: str, added: int) -> object:
+    """The grid's value `added` places in from the `side` end (1: the end itself)."""
+    return grid[added - 1] if side == "low" else grid[-added]
+
+
+def _edge_step(grid: Sequence[float], side: str, kind: type) -> float:
+    """The grid's own step at `side`, signed outwards: the last two values' difference (ints: at least 1)."""
+    step = grid[-1] - grid[-2] if side == "high" else grid[0] - grid[1]
+    return int(step) if kind is int else round(step, 10)
+
+
+def _beyond(grid: Sequence[float], side: str, kind: type) -> float:
+    """The value one step beyond the grid's `side` end, of the field's kind (floats rounded as value_grid's)."""
+    value = _grid_end(grid, side, 1) + _edge_step(grid, side, kind)
+    return int(value) if kind is int else round(float(value), 10)
+
+
+def _grid_edges(best, space, kinds, grids, steps) -> tuple[GridEdge, ...]:
+    """A :class:`GridEdge` per field and side widened, or where the best value sits on the grid's edge."""
+    edges = []
+    for tunable in space:
+        field, kind, grid = tunable.field, kinds[tunable.field], grids[tunable.field]
+        if kind is None or len(grid) < 2:
+            continue
+        value, at = getattr(best, field), _edge_of(grid, getattr(best, field))
+        for side in ("low", "high"):
+            added = steps.get((field, side), 0)
+            if not added and at != side:
+                continue
+            refused = None
+            if at == side:
+                beyond = _beyond(grid, side, kind)
+                try:
+                    dataclasses.replace(best, **{field: beyond})
+                except (InvalidParameterError, InvalidInputError) as error:
+                    refused = f"{_short(beyond)} refused: {error}"
+            status = EdgeStatus.INSIDE if at != side else EdgeStatus.BOUND if refused else EdgeStatus.EDGE
+            edges.append(GridEdge(field, side, _grid_end(grid, side, added + 1), _grid_end(grid, side, 1), added,
+                                  _edge_step(grid, side, kind), value, status, refused))
+    return tuple(edges)
 
 
 @dataclass(frozen=True)
@@ -249,31 +603,78 @@ class MethodTuning:
     method : str
     before, after : object
         Its settings at the start and at the end.
-    train_before, train_after, held_before, held_after : float
-        The objective on the training and the held-apart frames.
+    objective : Objective
+    train_start, train_tuned, held_start, held_tuned : Assessment
+        How the starting and the tuned settings do on the training and on the held-apart frames.
     rounds : int
         Rounds of coordinate descent run (the last changed nothing, unless stopped by the limit).
     evaluations : int
         Settings scored on the training frames.
     denoise : bool
         Tuned on the denoised disparity (``NAME:denoise``).
+    edges : tuple of GridEdge
+        The fields whose grids were widened or whose best value sits on an edge (:class:`Descent`).
     """
 
     method: str
     before: object
     after: object
-    train_before: float
-    train_after: float
-    held_before: float
-    held_after: float
+    objective: Objective
+    train_start: Assessment
+    train_tuned: Assessment
+    held_start: Assessment
+    held_tuned: Assessment
     rounds: int
     evaluations: int
     denoise: bool = False
+    edges: tuple[GridEdge, ...] = ()
 
     @property
     def label(self) -> str:
         """As ``--methods`` named it: ``fuzzy`` or ``fuzzy:denoise``."""
         return f"{self.method}:{DENOISE_SUFFIX}" if self.denoise else self.method
+
+    @property
+    def train_before(self) -> float:
+        """The objective of the starting settings on the training frames."""
+        return self.train_start.objective
+
+    @property
+    def train_after(self) -> float:
+        """The objective of the tuned settings on the training frames."""
+        return self.train_tuned.objective
+
+    @property
+    def held_before(self) -> float:
+        """The objective of the starting settings on the held-apart frames."""
+        return self.held_start.objective
+
+    @property
+    def held_after(self) -> float:
+        """The objective of the tuned settings on the held-apart frames."""
+        return self.held_tuned.objective
+
+    def gain(self, before: float, after: float) -> float:
+        """How much better `after` is than `before` in the objective's direction (> 0: better; NaN: unknown)."""
+        return before - after if self.objective.minimise else after - before
+
+    @property
+    def holds(self) -> bool:
+        """The settings changed and are strictly better on the training frames *and* on the held-apart frames."""
+        return bool(self.changed()) and self.gain(self.train_before, self.train_after) > 0 \
+            and self.gain(self.held_before, self.held_after) > 0
+
+    @property
+    def verdict(self) -> str:
+        """``"holds"``, or ``"does not hold"`` with the reason."""
+        if self.holds:
+            return "holds"
+        if not self.changed():
+            return "does not hold (nothing changed)"
+        if not self.gain(self.train_before, self.train_after) > 0:
+            return "does not hold (no gain on training)"
+        return "does not hold (worse on held apart)" if self.gain(self.held_before, self.held_after) < 0 \
+            else "does not hold (no gain on held apart)"
 
     def changed(self) -> dict[str, tuple[object, object]]:
         """The tuned fields whose value changed: ``{field: (before, after)}``."""
@@ -284,86 +685,6 @@ class MethodTuning:
         }
 
 
-def coordinate_descent(
-    start: object,
-    space: Sequence[Tunable],
-    evaluate: Callable[[object], float],
-    *,
-    minimise: bool,
-    max_rounds: int,
-    on_round: Callable[[RoundReport], None] | None = None,
-    on_candidate: Callable[[], None] | None = None,
-) -> tuple[object, float, int, int]:
-    """Tune `start`'s fields in `space` one at a time over their grids, round after round.
-
-    Parameters
-    ----------
-    start : frozen dataclass
-        The initial settings.
-    space : sequence of Tunable
-    evaluate : callable
-        Settings -> objective (NaN counts as the worst).
-    minimise : bool
-        Lower is better (MSE) or higher is (PACC).
-    max_rounds : int
-        Stop after this many rounds even if the last changed something.
-    on_round : callable, optional
-        Called with a :class:`RoundReport` at the end of every round.
-    on_candidate : callable, optional
-        Called once per grid value of every round, scored or skipped (the current value, a value the
-        settings refuse), so that a progress bar over ``rounds x sum(grid sizes)`` moves evenly.
-
-    Returns
-    -------
-    (best settings, best objective, rounds run, evaluations)
-
-    Notes
-    -----
-    A candidate replaces the current value only when strictly better, so
-    that ties keep the initial value and the descent ends. Candidates the
-    settings class refuses (e.g. a combination out of range) are skipped.
-    """
-    sign = 1.0 if minimise else -1.0
-
-    def cost(settings) -> float:
-        value = evaluate(settings)
-        return sign * value if math.isfinite(value) else math.inf
-
-    def objective(c: float) -> float:
-        return sign * c if math.isfinite(c) else math.nan
-
-    hints = {t.field: _field_kind(type(start), t.field) for t in space}
-    best, best_cost, evaluations, rounds = start, cost(start), 1, 0
-    while rounds < max_rounds:
-        rounds += 1
-        improved = False
-        round_start, round_cost, round_evaluations = best, best_cost, evaluations
-        for tunable in space:
-            for value in tunable.grid(hints[tunable.field]):
-                if on_candidate is not None:
-                    on_candidate()
-                if value == getattr(best, tunable.field):
-                    continue
-                try:
-                    candidate = dataclasses.replace(best, **{tunable.field: value})
-                except InvalidParameterError:
-                    continue
-                candidate_cost = cost(candidate)
-                evaluations += 1
-                if candidate_cost < best_cost:
-                    best, best_cost, improved = candidate, candidate_cost, True
-        if on_round is not None:
-            changed = {
-                t.field: (getattr(round_start, t.field), getattr(best, t.field))
-                for t in space
-                if getattr(round_start, t.field) != getattr(best, t.field)
-            }
-            on_round(RoundReport(rounds, objective(round_cost), objective(best_cost), changed, evaluations - round_evaluations))
-        if not improved:
-            break
-    return best, objective(best_cost), rounds, evaluations
-
-
 def tune_method(
     name: str,
     start: object,
@@ -372,41 +693,43 @@ def tune_method(
     *,
     objective: Objective,
     max_rounds: int,
+    widen_steps: int = WIDEN_STEPS,
     on_round: Callable[[RoundReport], None] | None = None,
     on_candidate: Callable[[], None] | None = None,
     denoise: bool = False,
 ) -> MethodTuning:
-    """Coordinate descent of method `name` from `start` on `train`, evaluated on `held` before and after.
+    """Coordinate descent of method `name` from `start` on `train`, assessed on `train` and `held` before and after.
 
-    `on_round` and `on_candidate` are passed to :func:`coordinate_descent` (a line per round, a progress bar);
+    `widen_steps`, `on_round` and `on_candidate` are passed to :func:`descend` (a line per round, a progress bar);
     with `denoise` the detector runs on the denoised disparity.
     """
-    train_before: list[float] = []
-
-    def evaluate(settings: object) -> float:
-        value = score(name, settings, train, objective, denoise=denoise)
-        if settings is start and not train_before:
-            train_before.append(value)  # the descent scores the start first: not scored again for the report
-        return value
-
-    best, train_after, rounds, evaluations = coordinate_descent(
-        start, search_space(name), evaluate, minimise=objective.minimise, max_rounds=max_rounds,
+    done = descend(
+        start, search_space(name), lambda settings: score(name, settings, train, objective, denoise=denoise),
+        minimise=objective.minimise, max_rounds=max_rounds, widen_steps=widen_steps,
         on_round=on_round, on_candidate=on_candidate,
     )
+    figures = {
+        (frames_name, which): assess(name, settings, frames, objective, denoise=denoise)
+        for frames_name, frames in (("train", train), ("held", held))
+        for which, settings in (("start", start), ("tuned", done.best))
+    }
     return MethodTuning(
-        method=name, before=start, after=best,
-        train_before=train_before[0] if train_before else evaluate(start), train_after=train_after,
-        held_before=score(name, start, held, objective, denoise=denoise),
-        held_after=score(name, best, held, objective, denoise=denoise),
-        rounds=rounds, evaluations=evaluations, denoise=denoise,
+        method=name, before=start, after=done.best, objective=objective,
+        train_start=figures["train", "start"], train_tuned=figures["train", "tuned"],
+        held_start=figures["held", "start"], held_tuned=figures["held", "tuned"],
+        rounds=done.rounds, evaluations=done.evaluations, denoise=denoise, edges=done.edges,
     )
 
 
-def _field_kind(settings_type: type, field: str) -> type:
+def _field_kind(settings_type: type, field: str) -> type | None:
+    """int or float for a numeric field (``| None`` allowed), None for any other (bool, str, an Enum): no edge."""
     import typing
 
     hint = typing.get_type_hints(settings_type)[field]
-    return int if hint is int else float
+    if typing.get_origin(hint) in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(hint) if a is not type(None)]
+        hint = args[0] if len(args) == 1 else None
+    return hint if hint in (int, float) else None
 
 
 # --------------------------------------------------------------------------
@@ -429,18 +752,36 @@ def tune(
     holdout: float = typer.Option(0.3, "--holdout", help="Share of the annotated frames held apart from the training."),
     seed: int = typer.Option(0, "--seed", help="Seed of the training / held-apart split."),
     max_rounds: int = typer.Option(10, "--max-rounds", min=1, help="Most rounds of coordinate descent per method."),
+    widen_steps: int = typer.Option(
+        WIDEN_STEPS, "--widen-steps", min=0,
+        help="Most values added beyond an edge of a field's grid when its best value sits there, per field and edge "
+        "(0: grids as registered).",
+    ),
+    require_held_gain: bool = typer.Option(
+        False, "--require-held-gain",
+        help="Write a method's tuned settings only when its gain holds on the held-apart frames (better there and on "
+        "training); otherwise it keeps its starting settings in OUTPUT.",
+    ),
+    report: Path | None = typer.Option(
+        None, "--report", help="Also write the tuning record (.json): figures, verdicts, widened grids, what was written."
+    ),
     pipeline: PipelineOptions = PipelineOptions(),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT if it exists."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT (and --report's file) if it exists."),
 ) -> None:
     """Adjust detector settings to a session's ground truth by coordinate descent (fuzzy paper, section 5.1).
 
     The annotated frames (imported, reviewed or edited) in
     ANNOTATIONS/<session stem>/ are split into training and held-apart
     frames; each method's tunable settings are improved one at a time on the
-    training frames until a round changes nothing; the objective on the
-    held-apart frames is reported before and after, and the settings are
-    written to OUTPUT for `--params`. A line per round says what it changed;
-    a progress bar on stderr (in a terminal) counts the detector runs.
+    training frames until a round changes nothing; a numeric field whose best
+    value is an edge of its grid has the grid widened beyond it by the grid's
+    step (--widen-steps), and the report names it. The objective, MaxF and
+    mean IoU on the training and held-apart frames are reported before and
+    after, with a verdict per method (its gain holds: better on both), and
+    the settings are written to OUTPUT for `--params` (with
+    --require-held-gain, only those whose gain holds). A line per round says
+    what it changed; a progress bar on stderr (in a terminal) counts the
+    detector runs.
     --params FILE is the settings to start from (default: the rig's);
     NAME:denoise tunes NAME on the denoised disparity. See docs/tune.md.
     """
@@ -450,6 +791,10 @@ def tune(
         raise UsageError("--holdout", "a share of the frames in (0, 1), e.g. 0.3", holdout)
     if output.suffix.lower() != ".json":
         raise UsageError("-o/--output", "a parameter file name ending in .json, e.g. params/walk.json", str(output))
+    if report is not None and report.suffix.lower() != ".json":
+        raise UsageError("--report", "a file name ending in .json, e.g. params/walk-tuning.json", str(report))
+    if report is not None and report.resolve() == output.resolve():
+        raise UsageError("--report", "a file other than -o/--output's", str(report))
     start = pipeline.params
     reader = SessionReader(session)
     calib = session_calibration(reader, pipeline.calibration)
@@ -467,6 +812,9 @@ def tune(
     # the inputs checked first, then the output: never one of them (e.g. --params FILE -o FILE
     # --overwrite) nor a file of an annotation store; a missing folder is made
     check_output(output, overwrite=overwrite, suffixes=(".json",), inputs=(session, *pipeline.inputs))
+    if report is not None:
+        check_output(report, overwrite=overwrite, option="--report", suffixes=(".json",),
+                     inputs=(session, *pipeline.inputs))
     began = time.perf_counter()
     with _progress() as bar:
         frames = _load_frames(reader, store, calib, rig, indices, pipeline.stereo, bar=bar,
@@ -475,15 +823,27 @@ def tune(
         held = [frames[i] for i in held_indices]
         outcomes = [
             _tune_with_progress(s.base, rig.for_method(s.base), train, held, objective=objective,
-                                max_rounds=max_rounds, bar=bar, denoise=s.denoise)
+                                max_rounds=max_rounds, widen_steps=widen_steps, bar=bar, denoise=s.denoise)
             for s in specs
         ]
-    tuned = ParamsFile(methods=_overrides(rig, outcomes, start), source=str(output))
+    written = {o.method: o.holds or not require_held_gain for o in outcomes}
+    tuned = ParamsFile(methods=_overrides(outcomes, start, written), source=str(output))
     write_params_file(output, tuned, overwrite=overwrite)
     _print_report(outcomes, objective, train_indices, held_indices)
+    kept = [o.label for o in outcomes if not written[o.method]]
+    if kept:
+        typer.echo(
+            f"--require-held-gain: {', '.join(kept)} kept {'its' if len(kept) == 1 else 'their'} starting settings in "
+            f"{output} (the gain does not hold on the held-apart frames)"
+        )
+    if report is not None:
+        _write_report(report, outcomes, written, objective=objective, train=train_indices, held=held_indices,
+                      widen_steps=widen_steps, output=output)
+    tuned_labels = [o.label for o in outcomes if written[o.method]]
     typer.echo(
-        f"wrote {output}: {', '.join(s.label for s in specs)} tuned on {len(train)} frame(s), {len(held)} held apart, "
+        f"wrote {output}: {', '.join(tuned_labels) or 'no method'} tuned on {len(train)} frame(s), {len(held)} held apart, "
         f"{time.perf_counter() - began:.1f} s; use it with `--params {output}`"
+        + (f"; the tuning record in {report}" if report is not None else "")
     )
 
 
@@ -561,14 +921,15 @@ def _progress() -> Iterator[_Bar]:
 
 def _tune_with_progress(
     name: str, start: object, train: Sequence[TuningFrame], held: Sequence[TuningFrame], *,
-    objective: Objective, max_rounds: int, bar: _Bar, denoise: bool = False,
+    objective: Objective, max_rounds: int, bar: _Bar, widen_steps: int = WIDEN_STEPS, denoise: bool = False,
 ) -> MethodTuning:
     """:func:`tune_method` with a progress bar over its detector runs and a line per round.
 
     The bar counts training frames x grid values x rounds, up to ``--max-rounds`` (the descent's
-    worst case; it is removed when a round changes nothing, short of its end).
+    worst case; it is removed when a round changes nothing, short of its end); values added by
+    widening a grid add to the count.
     """
-    per_round = sum(len(t.grid(_field_kind(type(start), t.field))) for t in search_space(name))
+    per_round = sum(len(t.grid(_field_kind(type(start), t.field) or float)) for t in search_space(name))
     total = len(train) * per_round * max_rounds
     label = f"{name}:{DENOISE_SUFFIX}" if denoise else name
     task = bar.progress.add_task(f"tuning {label}, round 1 of at most {max_rounds}", total=total)
@@ -579,6 +940,8 @@ def _tune_with_progress(
             what = f"changed {changes}" + ("; stopped at --max-rounds" if done.round == max_rounds else "")
         else:
             what = "nothing changed: converged"
+        if done.widened:
+            what += "; widened " + ", ".join(f"{k} beyond {_short(a)} to {_short(b)}" for k, (a, b) in done.widened.items())
         bar.line(
             f"{label} round {done.round}: training {objective.value} {done.before:.4f} -> {done.after:.4f}; "
             f"{what} ({done.evaluations} setting(s) tried)"
@@ -586,38 +949,90 @@ def _tune_with_progress(
         bar.progress.update(task, description=f"tuning {label}, round {done.round + 1} of at most {max_rounds}")
 
     outcome = tune_method(
-        name, start, train, held, objective=objective, max_rounds=max_rounds, on_round=report,
+        name, start, train, held, objective=objective, max_rounds=max_rounds, widen_steps=widen_steps, on_round=report,
         on_candidate=lambda: bar.progress.advance(task, len(train)), denoise=denoise,
     )
     bar.progress.remove_task(task)  # done: its lines above say how it went
     return outcome
 
 
-def _overrides(rig: RigParams, outcomes: Sequence[MethodTuning], start: Path | None) -> dict[str, dict[str, object]]:
-    """The parameter file: the starting file's overrides, then every tuned field of each tuned method."""
+def _overrides(
+    outcomes: Sequence[MethodTuning], start: Path | None, written: dict[str, bool]
+) -> dict[str, dict[str, object]]:
+    """The parameter file: the starting file's overrides, then every tuned field of each method `written` names.
+
+    A method not written keeps its starting settings: the starting file's overrides of it, if any
+    (the rig's settings for the rest, as the file is applied on the rig's).
+    """
     methods: dict[str, dict[str, object]] = {}
     if start is not None:
         from workbench.store.params_file import read_params_file
 
         methods = {name: dict(fields) for name, fields in read_params_file(start).methods.items()}
     for outcome in outcomes:
-        fields = methods.setdefault(outcome.method, {})
-        fields.update({t.field: getattr(outcome.after, t.field) for t in search_space(outcome.method)})
+        if written[outcome.method]:
+            fields = methods.setdefault(outcome.method, {})
+            fields.update({t.field: getattr(outcome.after, t.field) for t in search_space(outcome.method)})
     return methods
 
 
 def _print_report(outcomes: Sequence[MethodTuning], objective: Objective, train, held) -> None:
+    """The objective and the verdict per method; MaxF and mean IoU before -> after; the grid edges, a line each."""
     better = "lower" if objective.minimise else "higher"
+    console = Console(width=160)
     table = Table(title=f"mean {objective.value} ({better} is better): {len(train)} training, {len(held)} held-apart frame(s)")
-    for column in ("method", "train before", "train after", "held apart before", "held apart after", "rounds", "changed"):
-        table.add_column(column, justify="left" if column in ("method", "changed") else "right")
+    for column in ("method", "train before", "train after", "held apart before", "held apart after", "verdict", "rounds",
+                   "changed"):
+        table.add_column(column, justify="left" if column in ("method", "verdict", "changed") else "right")
     for o in outcomes:
         changed = ", ".join(f"{k} {_short(a)} -> {_short(b)}" for k, (a, b) in o.changed().items()) or "nothing"
         table.add_row(
             o.label, f"{o.train_before:.4f}", f"{o.train_after:.4f}", f"{o.held_before:.4f}", f"{o.held_after:.4f}",
-            str(o.rounds), changed,
+            o.verdict, str(o.rounds), changed,
         )
-    Console(width=160).print(table)
+    console.print(table)
+    figures = Table(title="MaxF (pooled) and mean IoU of the decision, starting -> tuned settings")
+    for column in ("method", "train MaxF", "train IoU", "held apart MaxF", "held apart IoU"):
+        figures.add_column(column, justify="left" if column == "method" else "right")
+    for o in outcomes:
+        figures.add_row(o.label, *(f"{getattr(a, k):.3f} -> {getattr(b, k):.3f}"
+                                   for a, b in ((o.train_start, o.train_tuned), (o.held_start, o.held_tuned))
+                                   for k in ("max_f", "iou")))
+    console.print(figures)
+    for o in outcomes:
+        for edge in o.edges:
+            typer.echo(f"grid edge, {o.label} {edge.describe()}")
+
+
+def _write_report(
+    path: Path, outcomes: Sequence[MethodTuning], written: dict[str, bool], *, objective: Objective,
+    train: Sequence[int], held: Sequence[int], widen_steps: int, output: Path,
+) -> None:
+    """``--report``: the tuning record as JSON (NaN as null), written atomically."""
+
+    def values(settings: object, method: str) -> dict[str, object]:
+        return {t.field: _json_value(getattr(settings, t.field)) for t in search_space(method)}
+
+    document = {
+        "objective": objective.value, "training_frames": list(train), "held_apart_frames": list(held),
+        "widen_steps": widen_steps, "params_file": str(output),
+        "methods": {
+            o.label: {
+                "verdict": o.verdict, "holds": o.holds, "written": "tuned" if written[o.method] else "starting",
+                "rounds": o.rounds, "evaluations": o.evaluations,
+                "start": values(o.before, o.method), "tuned": values(o.after, o.method),
+                "train": {"start": o.train_start.as_json(), "tuned": o.train_tuned.as_json()},
+                "held_apart": {"start": o.held_start.as_json(), "tuned": o.held_tuned.as_json()},
+                "grid_edges": [edge.as_json() for edge in o.edges],
+            }
+            for o in outcomes
+        },
+    }
+    write_atomic(path, (json.dumps(document, indent=1, allow_nan=False) + "\n").encode("utf-8"))
+
+
+def _json_value(value: object) -> object:
+    return value.value if isinstance(value, enum.Enum) else value
 
 
 def _short(value: object) -> str:

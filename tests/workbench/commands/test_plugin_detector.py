@@ -280,7 +280,7 @@ def test_tune_tunes_the_plugin_over_its_search_space_and_detect_takes_the_file(w
     folder, _ = walk
     tuned = tmp_path / "tuned.json"
     result = invoke("tune", folder / "walk.mcap", "--annotations", folder / "ann", "--methods", NAME,
-                    "--objective", "pacc", "--max-rounds", 2, "-o", tuned, *COMMON)
+                    "--objective", "pacc", "--max-rounds", 2, "--widen-steps", 0, "-o", tuned, *COMMON)  # the grid as registered
     assert result.exit_code == 0, result.output
     document = json.loads(tuned.read_text())
     assert set(document["methods"]) == {NAME} and set(document["methods"][NAME]) == set(SEARCH_SPACE)
