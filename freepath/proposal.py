@@ -44,24 +44,36 @@ from freepath.metrics import FREE, IGNORE, NOT_FREE
 from freepath.result import DetectionResult
 
 __all__ = [
+    "Interaction",
     "Proposal",
+    "ProposalContext",
     "ProposalParams",
     "Refiner",
     "SeedLabel",
     "Stroke",
     "clicks_to_target",
+    "image_similarity",
+    "prepare",
     "propose",
     "rasterise_strokes",
-    "image_similarity",
     "simulated_click",
+    "simulated_stroke",
 ]
 
 
 class Refiner(str, enum.Enum):
     """How the seeds are grown into a full mask."""
 
+    SUPERPIXEL = "superpixel"  # SLIC superpixels, a min cut weighing colour, height above the plane and curb edges
     GRAPH_CUT = "graph_cut"  # OpenCV GrabCut: colour GMMs + min cut, learned from the seeds
     RANDOM_WALKER = "random_walker"  # scikit-image: probabilities from the sure seeds on Lab colour
+
+
+class Interaction(str, enum.Enum):
+    """What the simulated annotator draws (:func:`clicks_to_target`)."""
+
+    CLICK = "click"  # one point in the middle of the largest wrong region
+    STROKE = "stroke"  # a polyline along that region's medial axis (one interaction, as in DAVIS)
 
 
 class SeedLabel(enum.IntEnum):
@@ -166,6 +178,55 @@ class ProposalParams:
         GrabCut iterations, >= 1.
     beta : float
         Random walker edge penalty, > 0.
+    superpixel_side_px : float
+        ``Refiner.SUPERPIXEL``: the mean side of a SLIC superpixel, full-size
+        pixels, >= 2.
+    superpixel_compactness : float
+        SLIC's balance of colour against place, > 0 (10: its usual value on Lab).
+    seed_weight, probable_weight : float
+        Evidence (log-odds per pixel) of a superpixel all of sure, all of
+        probable seeds; >= 0.
+    geometry_weight : float
+        Evidence of the height above the ground plane: a superpixel on the
+        plane scores ``+geometry_weight``, one a tolerance above or below
+        0, beyond that down to ``-2 * geometry_weight``; >= 0.
+    appearance_weight : float
+        Weight of the appearance log-odds (the fused detector's free-ground
+        probability, else the path's colour against the rest's), >= 0.
+    free_bias : float
+        Evidence added to every superpixel, log-odds per pixel.
+    pairwise_weight : float
+        Weight of the cost of cutting between two alike superpixels, per
+        pixel of their shared border, >= 0.
+    colour_sigma : float
+        Lab distance (0 ... 255 levels) at which the pairwise weight falls
+        to exp(-1/2), > 0.
+    height_sigma : float
+        Difference of mean departure from the plane, in tolerances, at which
+        the pairwise weight falls to exp(-1/2), > 0.
+    edge_weight : float
+        Fraction of the pairwise weight removed where the shared border lies
+        on a curb or drop-off edge, in [0, 1].
+    stroke_weight : float
+        Evidence a stroke gives the superpixels it reaches (log-odds per
+        pixel, decaying with geodesic distance), >= 0.
+    stroke_geodesic_reach : float
+        Geodesic distance on the superpixel graph (a step costing the
+        square of its Lab distance over `reach_colour_sigma` plus the square
+        of its departure step over `height_sigma`, plus 2 across a curb
+        edge) at which a stroke's evidence falls to 1/e, > 0.
+    reach_colour_sigma : float
+        Lab distance (0 ... 255 levels) of a geodesic step of length 1, > 0.
+    keep_connected : bool
+        Keep only free superpixels connected to the path or to a free
+        stroke (or to the previous frame's free region).
+    boundary_radius_px : int
+        Radius of the guided filter that snaps the superpixel mask to image
+        edges at full size, pixels; 0 = off; 0 ... 64.
+    band_px : int
+        Half-width of the band around the superpixel mask's border, at the
+        working size, where a pixel graph cut (GrabCut, `iterations`) decides
+        again, the rest held; 0 = off; 0 ... 64.
     """
 
     free_certainty: float = 0.5
@@ -187,10 +248,28 @@ class ProposalParams:
     stroke_colour_tolerance: int = 12
     stroke_reach_px: int = 160
     stroke_release_px: int = 160
-    refiner: Refiner = Refiner.GRAPH_CUT
+    refiner: Refiner = Refiner.SUPERPIXEL
     scale: float = 0.5
     iterations: int = 3
     beta: float = 130.0
+    superpixel_side_px: float = 12.0
+    superpixel_compactness: float = 10.0
+    # the superpixel cut's defaults: chosen on the training part of the seeded KITTI split (issue 15)
+    seed_weight: float = 2.0
+    probable_weight: float = 0.5
+    geometry_weight: float = 1.0
+    appearance_weight: float = 0.5
+    free_bias: float = -0.25
+    pairwise_weight: float = 2.0
+    colour_sigma: float = 32.0
+    height_sigma: float = 0.5
+    edge_weight: float = 0.8
+    stroke_weight: float = 8.0
+    stroke_geodesic_reach: float = 3.0
+    reach_colour_sigma: float = 16.0
+    keep_connected: bool = True
+    boundary_radius_px: int = 8
+    band_px: int = 8
 
     def __post_init__(self) -> None:
         check_range("free_certainty", self.free_certainty, 0.0, 1.0)
@@ -218,6 +297,20 @@ class ProposalParams:
         check_range("scale", self.scale, 0.0, 1.0, low_open=True)
         check_int("iterations", self.iterations, 1, 20)
         check_range("beta", self.beta, 0.0, low_open=True)
+        check_range("superpixel_side_px", self.superpixel_side_px, 2.0, 1000.0)
+        check_range("superpixel_compactness", self.superpixel_compactness, 0.0, low_open=True)
+        for name in ("seed_weight", "probable_weight", "geometry_weight", "appearance_weight", "pairwise_weight",
+                     "stroke_weight"):
+            check_range(name, getattr(self, name), 0.0)
+        check_range("free_bias", self.free_bias)
+        check_range("colour_sigma", self.colour_sigma, 0.0, low_open=True)
+        check_range("height_sigma", self.height_sigma, 0.0, low_open=True)
+        check_range("edge_weight", self.edge_weight, 0.0, 1.0)
+        check_range("stroke_geodesic_reach", self.stroke_geodesic_reach, 0.0, low_open=True)
+        check_range("reach_colour_sigma", self.reach_colour_sigma, 0.0, low_open=True)
+        check_bool("keep_connected", self.keep_connected)
+        check_int("boundary_radius_px", self.boundary_radius_px, 0, 64)
+        check_int("band_px", self.band_px, 0, 64)
 
 
 @dataclass(frozen=True, eq=False)
@@ -250,9 +343,109 @@ class Proposal:
     used_previous: bool = False
 
 
+@dataclass(frozen=True, eq=False)
+class ProposalContext:
+    """What a frame's proposal needs that does not depend on strokes or the previous mask (:func:`prepare`).
+
+    Computed once per frame, it makes a recompute after a stroke cheap:
+    ``propose(image, disparity, results, context=prepare(image, disparity, results))``.
+
+    Attributes
+    ----------
+    params : ProposalParams
+        The settings it was prepared with (a ``propose`` with other settings refuses it).
+    shape : (int, int)
+        The frame's (rows, cols).
+    seeds : (H, W) uint8 ndarray
+        :class:`SeedLabel` from the detectors' agreement and the path's plane.
+    plane : (3,) float64 ndarray or None
+        The path's plane (see :attr:`Proposal.plane`).
+    path : (H, W) bool ndarray
+        The agreed-free region under the camera.
+    departure_px : (H, W) float32 ndarray, pixels; NaN = invalid
+        The disparity minus the ground's: a result's ``ground_departure_px``
+        (the fused detector's), else its ``departure`` (curb's), else from
+        the path's plane; positive = above the ground.
+    tolerance_px : (H, W) float32 ndarray, pixels; NaN = no plane
+        The ground tolerance ``max(ground_tolerance_px, ground_tolerance_fraction * p)``.
+    edges : (H, W) bool ndarray
+        Curb and drop-off edges (the results', else steps of the departure).
+    appearance : (H, W) float32 ndarray in [0, 1]; NaN = not evaluated
+        Probability of free-ground appearance (a fused result's, else the
+        path's colour model).
+    cue_sources : dict of str to str
+        Which result gave each cue (``"own"``: computed here).
+    graph : object or None
+        The superpixel graph of ``Refiner.SUPERPIXEL`` (None for the other refiners).
+    """
+
+    params: ProposalParams
+    shape: tuple[int, int]
+    seeds: np.ndarray = field(repr=False)
+    plane: np.ndarray | None
+    path: np.ndarray = field(repr=False)
+    departure_px: np.ndarray = field(repr=False)
+    tolerance_px: np.ndarray = field(repr=False)
+    edges: np.ndarray = field(repr=False)
+    appearance: np.ndarray = field(repr=False)
+    cue_sources: dict = field(default_factory=dict)
+    graph: object | None = field(default=None, repr=False)
+
+
 # --------------------------------------------------------------------------
 # The proposal
 # --------------------------------------------------------------------------
+
+
+def prepare(
+    image: np.ndarray,
+    disparity: np.ndarray,
+    results: Sequence[DetectionResult],
+    *,
+    params: ProposalParams | None = None,
+) -> ProposalContext:
+    """Everything of a frame's proposal that strokes and the previous mask do not change.
+
+    Parameters
+    ----------
+    image : (H, W, 3) uint8 BGR or (H, W) uint8 grey ndarray
+        The rectified left image.
+    disparity : (H, W) float ndarray, pixels; NaN = invalid
+        Its disparity.
+    results : sequence of DetectionResult
+        The detectors' output on `disparity` (at least one). A result with
+        the fused detector's cues (``ground_departure_px``, ``edges``,
+        ``appearance``, ``plane``; found by their names) gives them.
+    params : ProposalParams, optional
+
+    Returns
+    -------
+    ProposalContext
+        To pass to :func:`propose` (``context=``) for the same frame and settings.
+
+    Raises
+    ------
+    InvalidInputError
+        Shapes differ or no result is given.
+    """
+    params = ProposalParams() if params is None else params
+    disparity = as_disparity(disparity)
+    image = _checked_image(image, disparity.shape)
+    results = _checked_results(results, disparity.shape)
+    return _prepare(image, disparity, results, params)
+
+
+def _prepare(image, disparity, results, params: ProposalParams) -> ProposalContext:
+    seeds, plane, path = _seeds(image, disparity, results, params)
+    departure, tolerance, edges, appearance, sources = _cues(image, disparity, results, seeds, plane, params)
+    if sources["departure"] not in ("own", "none"):
+        _demote_off_ground(seeds, departure, tolerance, params)
+    graph = None
+    if params.refiner is Refiner.SUPERPIXEL:
+        graph = _superpixel_graph(image, departure, tolerance, edges, appearance, params)
+    return ProposalContext(params=params, shape=disparity.shape, seeds=seeds, plane=plane, path=path,
+                           departure_px=departure, tolerance_px=tolerance, edges=edges, appearance=appearance,
+                           cue_sources=sources, graph=graph)
 
 
 def propose(
@@ -264,6 +457,7 @@ def propose(
     previous: np.ndarray | None = None,
     previous_image: np.ndarray | None = None,
     strokes: Sequence[Stroke] = (),
+    context: ProposalContext | None = None,
 ) -> Proposal:
     """Propose a frame's free-path mask from the detectors' output, the previous mask and strokes.
 
@@ -274,16 +468,23 @@ def propose(
     disparity : (H, W) float ndarray, pixels; NaN = invalid
         Its disparity.
     results : sequence of DetectionResult
-        The detectors' output on `disparity` (at least one).
+        The detectors' output on `disparity` (at least one); see :func:`prepare`
+        for the fused detector's cues.
     params : ProposalParams, optional
+        Default: the context's, else ``ProposalParams()``.
     previous : (H, W) uint8 ndarray, optional
-        The previous frame's mask (0 = not free, 1 = free, 255 = ignore).
+        The previous frame's mask (0 = not free, 1 = free, 255 = ignore),
+        e.g. warped onto this frame.
     previous_image : (H, W) or (H, W, 3) uint8 ndarray, optional
         The previous frame's rectified left image: the previous mask is used
         only if it looks like this frame's (see
         ``ProposalParams.previous_min_similarity``).
     strokes : sequence of Stroke
         Corrections, in the order drawn (a later stroke wins where they overlap).
+    context : ProposalContext, optional
+        :func:`prepare` of this frame with these settings: then `disparity`
+        and `results` are not read again, and a recompute after a stroke
+        costs only the cut.
 
     Returns
     -------
@@ -292,7 +493,8 @@ def propose(
     Raises
     ------
     InvalidInputError
-        Shapes differ, no result is given, or a stroke lies outside the image.
+        Shapes differ, no result is given, a stroke lies outside the image,
+        or the context is of another shape or other settings.
 
     Notes
     -----
@@ -300,33 +502,72 @@ def propose(
     ``d = a*col + b*row + c`` over the eroded path (three rounds, dropping
     residuals beyond 3 x 1.4826 x MAD). A pixel with disparity ``d`` and
     plane disparity ``p`` departs by ``d - p``; its tolerance is
-    ``max(ground_tolerance_px, ground_tolerance_fraction * p)``.
+    ``t = max(ground_tolerance_px, ground_tolerance_fraction * p)``.
+
+    ``Refiner.SUPERPIXEL`` labels SLIC superpixels by a minimum cut of
+
+    .. math:: E = \\sum_i A_i \\, [x_i \\ne \\mathrm{sign}(e_i)] \\, |e_i|
+              + \\sum_{ij} w_{ij} [x_i \\ne x_j]
+
+    with ``A_i`` the area, ``e_i`` the evidence (log-odds per pixel: seeds,
+    height above the plane, appearance, strokes' geodesic reach) and
+    ``w_ij = pairwise_weight * L_ij * exp(-dc^2 / 2 colour_sigma^2 - dh^2 / 2 height_sigma^2)
+    * (1 - edge_weight * f_ij)``: ``L_ij`` the shared border, ``dc`` the Lab
+    distance of the means, ``dh`` the difference of mean departure in
+    tolerances, ``f_ij`` the fraction of the border on a curb edge.
 
     References
     ----------
     C. Rother, V. Kolmogorov, A. Blake, "GrabCut: interactive foreground
     extraction using iterated graph cuts", ACM TOG 23(3), 2004.
     L. Grady, "Random walks for image segmentation", IEEE TPAMI 28(11), 2006.
+    R. Achanta et al., "SLIC superpixels compared to state-of-the-art
+    superpixel methods", IEEE TPAMI 34(11), 2012.
+    Y. Boykov, M.-P. Jolly, "Interactive graph cuts for optimal boundary and
+    region segmentation of objects in N-D images", ICCV 2001.
+    K. He, J. Sun, X. Tang, "Guided image filtering", IEEE TPAMI 35(6), 2013.
     """
-    params = ProposalParams() if params is None else params
-    disparity = as_disparity(disparity)
-    image = _checked_image(image, disparity.shape)
-    results = _checked_results(results, disparity.shape)
-    stroke_map = rasterise_strokes(strokes, disparity.shape)
-    seeds, plane, path = _seeds(image, disparity, results, params)
+    if context is None:
+        params = ProposalParams() if params is None else params
+        disparity = as_disparity(disparity)
+        image = _checked_image(image, disparity.shape)
+        context = _prepare(image, disparity, _checked_results(results, disparity.shape), params)
+    else:
+        params = _context_params(context, params)
+        image = _checked_image(image, context.shape)
+    shape = context.shape
+    stroke_map = rasterise_strokes(strokes, shape)
+    seeds = context.seeds.copy()
     used_previous = (
         previous is not None
         and (previous_image is None
-             or image_similarity(_checked_image(previous_image, disparity.shape), image) >= params.previous_min_similarity)
-        and _add_previous(seeds, _checked_previous(previous, disparity.shape), params.previous_erosion_px,
+             or image_similarity(_checked_image(previous_image, shape), image) >= params.previous_min_similarity)
+        and _add_previous(seeds, _checked_previous(previous, shape), params.previous_erosion_px,
                           params.previous_min_overlap)
     )
-    for stroke in strokes:
-        _apply_stroke(image, seeds, stroke, params)
+    if params.refiner is Refiner.SUPERPIXEL:
+        mask = _superpixel_mask(image, context, seeds, strokes, params)
+    else:
+        for stroke in strokes:
+            _apply_stroke(image, seeds, stroke, params)
     seeds[stroke_map == FREE] = SeedLabel.FREE
     seeds[stroke_map == NOT_FREE] = SeedLabel.NOT_FREE
-    mask = _refine(image, seeds, params, strokes)
-    return Proposal(mask=mask, seeds=seeds, strokes=stroke_map, plane=plane, path=path, used_previous=used_previous)
+    if params.refiner is Refiner.SUPERPIXEL:
+        mask[stroke_map == FREE] = FREE  # every stroke pixel keeps its label at full size
+        mask[stroke_map == NOT_FREE] = NOT_FREE
+    else:
+        mask = _refine(image, seeds, params, strokes)
+    return Proposal(mask=mask, seeds=seeds, strokes=stroke_map, plane=context.plane, path=context.path,
+                    used_previous=used_previous)
+
+
+def _context_params(context: object, params: ProposalParams | None) -> ProposalParams:
+    if not isinstance(context, ProposalContext):
+        raise InvalidInputError("context", "a ProposalContext from prepare()", type(context).__name__)
+    if params is not None and params != context.params:
+        raise InvalidInputError("context", "one prepared with the same ProposalParams as `params`",
+                                "one prepared with other settings")
+    return context.params
 
 
 def _checked_image(image: object, shape: tuple[int, int]) -> np.ndarray:
@@ -648,6 +889,379 @@ def _reach_mask(shape: tuple[int, int], stroke: Stroke, reach_px: int) -> np.nda
 
 
 # --------------------------------------------------------------------------
+# Cues: height above the ground plane, curb edges, appearance
+# --------------------------------------------------------------------------
+
+_OWN_EDGE_STEP = 0.5  # tolerances of departure per pixel: a step of the surface (own edges)
+_APPEARANCE_CLIP = 0.05  # probabilities clipped to [0.05, 0.95]: log-odds within +-2.9
+_COLOUR_LOG_RATIO_CLIP = 3.0
+
+
+def _cue(results: Sequence[DetectionResult], name: str, shape: tuple[int, int], kind: str):
+    """The first result's attribute `name` that is an (H, W) array of `kind` (``"f"`` float, ``"b"`` bool)."""
+    for r in results:
+        value = getattr(r, name, None)
+        if isinstance(value, np.ndarray) and value.shape == shape and value.dtype.kind == kind:
+            return r, value
+    return None, None
+
+
+def _cues(image, disparity, results, seeds, plane, params: ProposalParams):
+    """Departure and tolerance, edges, appearance, from a fused result where it has them, else our own."""
+    shape = disparity.shape
+    sources = {}
+    owner, departure = _cue(results, "ground_departure_px", shape, "f")
+    if departure is None:  # a detector's departure from its own robust plane (curb's)
+        owner, departure = _cue(results, "departure", shape, "f")
+    cue_plane = getattr(owner, "plane", None)
+    cue_plane = cue_plane if isinstance(cue_plane, np.ndarray) and cue_plane.shape == (3,) else plane
+    expected = (np.full(shape, np.nan, np.float32) if cue_plane is None
+                else _plane_disparity(np.asarray(cue_plane, np.float64), shape))
+    if departure is not None:
+        sources["departure"] = owner.method
+        departure = departure.astype(np.float32)
+        known = np.isfinite(departure)
+        expected = np.where(known, disparity - departure, expected)  # the cue's own ground where it has one
+    else:
+        sources["departure"] = "own" if plane is not None else "none"
+        departure = disparity - expected
+    with np.errstate(invalid="ignore"):
+        tolerance = np.maximum(np.float32(params.ground_tolerance_px),
+                               np.float32(params.ground_tolerance_fraction) * expected)
+        tolerance[~(expected > params.min_plane_disparity_px)] = np.nan  # at and beyond the horizon: no ground
+    givers = [r for r in results
+              if isinstance(getattr(r, "edges", None), np.ndarray) and r.edges.shape == shape and r.edges.dtype == bool]
+    if givers:  # every result's curb edges count
+        sources["edges"] = ",".join(r.method for r in givers)
+        edges = np.logical_or.reduce([r.edges for r in givers])
+    else:
+        sources["edges"] = "own"
+        edges = _own_edges(departure, tolerance)
+    owner, appearance = _cue(results, "appearance", shape, "f")
+    if appearance is not None:
+        sources["appearance"] = owner.method
+        appearance = appearance.astype(np.float32)
+    else:
+        sources["appearance"] = "own"
+        appearance = _own_appearance(image, seeds, params)
+    return departure.astype(np.float32), tolerance, edges, appearance, sources
+
+
+def _demote_off_ground(seeds: np.ndarray, departure: np.ndarray, tolerance: np.ndarray, params: ProposalParams) -> None:
+    """Free seeds where a result's departure says off the ground: beyond a tolerance probably not free, beyond
+    `obstacle_factor` tolerances surely not free."""
+    with np.errstate(invalid="ignore"):
+        ratio = np.abs(departure / tolerance)
+    free_side = np.isin(seeds, (SeedLabel.FREE, SeedLabel.PROBABLY_FREE))
+    seeds[free_side & (ratio > 1.0)] = SeedLabel.PROBABLY_NOT_FREE
+    seeds[free_side & (ratio > params.obstacle_factor)] = SeedLabel.NOT_FREE
+
+
+def _plane_disparity(plane: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    rows, cols = shape
+    return (np.float32(plane[0]) * np.arange(cols, dtype=np.float32)[None, :]
+            + np.float32(plane[1]) * np.arange(rows, dtype=np.float32)[:, None] + np.float32(plane[2]))
+
+
+def _own_edges(departure: np.ndarray, tolerance: np.ndarray) -> np.ndarray:
+    """Steps of the departure, in tolerances, larger than _OWN_EDGE_STEP per pixel (both sides valid)."""
+    ratio = departure / tolerance
+    valid = np.isfinite(ratio)
+    filled = np.where(valid, ratio, 0.0).astype(np.float32)
+    step = np.maximum(np.abs(cv2.Sobel(filled, cv2.CV_32F, 1, 0, ksize=3)),
+                      np.abs(cv2.Sobel(filled, cv2.CV_32F, 0, 1, ksize=3))) / 8.0
+    return (step > _OWN_EDGE_STEP) & _erode(valid, 1)
+
+
+def _own_appearance(image: np.ndarray, seeds: np.ndarray, params: ProposalParams) -> np.ndarray:
+    """Free-ground probability from the colour of the sure-free seeds against everything else's."""
+    inside = seeds == SeedLabel.FREE
+    outside = ~inside
+    if not inside.any() or not outside.any():
+        return np.full(seeds.shape, np.nan, np.float32)
+    ratio = np.clip(_colour_log_ratio(image, inside, outside, params.colour_bins), -_COLOUR_LOG_RATIO_CLIP,
+                    _COLOUR_LOG_RATIO_CLIP)
+    return (1.0 / (1.0 + np.exp(-ratio))).astype(np.float32)
+
+
+# --------------------------------------------------------------------------
+# Superpixel refinement
+# --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class _SuperpixelGraph:
+    """SLIC superpixels at the working size and the cues of each, and of each pair of neighbours."""
+
+    labels: np.ndarray  # (h, w) int32, 0 ... n-1
+    area: np.ndarray  # (n,) float64, working-size pixels
+    geometry: np.ndarray  # (n,) float64: v * (1 - mean |r|), -2 beyond the horizon (see _geometry_evidence)
+    log_odds: np.ndarray  # (n,) float64: mean appearance log-odds
+    pairs: np.ndarray  # (m, 2) int64, i < j, neighbours
+    border: np.ndarray  # (m,) float64: shared border, pixel pairs
+    colour: np.ndarray  # (m,) float64: Lab distance of the means
+    step: np.ndarray  # (m,) float64: difference of mean signed departure, tolerances
+    on_edge: np.ndarray  # (m,) float64: fraction of the border on a curb edge
+
+    def evidence(self, params: ProposalParams) -> np.ndarray:
+        """Geometry and appearance evidence, log-odds per pixel."""
+        return params.geometry_weight * self.geometry + params.appearance_weight * self.log_odds
+
+    def weights(self, params: ProposalParams) -> np.ndarray:
+        """Cost of cutting between neighbours."""
+        return (params.pairwise_weight * self.border * (1.0 - params.edge_weight * self.on_edge)
+                * np.exp(-0.5 * (self.colour / params.colour_sigma) ** 2 - 0.5 * (self.step / params.height_sigma) ** 2))
+
+    def lengths(self, params: ProposalParams) -> np.ndarray:
+        """Geodesic length between neighbours: squared steps, so that small differences cost little and an
+        image or height edge much (a curb edge along the whole border costs 2 more)."""
+        return (self.colour / params.reach_colour_sigma) ** 2 + (self.step / params.height_sigma) ** 2 + 2.0 * self.on_edge
+
+
+def _superpixel_graph(image, departure, tolerance, edges, appearance, params: ProposalParams) -> _SuperpixelGraph:
+    from skimage.segmentation import slic  # imported here: it loads SciPy
+
+    small = _resize(_colour(image), params.scale, cv2.INTER_AREA)
+    lab = cv2.cvtColor(small, cv2.COLOR_BGR2Lab).astype(np.float32)
+    h, w = lab.shape[:2]
+    count = max(2, round(h * w / (params.superpixel_side_px * params.scale) ** 2))
+    # SLIC on the RGB image, converted to CIELAB by scikit-image (the scale its compactness is meant for)
+    # smoothed first (sigma 1 px): on a plain, noisy surface unsmoothed segments fragment and its
+    # connectivity pass merges them into a handful
+    labels = slic(np.ascontiguousarray(small[..., ::-1]), n_segments=count, compactness=params.superpixel_compactness,
+                  convert2lab=True, channel_axis=-1, start_label=0, max_num_iter=5, sigma=1.0).astype(np.int32)
+    n = int(labels.max()) + 1
+    flat = labels.ravel()
+    area = np.bincount(flat, minlength=n).astype(np.float64)
+    mean_lab = np.stack([np.bincount(flat, lab[..., k].ravel(), n) for k in range(3)], axis=1) / area[:, None]
+    with np.errstate(invalid="ignore"):
+        ratio = _resize(departure / tolerance, params.scale, cv2.INTER_NEAREST)
+    beyond = np.isnan(tolerance) & np.isfinite(tolerance).any()  # no plane: no horizon either
+    horizon = _resize(beyond.astype(np.uint8), params.scale, cv2.INTER_NEAREST).ravel()
+    geometry, height = _geometry_evidence(flat, ratio.ravel(), horizon, area)
+    small_edges = _resize(edges.astype(np.uint8), params.scale, cv2.INTER_AREA) > 0  # thin edges survive
+    odds = _resize(appearance, params.scale, cv2.INTER_NEAREST).ravel()
+    known = np.isfinite(odds)
+    p = np.clip(np.where(known, odds, 0.5), _APPEARANCE_CLIP, 1.0 - _APPEARANCE_CLIP)
+    log_odds = np.bincount(flat, np.where(known, np.log(p / (1.0 - p)), 0.0), n) / area
+    pairs, border, on_edge = _neighbours(labels, small_edges, n)
+    return _SuperpixelGraph(
+        labels=labels, area=area, geometry=geometry, log_odds=log_odds, pairs=pairs, border=border,
+        colour=np.linalg.norm(mean_lab[pairs[:, 0]] - mean_lab[pairs[:, 1]], axis=1),
+        step=np.abs(height[pairs[:, 0]] - height[pairs[:, 1]]), on_edge=on_edge / border,
+    )
+
+
+_MAX_RATIO = 3.0  # departures beyond three tolerances all count alike
+_MIN_VALID_FRACTION = 0.3  # a superpixel with less valid disparity has no height of its own
+
+
+def _geometry_evidence(flat, ratio, horizon, area):
+    """Per superpixel: ``v * (1 - mean |r|)`` (r clipped to 3), and the mean signed r.
+
+    ``r`` is the departure in tolerances, ``v`` the valid fraction. A
+    superpixel mostly at or beyond the plane's horizon scores -2, as far
+    from the ground as any.
+    """
+    n = area.size
+    valid = np.isfinite(ratio)
+    clipped = np.clip(np.where(valid, ratio, 0.0), -_MAX_RATIO, _MAX_RATIO)
+    count = np.bincount(flat, valid, n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_abs = np.where(count > 0, np.bincount(flat, np.abs(clipped), n) / count, 0.0)
+        signed = np.where(count >= _MIN_VALID_FRACTION * area, np.bincount(flat, clipped, n) / count, 0.0)
+    evidence = (count / area) * (1.0 - mean_abs)
+    evidence[np.bincount(flat, horizon, n) > 0.5 * area] = -2.0
+    return evidence, signed
+
+
+def _neighbours(labels: np.ndarray, edges: np.ndarray, n: int):
+    """4-neighbour superpixel pairs (i < j), their shared border (pixel pairs) and how much of it is on an edge."""
+    a = np.concatenate([labels[:, :-1].ravel(), labels[:-1, :].ravel()])
+    b = np.concatenate([labels[:, 1:].ravel(), labels[1:, :].ravel()])
+    e = np.concatenate([(edges[:, :-1] | edges[:, 1:]).ravel(), (edges[:-1, :] | edges[1:, :]).ravel()])
+    differ = a != b
+    low, high, e = np.minimum(a, b)[differ], np.maximum(a, b)[differ], e[differ]
+    keys, inverse = np.unique(low.astype(np.int64) * n + high, return_inverse=True)
+    border = np.bincount(inverse).astype(np.float64)
+    on_edge = np.bincount(inverse, e.astype(np.float64), keys.size)
+    return np.stack([keys // n, keys % n], axis=1), border, on_edge
+
+
+def _superpixel_mask(image, context: ProposalContext, seeds, strokes, params: ProposalParams) -> np.ndarray:
+    """The cut's 0/1 mask at full size, snapped to image edges."""
+    graph: _SuperpixelGraph = context.graph
+    flat = graph.labels.ravel()
+    n = graph.area.size
+    small_seeds = _resize(seeds, params.scale, cv2.INTER_NEAREST).ravel()
+    fraction = [np.bincount(flat, small_seeds == label, n) / graph.area for label in SeedLabel]
+    evidence = (graph.evidence(params) + params.free_bias
+                + params.seed_weight * (fraction[SeedLabel.FREE] - fraction[SeedLabel.NOT_FREE])
+                + params.probable_weight * (fraction[SeedLabel.PROBABLY_FREE] - fraction[SeedLabel.PROBABLY_NOT_FREE]))
+    hard = _stroke_superpixels(graph.labels, strokes, context.shape, params.scale)
+    reach_free, reach_not = _stroke_reach(graph, hard, params)
+    # within a stroke's reach its word replaces the evidence that made the mask wrong there
+    keep = np.clip(1.0 - reach_free - reach_not, 0.0, 1.0)
+    evidence = keep * evidence + params.stroke_weight * (reach_free - reach_not)
+    free = _min_cut(evidence * graph.area, graph.pairs, graph.weights(params), hard)
+    if params.keep_connected:
+        free = _connected_to(free, graph.pairs, (fraction[SeedLabel.FREE] > 0.5) | (hard == FREE))
+    if graph.area[free].sum() < _MIN_CLASS_PX:
+        free = np.zeros(n, bool)  # a speck: nothing to propose
+    small_mask = free[graph.labels].astype(np.uint8)
+    free_px = np.count_nonzero(small_mask)
+    if params.band_px > 0 and min(free_px, small_mask.size - free_px) >= _MIN_CLASS_PX:
+        small_mask = _band_cut(image, small_mask, _ambiguous(context, params.scale), strokes, context.shape, params)
+    return _snap_to_edges(image, small_mask, context.shape, params.boundary_radius_px)
+
+
+_BAND_MIN_APPEARANCE = 0.05  # pixels surely unlike free ground are not GrabCut's (colour's) to decide
+
+
+def _ambiguous(context: ProposalContext, scale: float) -> np.ndarray:
+    """Working-size pixels whose cues leave the label to colour: not surely off the ground (beyond
+    `obstacle_factor` tolerances), not surely unlike free ground (unknown cues leave it)."""
+    with np.errstate(invalid="ignore"):
+        off = np.abs(context.departure_px / context.tolerance_px) > context.params.obstacle_factor
+        unlike = context.appearance < _BAND_MIN_APPEARANCE
+    return _resize((~(off | unlike)).astype(np.uint8), scale, cv2.INTER_NEAREST).astype(bool)
+
+
+def _band_cut(image, small_mask: np.ndarray, ambiguous: np.ndarray, strokes, shape, params: ProposalParams) -> np.ndarray:
+    """GrabCut at the working size in a band of ``band_px`` around the superpixel border, where the cues are
+    ambiguous; the rest held."""
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * params.band_px + 1, 2 * params.band_px + 1))
+    band = (cv2.dilate(small_mask, kernel) != cv2.erode(small_mask, kernel)) & ambiguous
+    labels = np.where(small_mask == 1, SeedLabel.FREE, SeedLabel.NOT_FREE).astype(np.uint8)
+    labels[band] = np.where(small_mask[band] == 1, SeedLabel.PROBABLY_FREE, SeedLabel.PROBABLY_NOT_FREE)
+    drawn = rasterise_strokes(strokes, shape, scale=params.scale) if strokes else None
+    if drawn is not None and drawn.shape == labels.shape:
+        labels[drawn == FREE] = SeedLabel.FREE
+        labels[drawn == NOT_FREE] = SeedLabel.NOT_FREE
+    small = _resize(_colour(image), params.scale, cv2.INTER_AREA)
+    return _graph_cut(small, labels, params.iterations).astype(np.uint8)
+
+
+def _stroke_superpixels(labels: np.ndarray, strokes: Sequence[Stroke], shape, scale: float) -> np.ndarray:
+    """(n,) int8: the label of the last stroke whose centre line crosses each superpixel, -1 = none."""
+    n = int(labels.max()) + 1
+    hard = np.full(n, -1, np.int8)
+    for stroke in strokes:  # a loop over strokes; each a vectorised lookup
+        centre = Stroke(label=stroke.label, points_rc=stroke.points_rc, radius_px=0.5 / scale)
+        line = rasterise_strokes([centre], shape, scale=scale) != IGNORE
+        if line.shape != labels.shape:
+            continue
+        hard[np.unique(labels[line])] = stroke.label
+    return hard
+
+
+def _stroke_reach(graph: _SuperpixelGraph, hard: np.ndarray, params: ProposalParams):
+    """How far each superpixel is in the free strokes' and the not-free strokes' reach, in [0, 1].
+
+    ``exp(-geodesic distance / stroke_geodesic_reach)`` from the strokes'
+    superpixels over the superpixel graph (:meth:`_SuperpixelGraph.lengths`).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    n = hard.size
+    reach = {FREE: np.zeros(n), NOT_FREE: np.zeros(n)}
+    if not (hard >= 0).any():
+        return reach[FREE], reach[NOT_FREE]
+    i, j = graph.pairs[:, 0], graph.pairs[:, 1]
+    lengths = np.maximum(graph.lengths(params), 1e-6)  # csgraph drops explicit zeros
+    matrix = coo_matrix((np.concatenate([lengths, lengths]), (np.concatenate([i, j]), np.concatenate([j, i]))),
+                        shape=(n, n)).tocsr()
+    for label in (FREE, NOT_FREE):
+        sources = np.flatnonzero(hard == label)
+        if sources.size:
+            distance = dijkstra(matrix, directed=False, indices=sources, min_only=True,
+                                limit=5.0 * params.stroke_geodesic_reach)
+            reach[label] = np.exp(-distance / params.stroke_geodesic_reach)
+    return reach[FREE], reach[NOT_FREE]
+
+
+_CAPACITY_TOTAL = 2.0**30  # integer capacities of the flow, summed, stay below this
+
+
+def _min_cut(unary: np.ndarray, pairs: np.ndarray, weights: np.ndarray, hard: np.ndarray) -> np.ndarray:
+    """Minimum s-t cut of the superpixel graph; True = free (source side).
+
+    ``unary`` > 0 costs that much if labelled not free, < 0 if labelled free.
+    Superpixels with ``hard`` >= 0 are fixed: their edges fold into their
+    neighbours' terminal capacities, so that no capacity is infinite.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order, maximum_flow
+
+    n = unary.size
+    to_source, to_sink = np.maximum(unary, 0.0), np.maximum(-unary, 0.0)
+    i, j = pairs[:, 0], pairs[:, 1]
+    for a, b in ((i, j), (j, i)):  # an edge to a fixed superpixel pulls the free end its way
+        fold = (hard[a] >= 0) & (hard[b] < 0)
+        to_source += np.bincount(b[fold], weights[fold] * (hard[a][fold] == FREE), n)
+        to_sink += np.bincount(b[fold], weights[fold] * (hard[a][fold] == NOT_FREE), n)
+    loose = hard < 0
+    index = np.cumsum(loose) - 1
+    m = int(loose.sum())
+    free = hard == FREE
+    if m == 0:
+        return free
+    both = loose[i] & loose[j]
+    source, sink = m, m + 1
+    total = to_source[loose].sum() + to_sink[loose].sum() + 2.0 * weights[both].sum()
+    factor = _CAPACITY_TOTAL / max(total, 1.0)
+    nodes = np.flatnonzero(loose)
+    rows = np.concatenate([np.full(m, source), index[nodes], index[i[both]], index[j[both]]])
+    cols = np.concatenate([index[nodes], np.full(m, sink), index[j[both]], index[i[both]]])
+    caps = np.concatenate([to_source[loose], to_sink[loose], weights[both], weights[both]])
+    caps = np.round(caps * factor).astype(np.int32)
+    keep = caps > 0
+    graph = coo_matrix((caps[keep], (rows[keep], cols[keep])), shape=(m + 2, m + 2)).tocsr()
+    flow = maximum_flow(graph, source, sink, method="dinic").flow
+    residual = (graph - flow).tocsr()
+    residual.data[residual.data < 0] = 0
+    residual.eliminate_zeros()
+    reached = breadth_first_order(residual, source, directed=True, return_predecessors=False)
+    side = np.zeros(m + 2, bool)
+    side[reached] = True
+    free[nodes] = side[:m]
+    return free
+
+
+def _connected_to(free: np.ndarray, pairs: np.ndarray, roots: np.ndarray) -> np.ndarray:
+    """The free superpixels connected through free neighbours to a root; all of them if no root is free."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    if not (free & roots).any():
+        return free
+    n = free.size
+    both = free[pairs[:, 0]] & free[pairs[:, 1]]
+    matrix = coo_matrix((np.ones(int(both.sum())), (pairs[both, 0], pairs[both, 1])), shape=(n, n))
+    _, component = connected_components(matrix, directed=False)
+    keep = np.zeros(n, bool)
+    keep[np.unique(component[free & roots])] = True
+    return free & keep[component]
+
+
+_GUIDED_EPS = 1e-3  # guided filter regulariser, of grey levels scaled to [0, 1]
+
+
+def _snap_to_edges(image: np.ndarray, small_mask: np.ndarray, shape, radius_px: int) -> np.ndarray:
+    """The working-size mask at full size; with `radius_px`, a guided filter on the grey image moves its border to edges."""
+    if radius_px == 0:
+        return cv2.resize(small_mask, shape[::-1], interpolation=cv2.INTER_NEAREST)
+    soft = cv2.resize(small_mask.astype(np.float32), shape[::-1], interpolation=cv2.INTER_LINEAR)
+    grey = (image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)).astype(np.float32) / 255.0
+    size = (2 * radius_px + 1, 2 * radius_px + 1)
+    mean_i, mean_p = cv2.blur(grey, size), cv2.blur(soft, size)
+    a = (cv2.blur(grey * soft, size) - mean_i * mean_p) / (cv2.blur(grey * grey, size) - mean_i * mean_i + _GUIDED_EPS)
+    b = mean_p - a * mean_i
+    return (cv2.blur(a, size) * grey + cv2.blur(b, size) >= 0.5).astype(np.uint8)
+
+
+# --------------------------------------------------------------------------
 # Refinement
 # --------------------------------------------------------------------------
 
@@ -750,18 +1364,110 @@ def simulated_click(mask: np.ndarray, truth: np.ndarray, *, radius_px: float = 6
     N. Xu et al., "Deep interactive object selection", CVPR 2016 (the
     clicking protocol of NoC@90).
     """
+    truth = np.asarray(truth)
+    region = _largest_wrong_region(mask, truth)
+    if region is None:
+        return None
+    region = np.pad(region, 1).astype(np.uint8)  # the image border counts as the region's border
+    distance = cv2.distanceTransform(region, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    row, col = np.unravel_index(int(np.argmax(distance)), distance.shape)
+    return Stroke(label=int(truth[row, col]), points_rc=np.array([[row, col]], float), radius_px=radius_px)
+
+
+def simulated_stroke(mask: np.ndarray, truth: np.ndarray, *, radius_px: float = 6.0,
+                     max_points: int = 32) -> Stroke | None:
+    """The brush stroke a simulated annotator draws to correct `mask` towards `truth`.
+
+    It draws, with the true label, a polyline along the medial axis of the
+    largest wrong region: the longest path through the skeleton of that
+    region eroded by the brush's radius, so that the whole stroke lies in
+    the region. A region too thin for the brush gets a click
+    (:func:`simulated_click`).
+
+    Parameters
+    ----------
+    mask : (H, W) uint8 ndarray
+        Current labels, 0 = not free, 1 = free.
+    truth : (H, W) uint8 ndarray
+        True labels, 0 / 1, 255 = ignore.
+    radius_px : float, keyword-only
+        Half the brush's width, pixels, > 0.
+    max_points : int, keyword-only
+        The polyline keeps at most this many points, evenly spaced along it, >= 2.
+
+    Returns
+    -------
+    Stroke or None
+        None when no labelled pixel is wrong.
+
+    References
+    ----------
+    S. Caelles et al., "The 2018 DAVIS challenge on video object
+    segmentation" (interactive track: scribbles on the largest error,
+    counted as one interaction each), arXiv:1803.00557, 2018.
+    """
+    check_range("radius_px", radius_px, 0.0, low_open=True)
+    check_int("max_points", max_points, 2)
+    region = _largest_wrong_region(mask, truth)
+    if region is None:
+        return None
+    radius = int(np.ceil(radius_px))
+    core = _erode(np.pad(region, 1), radius + 1)[1:-1, 1:-1]  # the image border counts as the region's border
+    path = _longest_skeleton_path(core) if core.any() else None
+    if path is None or len(path) < 2:
+        return simulated_click(mask, truth, radius_px=radius_px)
+    keep = np.unique(np.linspace(0, len(path) - 1, min(max_points, len(path))).round().astype(int))
+    points = path[keep].astype(float)
+    label = int(truth[int(points[0, 0]), int(points[0, 1])])
+    return Stroke(label=label, points_rc=points, radius_px=radius_px)
+
+
+def _largest_wrong_region(mask: np.ndarray, truth: np.ndarray) -> np.ndarray | None:
     mask, truth = np.asarray(mask), np.asarray(truth)
     if mask.shape != truth.shape or mask.ndim != 2:
         raise InvalidInputError("mask", f"the truth's (H, W) shape {truth.shape}", mask.shape)
     wrong = (truth != IGNORE) & (mask != truth)
     if not wrong.any():
         return None
-    n, labels, stats, _ = cv2.connectedComponentsWithStats(wrong.astype(np.uint8), connectivity=4)
-    largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    region = np.pad(labels == largest, 1).astype(np.uint8)  # the image border counts as the region's border
-    distance = cv2.distanceTransform(region, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
-    row, col = np.unravel_index(int(np.argmax(distance)), distance.shape)
-    return Stroke(label=int(truth[row, col]), points_rc=np.array([[row, col]], float), radius_px=radius_px)
+    _, labels, stats, _ = cv2.connectedComponentsWithStats(wrong.astype(np.uint8), connectivity=4)
+    return labels == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+
+
+def _longest_skeleton_path(region: np.ndarray) -> np.ndarray | None:
+    """(k, 2) row, col of the longest path through the skeleton of `region`'s largest part (two graph sweeps)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+    from skimage.morphology import skeletonize
+
+    _, parts, stats, _ = cv2.connectedComponentsWithStats(region.astype(np.uint8), connectivity=8)
+    if stats.shape[0] < 2:
+        return None
+    skeleton = skeletonize(parts == 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA])))
+    rows, cols = np.nonzero(skeleton)
+    if rows.size < 2:
+        return None
+    index = np.full(skeleton.shape, -1, np.int64)
+    index[rows, cols] = np.arange(rows.size)
+    padded = np.pad(index, 1, constant_values=-1)
+    sources, targets, lengths = [], [], []
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):  # the 8-neighbourhood, each pair once
+        other = padded[rows + 1 + dr, cols + 1 + dc]
+        linked = other >= 0
+        sources.append(index[rows, cols][linked])
+        targets.append(other[linked])
+        lengths.append(np.full(int(linked.sum()), np.hypot(dr, dc)))
+    n = rows.size
+    graph = coo_matrix((np.concatenate(lengths), (np.concatenate(sources), np.concatenate(targets))), shape=(n, n))
+    graph = graph.tocsr()
+    first = dijkstra(graph, directed=False, indices=0)
+    start = int(np.argmax(np.where(np.isfinite(first), first, -1.0)))
+    distance, predecessors = dijkstra(graph, directed=False, indices=start, return_predecessors=True)
+    node = int(np.argmax(np.where(np.isfinite(distance), distance, -1.0)))
+    order = [node]
+    while predecessors[node] >= 0:
+        node = int(predecessors[node])
+        order.append(node)
+    return np.stack([rows[order], cols[order]], axis=1)
 
 
 def clicks_to_target(
@@ -771,8 +1477,9 @@ def clicks_to_target(
     target_iou: float = 0.9,
     max_clicks: int = 20,
     radius_px: float = 6.0,
+    interaction: Interaction = Interaction.CLICK,
 ) -> tuple[int | None, list[float], tuple[Stroke, ...]]:
-    """Simulated clicks until the free-path IoU reaches `target_iou` (NoC@target).
+    """Simulated interactions until the free-path IoU reaches `target_iou` (NoC@target).
 
     Parameters
     ----------
@@ -784,21 +1491,27 @@ def clicks_to_target(
     target_iou : float, keyword-only
         In (0, 1].
     max_clicks : int, keyword-only
-        Give up after this many clicks.
+        Give up after this many interactions.
     radius_px : float, keyword-only
+    interaction : Interaction, keyword-only
+        ``CLICK`` (:func:`simulated_click`) or ``STROKE`` (:func:`simulated_stroke`,
+        one polyline counted as one interaction).
 
     Returns
     -------
     clicks : int or None
-        Clicks needed (0 when the proposal already reaches the target), None
-        when `max_clicks` did not suffice.
+        Interactions needed (0 when the proposal already reaches the
+        target), None when `max_clicks` did not suffice.
     ious : list of float
-        IoU after 0, 1, ... clicks.
+        IoU after 0, 1, ... interactions.
     strokes : tuple of Stroke
-        The clicks made.
+        The interactions made.
     """
     check_range("target_iou", target_iou, 0.0, 1.0, low_open=True)
     check_int("max_clicks", max_clicks, 0)
+    if not isinstance(interaction, Interaction):
+        raise InvalidParameterError("interaction", f"one of {[i.value for i in Interaction]}", interaction)
+    annotate = simulated_click if interaction is Interaction.CLICK else simulated_stroke
     strokes: tuple[Stroke, ...] = ()
     ious = []
     for _ in range(max_clicks + 1):
@@ -806,7 +1519,7 @@ def clicks_to_target(
         ious.append(free_iou(mask, truth))
         if ious[-1] >= target_iou:
             return len(strokes), ious, strokes
-        click = simulated_click(mask, truth, radius_px=radius_px)
+        click = annotate(mask, truth, radius_px=radius_px)
         if click is None or len(strokes) == max_clicks:
             break
         strokes = strokes + (click,)
