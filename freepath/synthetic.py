@@ -37,6 +37,7 @@ from freepath._checks import check_int, check_range
 from freepath.errors import InvalidInputError, InvalidParameterError
 
 __all__ = [
+    "OBSTACLE_WALK",
     "Box",
     "Camera",
     "Frame",
@@ -47,6 +48,7 @@ __all__ = [
     "World",
     "default_world",
     "easy_world",
+    "obstacle_world",
     "render",
     "walk",
 ]
@@ -100,14 +102,18 @@ class Rig:
         right of the image.
     lateral_m, forward_m : float
         World X and Y of the left optical centre, metres.
+    yaw_rad : float
+        Heading about the world's Z axis, radians, in (-pi, pi); 0 = looking
+        along +Y, positive = turned to the right (towards +X).
 
     Notes
     -----
     The rows of the rotation ``R`` (camera from world) are the camera axes
-    in world coordinates. With ``c = cos``, ``s = sin``, pitch ``a`` and
-    roll ``b``::
+    in world coordinates. With ``c = cos``, ``s = sin``, pitch ``a``, roll
+    ``b``, yaw ``g``, the heading's right ``r = (c g, -s g, 0)``, forward
+    ``f = (s g, c g, 0)`` and up ``u = (0, 0, 1)``::
 
-        x1 = (1, 0, 0),  y1 = (0, -s a, -c a),  z1 = (0, c a, -s a)
+        x1 = r,  y1 = -s a f - c a u,  z1 = c a f - s a u
         x = c b x1 + s b y1,  y = -s b x1 + c b y1,  z = z1
 
     and a world point ``P`` is at ``R (P - C)`` in the camera frame, ``C``
@@ -124,6 +130,7 @@ class Rig:
     roll_rad: float = 0.0
     lateral_m: float = 0.0
     forward_m: float = 0.0
+    yaw_rad: float = 0.0
 
     def __post_init__(self) -> None:
         shape = self.shape
@@ -145,6 +152,7 @@ class Rig:
         check_range("roll_rad", self.roll_rad, -math.pi / 2, math.pi / 2, low_open=True, high_open=True)
         _check_finite("lateral_m", self.lateral_m)
         _check_finite("forward_m", self.forward_m)
+        check_range("yaw_rad", self.yaw_rad, -math.pi, math.pi, low_open=True, high_open=True)
 
     # Geometry -----------------------------------------------------------------
 
@@ -152,9 +160,15 @@ class Rig:
         """(3, 3) float64 rotation ``R``: camera-frame vector = ``R @`` world vector."""
         ca, sa = math.cos(self.pitch_rad), math.sin(self.pitch_rad)
         cb, sb = math.cos(self.roll_rad), math.sin(self.roll_rad)
-        x1 = np.array([1.0, 0.0, 0.0])
-        y1 = np.array([0.0, -sa, -ca])
-        z1 = np.array([0.0, ca, -sa])
+        if self.yaw_rad == 0.0:  # exactly the axes of a rig without yaw
+            x1 = np.array([1.0, 0.0, 0.0])
+            y1 = np.array([0.0, -sa, -ca])
+            z1 = np.array([0.0, ca, -sa])
+        else:
+            cg, sg = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+            x1 = np.array([cg, -sg, 0.0])
+            y1 = np.array([-sa * sg, -sa * cg, -ca])
+            z1 = np.array([ca * sg, ca * cg, -sa])
         return np.stack([cb * x1 + sb * y1, -sb * x1 + cb * y1, z1])
 
     def centre_m(self, camera: Camera = Camera.LEFT) -> np.ndarray:
@@ -411,6 +425,46 @@ def easy_world(*, texture_seed: int = 0) -> World:
         ),
         texture_seed=texture_seed,
     )
+
+
+def obstacle_world(*, texture_seed: int = 0) -> World:
+    """A walk's scene: boxes of several heights along a right turn, a hole and a curb.
+
+    Made for :data:`OBSTACLE_WALK`, a 100-frame walk of the default
+    :class:`Rig` from the origin at 1.2 m/s turning right at 0.25 rad/s (it
+    ends 1.5 m right and 3.5 m ahead, turned by 47 degrees): the boxes on
+    the left leave the view through its left side and bottom as the walk
+    passes and turns away from them; the boxes far on the right, outside
+    the first frame's view (beyond its 31-degree half field of view), come
+    into view from the right edge as it turns towards them. Layout (metres;
+    near edge Y, centre X, height):
+
+    * low boxes (easy to miss by geometry): Y 3.0, X 1.0, 0.15 m; Y 6.0,
+      X 1.5, 0.25 m;
+    * tall boxes: Y 4.5, X -0.9, 0.9 m and Y 7.5, X -1.5, 0.6 m (both
+      leave on the left); Y 6.5, X 3.0, 1.2 m;
+    * entering from the right: Y 4.5, X 4.0, 1.0 m; Y 7.0, X 5.5, 1.4 m;
+    * hole: Y 3.5 to 4.1, X -2.0 to -1.2, 0.3 m deep;
+    * curb: 0.12 m up at Y = 10.5 across the width.
+    """
+    return World(
+        boxes=(
+            Box(forward_m=3.0, lateral_m=1.0, width_m=0.5, depth_m=0.5, height_m=0.15),
+            Box(forward_m=6.0, lateral_m=1.5, width_m=0.4, depth_m=0.4, height_m=0.25),
+            Box(forward_m=4.5, lateral_m=-0.9, width_m=0.6, depth_m=0.4, height_m=0.9),
+            Box(forward_m=7.5, lateral_m=-1.5, width_m=0.7, depth_m=0.5, height_m=0.6),
+            Box(forward_m=6.5, lateral_m=3.0, width_m=0.6, depth_m=0.5, height_m=1.2),
+            Box(forward_m=4.5, lateral_m=4.0, width_m=0.6, depth_m=0.5, height_m=1.0),
+            Box(forward_m=7.0, lateral_m=5.5, width_m=0.8, depth_m=0.6, height_m=1.4),
+        ),
+        step=Step(forward_m=10.5, height_m=0.12),
+        hole=Hole(forward_m=3.5, lateral_m=-1.6, width_m=0.8, depth_m=0.6, depth_below_m=0.3),
+        texture_seed=texture_seed,
+    )
+
+
+#: The walk :func:`obstacle_world` is made for: keyword arguments of :func:`walk` with the default Rig.
+OBSTACLE_WALK = {"n_frames": 100, "speed_mps": 1.2, "yaw_rate_rad_s": 0.25}
 
 
 # ------------------------------------------------------------------------ frame
@@ -871,6 +925,7 @@ def walk(
     bob_amplitude_m: float = 0.03,
     step_frequency_hz: float = 1.8,
     sway_rad: float = 0.02,
+    yaw_rate_rad_s: float = 0.0,
     supersample: int = 2,
     noise_grey: float = 0.0,
     rng=None,
@@ -896,6 +951,11 @@ def walk(
     sway_rad : float
         Amplitude of the pitch nod and of the roll sway, radians, >= 0 and
         small enough to keep pitch and roll within (-pi/2, pi/2).
+    yaw_rate_rad_s : float
+        Turning rate, radians per second (positive = to the right); 0 =
+        straight ahead. The walk follows its heading, so a turn brings
+        obstacles at the side it turns to into view. The heading must stay
+        within (-pi, pi).
     supersample, noise_grey, rng
         As in :func:`render`; one generator serves the whole walk.
 
@@ -911,7 +971,10 @@ def walk(
     t)`` (one bob per step), ``pitch_rad = pitch0 + sway_rad cos(w t)`` (a
     nod a quarter period out of phase with the bob) and ``roll_rad = roll0 +
     sway_rad sin(w t / 2)`` (one side-to-side sway per stride of two steps).
-    Collisions are not checked.
+    With a turn, ``yaw_rad = yaw0 + yaw_rate_rad_s t`` and the position is
+    the integral of ``speed_mps (sin yaw, cos yaw)``: ``lateral_m = lateral0
+    + (speed_mps / rate) (cos yaw0 - cos yaw)``, ``forward_m = forward0 +
+    (speed_mps / rate) (sin yaw - sin yaw0)``. Collisions are not checked.
     """
     _check_world_rig(world, rig)
     check_int("n_frames", n_frames, 1)
@@ -921,21 +984,29 @@ def walk(
     check_range("step_frequency_hz", step_frequency_hz, 0.0, math.inf, high_open=True)
     sway_limit = math.pi / 2 - max(abs(rig.pitch_rad), abs(rig.roll_rad))
     check_range("sway_rad", sway_rad, 0.0, sway_limit, high_open=True)
+    check_range("yaw_rate_rad_s", yaw_rate_rad_s, -math.inf, math.inf, low_open=True, high_open=True)
+    end_yaw = rig.yaw_rad + yaw_rate_rad_s * (n_frames - 1) / fps
+    if not -math.pi < end_yaw < math.pi:
+        raise InvalidParameterError("yaw_rate_rad_s", "a rate keeping the heading within (-pi, pi) over the walk",
+                                    yaw_rate_rad_s)
     check_int("supersample", supersample, 1, 8)
     check_range("noise_grey", noise_grey, 0.0, 255.0)
     rng = np.random.default_rng(rng) if noise_grey > 0 else None
-    motion = (fps, speed_mps, bob_amplitude_m, step_frequency_hz, sway_rad)
+    motion = (fps, speed_mps, bob_amplitude_m, step_frequency_hz, sway_rad, yaw_rate_rad_s)
     return _walk(world, rig, n_frames, motion, supersample, noise_grey, rng)
 
 
 def _walk(world: World, rig: Rig, n_frames: int, motion, supersample: int, noise_grey: float, rng) -> Iterator[Frame]:
-    fps, speed_mps, bob_m, step_hz, sway_rad = motion
+    fps, speed_mps, bob_m, step_hz, sway_rad, yaw_rate = motion
     for index in range(n_frames):
         t_s = index / fps
         phase = 2 * math.pi * step_hz * t_s
+        lateral_m, forward_m, yaw_rad = _walked(rig, speed_mps, yaw_rate, t_s)
         pose = replace(
             rig,
-            forward_m=rig.forward_m + speed_mps * t_s,
+            forward_m=forward_m,
+            lateral_m=lateral_m,
+            yaw_rad=yaw_rad,
             height_m=rig.height_m + bob_m * math.sin(phase),
             pitch_rad=rig.pitch_rad + sway_rad * math.cos(phase),
             roll_rad=rig.roll_rad + sway_rad * math.sin(phase / 2),
@@ -949,3 +1020,17 @@ def _walk(world: World, rig: Rig, n_frames: int, motion, supersample: int, noise
             index=index,
             time_ns=int(round(index * 1e9 / fps)),
         )
+
+
+def _walked(rig: Rig, speed_mps: float, yaw_rate: float, t_s: float) -> tuple[float, float, float]:
+    """Lateral and forward position (metres) and heading (radians) after `t_s` seconds of the walk."""
+    if yaw_rate == 0.0:  # straight on, exactly as a walk without turning
+        if rig.yaw_rad == 0.0:
+            return rig.lateral_m, rig.forward_m + speed_mps * t_s, 0.0
+        distance = speed_mps * t_s
+        return (rig.lateral_m + distance * math.sin(rig.yaw_rad), rig.forward_m + distance * math.cos(rig.yaw_rad),
+                rig.yaw_rad)
+    yaw = rig.yaw_rad + yaw_rate * t_s
+    radius = speed_mps / yaw_rate
+    return (rig.lateral_m + radius * (math.cos(rig.yaw_rad) - math.cos(yaw)),
+            rig.forward_m + radius * (math.sin(yaw) - math.sin(rig.yaw_rad)), yaw)

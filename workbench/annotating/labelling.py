@@ -29,7 +29,7 @@ from freepath.metrics import FREE, IGNORE
 from freepath.proposal import Proposal, SeedLabel
 from freepath.stereo import rectify
 
-from workbench.annotating.core import Annotator, Previous, rebuild_conflict, started_from, stored_strokes
+from workbench.annotating.core import Annotator, Preparation, Previous, rebuild_conflict, started_from, stored_strokes
 from workbench.errors import WorkbenchError
 from workbench.pipeline import FrameProducts
 from workbench.store.annotations import FrameRecord, FrameStatus, StaleRecordError
@@ -121,6 +121,11 @@ class _Frame:
     image_jpeg: bytes
     proposals: dict[tuple, Proposal] = field(default_factory=dict)  # by what seeded them
     pngs: dict[tuple, bytes] = field(default_factory=dict)  # rendered layers, by name and version
+    prepared: Preparation | None = None  # what the frame's proposals share (superpixels, cues, the warp)
+
+    def __post_init__(self) -> None:
+        if self.prepared is None:
+            self.prepared = Preparation(self.products)
 
 
 class LabellingSession:
@@ -348,7 +353,7 @@ class LabellingSession:
         with self._lock:
             found = frame.proposals.get(key)
         if found is None:
-            found = self.annotator.propose(frame.products, previous, list(strokes))
+            found = self.annotator.propose(frame.products, previous, list(strokes), prepared=frame.prepared)
             with self._lock:
                 if len(frame.proposals) >= 8:  # undo and redo revisit a few; more are not kept
                     frame.proposals.pop(next(iter(frame.proposals)))

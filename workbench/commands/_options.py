@@ -67,6 +67,8 @@ def parse_size(text: str, *, option: str = "--size") -> tuple[int, int]:
 # --------------------------------------------------------------------------
 
 DEFAULT_METHODS = "fuzzy,linear,vdisparity"
+#: annotate's: the proposal reads the fused detector's and curb's cues (height, edges, appearance) besides the votes
+ANNOTATE_METHODS = "fuzzy,linear,vdisparity,curb,fused"
 METHODS_GRAMMAR = f"comma-separated, each NAME or NAME:{DENOISE_SUFFIX} (the detector on the denoised disparity)"
 
 

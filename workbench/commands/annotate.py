@@ -37,10 +37,11 @@ from rich.console import Console
 from rich.table import Table
 
 from freepath.errors import FreepathWarning
+from freepath.propagation import PropagationParams
 from freepath.proposal import ProposalParams, Refiner
 from freepath.stereo import rectification_maps, rectify
 
-from workbench.annotating.core import PREVIOUS_MAX_GAP, Annotator, Previous, rebuild_conflict, stored_strokes
+from workbench.annotating.core import PREVIOUS_MAX_GAP, Annotator, Preparation, Previous, rebuild_conflict, stored_strokes
 from workbench.annotating.labelling import FrameWork, LabellingSession
 from workbench.annotating.server import bind, create_app, is_loopback, new_token, serve, url_host
 from workbench.store.annotations import (
@@ -50,7 +51,8 @@ from workbench.pipeline import MethodSpec, Pipeline
 from workbench.store.session import session_calibration
 from workbench.errors import UsageError, WorkbenchError
 from workbench.commands._options import (
-    FrameSelection, PipelineOptions, frames_option, methods_option, parse_frames, parse_methods, pipeline_options,
+    ANNOTATE_METHODS, FrameSelection, PipelineOptions, frames_option, methods_option, parse_frames, parse_methods,
+    pipeline_options,
 )
 from workbench.commands._progress import progress_bar
 from workbench.viz.rerun_log import AnnotateLog, check_recording_path, recording_file
@@ -113,6 +115,7 @@ class AnnotateRequest:
     overwrite: bool = False
     proposal: ProposalParams = ProposalParams()
     pipeline: PipelineOptions = PipelineOptions()
+    propagation: PropagationParams | None = PropagationParams()  # None: the previous mask seeds as it is
 
 
 # --------------------------------------------------------------------------
@@ -126,11 +129,13 @@ def annotate(
     annotations: Path = typer.Option(Path("annotations"), "--annotations", help="Annotation root folder."),
     frames: str | None = frames_option("Frame indices to annotate", default="every frame, or with --strokes the strokes' frames"),
     every: int | None = typer.Option(None, "--every", min=1, help="Every N-th frame of the session, as --frames ::N."),
-    methods: str = methods_option("Detectors whose agreement seeds the proposal"),
+    methods: str = methods_option("Detectors whose agreement and cues seed the proposal", default=ANNOTATE_METHODS),
     strokes: Path | None = typer.Option(None, "--strokes", help="Correction strokes, a JSON file (docs/annotate.md)."),
     accept: str | None = typer.Option(None, "--accept", help="Frames to mark reviewed: as --frames, or 'all'."),
     report: Path | None = typer.Option(None, "--report", help="Rerun review recording to write (.rrd)."),
-    refiner: Refiner = typer.Option(Refiner.GRAPH_CUT, "--refiner", help="How seeds grow into a mask."),
+    refiner: Refiner = typer.Option(ProposalParams().refiner, "--refiner", help="How seeds grow into a mask."),
+    propagation: bool = typer.Option(True, "--propagation/--no-propagation",
+                                     help="Warp the previous frame's mask into the next before it seeds it (docs/methods/propagation.md)."),
     force: bool = typer.Option(False, "--force", help="Recompute edited, reviewed and imported frames too."),
     pipeline: PipelineOptions = PipelineOptions(),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace the --report file if it exists."),
@@ -170,6 +175,7 @@ def annotate(
         overwrite=overwrite,
         proposal=ProposalParams(refiner=refiner),
         pipeline=pipeline,
+        propagation=PropagationParams() if propagation else None,
     )
     if on_page:
         run_page(request, page)
@@ -294,7 +300,7 @@ def _pipeline(request: AnnotateRequest, calib) -> Pipeline:
 def _annotator(request: AnnotateRequest, store: AnnotationStore, pipeline: Pipeline) -> Annotator:
     calibration = request.pipeline.calibration
     return Annotator(store=store, pipeline=pipeline, methods=request.methods, proposal=request.proposal,
-                     camera_height_m=request.pipeline.camera_height_m,
+                     propagation=request.propagation, camera_height_m=request.pipeline.camera_height_m,
                      calibration=None if calibration is None else str(calibration))
 
 
@@ -438,7 +444,8 @@ class _Context:
             strokes = stored_strokes(record) + list(added)
             check_point_count(sum(len(s.points_xy) for s in strokes), f"frame {frame.index}'s strokes, stored and new")
             previous = self._previous(frame.index, record, images)
-            proposal = self.annotator.propose(products, previous, strokes)
+            prepared = Preparation(products)  # shared with the report's proposal without strokes
+            proposal = self.annotator.propose(products, previous, strokes, prepared=prepared)
             try:
                 record = self.annotator.write(
                     frame.index, frame.left_time_ns, frame.source_name, proposal, previous, strokes,
@@ -447,7 +454,7 @@ class _Context:
                 continue  # another run wrote this frame meanwhile: merge with its record and recompute
             self.annotated.add(frame.index)
             if log is not None:
-                unstroked = self.annotator.propose(products, previous, []) if strokes else proposal
+                unstroked = self.annotator.propose(products, previous, [], prepared=prepared) if strokes else proposal
                 log.log_frame(frame, products.left, unstroked, proposal, strokes, status=record.status.value)
             action = Action.EDITED if strokes else Action.PROPOSED
             return _outcome(frame.index, action, record, proposal.mask, began)

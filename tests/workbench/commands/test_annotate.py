@@ -29,6 +29,7 @@ from freepath.proposal import rasterise_strokes, simulated_click
 from tests.conftest import data_path
 from tests.workbench.commands.test_detect import rig_calibration
 from workbench import cli
+from workbench.commands._options import ANNOTATE_METHODS
 from workbench.viz import entities as ent
 from workbench.store.annotations import AnnotationStore, FrameRecord, FrameStatus
 from workbench.store.session import SessionInfo, SessionReader, SessionWriter
@@ -40,7 +41,7 @@ START_NS = 1_700_000_000_000_000_000
 # the default rig's field of view (525 px at 640 columns) at this size, so that ground and obstacles show
 RIG = synthetic.Rig(shape=SHAPE, focal_px=525.0 * SHAPE[1] / 640)
 COMMON = ("--num-disparities", 32, "--camera-height-m", RIG.height_m)
-METHODS = ("fuzzy", "linear", "vdisparity")
+METHODS = tuple(ANNOTATE_METHODS.split(","))  # annotate's default
 CLICK_RADIUS_PX = 3
 
 runner = CliRunner()
