@@ -1,4 +1,4 @@
-"""A screenshot of the labelling page at work, for the documentation: ``docs/images/annotate-page.png``.
+"""A screenshot of the labelling page at work, for the documentation: ``docs/img/annotate-page.png``.
 
 Makes a session (the KITTI road frames of ``../shared/data/kitti_road_train``
 when present, else a synthetic walk), serves it with ``workbench annotate
@@ -6,7 +6,7 @@ when present, else a synthetic walk), serves it with ``workbench annotate
 the first frame, draws a correction stroke on the second, and photographs
 the page with the brush over the image::
 
-    python docs/page_screenshot.py [-o docs/images/annotate-page.png] [--synthetic]
+    python docs/page_screenshot.py [-o docs/img/annotate-page.png] [--synthetic]
 
 Needs Playwright's Python package and Debian's ``chromium`` (no browser is
 downloaded).
@@ -160,7 +160,7 @@ def shoot(url: str, output: Path, truth) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("-o", "--output", type=Path, default=REPO / "docs" / "images" / "annotate-page.png")
+    parser.add_argument("-o", "--output", type=Path, default=REPO / "docs" / "img" / "annotate-page.png")
     parser.add_argument("--synthetic", action="store_true", help="the synthetic walk even where KITTI is present")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(prefix="page-shot-") as tmp:

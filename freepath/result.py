@@ -26,7 +26,8 @@ class ProductKind(enum.Enum):
         the series is named after the last part of ``name``.
     SEGMENTATION
         ``data``: (H, W) uint8 class ids of the disparity map's pixels, shown
-        over the disparity; ``legend`` names and colours the classes.
+        over the rectified left image (which shares its pixel grid); ``legend``
+        names and colours the classes.
     COUNTS
         ``data``: a 2-D array of non-negative counts in a space of its own
         (e.g. a histogram image), shown log-scaled as a grey image.

@@ -247,9 +247,9 @@ class CurbResult(DetectionResult):
     pixel_locking: np.ndarray
 
     def products(self, params: object = None) -> tuple[Product, ...]:
-        """The curb and drop-off edges as classes (``edges``), over the disparity."""
+        """The curb and drop-off edges as classes (``edges``), over the rectified left image."""
         return (
-            Product("edges", ProductKind.SEGMENTATION, self.edges.view(np.uint8), label="curb: edges over disparity",
+            Product("edges", ProductKind.SEGMENTATION, self.edges.view(np.uint8), label="curb: edges over the left image",
                     legend=EDGE_LEGEND),
         )
 

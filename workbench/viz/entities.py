@@ -21,6 +21,9 @@ LEFT_CAMERA = "/stereo/left"
 RIGHT_CAMERA = "/stereo/right"
 LEFT_IMAGE = "/stereo/left/image"
 RIGHT_IMAGE = "/stereo/right/image"
+#: Rerun's implicit transform frame of the left image: the frame the masks at ``/methods`` are put in
+#: (a static ``CoordinateFrame``), so that views of the left camera draw them over the image.
+LEFT_IMAGE_FRAME = f"tf#{LEFT_IMAGE}"
 
 DISPARITY = "/disparity"
 DENOISE_KEPT = "/denoise/kept"
@@ -55,6 +58,13 @@ def product(method: str, name: str) -> str:
 def product_overlay(method: str, name: str) -> str:
     """``/stereo/left/image/<method>_<name>``: a GRID product, drawn over the left image."""
     return f"{LEFT_IMAGE}/{method}_{name}"
+
+
+def line_key(method: str) -> str:
+    """``/methods/<method>/line-key``: static Points2D, one labelled dot per class of the method's LINE_STRIPS
+    products, in their own space (the v-disparity's): the key to the lines' colours. (A product name has
+    no ``-``, so no product lands here.)"""
+    return f"{method_root(method)}/line-key"
 
 
 def fits(method: str, name: str) -> str:
@@ -143,6 +153,12 @@ def compare_errors(method: str) -> str:
 def compare_summary(metric: str) -> str:
     """``/compare/summary/<metric>``: static BarChart, one bar per method (the mean over frames)."""
     return f"{COMPARE_SUMMARY}/{metric}"
+
+
+def compare_summary_bar(metric: str, method: str) -> str:
+    """``/compare/summary/<metric>/<method>``: static BarChart of one bar, the method's mean, at the
+    method's position: one entity per method, so that the bar chart's legend names it."""
+    return f"{compare_summary(metric)}/{entity_name(method)}"
 
 
 def metric_series(metric: str, method: str) -> str:

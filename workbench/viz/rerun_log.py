@@ -16,7 +16,10 @@ Encodings, chosen to keep files small and to display well:
 * certainty: ``DepthImage`` of uint8, 255 = certainty 1 (``meter = 255``, so
   the read-out is the certainty in [0, 1]), Viridis colour map;
 * masks: ``SegmentationImage`` of uint8 class ids with a static
-  ``AnnotationContext`` naming and colouring the classes.
+  ``AnnotationContext`` naming and colouring the classes; those of
+  ``workbench detect`` also with a static ``CoordinateFrame`` that puts
+  them in the left image's transform frame, so that the left camera's
+  views draw them over the image.
 
 What a detector logs besides its certainty and free mask is described by its
 result (:meth:`freepath.result.DetectionResult.products`) and logged here by
@@ -88,6 +91,8 @@ _FREE_CONTEXT = rr.AnnotationContext(
         rr.AnnotationInfo(id=FreeClass.OUTSIDE_ROI, label="outside roi", color=(0, 0, 0, 0)),
     ]
 )
+#: Static on every mask at ``/methods``: it lies in the left image's frame, so views of the left camera draw it.
+_IN_LEFT_IMAGE = rr.CoordinateFrame(ent.LEFT_IMAGE_FRAME)
 _KEPT_CONTEXT = rr.AnnotationContext(
     [
         rr.AnnotationInfo(id=KeptClass.REMOVED, label="removed", color=(230, 60, 50, 255)),
@@ -459,18 +464,18 @@ def set_frame(rec: rr.RecordingStream, index: int, *, capture_time_ns: int) -> N
 
 
 def detect_blueprint(
-    methods: Iterable[str], products: Mapping[str, Sequence[Product]] | None = None
+    methods: Iterable[str], products: Mapping[str, Sequence[Product]] | None = None, *, stages: Sequence[str] = ()
 ) -> rrb.Blueprint:
     """The default layout of a ``workbench detect`` recording.
 
-    Left: the rectified cameras (tabs; the left one with the overlays of
-    GRID, BOXES_2D and POINTS_2D products, e.g. the fuzzy block grid and
-    the v-disparity obstacles), the disparity and the
-    denoising mask. Middle: one row per method, its certainty and its
-    free-path mask over the disparity. Right: the views of each method's
-    products (:func:`product_views`: the fuzzy fits, the v-disparity image
-    with its lines, the ransac departure and plane...), and the per-stage
-    timings.
+    Left: the rectified cameras (tabs), the disparity and the denoising
+    mask. Right, as tabs: every method's free-path mask over the left image
+    (shown first, a grid); one tab per method with its mask over the left
+    image (and its overlays: GRID, BOXES_2D and POINTS_2D products, e.g. the
+    fuzzy block grid and the v-disparity obstacles), its certainty and the
+    views of its products (:func:`product_views`); and the timings, all
+    stages in one plot and each in a panel of its own. The blueprint and
+    selection panels start collapsed, so the views get the window.
 
     Parameters
     ----------
@@ -480,58 +485,99 @@ def detect_blueprint(
         What each method's results log (one frame's
         :meth:`~freepath.result.DetectionResult.products`); a method without
         gets its certainty and free mask only.
+    stages : sequence of str
+        The timed stages under ``/timing`` (the methods' included), in order: a panel each.
 
     Notes
     -----
-    Rerun shows an image under a Pinhole only in views of that camera's 2D
-    space, so the masks (at ``/methods``) lie over the disparity, which is
-    in the same space, and beside the camera image, not over it.
+    The masks at ``/methods`` are put in the left image's transform frame
+    (:data:`~workbench.viz.entities.LEFT_IMAGE_FRAME`, a static
+    ``CoordinateFrame`` logged with their legends), so that a view of the
+    left camera draws them over its image.
     """
     methods = tuple(methods)
     products = products or {}
-    inputs = rrb.Vertical(
+    stereo = rrb.Vertical(
         rrb.Tabs(
-            rrb.Spatial2DView(name="left (rectified)", origin=ent.LEFT_CAMERA),
+            rrb.Spatial2DView(name="left (rectified)", origin=ent.LEFT_CAMERA, contents=[ent.LEFT_IMAGE]),
             rrb.Spatial2DView(name="right (rectified)", origin=ent.RIGHT_CAMERA),
         ),
         rrb.Spatial2DView(name="disparity (px)", origin=ent.DISPARITY),
         rrb.Spatial2DView(name="denoising: kept", origin=ent.DENOISE_KEPT),
         name="stereo",
     )
-    per_method = rrb.Vertical(*(_method_views(name) for name in methods), name="methods")
-    details = [view for name in methods for view in product_views(name, products.get(name, ()))]
-    details.append(rrb.TimeSeriesView(name="timing (ms)", origin=ent.TIMING))
+    overview = rrb.Grid(
+        *(_over_left(f"{m}: free", [ent.free(m)]) for m in methods),
+        grid_columns=min(3, max(1, len(methods))), name="all methods",
+    )
+    tabs = [overview, *(_method_tab(m, products.get(m, ())) for m in methods), _timing_tab(stages)]
     return rrb.Blueprint(
-        rrb.Horizontal(inputs, per_method, rrb.Vertical(*details, name="fits and timing"), column_shares=[1, 2, 1.3]),
-        rrb.TimePanel(timeline=ent.FRAME_TIMELINE),
-        collapse_panels=False,
+        rrb.Horizontal(stereo, rrb.Tabs(*tabs, active_tab=0, name="methods"), column_shares=[1, 2.4]),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline=ent.FRAME_TIMELINE, state="collapsed"),
     )
 
 
-def _method_views(method: str) -> rrb.Container:
+def _over_left(name: str, paths: Sequence[str]) -> rrb.View:
+    """A view of the left camera: its rectified image with `paths` (in its frame, or under it) drawn over it."""
+    return rrb.Spatial2DView(name=name, origin=ent.LEFT_CAMERA, contents=[ent.LEFT_IMAGE, *paths])
+
+
+def _method_tab(method: str, products: Sequence[Product]) -> rrb.Container:
+    """One method's tab: its mask over the left image with its overlays, its certainty, its products' views."""
+    overlays = [ent.product_overlay(method, p.name) for p in products if p.kind in OVERLAY_KINDS]
+    free = _over_left(f"{method}: free over the left image", [ent.free(method), *overlays])
+    certainty = rrb.Spatial2DView(name=f"{method}: certainty", origin=ent.certainty(method))
+    details = product_views(method, products)
+    if not details:
+        return rrb.Horizontal(free, certainty, name=method)
     return rrb.Horizontal(
-        rrb.Spatial2DView(name=f"{method}: certainty", origin=ent.certainty(method)),
-        rrb.Spatial2DView(
-            name=f"{method}: free over disparity", origin="/", contents=[ent.DISPARITY, ent.free(method)]
-        ),
-        name=method,
+        rrb.Vertical(free, certainty, name=f"{method}: decision"),
+        rrb.Vertical(*details, name=f"{method}: products"),
+        column_shares=[1.3, 1], name=method,
     )
+
+
+def _timing_tab(stages: Sequence[str]) -> rrb.Container:
+    """The timings: every stage in one plot, full height (so that its legend lists every stage), and beside
+    it one small plot per stage, each scaled to its own values."""
+    every = rrb.TimeSeriesView(
+        name="timing (ms), every stage", origin=ent.TIMING,
+        plot_legend=rrb.PlotLegend(rrb.components.Corner2D.LeftTop, visible=True),
+    )
+    if not stages:
+        return rrb.Vertical(every, name="timing")
+    panels = [
+        rrb.TimeSeriesView(name=f"{stage} (ms)", origin=ent.timing(stage), plot_legend=rrb.PlotLegend(visible=False))
+        for stage in stages
+    ]
+    return rrb.Horizontal(every, rrb.Grid(*panels, grid_columns=3), column_shares=[1, 1.6], name="timing")
 
 
 # Products drawn in a 2-D space of their own (one view per group, at the method's root).
 _OWN_SPACE = (ProductKind.COUNTS, ProductKind.LINE_STRIPS)
+#: Width of the LINE_STRIPS products' lines in their views, UI points (the viewer's default is a hairline).
+LINE_WIDTH_PT = 2.0
+#: Radius of the dots of a line key (:func:`workbench.viz.entities.line_key`), UI points.
+KEY_DOT_PT = 6.0
+# Draw order of a group's first LINE_STRIPS product: above its COUNTS image (the viewer's default for
+# images is lower, for lines 30) and above the later LINE_STRIPS products.
+_LINES_DRAW_ORDER = 40.0
 
 
 def product_views(method: str, products: Sequence[Product]) -> list[rrb.Container | rrb.View]:
     """The views of one method's products, in their order, by kind.
 
     TENSOR: a TensorView; BAR_CHART: a BarChartView; SCALAR: a
-    TimeSeriesView; SEGMENTATION: a 2-D view of it over the disparity;
-    COUNTS and LINE_STRIPS: one 2-D view per group (named after the group)
-    at the method's root; GRID, BOXES_2D and POINTS_2D: none (they are
-    drawn over the left image, in the camera's view). The views of one
-    group are tabs named after it (its ``active`` product's tab shown
-    first); a group of one view, or a product without a group, stands alone.
+    TimeSeriesView; SEGMENTATION: a view of the left camera, it over the
+    image; COUNTS and LINE_STRIPS: one 2-D view per group (named after the
+    group) at the method's root, the lines drawn without per-line labels
+    and their colours keyed by the method's line key; GRID, BOXES_2D and
+    POINTS_2D: none (they are drawn over the left image, in the method's
+    mask view). The views of one group are tabs named after it (its
+    ``active`` product's tab shown first); a group of one view, or a
+    product without a group, stands alone.
     """
     groups: dict[object, list] = {}  # a group's name, or (None, product name) for a product on its own
     for product in products:
@@ -543,9 +589,11 @@ def product_views(method: str, products: Sequence[Product]) -> list[rrb.Containe
         if product.kind in _OWN_SPACE:
             shared = next((v for v in views if isinstance(v, _SharedSpace)), None)
             if shared is None:
-                views.append(_SharedSpace(label, [path]))
-            else:
-                shared.paths.append(path)
+                shared = _SharedSpace(label, [], [])
+                views.append(shared)
+            shared.paths.append(path)
+            if product.kind is ProductKind.LINE_STRIPS:
+                shared.lines.append(path)
         else:
             views.append((_product_view(product.kind, label, path), product.active))
     out: list[rrb.Container | rrb.View] = []
@@ -570,9 +618,23 @@ class _SharedSpace:
 
     label: str
     paths: list[str]
+    lines: list[str]  # the LINE_STRIPS among them
 
     def view(self, method: str, name: str) -> rrb.View:
-        return rrb.Spatial2DView(name=name, origin=ent.method_root(method), contents=list(self.paths))
+        # Per-line labels pile up where many lines meet: the key names the classes once each instead.
+        # The first LINE_STRIPS product is drawn on top; each later one wider, beneath it, so that one
+        # lying along another (the v-disparity's ground profile under its ground line) shows as a band.
+        overrides = {
+            path: [rr.LineStrips2D.from_fields(
+                show_labels=False, radii=rr.Radius.ui_points(LINE_WIDTH_PT * (1 + order)),
+                draw_order=_LINES_DRAW_ORDER - order,
+            )]
+            for order, path in enumerate(self.lines)
+        }
+        key = [f"{ent.line_key(method)}/**"] if self.lines else []
+        return rrb.Spatial2DView(
+            name=name, origin=ent.method_root(method), contents=[*self.paths, *key], overrides=overrides or None
+        )
 
 
 def _product_view(kind: ProductKind, name: str, path: str) -> rrb.View:
@@ -582,7 +644,7 @@ def _product_view(kind: ProductKind, name: str, path: str) -> rrb.View:
         return rrb.BarChartView(name=name, origin=path)
     if kind is ProductKind.SCALAR:
         return rrb.TimeSeriesView(name=name, origin=path)
-    return rrb.Spatial2DView(name=name, origin="/", contents=[ent.DISPARITY, path])  # SEGMENTATION
+    return _over_left(name, [path])  # SEGMENTATION, in the left image's frame
 
 
 # --------------------------------------------------------------------------
@@ -619,6 +681,7 @@ class DetectLog:
         self._products: dict[str, tuple[Product, ...]] = {}  # each method's first products: for the blueprint
         self._static: set[str] = set()  # entities whose static parts (legend, series name) are logged
         self._grids: dict[str, tuple[bytes, bytes]] = {}  # each GRID's last logged edges
+        self._spaces: dict[tuple[str, str], tuple[int, int]] = {}  # (method, group): its COUNTS' shape
         self._blueprint_sent = False
         self._log_static(calibration)
 
@@ -637,14 +700,16 @@ class DetectLog:
         )
         rec.log(ent.DENOISE_KEPT, _KEPT_CONTEXT, static=True)
         for method in self.methods:
-            rec.log(ent.free(method), _FREE_CONTEXT, static=True)
+            rec.log(ent.free(method), _FREE_CONTEXT, _IN_LEFT_IMAGE, static=True)
         for stage in (*self.stages, *self.methods):
             rec.log(ent.timing(stage), rr.SeriesLines(names=[stage]), static=True)
 
     def send_blueprint(self) -> None:
         """Send the default layout now, with the products seen so far (done once, by itself, after the first frame)."""
         if not self._blueprint_sent:
-            self.rec.send_blueprint(detect_blueprint(self.methods, self._products))
+            self.rec.send_blueprint(
+                detect_blueprint(self.methods, self._products, stages=(*self.stages, *self.methods))
+            )
             self._blueprint_sent = True
 
     # -- per frame ---------------------------------------------------------------
@@ -743,6 +808,12 @@ class DetectLog:
                     self._static.add(at)
             if kind is ProductKind.SCALAR:
                 rec.log(path, rr.SeriesLines(names=[product.name.rsplit("/", 1)[-1]]), static=True)
+            elif kind is ProductKind.SEGMENTATION:  # drawn over the left image: in its frame
+                rec.log(path, _IN_LEFT_IMAGE, static=True)
+            elif kind is ProductKind.COUNTS:
+                self._spaces.setdefault((method, product.group), np.shape(data)[:2])
+            elif kind is ProductKind.LINE_STRIPS and product.legend:
+                self._log_line_key(method, product)
         if kind is ProductKind.TENSOR:
             rec.log(path, rr.Tensor(data, dim_names=product.dim_names or None, value_range=product.value_range))
         elif kind is ProductKind.BAR_CHART:
@@ -755,6 +826,30 @@ class DetectLog:
             rec.log(path, rr.Image(_log_counts(np.asarray(data))))
         elif kind is ProductKind.LINE_STRIPS:
             rec.log(path, rr.LineStrips2D(data, class_ids=product.class_ids))
+
+    def _log_line_key(self, method: str, product: Product) -> None:
+        """The key to a LINE_STRIPS product's colours, once per method: a labelled dot per class of its legend,
+        stacked in the upper right of its group's COUNTS image (the v-disparity's empty corner: near rows
+        far up in the image are rare), so that the view names each class once however many lines it has."""
+        key = ent.line_key(method)
+        shape = self._spaces.get((method, product.group))
+        if key in self._static or shape is None:
+            return
+        self._static.add(key)
+        rows, cols = shape
+        count = len(product.legend)
+        dots = np.stack([np.full(count, 0.55 * cols), rows * (0.05 + 0.06 * np.arange(count))], axis=1)
+        self.rec.log(key, rr.Points2D(
+            dots.astype(np.float32), colors=[tuple(c.color) for c in product.legend],
+            radii=rr.Radius.ui_points(KEY_DOT_PT), draw_order=_LINES_DRAW_ORDER + 1,
+        ), static=True)
+        # The names in white beside the dots: the viewer writes a label in its point's colour, which a
+        # dark red, say, makes hard to read on the label's grey.
+        names = dots + np.array([0.14 * cols, -0.01 * rows])
+        self.rec.log(f"{key}/names", rr.Points2D(
+            names.astype(np.float32), colors=(255, 255, 255, 255), radii=rr.Radius.ui_points(0.5),
+            labels=[c.label for c in product.legend], show_labels=True, draw_order=_LINES_DRAW_ORDER + 1,
+        ), static=True)
 
 
 # --------------------------------------------------------------------------
@@ -846,13 +941,29 @@ def error_classes(free: np.ndarray, labels: np.ndarray) -> np.ndarray:
     return classes
 
 
+#: Colours of the compared methods, in order (RGB; cycled past the tenth): the same in the bar charts
+#: and the per-frame series, so that a method keeps its colour across the report.
+METHOD_COLORS = (
+    (31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
+    (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207),
+)
+
+
+def method_color(position: int) -> tuple[int, int, int]:
+    """The colour of the method at `position` in the compared order (:data:`METHOD_COLORS`)."""
+    return METHOD_COLORS[position % len(METHOD_COLORS)]
+
+
 def compare_blueprint(methods: Iterable[str], metrics: Iterable[str]) -> rrb.Blueprint:
     """The default layout of a ``workbench compare`` report.
 
-    Left: the left image and the ground truth over it. Middle: one row per
-    method, its free mask and its error map, each over the left image.
-    Right: tabs of the per-frame metric series, of the summary bar charts,
-    and the markdown report.
+    Left: the left image and the ground truth over it. Middle, as tabs:
+    every method's error map over the left image (a grid, shown first),
+    every method's free mask likewise, and one tab per method with both
+    side by side. Right: the means, one bar chart per metric with one
+    named, coloured bar per method (tabs); the per-frame series of each
+    metric (tabs); and the markdown report. The blueprint and selection
+    panels start collapsed, so the views get the window.
     """
     methods, metrics = tuple(methods), tuple(metrics)
     inputs = rrb.Vertical(
@@ -864,23 +975,36 @@ def compare_blueprint(methods: Iterable[str], metrics: Iterable[str]) -> rrb.Blu
         row_shares=[2, 2, 1],
         name="frame",
     )
-    rows = [
-        rrb.Horizontal(
-            rrb.Spatial2DView(name=f"{m}: free", origin="/", contents=[ent.COMPARE_LEFT_IMAGE, ent.compare_free(m)]),
-            rrb.Spatial2DView(
-                name=f"{m}: TP/FP/FN/TN", origin="/", contents=[ent.COMPARE_LEFT_IMAGE, ent.compare_errors(m)]
-            ),
-            name=m,
-        )
-        for m in methods
-    ]
-    series = rrb.Tabs(*(rrb.TimeSeriesView(name=k, origin=f"{ent.METRICS}/{k}") for k in metrics), name="per frame")
-    bars = rrb.Tabs(*(rrb.BarChartView(name=f"mean {k}", origin=ent.compare_summary(k)) for k in metrics), name="means")
-    right = rrb.Vertical(series, bars, rrb.TextDocumentView(name="report", origin=ent.COMPARE_REPORT), name="results")
+    over = lambda name, path: rrb.Spatial2DView(  # noqa: E731 - one-line helper
+        name=name, origin="/", contents=[ent.COMPARE_LEFT_IMAGE, path])
+    columns = min(3, max(1, len(methods)))
+    # in the grids a view is named by its method alone (the tab says what it shows): it fits at 1280 px
+    tabs = rrb.Tabs(
+        rrb.Grid(*(over(m, ent.compare_errors(m)) for m in methods), grid_columns=columns,
+                 name="errors, every method"),
+        rrb.Grid(*(over(m, ent.compare_free(m)) for m in methods), grid_columns=columns,
+                 name="free, every method"),
+        *(rrb.Vertical(over(f"{m}: free", ent.compare_free(m)), over(f"{m}: TP/FP/FN/TN", ent.compare_errors(m)),
+                       name=m) for m in methods),
+        active_tab=0, name="methods",
+    )
+    legend = rrb.PlotLegend(rrb.components.Corner2D.RightTop, visible=True)
+    bars = rrb.Tabs(
+        *(rrb.BarChartView(name=f"mean {k}", origin=ent.compare_summary(k), plot_legend=legend,
+                           contents=[ent.compare_summary_bar(k, m) for m in methods]) for k in metrics),
+        name="means",
+    )
+    series = rrb.Tabs(
+        *(rrb.TimeSeriesView(name=k, origin=f"{ent.METRICS}/{k}", plot_legend=legend) for k in metrics),
+        name="per frame",
+    )
+    right = rrb.Vertical(bars, series, rrb.TextDocumentView(name="report", origin=ent.COMPARE_REPORT),
+                         row_shares=[1.5, 1, 1], name="results")  # the bars' legend covers less of a taller chart
     return rrb.Blueprint(
-        rrb.Horizontal(inputs, rrb.Vertical(*rows, name="methods"), right, column_shares=[1, 2, 1.5]),
-        rrb.TimePanel(timeline=ent.FRAME_TIMELINE),
-        collapse_panels=False,
+        rrb.Horizontal(inputs, tabs, right, column_shares=[1, 2, 1.5]),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline=ent.FRAME_TIMELINE, state="collapsed"),
     )
 
 
@@ -906,8 +1030,10 @@ class CompareLog:
         for method in self.methods:
             rec.log(ent.compare_free(method), _FREE_CONTEXT, static=True)
             rec.log(ent.compare_errors(method), _ERROR_CONTEXT, static=True)
+        for position, method in enumerate(self.methods):
             for key in self.metrics:
-                rec.log(ent.metric_series(key, method), rr.SeriesLines(names=[method]), static=True)
+                rec.log(ent.metric_series(key, method),
+                        rr.SeriesLines(names=[method], colors=[method_color(position)]), static=True)
 
     def log_frame(
         self,
@@ -954,10 +1080,20 @@ class CompareLog:
                     rec.log(ent.metric_series(key, method), rr.Scalars(value))
 
     def log_summary(self, means: Mapping[str, Mapping[str, float]], *, report_markdown: str) -> None:
-        """Static bar charts (one bar per method, in order; NaN as 0) and the markdown report."""
+        """Static bar charts and the markdown report.
+
+        Per metric: one chart of a bar per method, in order, at
+        ``/compare/summary/<metric>``; and each method's bar on its own at
+        ``/compare/summary/<metric>/<method>`` (at its position, in its
+        colour), which the default layout shows, its legend naming the
+        methods. A NaN mean is drawn as 0.
+        """
         for key in self.metrics:
-            bars = np.array([means[m][key] for m in self.methods], dtype=np.float64)
-            self.rec.log(ent.compare_summary(key), rr.BarChart(np.nan_to_num(bars, nan=0.0)), static=True)
+            bars = np.nan_to_num(np.array([means[m][key] for m in self.methods], dtype=np.float64), nan=0.0)
+            self.rec.log(ent.compare_summary(key), rr.BarChart(bars), static=True)
+            for position, (method, value) in enumerate(zip(self.methods, bars)):
+                self.rec.log(ent.compare_summary_bar(key, method), rr.BarChart(
+                    [value], abscissa=[float(position)], color=method_color(position)), static=True)
         self.rec.log(ent.COMPARE_REPORT, rr.TextDocument(report_markdown, media_type="text/markdown"), static=True)
 
 
@@ -989,32 +1125,54 @@ _STROKE_CONTEXT = rr.AnnotationContext(
 )
 
 
-def annotate_blueprint() -> rrb.Blueprint:
-    """The default layout of a ``workbench annotate`` review: seeds, proposal, strokes and mask over the image."""
+def annotate_blueprint(*, work: bool = False) -> rrb.Blueprint:
+    """The default layout of a ``workbench annotate`` recording, its masks and strokes over the image.
+
+    A review (``--report``): the image, the seeds, the proposal without
+    strokes, and the strokes with the stored mask, in a grid. A labelling
+    page's work report (`work`): the image, the mask before the work
+    (logged at ``/annotate/image/proposal``) and the mask after it with
+    the strokes. The blueprint and selection panels start collapsed.
+    """
     over = lambda *paths: [ent.ANNOTATE_IMAGE, *paths]  # noqa: E731 - one-line helper
-    grid = rrb.Grid(
-        rrb.Spatial2DView(name="image", origin=ent.ANNOTATE_IMAGE, contents=over()),
-        rrb.Spatial2DView(name="seeds", origin=ent.ANNOTATE_IMAGE, contents=over(ent.ANNOTATE_SEEDS)),
-        rrb.Spatial2DView(name="proposal (no strokes)", origin=ent.ANNOTATE_IMAGE, contents=over(ent.ANNOTATE_PROPOSAL)),
-        rrb.Spatial2DView(
-            name="strokes and mask", origin=ent.ANNOTATE_IMAGE,
-            contents=over(ent.ANNOTATE_MASK, ent.ANNOTATE_STROKES, ent.ANNOTATE_CLICKS),
-        ),
-        grid_columns=2,
+    after = rrb.Spatial2DView(
+        name="mask after the work, and strokes" if work else "strokes and mask", origin=ent.ANNOTATE_IMAGE,
+        contents=over(ent.ANNOTATE_MASK, ent.ANNOTATE_STROKES, ent.ANNOTATE_CLICKS),
     )
+    if work:  # three side by side: nothing is left empty
+        grid = rrb.Horizontal(
+            rrb.Spatial2DView(name="image", origin=ent.ANNOTATE_IMAGE, contents=over()),
+            rrb.Spatial2DView(name="mask before the work", origin=ent.ANNOTATE_IMAGE, contents=over(ent.ANNOTATE_PROPOSAL)),
+            after,
+        )
+    else:
+        grid = rrb.Grid(
+            rrb.Spatial2DView(name="image", origin=ent.ANNOTATE_IMAGE, contents=over()),
+            rrb.Spatial2DView(name="seeds", origin=ent.ANNOTATE_IMAGE, contents=over(ent.ANNOTATE_SEEDS)),
+            rrb.Spatial2DView(name="proposal (no strokes)", origin=ent.ANNOTATE_IMAGE,
+                              contents=over(ent.ANNOTATE_PROPOSAL)),
+            after,
+            grid_columns=2,
+        )
     return rrb.Blueprint(
-        rrb.Vertical(grid, rrb.TextDocumentView(name="frame", origin=ent.ANNOTATE_FRAME_INFO), row_shares=[6, 1]),
-        rrb.TimePanel(timeline=ent.FRAME_TIMELINE),
-        collapse_panels=False,
+        rrb.Vertical(grid, rrb.TextDocumentView(name="frame", origin=ent.ANNOTATE_FRAME_INFO), row_shares=[8, 1]),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(timeline=ent.FRAME_TIMELINE, state="collapsed"),
     )
 
 
 class AnnotateLog:
-    """The logging of ``workbench annotate --report``: per frame the image, seeds, proposal, strokes and mask."""
+    """The logging of ``workbench annotate``: per frame the image, seeds, proposal, strokes and mask
+    (``--report``), or the labelling page's changes (:meth:`log_work`).
+
+    The layout (:func:`annotate_blueprint`) is sent with the first frame
+    logged: a work report's when that is :meth:`log_work`'s.
+    """
 
     def __init__(self, rec: rr.RecordingStream) -> None:
         self.rec = rec
-        rec.send_blueprint(annotate_blueprint())
+        self._blueprint_sent = False
         rec.log(ent.ANNOTATE_SEEDS, _SEED_CONTEXT, static=True)
         rec.log(ent.ANNOTATE_PROPOSAL, _TRUTH_CONTEXT, static=True)
         rec.log(ent.ANNOTATE_MASK, _TRUTH_CONTEXT, static=True)
@@ -1024,6 +1182,7 @@ class AnnotateLog:
     def log_frame(self, frame, left: np.ndarray, unstroked: Proposal, final: Proposal, strokes, *, status: str) -> None:
         """A recomputed frame: `unstroked` is the proposal without strokes, `final` the stored one."""
         rec = self.rec
+        self._send_blueprint(work=False)
         set_frame(rec, frame.index, capture_time_ns=frame.left_time_ns)
         rec.log(ent.ANNOTATE_IMAGE, _jpeg(left))
         rec.log(ent.ANNOTATE_SEEDS, rr.SegmentationImage(final.seeds))
@@ -1035,6 +1194,7 @@ class AnnotateLog:
     def log_kept(self, frame, maps: RectificationMaps, mask: np.ndarray, *, status: str) -> None:
         """A frame kept as stored: its image and mask only."""
         rec = self.rec
+        self._send_blueprint(work=False)
         set_frame(rec, frame.index, capture_time_ns=frame.left_time_ns)
         left, _ = rectify(maps, frame.left, frame.right)
         rec.log(ent.ANNOTATE_IMAGE, _jpeg(left))
@@ -1053,6 +1213,7 @@ class AnnotateLog:
         one is what the frame holds.
         """
         rec = self.rec
+        self._send_blueprint(work=True)
         rec.reset_time()  # the frame's image and starting mask belong to no moment of the work session
         set_frame(rec, index, capture_time_ns=capture_time_ns)
         rec.log(ent.ANNOTATE_IMAGE, _jpeg(left))
@@ -1066,6 +1227,11 @@ class AnnotateLog:
                 f"now {status if number == len(touches) else 'in progress'}; {seconds:.1f} s on this frame",
                 media_type="text/markdown"))
         rec.reset_time()
+
+    def _send_blueprint(self, *, work: bool) -> None:
+        if not self._blueprint_sent:
+            self.rec.send_blueprint(annotate_blueprint(work=work))
+            self._blueprint_sent = True
 
     def _log_strokes(self, strokes) -> None:
         lines = [s for s in strokes if len(s.points_xy) > 1]
