@@ -3,10 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import functools
-import tempfile
-import warnings
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -17,7 +13,7 @@ from hypothesis import strategies as st
 import freepath
 from freepath import synthetic
 from freepath.detectors.vdisparity import VDisparityParams
-from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
+from freepath.errors import InvalidInputError, InvalidParameterError
 from freepath.metrics import FREE, IGNORE, NOT_FREE
 from freepath.proposal import (
     Interaction,
@@ -39,7 +35,7 @@ from freepath.proposal import (
 from freepath.result import DetectionResult
 from freepath.roi import RegionOfInterest, roi_mask
 from freepath.units import PaperUnits
-from tests.conftest import data_path
+from tests.kitti_split import held_apart_frames
 
 SHAPE = (240, 400)  # lopsided: rows != cols
 
@@ -534,38 +530,9 @@ def test_a_stroke_counts_as_one_interaction():
 # --------------------------------------------------------------------------
 
 
-@functools.lru_cache(maxsize=1)
 def _kitti_held_apart():
     """(image, disparity, results, truth) of KITTI's held-apart frames, with fused, curb and the default detectors."""
-    from typer.testing import CliRunner
-
-    from freepath.rig import calibration_rig_params
-    from freepath.stereo import StereoParams, rectification_maps
-    from workbench import cli
-    from workbench.commands.tune import split_frames
-    from workbench.pipeline import Pipeline
-    from workbench.store.annotations import AnnotationStore
-    from workbench.store.session import SessionReader, session_calibration
-
-    kitti = data_path("kitti_road_train")
-    with tempfile.TemporaryDirectory() as folder:
-        session, root = Path(folder) / "kitti.mcap", Path(folder) / "annotations"
-        result = CliRunner().invoke(cli.app, ["import", "kitti", str(kitti), "-o", str(session), "--annotations", str(root)])
-        assert result.exit_code == 0, result.output
-        reader = SessionReader(session)
-        calib = session_calibration(reader, None)
-        pipeline = Pipeline(maps=rectification_maps(calib), stereo=StereoParams(num_disparities=128),
-                            methods=KITTI_METHODS, params=calibration_rig_params(calib, height_m=1.65, num_disparities=128))
-        store = AnnotationStore.for_session(root, session)
-        _, held = split_frames([frame.index for frame in reader.frames()], holdout=0.3, seed=0)
-        out = []
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FreepathWarning)
-            for frame in reader.frames():
-                if frame.index in held:
-                    products = pipeline.process(frame)
-                    out.append((products.left, products.disparity, products.results, store.read_mask(frame.index)))
-    return out
+    return [(p.left, p.disparity, p.results, truth) for p, truth in held_apart_frames(KITTI_METHODS)]
 
 
 KITTI_METHODS = ("fuzzy", "linear", "vdisparity", "curb", "fused")

@@ -5,9 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import tempfile
 import warnings
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -31,7 +29,7 @@ from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameter
 from freepath.result import ProductKind
 from freepath.rig import Rig
 from freepath.roi import RegionOfInterest
-from tests.conftest import data_path
+from tests.kitti_split import held_apart_frames
 
 RIG = synthetic.Rig(shape=(300, 480))  # lopsided: rows != cols
 NUM_DISPARITIES = 64
@@ -363,39 +361,12 @@ def test_detect_logs_its_products(session):
 # ------------------------------------------------------------------ KITTI
 
 
-@functools.lru_cache(maxsize=1)
 def _kitti_held_apart():
     """fused's certainty and free & roi on KITTI's held-apart frames, through the pipeline, with the truths."""
-    from typer.testing import CliRunner
-
-    from freepath.rig import calibration_rig_params
-    from freepath.stereo import StereoParams, rectification_maps
-    from workbench import cli
-    from workbench.commands.tune import split_frames
-    from workbench.pipeline import Pipeline
-    from workbench.store.annotations import AnnotationStore
-    from workbench.store.session import SessionReader, session_calibration
-
-    kitti = data_path("kitti_road_train")
-    with tempfile.TemporaryDirectory() as folder:
-        session, root = Path(folder) / "kitti.mcap", Path(folder) / "annotations"
-        result = CliRunner().invoke(cli.app, ["import", "kitti", str(kitti), "-o", str(session), "--annotations", str(root)])
-        assert result.exit_code == 0, result.output
-        reader = SessionReader(session)
-        calib = session_calibration(reader, None)
-        params = calibration_rig_params(calib, height_m=1.65, num_disparities=128)
-        pipeline = Pipeline(maps=rectification_maps(calib), stereo=StereoParams(num_disparities=128), methods=("fused",),
-                            params=params)
-        store = AnnotationStore.for_session(root, session)
-        indices = [frame.index for frame in reader.frames()]
-        _, held = split_frames(indices, holdout=0.3, seed=0)
-        out = []
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", FreepathWarning)
-            for frame in reader.frames():
-                if frame.index in held:
-                    (fused,) = pipeline.process(frame).results
-                    out.append((fused.certainty, fused.free & fused.roi, store.read_mask(frame.index)))
+    out = []
+    for products, truth in held_apart_frames(("fused",)):
+        (fused,) = products.results
+        out.append((fused.certainty, fused.free & fused.roi, truth))
     return out
 
 
