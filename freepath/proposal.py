@@ -869,9 +869,10 @@ def _colour_alike(image: np.ndarray, stroke: Stroke, tolerance: int) -> np.ndarr
     rows, cols = image.shape[:2]
     points = np.clip(np.round(stroke.points_rc).astype(int), 0, [rows - 1, cols - 1])
     alike = np.zeros((rows, cols), bool)
-    for row, col in points:  # a loop over the stroke's few points, each a vectorised comparison
-        colour = image[row, col].astype(np.int16)
-        difference = np.abs(image.astype(np.int16) - colour)
+    wide = image.astype(np.int16)
+    colours = np.unique(wide[points[:, 0], points[:, 1]].reshape(len(points), -1), axis=0)
+    for colour in colours:  # a loop over the stroke's few distinct colours, each a vectorised comparison
+        difference = np.abs(wide - (colour[0] if image.ndim == 2 else colour))
         alike |= (difference <= tolerance) if image.ndim == 2 else (difference <= tolerance).all(axis=2)
     return alike
 

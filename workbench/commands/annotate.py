@@ -425,7 +425,7 @@ class _Context:
             return self._frame_attempts(frame, images, log, added, began)
 
     def _frame_attempts(self, frame: StereoFrame, images, log, added: list[StrokeRecord], began: float) -> AnnotatedFrame:
-        products = None
+        products = prepared = None
         for _ in range(MERGE_ATTEMPTS):
             record = self.store.get(frame.index)
             if record is not None and record.status in PROTECTED_STATUSES and not added and not self.request.force:
@@ -440,11 +440,11 @@ class _Context:
                 with warnings.catch_warnings():
                     warnings.simplefilter("ignore", FreepathWarning)  # a detector that sees nothing just seeds nothing
                     products = self.pipeline.process(frame)
+                prepared = Preparation(products)  # kept across merges, shared with the report's proposal without strokes
             # Strokes accumulate: this run's go after whatever the store holds now, another run's included.
             strokes = stored_strokes(record) + list(added)
             check_point_count(sum(len(s.points_xy) for s in strokes), f"frame {frame.index}'s strokes, stored and new")
             previous = self._previous(frame.index, record, images)
-            prepared = Preparation(products)  # shared with the report's proposal without strokes
             proposal = self.annotator.propose(products, previous, strokes, prepared=prepared)
             try:
                 record = self.annotator.write(
