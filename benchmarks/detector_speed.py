@@ -12,7 +12,11 @@ round). Frames: a real 1242x375 KITTI road pair from ../shared/data, and a
 Targets (issue 2): the three detectors together at most 10 % of SGBM, the
 fuzzy detector alone at most 5 %. Issue 7: ransac (a fresh fit, and tracked:
 with the previous frame's Kalman state) and curb each at most 5 %, measured
-side by side in the same rounds.
+side by side in the same rounds. Issue 17: the three detectors together at
+most 10 %, ransac and curb each at most 5 %, at both sizes, on the default
+map and on a plain SGBM map that keeps its invalid pixels (NaN; what
+``--matcher bm`` or ``fill_holes=False`` give): the cost must not depend on
+how many pixels are invalid (``--map plain`` times the detectors on it).
 """
 
 from __future__ import annotations
@@ -56,9 +60,15 @@ def _timed(fn) -> float:
     return time.perf_counter() - start
 
 
-def measure(left: np.ndarray, right: np.ndarray, rounds: int) -> dict[str, dict[str, float]]:
-    """Per stage: median time (ms) and median ratio to the same round's SGBM."""
-    disparity = freepath.compute_disparity(left, right)
+def measure(left: np.ndarray, right: np.ndarray, rounds: int, *, plain: bool = False) -> dict[str, dict[str, float]]:
+    """Per stage: median time (ms) and median ratio to the same round's SGBM.
+
+    `plain`: the detectors run on one plain SGBM map with its invalid pixels (NaN) kept.
+    """
+    if plain:
+        disparity = plain_sgbm_disparity(left, right, num_disparities=128, block_size=5)
+    else:
+        disparity = freepath.compute_disparity(left, right)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", freepath.FreepathWarning)
         state = detect_ransac(disparity).state  # the previous frame's track
@@ -94,16 +104,21 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--rounds", type=int, default=30)
     parser.add_argument("--markdown", action="store_true", help="print a Markdown table for docs/benchmarks.md")
+    parser.add_argument("--map", choices=("default", "plain", "both"), default="both",
+                        help="the detectors' input: the default pipeline's map, a plain SGBM map with NaN, or both")
     args = parser.parse_args()
     print(f"cv2 {cv2.__version__}, numpy {np.__version__}, cv2 threads {cv2.getNumThreads()}, rounds {args.rounds}")
     targets = {"fuzzy": 0.05, "three detectors": 0.10, "ransac": 0.05, "ransac (tracked)": 0.05, "curb": 0.05}
+    maps = ("default", "plain") if args.map == "both" else (args.map,)
     for title, left, right in frames():
-        report = measure(left, right, args.rounds)
-        if args.markdown:
-            print(f"\n**{title}** (plain SGBM: {report['sgbm']['ms']:.1f} ms median)")
-        else:
-            print(f"\n{title}")
-        print_report(report, targets, markdown=args.markdown)
+        for kind in maps:
+            report = measure(left, right, args.rounds, plain=kind == "plain")
+            heading = f"{title}, {'plain SGBM map with NaN' if kind == 'plain' else 'default map'}"
+            if args.markdown:
+                print(f"\n**{heading}** (plain SGBM: {report['sgbm']['ms']:.1f} ms median)")
+            else:
+                print(f"\n{heading}")
+            print_report(report, targets, markdown=args.markdown)
 
 
 def print_report(report: dict, targets: dict[str, float], *, markdown: bool) -> None:

@@ -135,7 +135,7 @@ def _run(
             # the stage that warned, from the message's "stage: ..." prefix
             warned.update(str(w.message).split(":")[0] for w in caught if issubclass(w.category, FreepathWarning))
             logged = time.perf_counter()
-            _log_frame(log, frame, products, pipeline)
+            log.log_frame(frame.index, products, capture_time_ns=frame.left_time_ns, pipeline=pipeline)
             log_ms = (time.perf_counter() - logged) * 1e3
             timings = {entity_name(stage): ms for stage, ms in products.timings_ms.items()}
             log.log_timings({STAGE_READ: read_ms, **timings, STAGE_LOG: log_ms})
@@ -143,18 +143,6 @@ def _run(
             progress.advance(task)
             clock = time.perf_counter()
     return _Tally(count, first, last, warned)
-
-
-def _log_frame(log: DetectLog, frame: StereoFrame, products: FrameProducts, pipeline: Pipeline) -> None:
-    log.set_frame(frame.index, capture_time_ns=frame.left_time_ns)
-    log.log_stereo(products.left, products.right)
-    log.log_disparity(products.disparity)
-    log.log_denoise(products.kept)
-    for spec, result in zip(pipeline.methods, products.results):
-        # under its label's entity name: fuzzy at /methods/fuzzy, fuzzy:denoise at /methods/fuzzy-denoise
-        name = entity_name(spec.label)
-        shown = result if result.method == name else dataclasses.replace(result, method=name)
-        log.log_detection(shown, params=pipeline.params.for_method(spec.base))
 
 
 def _summary(output: Path, tally: _Tally, names: tuple[str, ...], seconds: float) -> None:

@@ -30,6 +30,7 @@ detector, built-in or registered by a plugin: nothing here names a detector.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import enum
 import errno
 import os
@@ -770,6 +771,30 @@ class DetectLog:
         self._products.setdefault(method, products)
         if not self._blueprint_sent and all(m in self._products for m in self.methods):
             self.send_blueprint()
+
+    def log_frame(self, index: int, products, *, capture_time_ns: int, pipeline) -> None:
+        """Everything the pipeline made of one frame, as ``workbench detect`` and ``record --live`` log it.
+
+        Parameters
+        ----------
+        index : int
+            The frame's index (the ``frame`` timeline).
+        products : workbench.pipeline.FrameProducts
+            What :meth:`workbench.pipeline.Pipeline.process` returned.
+        capture_time_ns : int
+            The left image's capture time (the ``capture_time`` timeline).
+        pipeline : workbench.pipeline.Pipeline
+            The run's methods and settings; each result's products are placed with its method's.
+        """
+        self.set_frame(index, capture_time_ns=capture_time_ns)
+        self.log_stereo(products.left, products.right)
+        self.log_disparity(products.disparity)
+        self.log_denoise(products.kept)
+        for spec, result in zip(pipeline.methods, products.results):
+            # under its label's entity name: fuzzy at /methods/fuzzy, fuzzy:denoise at /methods/fuzzy-denoise
+            name = ent.entity_name(spec.label)
+            shown = result if result.method == name else dataclasses.replace(result, method=name)
+            self.log_detection(shown, params=pipeline.params.for_method(spec.base))
 
     def log_timings(self, timings_ms: Mapping[str, float]) -> None:
         """Milliseconds per stage of the current frame."""
