@@ -16,6 +16,7 @@ from freepath.detectors import Method, detect, get_method, method_names, registe
 from freepath.result import DetectionResult, Product, ProductClass, ProductKind
 from freepath.rig import RigParams, calibration_rig_params, rig_params
 from freepath.roi import RegionOfInterest
+from freepath.shared import Need, SharedProduct, SharedProducts, compute_shared
 from freepath.stereo import StereoParams, compute_disparity
 from freepath.units import PaperUnits
 
@@ -39,6 +40,10 @@ __all__ = [
     "compute_disparity",
     "denoise_mask",
     "detect",
+    "compute_shared",
+    "Need",
+    "SharedProduct",
+    "SharedProducts",
     "get_method",
     "method_names",
     "register",

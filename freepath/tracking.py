@@ -9,6 +9,7 @@ import numpy as np
 
 import freepath
 from freepath import detectors
+from freepath.shared import SharedProducts
 from freepath.temporal import TemporalParams, TemporalState, plane_change_px, smooth_certainty
 
 
@@ -64,15 +65,16 @@ class Tracker:
         return self.state(label)
 
     def detect(
-        self, label: str, name: str, disparity: np.ndarray, *, params: object, image: np.ndarray | None
+        self, label: str, name: str, disparity: np.ndarray, *, params: object, image: np.ndarray | None,
+        shared: SharedProducts | None = None,
     ) -> freepath.DetectionResult:
-        """Run detector `name` under `label`'s carried state, and update it."""
+        """Run detector `name` under `label`'s carried state, and update it (`shared`: see :func:`freepath.detect`)."""
         if self.tracking and detectors.get_method(name).track is not None:
             result, self._states[label] = detectors.track(
-                name, disparity, state=self._states.get(label), params=params, image=image
+                name, disparity, state=self._states.get(label), params=params, image=image, shared=shared
             )
         else:
-            result = freepath.detect(name, disparity, params=params, image=image)
+            result = freepath.detect(name, disparity, params=params, image=image, shared=shared)
         if self.temporal is None:
             return result
         return self._smooth(label, result)

@@ -22,12 +22,14 @@ import numpy as np
 
 from freepath.errors import InvalidParameterError, UnknownMethodError
 from freepath.result import DetectionResult
+from freepath.shared import Need, SharedProducts
 
 if TYPE_CHECKING:
     from freepath.rig import Rig
 
 #: ``track(disparity, params, image, state) -> (result, new_state)``: one frame of a detector that keeps
-#: state across frames; `state` is None on the first frame of a run.
+#: state across frames; `state` is None on the first frame of a run. A method with ``needs`` also takes
+#: the keyword ``shared`` (:class:`freepath.shared.SharedProducts`).
 TrackHook = Callable[[np.ndarray, Any, "np.ndarray | None", Any], "tuple[DetectionResult, Any]"]
 
 
@@ -63,6 +65,13 @@ class Method:
         Kalman plane track); `state` is None on a run's first frame. None:
         stateless. :class:`freepath.tracking.Tracker` calls it through
         :func:`track`.
+    needs : callable or None
+        ``needs(params) -> tuple of freepath.shared.Need``: the per-frame
+        products it reads (:mod:`freepath.shared`), which a caller running
+        several detectors on one map computes once
+        (:func:`freepath.shared.compute_shared`) and passes to
+        ``function``/``track`` as the keyword ``shared``. None: it takes none.
+        Without them it computes the same values itself.
     """
 
     name: str
@@ -73,6 +82,7 @@ class Method:
     for_rig: Callable[[Rig], Any] | None = None
     search_space: Mapping[str, Sequence[Any]] = field(default_factory=dict)
     track: TrackHook | None = None
+    needs: Callable[[Any], tuple[Need, ...]] | None = None
 
     def __post_init__(self) -> None:
         space = self.search_space
@@ -86,6 +96,10 @@ class Method:
     def settings_for_rig(self, rig: Rig) -> Any:
         """Its settings for `rig`: ``for_rig(rig)``, or the defaults without a hook."""
         return self.params_type() if self.for_rig is None else self.for_rig(rig)
+
+    def needs_for(self, params: Any) -> tuple[Need, ...]:
+        """The shared products it reads with settings `params` (empty without a ``needs`` hook)."""
+        return () if self.needs is None else tuple(self.needs(params))
 
     @property
     def tunable(self) -> bool:
@@ -109,7 +123,7 @@ def register(method: Method, *, replace: bool = False) -> Method:
         raise InvalidParameterError("method.name", "a lower-case identifier such as 'fuzzy'", method.name)
     if method.name in _REGISTRY and not replace:
         raise InvalidParameterError("method.name", "a name not yet registered", method.name)
-    for hook in ("function", "for_rig", "track"):
+    for hook in ("function", "for_rig", "track", "needs"):
         value = getattr(method, hook)
         if value is not None and not callable(value):
             raise InvalidParameterError(f"method.{hook}", "a callable" + ("" if hook == "function" else " or None"), value)
@@ -166,7 +180,10 @@ def _settings(entry: Method, params: Any, method: str) -> Any:
     return params
 
 
-def detect(method: str, disparity: np.ndarray, *, params: Any = None, image: np.ndarray | None = None) -> DetectionResult:
+def detect(
+    method: str, disparity: np.ndarray, *, params: Any = None, image: np.ndarray | None = None,
+    shared: SharedProducts | None = None,
+) -> DetectionResult:
     """Run the detector called `method` on one disparity map.
 
     Parameters
@@ -180,6 +197,11 @@ def detect(method: str, disparity: np.ndarray, *, params: Any = None, image: np.
     image : (H, W) or (H, W, 3) ndarray, optional
         The rectified left image, for detectors that use intensity (the
         disparity-only detectors ignore it).
+    shared : SharedProducts, optional
+        Products of this very map computed once for several detectors
+        (:func:`freepath.shared.compute_shared` with :meth:`Method.needs_for`);
+        a method reads those it declared, others ignore them. None: each
+        computes its own.
 
     Returns
     -------
@@ -188,17 +210,28 @@ def detect(method: str, disparity: np.ndarray, *, params: Any = None, image: np.
         ``roi``, plus the method's intermediate products.
     """
     entry = get_method(method)
-    return entry.function(disparity, params=_settings(entry, params, method), image=image)
+    settings = _settings(entry, params, method)
+    return entry.function(disparity, params=settings, image=image, **_shared(entry, disparity, shared))
+
+
+def _shared(entry: Method, disparity: np.ndarray, shared: SharedProducts | None) -> dict[str, SharedProducts]:
+    """The ``shared`` keyword for `entry`'s function: only for a method that declares needs, checked against the map."""
+    if shared is None or entry.needs is None:
+        return {}
+    if not isinstance(shared, SharedProducts):
+        raise InvalidParameterError("shared", "SharedProducts (freepath.shared.compute_shared) or None", type(shared).__name__)
+    return {"shared": shared.for_map(disparity)}
 
 
 def track(
-    method: str, disparity: np.ndarray, *, state: Any = None, params: Any = None, image: np.ndarray | None = None
+    method: str, disparity: np.ndarray, *, state: Any = None, params: Any = None, image: np.ndarray | None = None,
+    shared: SharedProducts | None = None,
 ) -> tuple[DetectionResult, Any]:
     """One frame of detector `method` with the state carried from the previous frame.
 
     Parameters
     ----------
-    method, disparity, params, image
+    method, disparity, params, image, shared
         As for :func:`detect`.
     state : optional
         What the previous frame returned; None on a run's first frame.
@@ -211,9 +244,10 @@ def track(
     """
     entry = get_method(method)
     settings = _settings(entry, params, method)
+    extra = _shared(entry, disparity, shared)
     if entry.track is None:
-        return entry.function(disparity, params=settings, image=image), None
-    return entry.track(disparity, settings, image, state)
+        return entry.function(disparity, params=settings, image=image, **extra), None
+    return entry.track(disparity, settings, image, state, **extra)
 
 
 def _register_builtins() -> None:

@@ -4,12 +4,12 @@ Per frame: rectification with the calibration (maps computed once), grey
 conversion, disparity, the denoising mask (logged; the detectors named
 ``NAME:denoise`` in ``--methods`` run on the denoised disparity), then each
 detector. Each stage is timed. The frames are streamed: read, processed,
-logged and dropped one at a time.
+logged and dropped in order, with the stages of consecutive frames overlapped
+(:func:`workbench.pipeline.stream`).
 """
 
 from __future__ import annotations
 
-import dataclasses
 import time
 import warnings
 from collections import Counter
@@ -29,7 +29,7 @@ from workbench.commands._options import (
 from workbench.commands._progress import progress_bar
 from freepath.tracking import Tracker
 from workbench.pipeline import STAGES as PIPELINE_STAGES
-from workbench.pipeline import EmptySessionError, FrameProducts, Pipeline
+from workbench.pipeline import EmptySessionError, Pipeline, stream
 from workbench.store.session import session_calibration
 from workbench.viz.entities import entity_name
 from workbench.viz.rerun_log import DetectLog, check_recording_path, recording_file
@@ -52,6 +52,11 @@ def detect(
     frames: str | None = frames_option("Frame indices to process"),
     pipeline: PipelineOptions = PipelineOptions(),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT if it exists."),
+    overlap: bool = typer.Option(
+        True, "--overlap/--serial",
+        help="Overlap reading, disparity, the detectors and logging (the same recording); --serial: one stage at a "
+             "time, for timing each stage alone.",
+    ),
 ) -> None:
     """Run the detectors over a session and log every stage to one Rerun recording (.rrd).
 
@@ -85,7 +90,7 @@ def detect(
             chosen, total = reader.frames(), reader.frame_count
         else:  # one pass that reads and decodes only those frames
             chosen, total = reader.frames(indices=indices), len(indices)
-        tally = _run(chosen, per_frame, log, total=total, tracker=tracker)
+        tally = _run(chosen, per_frame, log, total=total, tracker=tracker, overlap=overlap)
     _summary(output, tally, labels, time.perf_counter() - began)
 
 
@@ -121,27 +126,30 @@ class _Tally:
 
 
 def _run(
-    frames: Iterator[StereoFrame], pipeline: Pipeline, log: DetectLog, *, total: int, tracker: Tracker | None = None
+    frames: Iterator[StereoFrame], pipeline: Pipeline, log: DetectLog, *, total: int, tracker: Tracker | None = None,
+    overlap: bool = True,
 ) -> _Tally:
-    """Process and log each frame as it is read; only `tracker` carries anything to the next frame."""
+    """Process and log each frame in order, the stages overlapped (:func:`~workbench.pipeline.stream`)."""
     count, first, last, warned = 0, None, None, Counter()
-    with progress_bar("detecting", total) as (progress, task):
-        clock = time.perf_counter()
-        for frame in frames:
-            read_ms = (time.perf_counter() - clock) * 1e3
-            with warnings.catch_warnings(record=True) as caught:
-                warnings.simplefilter("always", FreepathWarning)
-                products = pipeline.process(frame, tracker=tracker)
-            # the stage that warned, from the message's "stage: ..." prefix
-            warned.update(str(w.message).split(":")[0] for w in caught if issubclass(w.category, FreepathWarning))
+    others: list[warnings.WarningMessage] = []
+    # one record for the whole run: the stages warn from their own threads
+    with progress_bar("detecting", total) as (progress, task), warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", FreepathWarning)
+        for item in stream(frames, pipeline, tracker=tracker, overlap=overlap):
+            frame, products = item.frame, item.products
             logged = time.perf_counter()
             log.log_frame(frame.index, products, capture_time_ns=frame.left_time_ns, pipeline=pipeline)
             log_ms = (time.perf_counter() - logged) * 1e3
             timings = {entity_name(stage): ms for stage, ms in products.timings_ms.items()}
-            log.log_timings({STAGE_READ: read_ms, **timings, STAGE_LOG: log_ms})
+            log.log_timings({STAGE_READ: item.read_ms, **timings, STAGE_LOG: log_ms})
+            # the stage that warned, from the message's "stage: ..." prefix
+            seen, caught[:] = list(caught), []
+            warned.update(str(w.message).split(":")[0] for w in seen if issubclass(w.category, FreepathWarning))
+            others += [w for w in seen if not issubclass(w.category, FreepathWarning)]
             count, first, last = count + 1, frame.index if first is None else first, frame.index
             progress.advance(task)
-            clock = time.perf_counter()
+    for w in others:  # not ours to count: shown as they would have been
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     return _Tally(count, first, last, warned)
 
 
