@@ -169,7 +169,8 @@ def _checked(disparity: np.ndarray, settings: None) -> np.ndarray:
 
 
 def _valid(disparity: np.ndarray, settings: None) -> np.ndarray:
-    array = np.asarray(disparity)
+    # in float32, as the detectors read the map (a tiny negative float64 becomes -0.0: valid)
+    array = np.asarray(disparity, dtype=np.float32)
     valid = np.isfinite(array)
     np.greater_equal(array, 0, out=valid, where=valid)
     return valid
