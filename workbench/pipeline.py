@@ -6,7 +6,6 @@ Every command that runs detectors (detect, annotate, compare, tune, exchange's i
 
 from __future__ import annotations
 
-import math
 import queue
 import threading
 import time
@@ -308,11 +307,6 @@ def working_calibration(calib: StereoCalibration, shape: tuple[int, int]) -> Ste
         image_shape=tuple(shape), R1=calib.R1, R2=calib.R2, P1=to_small @ calib.P1, P2=to_small @ calib.P2,
         Q=(calib.Q @ back) * sx,  # homogeneous: scaled back to OpenCV's form, Q[0, 0] = 1
     )
-
-
-def scaled_disparities(num_disparities: int, scale: float) -> int:
-    """The matcher's range for images reduced by `scale`: ``num_disparities * scale`` up to a multiple of 16."""
-    return max(16, int(math.ceil(num_disparities * scale / 16.0)) * 16)
 
 
 # --------------------------------------------------------------------------

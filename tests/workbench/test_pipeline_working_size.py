@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from hypothesis import given, settings, strategies as st
 
 from freepath import synthetic
 from tests.workbench.commands.test_detect import rig_calibration
-from workbench.pipeline import scaled_disparities, working_calibration, working_shape
+from workbench.pipeline import working_calibration, working_shape
 
 
 def test_working_shape_keeps_the_aspect_and_never_enlarges():
@@ -44,8 +43,3 @@ def test_a_point_projects_where_the_reduction_moves_it_and_its_depth_is_kept(x, 
     back = small.Q @ np.array([reduced[0], reduced[1], disparity_small, 1.0])
     np.testing.assert_allclose(back[:3] / back[3], point[:3], rtol=1e-9, atol=1e-9)
     assert small.image_shape == shape
-
-
-@pytest.mark.parametrize(("full", "scale", "expected"), [(128, 0.5, 64), (128, 240 / 375, 96), (16, 0.25, 16), (64, 0.5, 32)])
-def test_the_search_range_scales_up_to_a_multiple_of_16(full, scale, expected):
-    assert scaled_disparities(full, scale) == expected

@@ -28,11 +28,13 @@ import typer
 from freepath import get_method, method_names
 from freepath.errors import InvalidParameterError
 from freepath.rig import RigParams, calibration_rig_params
-from freepath.stereo import DisparitySetting, Matcher, StereoCalibration, StereoParams
+from freepath.stereo import (
+    DisparitySetting, Matcher, StereoCalibration, StereoParams, StereoPreset, preset_params, rectification_maps,
+)
 from freepath.temporal import TemporalParams
 
 from workbench.errors import UsageError
-from workbench.pipeline import DENOISE_SUFFIX, EmptySessionError, MethodSpec
+from workbench.pipeline import DENOISE_SUFFIX, EmptySessionError, MethodSpec, Pipeline, working_calibration, working_shape
 from workbench.store.limits import check_pixels
 from workbench.store.params_file import load_params
 
@@ -207,6 +209,12 @@ DISPARITY_OPTION = typer.Option(
 NUM_DISPARITIES_OPTION = typer.Option(
     128, "--num-disparities", min=16, help="Disparity range of the matcher, px, a multiple of 16."
 )
+FAST_OPTION = typer.Option(
+    False, "--fast",
+    help="The fast preset: the rectified pair reduced to the papers' 240 rows (block 3, the disparity range and the "
+         "rig scaled); the detectors run, and everything is logged, at that size. Quality beside the default in "
+         "docs/benchmarks.md. A --params file's pixel values are taken at that size.",
+)
 CAMERA_HEIGHT_OPTION = typer.Option(
     1.5, "--camera-height-m", help="Height of the cameras above the ground, m (the v-disparity ground slope)."
 )
@@ -300,10 +308,36 @@ class PipelineOptions:
         """The files these options read, which no output may replace."""
         return (self.calibration, self.params)
 
-    def rig_params(self, calib: StereoCalibration) -> RigParams:
-        """The detectors' settings for a session's rig, with the ``--params`` file's overrides (checked)."""
-        rig = calibration_rig_params(calib, height_m=self.camera_height_m, num_disparities=self.num_disparities)
+    def rig_params(self, calib: StereoCalibration, *, num_disparities: int | None = None) -> RigParams:
+        """The detectors' settings for a session's rig, with the ``--params`` file's overrides (checked).
+
+        `num_disparities`: the matcher's range on `calib`'s images when it is
+        not ``--num-disparities`` (a reduced working size).
+        """
+        nd = self.num_disparities if num_disparities is None else num_disparities
+        rig = calibration_rig_params(calib, height_m=self.camera_height_m, num_disparities=nd)
         return load_params(self.params, rig)
+
+    def pipeline(self, calib: StereoCalibration, methods: Sequence[MethodSpec], *, fast: bool = False):
+        """The run's :class:`~workbench.pipeline.Pipeline` for a session's rig, and the rig at its working size.
+
+        With `fast` (``--fast``), the :data:`~freepath.stereo.StereoPreset.FAST`
+        preset: the rectified pair reduced to :data:`~freepath.stereo.FAST_ROWS`
+        rows, the matcher's range and the rig scaled, and every later stage
+        (and what is logged) at that size. Returns ``(pipeline, calibration)``,
+        the calibration of the working size (for the logged cameras).
+        """
+        maps = rectification_maps(calib)
+        if not fast:
+            return Pipeline(maps=maps, stereo=self.stereo, methods=methods, params=self.rig_params(calib)), calib
+        stereo, rows = preset_params(
+            StereoPreset.FAST, image_rows=calib.image_shape[0], num_disparities=self.num_disparities,
+            setting=self.disparity, matcher=self.matcher,
+        )
+        shape = working_shape(calib.image_shape, rows=rows)
+        work = working_calibration(calib, shape)
+        params = self.rig_params(work, num_disparities=stereo.num_disparities)
+        return Pipeline(maps=maps, stereo=stereo, methods=methods, params=params, work_shape=shape), work
 
 
 #: The parameters :func:`pipeline_options` declares: (name, type, option); the last two only with `carried`.

@@ -20,10 +20,9 @@ from pathlib import Path
 import typer
 
 from freepath.errors import FreepathWarning
-from freepath.stereo import rectification_maps
 
 from workbench.commands._options import (
-    PipelineOptions, frames_option, methods_option, parse_frames, parse_methods, pipeline_options,
+    FAST_OPTION, PipelineOptions, frames_option, methods_option, parse_frames, parse_methods, pipeline_options,
     session_frame_indices,
 )
 from workbench.commands._progress import progress_bar
@@ -52,6 +51,7 @@ def detect(
     frames: str | None = frames_option("Frame indices to process"),
     pipeline: PipelineOptions = PipelineOptions(),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT if it exists."),
+    fast: bool = FAST_OPTION,
     overlap: bool = typer.Option(
         True, "--overlap/--serial",
         help="Overlap reading, disparity, the detectors and logging (the same recording); --serial: one stage at a "
@@ -75,23 +75,22 @@ def detect(
     selection = None if frames is None else parse_frames(frames)
     reader = SessionReader(session)
     calib = session_calibration(reader, pipeline.calibration)
-    params = pipeline.rig_params(calib)
     indices = _frame_indices(reader, selection)
     # the inputs checked first (cheap), then the output, before any frame is processed
     output = check_recording_path(output, overwrite=overwrite, inputs=(session, *pipeline.inputs))
-    per_frame = Pipeline(maps=rectification_maps(calib), stereo=pipeline.stereo, methods=specs, params=params)
+    per_frame, work_calib = pipeline.pipeline(calib, specs, fast=fast)
     labels = tuple(s.label for s in specs)
     began = time.perf_counter()
     with recording_file(output, overwrite=overwrite, name=Path(session).stem) as rec:
-        log = DetectLog(rec, methods=[entity_name(label) for label in labels], calibration=calib,
-                        num_disparities=pipeline.num_disparities, stages=(STAGE_READ, *PIPELINE_STAGES, STAGE_LOG))
+        log = DetectLog(rec, methods=[entity_name(label) for label in labels], calibration=work_calib,
+                        num_disparities=per_frame.stereo.num_disparities, stages=(STAGE_READ, *PIPELINE_STAGES, STAGE_LOG))
         tracker = Tracker(tracking=pipeline.tracking, temporal=pipeline.smoothing)
         if indices is None:
             chosen, total = reader.frames(), reader.frame_count
         else:  # one pass that reads and decodes only those frames
             chosen, total = reader.frames(indices=indices), len(indices)
         tally = _run(chosen, per_frame, log, total=total, tracker=tracker, overlap=overlap)
-    _summary(output, tally, labels, time.perf_counter() - began)
+    _summary(output, tally, labels, time.perf_counter() - began, shape=per_frame.work_shape)
 
 
 def _frame_indices(reader: SessionReader, selection) -> tuple[int, ...] | None:
@@ -153,10 +152,11 @@ def _run(
     return _Tally(count, first, last, warned)
 
 
-def _summary(output: Path, tally: _Tally, names: tuple[str, ...], seconds: float) -> None:
+def _summary(output: Path, tally: _Tally, names: tuple[str, ...], seconds: float, *, shape=None) -> None:
     rate = tally.frames / seconds if seconds > 0 else float("inf")
+    size = "" if shape is None else f" at {shape[1]}x{shape[0]} (--fast)"
     typer.echo(
-        f"wrote {output}: {tally.frames} frame(s) ({tally.first} to {tally.last}) with {', '.join(names)}, "
+        f"wrote {output}: {tally.frames} frame(s) ({tally.first} to {tally.last}){size} with {', '.join(names)}, "
         f"{seconds:.1f} s ({rate:.2f} frames/s); open it with `rerun {output}`"
     )
     for stage, n in sorted(tally.warned.items()):
