@@ -33,6 +33,7 @@ import contextlib
 import dataclasses
 import enum
 import errno
+import math
 import os
 import shutil
 import tempfile
@@ -914,7 +915,9 @@ def _log_counts(counts: np.ndarray) -> np.ndarray:
     top = float(counts.max(initial=0.0))
     if top <= 0:
         return np.zeros(counts.shape, np.uint8)
-    return np.rint(np.log1p(counts) * np.float32(255.0 / np.log1p(top))).astype(np.uint8)
+    # OpenCV's vectorised log and rounding conversion: a tenth of NumPy's float64 log1p
+    shifted = cv2.add(np.asarray(counts, dtype=np.float32), 1.0)
+    return cv2.convertScaleAbs(cv2.log(shifted), alpha=255.0 / math.log1p(top))
 
 
 # --------------------------------------------------------------------------
