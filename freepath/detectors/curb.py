@@ -68,7 +68,7 @@ class CurbParams:
         (bilinear over the valid pixels, the columns in proportion) before
         the median, the gradient and the tests on the filtered map, which
         then cover their block of pixels (True: the paper's own resolution,
-        half the time of the full-size median at 375 and 480 rows; the
+        a fraction of the full-size median's time at 375 and 480 rows; the
         lowest edge moves by up to about one block, ``H / 240`` rows, towards
         the camera). False filters at full size.
     median_quantum_paper_rows : float
@@ -204,16 +204,20 @@ class CurbResult(DetectionResult):
         Curb and negative-obstacle edges: the pixels passing all tests.
     blocked : (H, W) bool ndarray
         Pixels at or beyond (above, in the same column) an edge.
-    gradient : (H, W) float32 ndarray, px per px; NaN = invalid
+    gradient : (H, W) float32 ndarray, px per px; NaN = invalid or not filtered
         Gradient magnitude of the filtered departure, per pixel of the
         disparity map (that of the reduced map's block with
-        `paper_resolution`).
+        `paper_resolution`); NaN above the first row where the ground
+        reaches `min_disparity_px`, where no edge can be and nothing is
+        filtered.
     departure : (H, W) float32 ndarray, pixels; NaN = invalid
         Measured disparity, less its sub-pixel bias (`pixel_locking`),
         minus the ground plane's.
-    filtered_departure : (H, W) float32 ndarray, pixels; NaN = invalid
+    filtered_departure : (H, W) float32 ndarray, pixels; NaN = invalid or not filtered
         The median-filtered departure, at `median_quantum_px` resolution
-        (that of the reduced map's block with `paper_resolution`).
+        (that of the reduced map's block with `paper_resolution`); NaN
+        above the first row where the ground reaches `min_disparity_px`,
+        like `gradient`.
     plane : PlaneFit
         The robust ground plane.
     window_px : int
@@ -325,7 +329,9 @@ def detect_curb(disparity, *, params: CurbParams | None = None, image=None, rng=
     ``r = d - g``.
 
     The filtered departure is ``f = med_k(r)`` over the valid pixels of the
-    ``k x k`` window (:func:`median_filter`) at a resolution of
+    ``k x k`` window (:func:`median_filter`: one median run whatever the
+    share of invalid pixels, the lower median in most windows and within a
+    few ranks of it in the others) at a resolution of
     `median_quantum_paper_rows` ground rows. The paper filters ``d``
     itself; on the plane both agree, and filtering ``r`` lets the median
     run on 8-bit codes. With `paper_resolution` a map of more than 240 rows
@@ -333,7 +339,10 @@ def detect_curb(disparity, *, params: CurbParams | None = None, image=None, rng=
     bilinear over its valid pixels, ``k`` is the paper's 21, and ``f``, its
     gradient (per pixel of the full map) and tests 1 and 2 are computed
     there and spread back over each reduced pixel's block (nearest
-    neighbour). With the ground row ``u = |(a, b)| H / 240`` px and the
+    neighbour). Test 3 fails in every row above the first where the
+    ground reaches `min_disparity_px` in some column, so ``f`` and the
+    tests are computed only from that row on (the window still reads the
+    rows above it). With the ground row ``u = |(a, b)| H / 240`` px and the
     tolerance ``t = near_ground_paper_rows u`` (or `near_ground_px`), a
     pixel is an edge when
 
@@ -367,7 +376,7 @@ def detect_curb(disparity, *, params: CurbParams | None = None, image=None, rng=
     params = _DEFAULT_PARAMS if params is None else params
     if not isinstance(params, CurbParams):
         raise InvalidParameterError("params", "a CurbParams or None", type(params).__name__)
-    disp = as_disparity(disparity, min_shape=(3, 3))
+    disp = _as_disparity(disparity)
     grey = None
     if image is not None:
         grey = as_image(image)
@@ -383,25 +392,34 @@ def detect_curb(disparity, *, params: CurbParams | None = None, image=None, rng=
     ground_gradient = math.hypot(a, b)
     near_ground = params.near_ground_for(shape[0], ground_gradient)
     quantum = params.quantum_for(shape[0], ground_gradient)
-    # One block for the maps returned (huge pages: far fewer page faults), one for the work maps.
-    departure, filtered, gradient, certainty, edges, blocked, free = _carve([(shape, np.float32)] * 4 + [(shape, bool)] * 3)
-    ground, valid, below = _carve([(shape, np.float32), (shape, bool), (shape, bool)])
-    ground_row = np.float32(b) * np.arange(shape[0], dtype=np.float32)[:, None] + np.float32(c)
-    np.add(ground_row, np.float32(a) * np.arange(shape[1], dtype=np.float32)[None, :], out=ground)
-    np.subtract(disp, ground, out=departure)
-    np.isfinite(departure, out=valid)
+    # One block for every full-size map (huge pages: far fewer page faults); certainty's is a work map until the end.
+    departure, filtered, gradient, certainty, edges, blocked, free, valid = _carve(
+        [(shape, np.float32)] * 4 + [(shape, bool)] * 4
+    )
+    _departure(disp, fit.plane, out=departure)
     locking = _no_locking(params)
     if params.pixel_locking:
-        locking = _locking_bias(departure, valid, disp, fit, params.pixel_locking_bins, ground_gradient)
-        departure -= _bias_map(disp, valid, locking)
+        locking = _locking_bias(departure, disp, fit, params.pixel_locking_bins, ground_gradient)
+        departure -= _bias_map(disp, locking)
+    np.isfinite(departure, out=valid)
+    all_valid = np.count_nonzero(valid) == valid.size
+    # Per column, the first row where the ground reaches the near-camera test (3): no edge above; the filter
+    # runs only from the first of them on.
+    near_rows = _rows_reaching(fit.plane, shape, params.min_disparity_px)
+    first = int(near_rows.min())
     strong = _filtered_maps(
-        departure, valid, small_shape, window, quantum,
+        departure, valid, all_valid, small_shape, first, window, quantum,
         edge_floor=params.edge_threshold * ground_gradient, near_ground=near_ground, out=(filtered, gradient),
+        scratch=certainty,
     )
-    np.logical_and(strong, _pixel_tests(valid, ground, grey, params), out=edges)
-    _beyond_lowest(edges, out=blocked)
-    np.greater(ground, np.float32(0.0), out=below)
-    _certainty(departure, below, blocked, near_ground, params.roi, out=certainty)
+    _pixel_tests(valid, near_rows, grey, params, first, out=edges)
+    edges &= strong
+    lowest = _lowest(edges, first)
+    np.less_equal(_row_index(shape[0]), lowest[None, :], out=blocked)
+    # Certainty from the row below the horizon (the ground above 0 px), below the lowest edge and in the roi.
+    start = np.maximum(_rows_reaching(fit.plane, shape, 0.0, strict=True), lowest + 1)
+    np.maximum(start, first_roi_row(shape[0], params.roi), out=start)
+    _certainty(departure, start, near_ground, out=certainty)
     return CurbResult(
         certainty=certainty,
         free=np.greater_equal(certainty, np.float32(0.5), out=free),
@@ -437,25 +455,35 @@ def median_filter(values, *, window_px: int, quantum_px: float = 1.0 / 16.0) -> 
     Returns
     -------
     (H, W) float32 ndarray, pixels; NaN where the input is invalid
-        The lower median (the ``floor((n - 1) / 2)``-th of the ``n`` sorted
-        valid values) of the quantised values of each window, windows cut
-        at the map's border. Exact for the quantised values: the error
-        against the median of the unquantised values is at most
-        ``quantum_px / 2`` within the range.
+        Of the ``n`` valid quantised values of each window (windows cut at
+        the map's border), the one of rank ``(n - 1 + e) / 2`` in sorted
+        order (clipped to 0..n - 1), ``e`` the window's excess of fills
+        (Notes): the lower median (rank ``floor((n - 1) / 2)``) where ``e``
+        is 0 or -1, else at most ``(|e| + 1) / 2 <= window_px // 2 + 1``
+        ranks from it. On a map without invalid pixels, larger than the
+        window's half, that is everywhere but in the corners' windows, and
+        there within one rank. With many invalid pixels the values near the
+        median of a smooth map tie: on the reduced departure of a KITTI
+        frame's plain SGBM map (13 % invalid) 99.7 % of the values are the
+        lower median's. Against the median of the unquantised values, add
+        at most ``quantum_px / 2`` within the range.
 
     Notes
     -----
-    The values become 8-bit codes 2..254 and ``cv2.medianBlur`` runs on
+    The values become 8-bit codes 2..254 and one ``cv2.medianBlur`` runs on
     the map padded by half a window, the invalid pixels and the pad filled
-    with 0 and 255. With ``n0`` zeros and ``n255`` 255s in a window of
-    ``n`` valid values the run returns the valid value of rank ``(n - 1 +
-    n255 - n0) / 2``: the lower median where the excess ``n255 - n0`` is 0
-    or -1, which one box filter counts for every window. A second run with
-    the fills swapped, on the boxes holding pixels of excess +1, is exact
-    there; the windows of larger excess are sorted. The fills alternate
-    along each row around invalid pixels; a map without any has only its
-    pad filled, with periodic patterns that leave just the corners' windows
-    to the second run.
+    with 0 and 255: its cost does not depend on how many pixels are
+    invalid. With ``n0`` zeros and ``n255`` 255s in a window of ``n`` valid
+    values it returns the valid value of rank ``(n - 1 + e) / 2``, ``e =
+    n255 - n0``, or a fill when that rank is beyond them (then replaced by
+    the window's largest or smallest valid value: a dilation or an erosion,
+    when there is such a window). The fills alternate along each row over
+    its invalid pixels and the pad (starting alternately from row to row),
+    so that each row of a window holds at most one unmatched fill: ``|e| <=
+    window_px``. A map
+    without invalid pixels has only its pad filled, with periodic patterns
+    (:func:`_filled_border`) that make ``e`` 0 or -1 in every window but the
+    corners', where it is -3 to 1.
     """
     check_int("window_px", window_px, 1, 255)
     if window_px % 2 == 0:
@@ -471,58 +499,86 @@ def median_filter(values, *, window_px: int, quantum_px: float = 1.0 / 16.0) -> 
 _MAX_CODE = 126  # codes 128 +- 126 hold values, 0 and 255 are the fills
 
 
-def _median_nan(values: np.ndarray, window: int, quantum: float) -> np.ndarray:
-    """NaN-aware lower median of `values` (float32, NaN = invalid) at `quantum` resolution."""
+def _as_disparity(disparity) -> np.ndarray:
+    """:func:`as_disparity`, without its copy when the map already is float32 without negative or infinite values."""
+    array = check_disparity(disparity, min_shape=(3, 3))
+    if array.dtype != np.float32:
+        return as_disparity(array, min_shape=(3, 3))
+    # fmin and fmax skip NaN (and give NaN when all are): the smallest value and the largest.
+    if np.fmin.reduce(array, axis=None) >= 0 and np.fmax.reduce(array, axis=None) < math.inf:
+        return array  # read only: nothing returned is a view of it
+    return as_disparity(array, min_shape=(3, 3))
+
+
+def _departure(disp: np.ndarray, plane, *, out: np.ndarray) -> np.ndarray:
+    """``d - (b row + c) - a col`` into `out`, float32 (NaN where `disp` is)."""
+    a, b, c = plane
+    np.subtract(disp, (np.float32(b) * np.arange(disp.shape[0], dtype=np.float32) + np.float32(c))[:, None], out=out)
+    return np.subtract(out, np.float32(a) * np.arange(disp.shape[1], dtype=np.float32)[None, :], out=out)
+
+
+def _rows_reaching(plane, shape: tuple[int, int], level: float, *, strict: bool = False) -> np.ndarray:
+    """Per column, the first row where the ground ``a col + b row + c`` is at least `level` (above it when `strict`).
+
+    (W,) integers (:func:`_row_dtype`), the number of rows where it never is. The orientation
+    prior keeps ``b > 0``, so that every row below it also is.
+    """
+    a, b, c = (float(v) for v in plane)
+    bound = (level - c - a * np.arange(shape[1])) / b
+    rows = np.floor(bound) + 1 if strict else np.ceil(bound)
+    return np.clip(rows, 0, shape[0]).astype(_row_dtype(shape[0]))
+
+
+def _row_dtype(n_rows: int) -> type:
+    return np.int16 if n_rows < 2**15 - 1 else np.int32  # int16: compares twice as fast
+
+
+def _row_index(n_rows: int) -> np.ndarray:
+    """(n_rows, 1) row numbers (:func:`_row_dtype`), to compare with per-column rows."""
+    return np.arange(n_rows, dtype=_row_dtype(n_rows))[:, None]
+
+
+def _median_nan(values: np.ndarray, window: int, quantum: float, *, first_row: int = 0) -> np.ndarray:
+    """Rows from `first_row` on of the NaN-aware median of `values` (float32, NaN = invalid) at `quantum` resolution.
+
+    The windows still read the rows above `first_row`.
+    """
     valid = np.isfinite(values)
     codes = _codes(values, valid, quantum)
     if window == 1:
-        return _decode(codes, valid, quantum)
+        return _decode(codes[first_row:], valid[first_row:], quantum)
     pad = window // 2
-    first, second = _filled(codes, valid, pad)
-    low = cv2.medianBlur(first, window)[pad:-pad, pad:-pad]
-    excess = _excess_high_fills(first, window)[pad:-pad, pad:-pad]
-    # The first run is exact where a window holds as many 255 fills as 0 fills, or one fewer.
-    unsure = valid & ((excess > 0.5) | (excess < -1.5))
-    if unsure.any():
-        # The swapped fills are exact where the excess is 0 or 1: run them where needed.
-        for rows, cols in _boxes(unsure, pad):
-            high = cv2.medianBlur(second[rows.start : rows.stop + 2 * pad, cols.start : cols.stop + 2 * pad], window)
-            np.copyto(low[rows, cols], high[pad:-pad, pad:-pad], where=excess[rows, cols] > 0.5)
-        unsure &= np.abs(excess) > 1.5
-    if unsure.any():
-        sentinel = np.full(first.shape, 255, dtype=np.uint8)  # above every value code
-        np.copyto(sentinel[pad:-pad, pad:-pad], codes, where=valid)
-        low[unsure] = _exact_medians(sentinel, np.nonzero(unsure), window)
-    return _decode(low, valid, quantum)
+    # The periodic pad needs a map wider and taller than the window's half: in a narrower one a row of a window
+    # reaches both sides' pads.
+    if min(codes.shape) > 2 * pad and valid.all():
+        filled = _filled_border(codes, pad)
+    else:
+        filled = _filled(codes, valid, pad)
+    # Padded rows from `first_row` on hold the windows of the map's rows from `first_row` on.
+    low = cv2.medianBlur(filled[first_row:], window)[pad:-pad, pad:-pad]
+    _clamp_to_values(low, valid[first_row:], filled[first_row:], window)
+    return _decode(low, valid[first_row:], quantum)
 
 
-def _boxes(unsure: np.ndarray, pad: int) -> list[tuple[slice, slice]]:
-    """Boxes (row, col slices of the map) covering the unsure pixels: corners, border bands, the inside.
+_FILLS_LOW = np.arange(256, dtype=np.uint8)[None, :].copy()
+_FILLS_LOW[0, 255] = 0  # both fills below every value code
+_FILLS_HIGH = np.arange(256, dtype=np.uint8)[None, :].copy()
+_FILLS_HIGH[0, 0] = 255  # both fills above every value code
 
-    On a map without invalid pixels only the corners' windows are unsure
-    (:func:`_filled_border`), so the second run covers them alone.
+
+def _clamp_to_values(low: np.ndarray, valid: np.ndarray, filled: np.ndarray, window: int) -> None:
+    """Where the run returned a fill at a valid pixel, the window's largest (for 255) or smallest (for 0) valid code.
+
+    In place. A window of few valid values and a large excess asks for a
+    rank beyond them: the nearest valid rank instead.
     """
-    n_rows, n_cols = unsure.shape
-    if n_rows <= 3 * pad or n_cols <= 3 * pad:
-        return [(slice(0, n_rows), slice(0, n_cols))]
-    first, inner_rows, last_rows = slice(0, pad), slice(pad, n_rows - pad), slice(n_rows - pad, n_rows)
-    left, inner_cols, right = slice(0, pad), slice(pad, n_cols - pad), slice(n_cols - pad, n_cols)
-    boxes = [(r, c) for r in (first, last_rows) for c in (left, right)]
-    boxes += [(first, inner_cols), (last_rows, inner_cols), (inner_rows, left), (inner_rows, right)]
-    rows, cols = np.nonzero(unsure[inner_rows, inner_cols])
-    if len(rows):
-        boxes.append((slice(pad + rows.min(), pad + rows.max() + 1), slice(pad + cols.min(), pad + cols.max() + 1)))
-    return [box for box in boxes if unsure[box].any()]
-
-
-_FILL_SIGN = np.zeros((1, 256), dtype=np.float32)
-_FILL_SIGN[0, 0], _FILL_SIGN[0, 255] = -1.0, 1.0
-
-
-def _excess_high_fills(filled: np.ndarray, window: int) -> np.ndarray:
-    """Per window of the padded map, number of 255 fills minus number of 0 fills (exact small integers)."""
-    sign = cv2.LUT(filled, _FILL_SIGN)
-    return cv2.boxFilter(sign, -1, (window, window), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    pad = window // 2
+    kernel = np.ones((window, window), dtype=np.uint8)
+    for fill, table, extreme in ((255, _FILLS_LOW, cv2.dilate), (0, _FILLS_HIGH, cv2.erode)):
+        where = np.equal(low, fill)
+        where &= valid
+        if where.any():
+            np.copyto(low, extreme(cv2.LUT(filled, table), kernel)[pad:-pad, pad:-pad], where=where)
 
 
 def _decode(codes: np.ndarray, valid: np.ndarray, quantum: float) -> np.ndarray:
@@ -533,42 +589,40 @@ def _decode(codes: np.ndarray, valid: np.ndarray, quantum: float) -> np.ndarray:
 
 def _codes(values: np.ndarray, valid: np.ndarray, quantum: float) -> np.ndarray:
     """uint8 codes ``128 + round(v / quantum)`` clipped to 2..254; 128 at invalid pixels."""
-    scaled = np.where(valid, values, np.float32(0.0)) * np.float32(1.0 / quantum)
+    scaled = np.multiply(values, np.float32(1.0 / quantum), dtype=np.float32)
+    cv2.patchNaNs(scaled, 0.0)
     np.clip(np.rint(scaled, out=scaled), -_MAX_CODE, _MAX_CODE, out=scaled)
     scaled += np.float32(128)
     return scaled.astype(np.uint8)
 
 
-def _filled(codes: np.ndarray, valid: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndarray]:
-    """The codes padded by `pad`, invalid pixels and pad filled with 0/255 and, in the second, 255/0.
+def _filled(codes: np.ndarray, valid: np.ndarray, pad: int) -> np.ndarray:
+    """The codes padded by `pad`, invalid pixels and pad filled with 0 and 255.
 
-    The fills alternate along each row over its invalid pixels (and start
-    alternately from row to row), so that a window's run of invalid pixels
-    in any row splits between them within one: the fewer pixels where the
-    two median runs disagree.
+    The fills alternate along each row over its invalid pixels and pad (and
+    start alternately from row to row), so that any run of a row holds
+    as many of each, or one more of either.
     """
-    if valid.all():
-        return _filled_border(codes, pad)
     invalid = np.ones((codes.shape[0] + 2 * pad, codes.shape[1] + 2 * pad), dtype=bool)
     invalid[pad:-pad, pad:-pad] = ~valid
     order = np.cumsum(invalid, axis=1, dtype=np.int32)
     order += np.arange(invalid.shape[0], dtype=np.int32)[:, None]
-    first = ((order & 1) * 255).astype(np.uint8)
-    second = 255 - first
-    np.copyto(first[pad:-pad, pad:-pad], codes, where=valid)
-    np.copyto(second[pad:-pad, pad:-pad], codes, where=valid)
-    return first, second
+    order &= 1
+    filled = order.astype(np.uint8)
+    filled *= 255
+    np.copyto(filled[pad:-pad, pad:-pad], codes, where=valid)
+    return filled
 
 
-def _filled_border(codes: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndarray]:
-    """:func:`_filled` for a map without invalid pixels: only the pad is filled, so that one run is exact.
+def _filled_border(codes: np.ndarray, pad: int) -> np.ndarray:
+    """:func:`_filled` for a map without invalid pixels, larger than `pad`: only the pad is filled.
 
     The pad's row (column) at distance ``i`` from the map repeats along it
     a pattern of period ``w = 2 pad + 1`` holding one more 0 than 255 for
     odd ``i`` and one more 255 for even ``i``. A window beyond one side of
     the map then holds, per row (column) of the pad it covers, a whole
-    period, which sum to one 0 more or to as many: the first run is exact
-    there, and only the corners are left to the second.
+    period, which sum to one 0 more or to as many: the run is exact there.
+    In the corners' windows the excess is -3 to 1.
     """
     window = 2 * pad + 1
     n_rows, n_cols = codes.shape[0] + 2 * pad, codes.shape[1] + 2 * pad
@@ -582,80 +636,78 @@ def _filled_border(codes: np.ndarray, pad: int) -> tuple[np.ndarray, np.ndarray]
     first[n_rows - pad :] = along_cols[::-1]
     first[pad:-pad, :pad] = along_rows[:, pad:-pad].T
     first[pad:-pad, n_cols - pad :] = along_rows[::-1, pad:-pad].T
-    second = first.copy()
-    for band in (second[:pad], second[n_rows - pad :], second[pad:-pad, :pad], second[pad:-pad, n_cols - pad :]):
-        np.subtract(np.uint8(255), band, out=band)
-    return first, second
+    return first
 
 
-_EXACT_BLOCK = 2048  # windows sorted at once in the exact fallback
-
-
-def _exact_medians(sentinel: np.ndarray, where: tuple[np.ndarray, np.ndarray], window: int) -> np.ndarray:
-    """Lower medians of the codes below 255 in the windows centred at `where` (map coordinates)."""
-    view = np.lib.stride_tricks.sliding_window_view(sentinel, (window, window))
-    rows, cols = where
-    out = np.empty(len(rows), dtype=np.uint8)
-    for start in range(0, len(rows), _EXACT_BLOCK):  # blocks of windows, not pixels
-        stop = start + _EXACT_BLOCK
-        windows = view[rows[start:stop], cols[start:stop]].reshape(-1, window * window)
-        block = np.sort(windows, axis=1, kind="stable")  # a radix sort for 8-bit codes
-        count = np.count_nonzero(block < 255, axis=1)
-        rank = np.maximum(count - 1, 0) // 2
-        out[start:stop] = np.where(count > 0, block[np.arange(len(block)), rank], 128)
-    return out
-
-
-def _filtered_maps(departure, valid, small_shape, window: int, quantum: float, *, edge_floor: float, near_ground: float,
-                   out) -> np.ndarray:
+def _filtered_maps(departure, valid, all_valid: bool, small_shape, first: int, window: int, quantum: float, *,
+                   edge_floor: float, near_ground: float, out, scratch) -> np.ndarray:
     """Tests 1 and 2 on the filtered departure, at full size; the filtered map and its gradient into `out`.
 
-    With a reduced `small_shape` all three are computed there and spread
-    back over the blocks.
+    Only the full map's rows from `first` on are filtered and tested
+    (with a reduced `small_shape`: the reduced rows that cover them, then
+    spread back over their blocks); above them both maps are NaN and
+    nothing passes. `scratch` is a full-size float32 work map.
     """
     filtered_out, gradient_out = out
-    if small_shape == departure.shape:
-        filtered = _median_nan(departure, window, quantum)
-        gradient = _gradient(filtered, 1.0, 1.0)
-        np.copyto(filtered_out, filtered)
-        np.copyto(gradient_out, gradient)
-        return _filtered_tests(filtered, gradient, edge_floor, near_ground, quantum)
     n_rows, n_cols = departure.shape
-    small = _reduce(departure, valid, small_shape)
-    filtered = _median_nan(small, window, quantum)
+    strong = np.zeros(departure.shape, dtype=bool)
+    filtered_out[:first] = np.nan
+    gradient_out[:first] = np.nan
+    if first >= n_rows:
+        return strong
+    reduced = small_shape != departure.shape
+    small = _reduce(departure, valid, all_valid, small_shape, scratch) if reduced else departure
+    source = _source_rows(first, n_rows, small_shape[0])  # the reduced row of each full row from `first` on
+    top = int(source[0])
+    start = max(0, top - 1)  # one row more for the 3 x 3 tests
+    filtered = _median_nan(small, window, quantum, first_row=start)
     gradient = _gradient(filtered, n_rows / small_shape[0], n_cols / small_shape[1])
-    strong = _filtered_tests(filtered, gradient, edge_floor, near_ground, quantum)
-    _spread(filtered, valid, out=filtered_out)
-    _spread(gradient, valid, out=gradient_out)
-    return _spread(strong.view(np.uint8), valid).view(bool)
+    passed = _filtered_tests(filtered, gradient, edge_floor, near_ground, quantum)
+    if not reduced:
+        np.copyto(filtered_out[first:], filtered[first - start :])
+        np.copyto(gradient_out[first:], gradient[first - start :])
+        np.copyto(strong[first:], passed[first - start :])
+        return strong
+    _spread(filtered, source - start, out=filtered_out[first:])
+    _spread(gradient, source - start, out=gradient_out[first:])
+    _spread(passed.view(np.uint8), source - start, out=strong[first:].view(np.uint8))
+    if not all_valid:  # NaN where the full map is invalid: adding 0 or NaN
+        zero_or_nan = np.multiply(departure[first:], np.float32(0.0), out=scratch[first:])
+        filtered_out[first:] += zero_or_nan
+        gradient_out[first:] += zero_or_nan
+    return strong
 
 
-def _reduce(values: np.ndarray, valid: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+def _source_rows(first: int, n_rows: int, n_small: int) -> np.ndarray:
+    """The reduced row (of `n_small`) spread over each full row from `first` on (``cv2.INTER_NEAREST_EXACT``'s)."""
+    index = np.arange(n_small, dtype=np.float32)[:, None]
+    return cv2.resize(index, (1, n_rows), interpolation=cv2.INTER_NEAREST_EXACT)[first:, 0].astype(np.intp)
+
+
+def _reduce(values: np.ndarray, valid: np.ndarray, all_valid: bool, shape: tuple[int, int], scratch) -> np.ndarray:
     """`values` resampled to `shape`, bilinear over the valid pixels only; NaN where none is valid.
 
     Each reduced pixel is the weighted mean of the (up to) 2 x 2 valid
     pixels around its centre: at a factor of 2 the mean of its block.
     (``cv2.INTER_AREA`` averages whole blocks but is 7 times slower at
-    non-integer factors.)
+    non-integer factors.) `scratch` is a float32 work map of `values`' shape.
     """
     size = (shape[1], shape[0])
-    if valid.all():
+    if all_valid:
         return cv2.resize(values, size, interpolation=cv2.INTER_LINEAR)
-    total = cv2.resize(np.where(valid, values, np.float32(0.0)), size, interpolation=cv2.INTER_LINEAR)
-    weight = cv2.resize(valid.view(np.uint8).astype(np.float32), size, interpolation=cv2.INTER_LINEAR)
+    np.copyto(scratch, values)
+    total = cv2.resize(cv2.patchNaNs(scratch, 0.0), size, interpolation=cv2.INTER_LINEAR)
+    np.copyto(scratch, valid)
+    weight = cv2.resize(scratch, size, interpolation=cv2.INTER_LINEAR)
     return np.divide(total, weight, out=np.full(shape, np.nan, dtype=np.float32), where=weight > 0)
 
 
-def _spread(small: np.ndarray, valid: np.ndarray, *, out: np.ndarray | None = None) -> np.ndarray:
-    """`small` spread back over its blocks of the full map (nearest), into `out` when given.
-
-    A float map gets NaN where `valid` is False.
-    """
-    n_rows, n_cols = valid.shape
-    full = cv2.resize(small, (n_cols, n_rows), dst=out, interpolation=cv2.INTER_NEAREST_EXACT)
-    if full.dtype == np.float32 and not valid.all():
-        full[~valid] = np.nan
-    return full
+def _spread(small: np.ndarray, rows: np.ndarray, *, out: np.ndarray) -> np.ndarray:
+    """The `rows` of `small` spread over `out`'s rows, the columns in proportion (nearest): its blocks, into `out`."""
+    lo = int(rows[0])
+    wide = cv2.resize(small[lo : int(rows[-1]) + 1], (out.shape[1], int(rows[-1]) + 1 - lo),
+                      interpolation=cv2.INTER_NEAREST_EXACT)  # columns only
+    return np.take(wide, rows - lo, axis=0, out=out)
 
 
 def _gradient(filtered: np.ndarray, row_scale: float, col_scale: float) -> np.ndarray:
@@ -664,11 +716,11 @@ def _gradient(filtered: np.ndarray, row_scale: float, col_scale: float) -> np.nd
     In px per pixel of the full map: one pixel of `filtered` spans
     `row_scale` rows and `col_scale` columns of it.
     """
-    zeroed = np.nan_to_num(filtered, nan=0.0)
+    zeroed = cv2.patchNaNs(filtered.copy(), 0.0)
     grad_col = cv2.Sobel(zeroed, cv2.CV_32F, 1, 0, ksize=3, scale=0.125 / col_scale, borderType=cv2.BORDER_REPLICATE)
     grad_row = cv2.Sobel(zeroed, cv2.CV_32F, 0, 1, ksize=3, scale=0.125 / row_scale, borderType=cv2.BORDER_REPLICATE)
     magnitude = cv2.magnitude(grad_col, grad_row)
-    magnitude[np.isnan(filtered)] = np.nan
+    magnitude += filtered * np.float32(0.0)  # NaN where invalid
     return magnitude
 
 
@@ -692,57 +744,67 @@ def _filtered_tests(filtered, gradient, edge_floor: float, near_ground: float, q
     return edges
 
 
-def _pixel_tests(valid, ground, grey, params: CurbParams) -> np.ndarray:
-    """Tests on the full map: no invalid neighbour, near the camera, not saturated."""
-    edges = _inner(valid)
-    edges &= ground >= params.min_disparity_px
-    if grey is not None:
-        edges &= grey < params.saturation_level
-    return edges
+def _pixel_tests(valid, near_rows, grey, params: CurbParams, first: int, *, out: np.ndarray) -> np.ndarray:
+    """Tests on the full map, into `out`: no invalid neighbour, near the camera, not saturated.
 
-
-def _beyond_lowest(edges: np.ndarray, *, out: np.ndarray) -> np.ndarray:
-    """Rows at or above each column's lowest edge (the running maximum of `edges` from the bottom up), into `out`."""
-    n_rows = edges.shape[0]
-    lowest = np.where(edges.any(axis=0), n_rows - 1 - np.argmax(edges[::-1], axis=0), -1)
-    return np.less_equal(np.arange(n_rows)[:, None], lowest[None, :], out=out)
-
-
-def _certainty(departure, below, blocked, near_ground: float, roi: RegionOfInterest, *, out: np.ndarray) -> np.ndarray:
-    """``max(0, 1 - |r| / 2 tol)`` where valid, `below` the horizon, in the roi and not blocked, into `out`.
-
-    `below` is overwritten.
+    Near the camera: from the column's row `near_rows` on, all of them from `first` on (False above).
     """
-    certainty = np.abs(departure, out=out)
-    certainty *= np.float32(-0.5 / near_ground)
-    certainty += np.float32(1.0)
-    np.fmax(certainty, np.float32(0.0), out=certainty)  # fmax: NaN (invalid) becomes 0
-    np.greater(below, blocked, out=below)  # below and not blocked
-    certainty *= below
-    certainty[: first_roi_row(departure.shape[0], roi)] = 0.0
-    return certainty
+    out[:first] = False
+    band = out[first:]
+    np.greater_equal(_row_index(out.shape[0])[first:], near_rows[None, :], out=band)
+    above = max(0, first - 1)  # the row above the band is a neighbour, not the outside
+    band &= _inner(valid[above:])[first - above :]
+    if grey is not None:
+        band &= grey[first:] < params.saturation_level
+    return out
+
+
+def _lowest(edges: np.ndarray, first: int) -> np.ndarray:
+    """(W,) row of each column's lowest edge (:func:`_row_dtype`), -1 for none; `edges` has none above row `first`."""
+    band = edges[first:]
+    dtype = _row_dtype(edges.shape[0])
+    if not band.size:
+        return np.full(edges.shape[1], -1, dtype=dtype)
+    # The largest (row + 1) of an edge, 0 for none: one product and one reduction, both along contiguous rows.
+    numbered = np.multiply(band, np.arange(first + 1, edges.shape[0] + 1, dtype=dtype)[:, None])
+    return numbered.max(axis=0) - dtype(1)
+
+
+def _certainty(departure, start: np.ndarray, near_ground: float, *, out: np.ndarray) -> np.ndarray:
+    """``max(0, 1 - |r| / 2 tol)`` where valid and from each column's row `start` on (0 elsewhere), into `out`."""
+    top = int(start.min())
+    out[:top] = 0.0
+    if top >= out.shape[0]:
+        return out
+    certainty = np.abs(departure[top:], out=out[top:])
+    cv2.patchNaNs(certainty, 4.0 * near_ground)  # invalid: certainty 0 below
+    cv2.addWeighted(certainty, -0.5 / near_ground, certainty, 0.0, 1.0, dst=certainty)
+    cv2.threshold(certainty, 0.0, 0.0, cv2.THRESH_TOZERO, dst=certainty)
+    certainty *= np.greater_equal(_row_index(out.shape[0])[top:], start[None, :])
+    return out
 
 
 _MIN_LOCKING_POINTS = 10  # inliers a class of the fractional part needs for its bias to be measured
 _MAX_LOCKING_PX = 0.5  # a sub-pixel bias is less than half a pixel
 
 
-def _fraction_class(values: np.ndarray, valid: np.ndarray, bins: int) -> np.ndarray:
-    """Class ``floor(frac(v) bins)`` of each valid value (>= 0), uint8, 0 where invalid.
+def _fraction_class(values: np.ndarray, bins: int) -> np.ndarray:
+    """Class ``floor(frac(v) bins)`` of each value >= 0, uint8; some class in range for NaN.
 
     One rule for the plane's inliers and the map, so that both fall in the same classes.
     """
-    scaled = np.multiply(values, np.float32(bins), dtype=np.float32)
-    np.copyto(scaled, np.float32(0.0), where=~valid)
-    whole = scaled.astype(np.int32)  # truncation: the floor of a value >= 0
+    whole = np.empty(values.shape, dtype=np.int32)
+    with np.errstate(invalid="ignore"):  # NaN casts to some integer, reduced into range below
+        np.multiply(values, np.float32(bins), out=whole, casting="unsafe")  # the cast truncates: the floor
+    classes = np.empty(values.shape, dtype=np.uint8)
     if bins & (bins - 1) == 0:
-        whole &= bins - 1
+        np.bitwise_and(whole, bins - 1, out=classes, casting="unsafe")
     else:
-        whole %= bins
-    return whole.astype(np.uint8)
+        np.remainder(whole, bins, out=classes, casting="unsafe")
+    return classes
 
 
-def _locking_bias(departure: np.ndarray, valid: np.ndarray, disp: np.ndarray, fit: PlaneFit, bins: int,
+def _locking_bias(departure: np.ndarray, disp: np.ndarray, fit: PlaneFit, bins: int,
                   ground_gradient: float) -> np.ndarray:
     """Per class of the fractional part, the median of ``r - mean(r)`` over the plane's inliers (the matcher's bias).
 
@@ -757,33 +819,49 @@ def _locking_bias(departure: np.ndarray, valid: np.ndarray, disp: np.ndarray, fi
     if len(points) == 0:
         return bias
     rows, cols = points[:, 0].astype(np.intp), points[:, 1].astype(np.intp)
-    side = 2 * max(1, min(127, round((1.0 / ground_gradient - 1) / 2))) + 1
-    weight = cv2.boxFilter(valid.view(np.uint8), cv2.CV_32F, (side, side), normalize=False)
-    total = cv2.boxFilter(cv2.patchNaNs(departure.copy(), 0.0), -1, (side, side), normalize=False)
-    residual = departure[rows, cols] - total[rows, cols] / np.maximum(weight[rows, cols], np.float32(1.0))
+    half = max(1, min(127, round((1.0 / ground_gradient - 1) / 2)))
+    residual = departure[rows, cols] - _box_means(departure, rows, cols, half)
     keep = np.abs(residual) < _MAX_LOCKING_PX
     residual, values = residual[keep], disp[rows[keep], cols[keep]]
-    classes = _fraction_class(values, np.ones(values.shape, dtype=bool), bins)
+    classes = _fraction_class(values, bins)
     if len(residual) == 0:
         return bias
-    order = np.lexsort((residual, classes))
+    # One sort of class + residual / 2 orders by class, then by residual: |residual| < 1/2 keeps classes apart.
+    key = np.sort(classes * 2.0 + residual.astype(np.float64))
     counts = np.bincount(classes, minlength=bins)
-    lower = np.cumsum(counts) - counts + np.maximum(counts - 1, 0) // 2  # lower median of each class
-    medians = residual[order][np.minimum(lower, len(order) - 1)]
+    lower = np.minimum(np.cumsum(counts) - counts + np.maximum(counts - 1, 0) // 2, len(key) - 1)  # lower medians
+    medians = (key[lower] - 2.0 * np.arange(bins)).astype(np.float32)
     measured = counts >= _MIN_LOCKING_POINTS
     bias[measured] = np.clip(medians[measured], -_MAX_LOCKING_PX, _MAX_LOCKING_PX)
     return bias
+
+
+def _box_means(values: np.ndarray, rows: np.ndarray, cols: np.ndarray, half: int) -> np.ndarray:
+    """Mean of the valid `values` over the ``2 half + 1`` square around each (row, col); the map's border reflected.
+
+    Box filters over the rows the points span only.
+    """
+    side = (2 * half + 1, 2 * half + 1)
+    lo, hi = max(0, int(rows.min()) - half), min(values.shape[0], int(rows.max()) + half + 1)
+    band = values[lo:hi]
+    finite = np.isfinite(band)
+    rows = rows - lo
+    if finite.all():
+        return cv2.boxFilter(band, -1, side)[rows, cols]
+    weight = cv2.boxFilter(finite.view(np.uint8), cv2.CV_32F, side, normalize=False)[rows, cols]
+    total = cv2.boxFilter(cv2.patchNaNs(band.copy(), 0.0), -1, side, normalize=False)[rows, cols]
+    return total / np.maximum(weight, np.float32(1.0))
 
 
 def _no_locking(params: CurbParams) -> np.ndarray:
     return np.zeros(params.pixel_locking_bins, dtype=np.float32)
 
 
-def _bias_map(disp: np.ndarray, valid: np.ndarray, bias: np.ndarray) -> np.ndarray:
-    """The bias of each pixel's class, float32 (that of class 0 where invalid: the departure stays NaN there)."""
+def _bias_map(disp: np.ndarray, bias: np.ndarray) -> np.ndarray:
+    """The bias of each pixel's class, float32 (that of some class where invalid: the departure stays NaN there)."""
     table = np.zeros((1, 256), dtype=np.float32)
     table[0, : len(bias)] = bias
-    return cv2.LUT(_fraction_class(disp, valid, len(bias)), table)
+    return cv2.LUT(_fraction_class(disp, len(bias)), table)
 
 
 def _no_plane(disp: np.ndarray, fit: PlaneFit, params: CurbParams, window: int, small_shape: tuple[int, int]) -> CurbResult:

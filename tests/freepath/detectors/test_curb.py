@@ -7,6 +7,7 @@ import dataclasses
 import functools
 import warnings
 
+import cv2
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -59,6 +60,25 @@ def _brute_median(values: np.ndarray, window: int, quantum: float) -> np.ndarray
     return out
 
 
+def _rank_error(values: np.ndarray, filtered: np.ndarray, window: int, quantum: float) -> np.ndarray:
+    """Per valid pixel, how many ranks `filtered` lies from the lower median of its window's quantised valid values.
+
+    0 where it is the lower median's value (ties included); NaN where invalid. Asserts that it is one of the values.
+    """
+    codes = np.clip(np.rint(values / quantum), -126, 126) * quantum
+    half = window // 2
+    out = np.full(values.shape, np.nan)
+    for row, col in zip(*np.nonzero(np.isfinite(values))):  # reference only
+        block = codes[max(0, row - half) : row + half + 1, max(0, col - half) : col + half + 1]
+        block = np.sort(block[np.isfinite(block)])
+        middle = (len(block) - 1) // 2
+        first = np.searchsorted(block, filtered[row, col], "left")
+        last = np.searchsorted(block, filtered[row, col], "right") - 1
+        assert first <= last, (row, col, filtered[row, col])  # a value of the window
+        out[row, col] = max(0, first - middle) - max(0, middle - last)
+    return out
+
+
 @settings(max_examples=30, deadline=None)
 @given(
     rows=st.integers(1, 24),
@@ -68,7 +88,7 @@ def _brute_median(values: np.ndarray, window: int, quantum: float) -> np.ndarray
     nan_fraction=st.floats(0, 1),
     blob=st.booleans(),
 )
-def test_median_is_exact_on_the_valid_pixels(rows, cols, half, seed, nan_fraction, blob):
+def test_median_is_a_valid_value_within_its_rank_bound(rows, cols, half, seed, nan_fraction, blob):
     rng = np.random.default_rng(seed)
     values = rng.normal(0.0, 3.0, (rows, cols)).astype(np.float32)
     values[rng.random((rows, cols)) < nan_fraction] = np.nan
@@ -77,7 +97,51 @@ def test_median_is_exact_on_the_valid_pixels(rows, cols, half, seed, nan_fractio
         values[grid_r > 0.7 * grid_c + rows / 3] = np.nan
     window = 2 * half + 1
     filtered = median_filter(values, window_px=window, quantum_px=0.0625)
-    np.testing.assert_array_equal(filtered, _brute_median(values.astype(np.float64), window, 0.0625).astype(np.float32))
+    np.testing.assert_array_equal(np.isnan(filtered), np.isnan(values))
+    error = _rank_error(values.astype(np.float64), filtered, window, 0.0625)
+    valid = np.isfinite(values)
+    # Stated bound: at most (|e| + 1) / 2 ranks, |e| <= the window's side (one unmatched fill per row).
+    assert np.all(np.abs(error[valid]) <= half + 1)
+    # A window inside the map without invalid pixels holds no fill: exact.
+    if rows > 2 * half and cols > 2 * half:
+        inside = np.zeros_like(valid)
+        inside[half : rows - half, half : cols - half] = True
+        counts = np.lib.stride_tricks.sliding_window_view(valid, (window, window)).sum(axis=(2, 3))
+        inside[half : rows - half, half : cols - half] &= counts == window * window
+        assert np.all(error[inside] == 0)
+
+
+def test_median_of_a_ground_with_many_invalid_pixels_is_nearly_exact():
+    # A departure map as the detector filters it: noise, a step up and one down, 40 % invalid pixels and a blob.
+    rng = np.random.default_rng(0)
+    values = rng.normal(0.0, 0.05, (72, 96)).astype(np.float32)
+    values[30:50, 20:60] += 0.5
+    values[55:, 70:] -= 0.4
+    values[rng.random(values.shape) < 0.4] = np.nan
+    grid_r, grid_c = np.mgrid[0:72, 0:96]
+    values[grid_r > 0.7 * grid_c + 30] = np.nan
+    filtered = median_filter(values, window_px=21, quantum_px=0.0625)
+    exact = _brute_median(values.astype(np.float64), 21, 0.0625)
+    valid = np.isfinite(values)
+    error = np.abs(filtered - exact)[valid]
+    # Measured: 98.9 % exact, 0.23 % off by more than one quantum, at most 0.25 px (4 quanta; next to the steps).
+    assert np.mean(error == 0) >= 0.97 and np.mean(error > 0.0625) <= 0.01
+    assert np.all(np.abs(_rank_error(values.astype(np.float64), filtered, 21, 0.0625)[valid]) <= 11)
+
+
+@pytest.mark.parametrize("nan_fraction", [0.0, 0.3, 0.9])
+def test_one_median_run_whatever_the_share_of_invalid_pixels(nan_fraction, monkeypatch):
+    # The cost must not grow with the invalid pixels: one cv2.medianBlur per detection, no fallback per window.
+    scene = ground_with_boxes(shape=(150, 210), horizon_row=20.0, boxes=((60, 40, 110, 90),), rng=1)
+    disparity = scene.disparity.copy()
+    disparity[np.random.default_rng(2).random(disparity.shape) < nan_fraction] = np.nan
+    calls = []
+    median_blur = cv2.medianBlur
+    monkeypatch.setattr(cv2, "medianBlur", lambda *args: calls.append(args[0].shape) or median_blur(*args))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FreepathWarning)
+        result = detect_curb(disparity, params=CurbParams(min_disparity_px=0.0))
+    assert result.plane.found and len(calls) == 1
 
 
 def test_median_resolution_and_range():
@@ -271,13 +335,21 @@ def test_result_shapes_and_ranges(rows, cols, seed, nan_fraction, slope, with_im
 # ------------------------------------------------------- paper resolution
 
 
-def test_median_is_exact_without_invalid_pixels():
-    # Without invalid pixels only the pad is filled (periodic fills) and only the corners need the second run.
+def test_median_is_exact_without_invalid_pixels_but_in_the_corners():
+    # Without invalid pixels only the pad is filled, with periodic fills that balance every window but the corners'.
     rng = np.random.default_rng(7)
     values = rng.normal(0.0, 3.0, (47, 61)).astype(np.float32)
     for window in (3, 7, 13, 21):
+        half = window // 2
         filtered = median_filter(values, window_px=window, quantum_px=0.0625)
-        np.testing.assert_array_equal(filtered, _brute_median(values.astype(np.float64), window, 0.0625).astype(np.float32))
+        exact = _brute_median(values.astype(np.float64), window, 0.0625).astype(np.float32)
+        corners = np.zeros(values.shape, dtype=bool)
+        for rows in (slice(0, half), slice(47 - half, 47)):
+            for cols in (slice(0, half), slice(61 - half, 61)):
+                corners[rows, cols] = True
+        np.testing.assert_array_equal(filtered[~corners], exact[~corners])
+        error = _rank_error(values.astype(np.float64), filtered, window, 0.0625)
+        assert np.all(np.abs(error[corners]) <= 1)  # measured: 33 of the 400 corner pixels one rank off at 21
 
 
 RIG_480 = synthetic.Rig(shape=(480, 640), focal_px=525.0, height_m=1.0, pitch_rad=0.35)
@@ -307,8 +379,47 @@ def test_a_step_is_found_on_a_larger_map_at_paper_resolution(forward_m, height_m
     assert not result.free[:, interior][beyond].any()
     before = frame.free[:, interior] & (rows > true_row + 4)
     assert result.free[:, interior][before].all()
-    for name in ("filtered_departure", "gradient"):  # NaN exactly where the disparity is invalid
-        np.testing.assert_array_equal(np.isnan(getattr(result, name)), np.isnan(result.departure))
+    # Filtered from the first row where the ground reaches the near-camera test: NaN above, and where invalid.
+    first = _first_near_row(result, params)
+    assert 0 < first < 480 - 100
+    for name in ("filtered_departure", "gradient"):
+        values = getattr(result, name)
+        assert np.isnan(values[:first]).all()
+        np.testing.assert_array_equal(np.isnan(values[first:]), np.isnan(result.departure[first:]))
+
+
+def _first_near_row(result, params: CurbParams) -> int:
+    """The first row where the fitted ground reaches `params.min_disparity_px` in some column."""
+    a, b, c = result.plane.plane
+    rows, cols = np.mgrid[0 : result.departure.shape[0], 0 : result.departure.shape[1]]
+    return int(np.argmax((a * cols + b * rows + c >= params.min_disparity_px).any(axis=1)))
+
+
+def test_the_filter_runs_from_the_first_row_that_can_hold_an_edge():
+    # Above that row test 3 fails everywhere; below it, the filtered map is the whole map's filtered map.
+    frame = _frame_480(2.0, 0.10)
+    params = CurbParams.for_rig(focal_px=RIG_480.focal_px, baseline_m=RIG_480.baseline_m, paper_resolution=False)
+    result = detect_curb(_disparity(frame), params=params)
+    first = _first_near_row(result, params)
+    whole = median_filter(result.departure, window_px=result.window_px, quantum_px=result.median_quantum_px)
+    np.testing.assert_array_equal(result.filtered_departure[first:], whole[first:])
+    assert not result.edges[:first].any() and result.edges[first:].any()
+    assert np.isnan(result.filtered_departure[:first]).all()
+
+
+def test_negative_and_infinite_disparities_count_as_invalid():
+    frame = _frame(3.0, 0.12)
+    disparity = _disparity(frame)
+    marked = disparity.copy()
+    marked[100:110, 50:60] = -1.0
+    marked[120:125, 200:230] = np.inf
+    holed = disparity.copy()
+    holed[100:110, 50:60] = np.nan
+    holed[120:125, 200:230] = np.nan
+    result, expected = detect_curb(marked, params=PARAMS), detect_curb(holed, params=PARAMS)
+    for name in ("certainty", "edges", "blocked", "departure", "filtered_departure"):
+        np.testing.assert_array_equal(getattr(result, name), getattr(expected, name), err_msg=name)
+    assert marked[100, 50] == -1.0  # the input is left alone
 
 
 def test_paper_resolution_is_checked_and_leaves_small_maps_alone():
