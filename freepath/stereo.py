@@ -11,7 +11,12 @@ detectors read:
   alone with every filter off (:attr:`DisparitySetting.RAW`,
   :meth:`StereoParams.raw`): the noisy maps the papers detect on.
   :func:`plain_sgbm_disparity` is one plain SGBM computation, the reference
-  the benchmarks time against and the quality tests compare with.
+  the benchmarks time against and the quality tests compare with;
+* presets, :class:`StereoPreset` and :func:`preset_params`: FULL matches at
+  the image's size; FAST matches the pair reduced to the papers' 240 rows
+  (:func:`reduce_pair`), about 0.4-0.5 of one full-size SGBM at 640 x 480
+  against 2.8 for FULL (benchmarks/fast_quality.py), and :func:`upsample_disparity`
+  brings its map back to full size.
 
 Disparity maps are (H, W) float32 arrays in pixels with NaN = invalid; the
 left image is the reference, so left pixel ``(row, col)`` matches right pixel
@@ -39,17 +44,22 @@ from freepath._checks import as_disparity, as_image, as_real_array, check_bool, 
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
 
 __all__ = [
+    "FAST_ROWS",
     "DisparitySetting",
     "Matcher",
     "RectificationMaps",
     "SgbmMode",
     "StereoCalibration",
     "StereoParams",
+    "StereoPreset",
     "bad_pixel_fraction",
     "compute_disparity",
     "plain_sgbm_disparity",
+    "preset_params",
     "rectification_maps",
     "rectify",
+    "reduce_pair",
+    "upsample_disparity",
 ]
 
 # OpenCV matchers return fixed-point disparities with 4 fractional bits.
@@ -368,8 +378,8 @@ class StereoParams:
     The defaults were tuned on Middlebury Aloe and Motorcycle (see
     docs/methods/stereo.md): they cut the fraction of pixels wrong by more
     than 2 px to a fifth (Aloe) and to less than half (Motorcycle) of plain
-    SGBM's, at about three times its time (two matcher runs, one on a padded
-    pair, plus about 0.2 of one run for the refinements).
+    SGBM's, at about 2.8 times its time at 640 x 480 (two matcher runs, one on
+    a padded pair, plus about 0.15 of one run for the refinements).
 
     Parameters
     ----------
@@ -674,12 +684,16 @@ def _fill_holes(disparity: np.ndarray) -> np.ndarray:
     return np.where(valid, disparity, fill)
 
 
-def _filter_keeping_holes(disparity: np.ndarray, apply) -> np.ndarray:
-    """Apply a filter that needs a complete map; pixels invalid before stay NaN."""
+def _filter_keeping_holes(disparity: np.ndarray, apply, *, background: float) -> np.ndarray:
+    """Apply a filter that needs a complete map; pixels invalid before stay NaN.
+
+    Rows without any valid pixel enter the filter as `background` (the
+    smallest disparity searched), so that a median stays in the searched range.
+    """
     holes = np.isnan(disparity)
     filled = _fill_holes(disparity) if holes.any() else disparity
     still_empty = np.isnan(filled)
-    filtered = apply(np.where(still_empty, 0.0, filled).astype(np.float32))
+    filtered = apply(np.where(still_empty, np.float32(background), filled).astype(np.float32))
     filtered[holes] = np.nan
     return filtered
 
@@ -707,10 +721,11 @@ def _refine(disparity: np.ndarray, guide: np.ndarray, params: StereoParams) -> n
     if params.fill_holes:
         disparity = _fill_holes(disparity)
     if params.median_size > 1:
-        disparity = _filter_keeping_holes(disparity, lambda d: cv2.medianBlur(d, params.median_size))
+        median = lambda d: cv2.medianBlur(d, params.median_size)  # noqa: E731
+        disparity = _filter_keeping_holes(disparity, median, background=params.min_disparity)
     if params.guided_radius_px > 0:
         guided = lambda d: _guided_filter(guide, d, radius=params.guided_radius_px, eps=params.guided_eps)  # noqa: E731
-        disparity = _filter_keeping_holes(disparity, guided)
+        disparity = _filter_keeping_holes(disparity, guided, background=params.min_disparity)
         # The filter may overshoot the searched range; keep the contract.
         top = np.float32(params.max_disparity - 1.0 / _DISP_SCALE)
         disparity = np.clip(disparity, np.float32(params.min_disparity), top)
@@ -802,6 +817,193 @@ def _check_params(params: object) -> StereoParams:
     if not isinstance(params, StereoParams):
         raise InvalidParameterError("params", "a StereoParams or None", type(params).__name__)
     return params
+
+
+# --------------------------------------------------------------------------
+# Presets: the disparity stage at full size or at the papers' 240 rows
+# --------------------------------------------------------------------------
+
+#: Rows the FAST preset matches at: the papers' 240 x 320 images.
+FAST_ROWS = 240
+# A 3 x 3 window on the reduced pair covers about what the 5 x 5 default
+# covers at twice the size; it scored better than 5 on Aloe and Motorcycle.
+_FAST_BLOCK_SIZE = 3
+
+
+class StereoPreset(enum.Enum):
+    """The named disparity stages of :func:`preset_params` (``--fast`` of the workbench)."""
+
+    #: Match the pair at its own size with the settings as given.
+    FULL = "full"
+    #: Match the pair reduced to :data:`FAST_ROWS` rows (:func:`reduce_pair`),
+    #: block 3, the range scaled; the detectors read the reduced map.
+    FAST = "fast"
+
+
+def preset_params(
+    preset: StereoPreset,
+    *,
+    image_rows: int,
+    num_disparities: int = 128,
+    setting: DisparitySetting = DisparitySetting.FILTERED,
+    **fields: object,
+) -> tuple[StereoParams, int]:
+    """The settings and working rows of a :class:`StereoPreset` for images of `image_rows` rows.
+
+    Parameters
+    ----------
+    preset : StereoPreset
+        FULL or FAST.
+    image_rows : int
+        Rows of the full-size rectified pair, > 0.
+    num_disparities : int
+        Full-size search range, pixels; a positive multiple of 16.
+    setting : DisparitySetting
+        FILTERED (default) or RAW, applied at the working size.
+    **fields
+        Other :class:`StereoParams` fields, in working-size pixels
+        (``matcher``, ``block_size``, which FAST sets to 3 unless given...).
+        ``min_disparity`` is the full-size one.
+
+    Returns
+    -------
+    params : StereoParams
+        Settings of :func:`compute_disparity` on the working-size pair. FAST
+        searches ``[floor(min * s), ceil(max * s))`` rounded up to a multiple
+        of 16 (at least 16), ``s = rows / image_rows``, ``max = min +
+        num_disparities``: the full-size range, scaled.
+    rows : int
+        Rows of the working-size pair: `image_rows` for FULL, and
+        ``min(FAST_ROWS, image_rows)`` for FAST (a small pair is not enlarged).
+
+    Raises
+    ------
+    InvalidParameterError
+        `preset` or `setting` not of their enum, `image_rows` not a positive
+        integer, or a value the settings refuse.
+
+    Notes
+    -----
+    FAST at 640 x 480 with 128 disparities matches 320 x 240 with 64: an
+    eighth of the matcher work of FULL. Reduce the pair with
+    :func:`reduce_pair` and scale the rig (focal length, principal point,
+    disparities) by its `scale`; :func:`upsample_disparity` gives a
+    full-size map when one is needed. ``left_right_check=False`` drops the
+    second matcher run (about 0.26 of a full-size SGBM instead of 0.4-0.5 at
+    640 x 480) at twice the bad-2 on the synthetic walk (2.1 % against 0.9 %).
+    """
+    if not isinstance(preset, StereoPreset):
+        raise InvalidParameterError("preset", f"a StereoPreset ({', '.join(m.value for m in StereoPreset)})", preset)
+    check_int("image_rows", image_rows, 1)
+    min_disparity = fields.pop("min_disparity", 0)
+    check_int("min_disparity", min_disparity, 0)
+    check_int("num_disparities", num_disparities, 16)
+    if num_disparities % 16:
+        raise InvalidParameterError("num_disparities", "a positive multiple of 16", num_disparities)
+    if preset is StereoPreset.FULL:
+        params = StereoParams.of(setting, num_disparities=num_disparities, min_disparity=min_disparity, **fields)
+        return params, int(image_rows)
+    rows = min(FAST_ROWS, int(image_rows))
+    scale = rows / image_rows
+    low = int(np.floor(min_disparity * scale))
+    high = int(np.ceil((min_disparity + num_disparities) * scale))
+    working = max(16, -(-(high - low) // 16) * 16)
+    fields.setdefault("block_size", _FAST_BLOCK_SIZE)
+    return StereoParams.of(setting, num_disparities=working, min_disparity=low, **fields), rows
+
+
+def _check_resizable(name: str, image: object) -> np.ndarray:
+    array = np.asarray(image)
+    if array.ndim not in (2, 3) or array.size == 0 or (array.ndim == 3 and array.shape[2] not in (1, 3, 4)):
+        raise InvalidInputError(name, "a non-empty (H, W) or (H, W, C) image with C in {1, 3, 4}", describe(array))
+    if array.dtype.type not in _REMAP_DTYPES:
+        raise InvalidInputError(name, "dtype uint8, uint16, int16, float32 or float64", describe(array))
+    return array
+
+
+def reduce_pair(left: np.ndarray, right: np.ndarray, *, rows: int) -> tuple[np.ndarray, np.ndarray, float]:
+    """Shrink a rectified pair to `rows` rows, keeping its aspect, by pixel-area averaging.
+
+    Parameters
+    ----------
+    left, right : (H, W) or (H, W, C) ndarray
+        Rectified images of one shape, C in {1, 3, 4}, dtype uint8, uint16,
+        int16, float32 or float64.
+    rows : int
+        Rows wanted, > 0. A pair of `rows` rows or fewer is returned as it is.
+
+    Returns
+    -------
+    left_small, right_small : (rows, round(W * scale)) or (rows, round(W * scale), C) ndarray
+        The reduced images (``cv2.INTER_AREA``), same dtype and channels as
+        the inputs; the inputs themselves when they are not larger.
+    scale : float
+        ``rows / H`` in (0, 1]: a reduced pixel ``(r, c)`` and its disparity
+        ``d`` are ``(r, c) / scale`` and ``d / scale`` at full size (columns
+        are rounded, so their own factor differs by less than ``0.5 / W``).
+
+    Raises
+    ------
+    InvalidInputError
+        An image is empty, of another dtype or shape, or the shapes differ.
+    InvalidParameterError
+        `rows` is not a positive integer.
+
+    Notes
+    -----
+    Rows stay epipolar lines: reducing both images alike keeps the pair
+    rectified.
+    """
+    left_img, right_img = _check_resizable("left", left), _check_resizable("right", right)
+    if left_img.shape != right_img.shape:
+        raise InvalidInputError("right", f"the same shape as left {left_img.shape}", describe(right_img))
+    check_int("rows", rows, 1)
+    height, width = left_img.shape[:2]
+    if rows >= height:
+        return left_img, right_img, 1.0
+    scale = rows / height
+    size = (max(1, round(width * scale)), int(rows))
+    shrink = lambda image: cv2.resize(image, size, interpolation=cv2.INTER_AREA).reshape(  # noqa: E731
+        (size[1], size[0], *image.shape[2:])
+    )
+    return shrink(left_img), shrink(right_img), scale
+
+
+def upsample_disparity(disparity: np.ndarray, *, shape: tuple[int, int]) -> np.ndarray:
+    """A reduced disparity map at full size: nearest neighbour, values scaled by the column ratio.
+
+    Parameters
+    ----------
+    disparity : (h, w) float ndarray, pixels; NaN = invalid
+        A map of a :func:`reduce_pair` pair.
+    shape : (int, int)
+        ``(H, W)`` of the full-size pair, each >= the map's.
+
+    Returns
+    -------
+    (H, W) float32 ndarray, pixels; NaN = invalid
+        ``disparity[r * h / H, c * w / W] * W / w``; invalid pixels stay NaN.
+
+    Raises
+    ------
+    InvalidInputError
+        `disparity` is not a 2-D real array.
+    InvalidParameterError
+        `shape` is not a pair of integers at least the map's size.
+
+    Notes
+    -----
+    Nearest neighbour keeps depth steps sharp and NaN where it is; linear
+    interpolation scored 0.3-0.4 point of bad-2 worse on Aloe and Motorcycle.
+    """
+    small = as_disparity(disparity, name="disparity")
+    pair = isinstance(shape, (tuple, list)) and len(shape) == 2
+    pair = pair and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in shape)
+    if not pair or shape[0] < small.shape[0] or shape[1] < small.shape[1]:
+        raise InvalidParameterError("shape", f"an (H, W) pair of integers at least the map's {small.shape}", shape)
+    height, width = int(shape[0]), int(shape[1])
+    full = cv2.resize(np.ascontiguousarray(small, dtype=np.float32), (width, height), interpolation=cv2.INTER_NEAREST)
+    return full * np.float32(width / small.shape[1])
 
 
 def plain_sgbm_disparity(

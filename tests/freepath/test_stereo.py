@@ -8,13 +8,14 @@ import warnings
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
 from freepath.stereo import (
-    DisparitySetting, Matcher, RectificationMaps, SgbmMode, StereoCalibration, StereoParams, bad_pixel_fraction,
-    compute_disparity, plain_sgbm_disparity, rectification_maps, rectify,
+    FAST_ROWS, DisparitySetting, Matcher, RectificationMaps, SgbmMode, StereoCalibration, StereoParams, StereoPreset,
+    bad_pixel_fraction, compute_disparity, plain_sgbm_disparity, preset_params, rectification_maps, rectify,
+    reduce_pair, upsample_disparity,
 )
 from tests.conftest import data_path
 
@@ -22,6 +23,8 @@ from tests.conftest import data_path
 # defaults were tuned; the bounds leave a small margin so that a regression shows.
 ALOE_DEFAULT_MEASURED, ALOE_PLAIN_MEASURED, ALOE_RAW_MEASURED = 0.0620, 0.3175, 0.3201
 MOTORCYCLE_DEFAULT_MEASURED, MOTORCYCLE_PLAIN_MEASURED, MOTORCYCLE_RAW_MEASURED = 0.0742, 0.1784, 0.1854
+# The FAST preset's, its map upsampled to full size (nearest).
+ALOE_FAST_MEASURED, MOTORCYCLE_FAST_MEASURED = 0.1708, 0.0979
 MARGIN = 0.01
 
 
@@ -77,6 +80,13 @@ def _raw_fraction(left, right, truth, num_disparities):
     return bad_pixel_fraction(raw, truth)
 
 
+def _fast_fraction(left, right, truth, num_disparities):
+    params, rows = preset_params(StereoPreset.FAST, image_rows=left.shape[0], num_disparities=num_disparities)
+    small_left, small_right, _ = reduce_pair(left, right, rows=rows)
+    small = compute_disparity(small_left, small_right, params=params)
+    return bad_pixel_fraction(upsample_disparity(small, shape=truth.shape), truth)
+
+
 def test_aloe_default_beats_plain_sgbm():
     folder = data_path("middlebury_aloe")
     left = cv2.imread(str(folder / "aloeL.jpg"))
@@ -91,6 +101,10 @@ def test_aloe_default_beats_plain_sgbm():
     assert default <= ALOE_DEFAULT_MEASURED + MARGIN
     assert plain == pytest.approx(ALOE_PLAIN_MEASURED, abs=MARGIN)
     assert raw == pytest.approx(ALOE_RAW_MEASURED, abs=MARGIN)  # the papers' noisy setting: as bad as plain SGBM
+    fast = _fast_fraction(left, right, truth, 256)
+    print(f"Aloe bad>2px: FAST (240 rows, upsampled) {fast:.4f}")
+    assert default < fast < plain
+    assert fast == pytest.approx(ALOE_FAST_MEASURED, abs=MARGIN)
 
 
 def test_motorcycle_default_beats_plain_sgbm():
@@ -106,6 +120,10 @@ def test_motorcycle_default_beats_plain_sgbm():
     assert default <= MOTORCYCLE_DEFAULT_MEASURED + MARGIN
     assert plain == pytest.approx(MOTORCYCLE_PLAIN_MEASURED, abs=MARGIN)
     assert raw == pytest.approx(MOTORCYCLE_RAW_MEASURED, abs=MARGIN)
+    fast = _fast_fraction(left, right, truth, 64)
+    print(f"Motorcycle bad>2px: FAST (240 rows, upsampled) {fast:.4f}")
+    assert default < fast < plain
+    assert fast == pytest.approx(MOTORCYCLE_FAST_MEASURED, abs=MARGIN)
 
 
 # --------------------------------------------------------------------------
@@ -230,6 +248,110 @@ def test_bgr_and_grey_inputs_agree():
         np.dstack([left] * 3), np.dstack([right] * 3), params=StereoParams(num_disparities=16)
     )
     np.testing.assert_array_equal(grey, bgr)
+
+
+# --------------------------------------------------------------------------
+# Presets, reduced pairs and their maps
+# --------------------------------------------------------------------------
+
+
+def test_full_preset_is_the_settings_as_given():
+    params, rows = preset_params(StereoPreset.FULL, image_rows=375, num_disparities=96, matcher=Matcher.BM)
+    assert (params, rows) == (StereoParams(num_disparities=96, matcher=Matcher.BM), 375)
+    raw, _ = preset_params(StereoPreset.FULL, image_rows=375, setting=DisparitySetting.RAW)
+    assert raw == StereoParams.raw()
+
+
+@pytest.mark.parametrize(
+    ("image_rows", "num_disparities", "min_disparity", "expected"),
+    [
+        (480, 128, 0, (240, 0, 64)),  # half size, half range
+        (375, 128, 0, (240, 0, 96)),  # KITTI: ceil(128 * 0.64) = 82, rounded up to 96
+        (1110, 256, 0, (240, 0, 64)),  # Aloe: 256 * 0.216 = 55.4
+        (500, 64, 0, (240, 0, 32)),  # Motorcycle: 30.7
+        (600, 16, 0, (240, 0, 16)),  # never below 16
+        (960, 128, 10, (240, 2, 48)),  # [10, 138) * 0.25 = [2.5, 34.5) -> [2, 35): 33, rounded up to 48
+        (200, 48, 4, (200, 4, 48)),  # not enlarged
+    ],
+)
+def test_fast_preset_scales_the_range_to_its_rows(image_rows, num_disparities, min_disparity, expected):
+    params, rows = preset_params(
+        StereoPreset.FAST, image_rows=image_rows, num_disparities=num_disparities, min_disparity=min_disparity
+    )
+    assert (rows, params.min_disparity, params.num_disparities) == expected
+    assert rows == min(FAST_ROWS, image_rows) and params.block_size == 3
+    # The scaled full-size range is inside the searched one.
+    scale = rows / image_rows
+    assert params.min_disparity <= min_disparity * scale
+    assert params.max_disparity >= (min_disparity + num_disparities) * scale
+    assert dataclasses.replace(params, num_disparities=128, min_disparity=0, block_size=5) == StereoParams()
+
+
+def test_fast_preset_takes_fields_and_the_raw_setting():
+    params, _ = preset_params(StereoPreset.FAST, image_rows=480, setting=DisparitySetting.RAW, block_size=7)
+    assert params == StereoParams.raw(num_disparities=64, block_size=7)
+    with pytest.raises(InvalidParameterError, match="preset"):
+        preset_params("fast", image_rows=480)
+    with pytest.raises(InvalidParameterError, match="image_rows"):
+        preset_params(StereoPreset.FAST, image_rows=0)
+    with pytest.raises(InvalidParameterError, match="num_disparities"):
+        preset_params(StereoPreset.FAST, image_rows=480, num_disparities=100)
+    with pytest.raises(InvalidParameterError, match="min_disparity"):
+        preset_params(StereoPreset.FAST, image_rows=480, min_disparity=-2)
+    assert {p.value for p in StereoPreset} == {"full", "fast"}
+
+
+def test_fast_preset_on_a_constant_shift_gives_the_full_size_disparity():
+    # An even shift stays exact under 2 x 2 area averaging: 16 px -> 8 px.
+    left, right = _shifted_pair(480, 700, 16)
+    params, rows = preset_params(StereoPreset.FAST, image_rows=480, num_disparities=64)
+    small_left, small_right, scale = reduce_pair(left, right, rows=rows)
+    assert small_left.shape == (240, 350) and scale == 0.5 and params.num_disparities == 32
+    small = compute_disparity(small_left, small_right, params=params)
+    assert np.mean(np.abs(small - 8) <= 0.25) >= 0.95
+    full = upsample_disparity(small, shape=left.shape)
+    assert full.shape == (480, 700) and full.dtype == np.float32
+    np.testing.assert_array_equal(full[::2, ::2], small * 2)
+    assert np.mean(np.abs(full - 16) <= 0.5) >= 0.95
+
+
+def test_reduce_pair_keeps_dtype_channels_and_aspect():
+    rng = np.random.default_rng(3)
+    left = rng.integers(0, 65535, (300, 430, 3)).astype(np.uint16)
+    small_left, small_right, scale = reduce_pair(left, left[:, ::-1], rows=120)
+    assert scale == pytest.approx(0.4)
+    assert small_left.shape == (120, 172, 3) and small_left.dtype == np.uint16  # round(430 * 0.4) = 172
+    assert small_right.shape == small_left.shape
+    np.testing.assert_allclose(small_left.mean(), left.mean(), rtol=1e-3)  # area averaging keeps the mean
+    one_channel, _, _ = reduce_pair(left[..., :1], left[..., :1], rows=150)
+    assert one_channel.shape == (150, 215, 1)
+    same_left, same_right, one = reduce_pair(left, left, rows=300)
+    assert same_left is left and same_right is left and one == 1.0
+
+
+def test_reduce_pair_rejects_bad_input():
+    image = np.zeros((60, 90), np.uint8)
+    with pytest.raises(InvalidInputError, match="right"):
+        reduce_pair(image, image[:, :80], rows=30)
+    with pytest.raises(InvalidInputError, match="left"):
+        reduce_pair(image.astype(np.int64), image, rows=30)
+    with pytest.raises(InvalidInputError, match="left"):
+        reduce_pair(np.zeros((0, 90), np.uint8), image, rows=30)
+    with pytest.raises(InvalidParameterError, match="rows"):
+        reduce_pair(image, image, rows=0)
+
+
+def test_upsample_disparity_keeps_invalid_pixels_and_scales_by_columns():
+    small = np.array([[1.0, np.nan, 3.0], [4.0, 5.0, np.nan]], np.float32)
+    full = upsample_disparity(small, shape=(4, 9))
+    expected = np.repeat(np.repeat(small, 2, axis=0), 3, axis=1) * 3
+    np.testing.assert_array_equal(full, expected)
+    with pytest.raises(InvalidParameterError, match="shape"):
+        upsample_disparity(small, shape=(1, 9))
+    with pytest.raises(InvalidParameterError, match="shape"):
+        upsample_disparity(small, shape=(4.0, 9))
+    with pytest.raises(InvalidInputError, match="disparity"):
+        upsample_disparity(np.ones(5), shape=(4, 9))
 
 
 # --------------------------------------------------------------------------
@@ -517,6 +639,9 @@ def test_rectify_and_maps_reject_bad_input():
     guided_radius_px=st.sampled_from([0, 2]),
     seed=st.integers(0, 2**16),
 )
+# A row without any match once entered the median as 0, below min_disparity.
+@example(rows=6, extra_cols=49, num_disparities=16, min_disparity=1, shift=1, matcher=Matcher.BM, mode=SgbmMode.SGBM,
+         left_right_check=False, fill_holes=False, pad_border=False, median_size=5, guided_radius_px=0, seed=0)
 def test_disparity_invariants(rows, extra_cols, num_disparities, min_disparity, shift, matcher, mode,
                               left_right_check, fill_holes, pad_border, median_size, guided_radius_px, seed):
     params = StereoParams(
