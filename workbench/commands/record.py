@@ -12,13 +12,21 @@ end of a file source, on Ctrl-C or SIGTERM (both only set a flag, so the
 frame being written is finished and the file closed properly), or when a
 stream stops (a camera unplugged): then the frames so far are kept in a
 complete file and the command exits with 4.
+
+With ``--live``, the detectors run on the incoming pairs in a process of
+their own and stream to a Rerun viewer (:mod:`workbench.viz.live`): the
+capture loop only hands each pair over, never waits for detection, and
+stale pairs are left unshown rather than queued. The viewer is reached
+before the source is opened; one that cannot be reached ends the command
+before anything is recorded. A viewer lost, or a detector failing, during
+the recording stops the live view only: the recording goes on, is kept
+complete, and the command then exits with the live view's error.
 """
 
 from __future__ import annotations
 
 import collections
 import enum
-import itertools
 import math
 import signal
 import threading
@@ -32,12 +40,20 @@ from rich.console import Console
 from rich.live import Live
 from rich.text import Text
 
-from workbench.store.files import check_output
-from workbench.store.calibration_file import CalibrationMismatchError, check_calibration, read_calibration
-from workbench.errors import UsageError
-from workbench.commands._options import parse_size
-from workbench.store.session import SOFTWARE_VERSION, ImageFormat, SessionInfo, SessionWriter, duration_s, format_duration, prepare_output
+from freepath.stereo import DisparitySetting, Matcher
 from workbench.capture.sources import DEFAULT_FPS, SourceError, StereoSource, open_source
+from workbench.commands._options import (
+    CAMERA_HEIGHT_OPTION, DEFAULT_METHODS, DISPARITY_OPTION, MATCHER_OPTION, METHODS_GRAMMAR, NUM_DISPARITIES_OPTION,
+    PARAMS_OPTION, PipelineOptions, parse_methods, parse_size,
+)
+from workbench.errors import UsageError
+from workbench.store.calibration_file import CalibrationMismatchError, check_calibration, read_calibration
+from workbench.store.files import check_output
+from workbench.store.session import (
+    SOFTWARE_VERSION, ImageFormat, NoCalibrationError, SessionInfo, SessionWriter, duration_s, format_duration,
+    prepare_output,
+)
+from workbench.viz.live import URL_GRAMMAR, LiveSettings, LiveSummary, LiveView, viewer_url
 
 # Seconds between two updates of the live progress line.
 _REFRESH_S = 0.25
@@ -79,6 +95,31 @@ def record(
     realtime: bool = typer.Option(
         False, "--realtime/--fast", help="Deliver files, folders and the synthetic walk at their frame rate."
     ),
+    live: bool = typer.Option(
+        False, "--live",
+        help="Run the detectors on the incoming pairs and show them in a Rerun viewer (spawned, or --connect's), "
+        "with detect's layout; pairs detection has no time for are not shown, the recording keeps every one. "
+        "Needs the rig's calibration (--calibration, or the synthetic walk's own).",
+    ),
+    connect: str | None = typer.Option(
+        None, "--connect", metavar="URL",
+        help=f"With --live: stream to the Rerun viewer at URL, {URL_GRAMMAR}; default: spawn one "
+        "(or use the one on port 9876).",
+    ),
+    methods: str | None = typer.Option(
+        None, "--methods", help=f"With --live: the detectors shown, {METHODS_GRAMMAR}; default: {DEFAULT_METHODS}."
+    ),
+    live_fast: bool = typer.Option(
+        False, "--live-fast",
+        help="With --live: detect's --fast preset for the live view (the pair reduced to 240 rows); the recording "
+             "keeps the full-size pairs.",
+    ),
+    # the live view's pipeline, declared as detect declares them (_options)
+    matcher: Matcher = MATCHER_OPTION,
+    disparity: DisparitySetting = DISPARITY_OPTION,
+    num_disparities: int = NUM_DISPARITIES_OPTION,
+    camera_height_m: float = CAMERA_HEIGHT_OPTION,
+    params: Path | None = PARAMS_OPTION,
 ) -> None:
     """Record a stereo source into a session file (MCAP), until --duration, --count, the source's end or Ctrl-C.
 
@@ -88,7 +129,23 @@ def record(
     freepath's synthetic walk (synthetic). MJPEG packets and JPEG/PNG files are
     stored without re-encoding. The file is written as OUTPUT.partial and
     renamed when the recording ends; Ctrl-C or SIGTERM end it cleanly.
+
+    --live shows the detectors' results in a Rerun viewer while recording,
+    with the pipeline options of detect (--matcher, --disparity,
+    --num-disparities, --camera-height-m, --params; ransac's plane tracked
+    across consecutive shown frames); the summary adds the frames shown live
+    and their latency from capture to the viewer. A viewer that cannot
+    be spawned or reached ends the command before anything is recorded (exit
+    4); one lost, or a detector failing, during the recording stops the live
+    view only: the recording is kept complete, then the command exits with
+    that error (4 for a lost viewer).
     """
+    pipeline = PipelineOptions(
+        matcher=matcher, disparity=disparity, num_disparities=num_disparities, camera_height_m=camera_height_m,
+        params=params,
+    )  # checked now, used with --live only
+    if not live:
+        _refuse_live_options(connect=connect, methods=methods, pipeline=pipeline, fast=live_fast)
     if duration is not None and count is not None:
         raise UsageError("--duration/--count", "one of them, not both", f"--duration {duration} --count {count}")
     if duration is not None and not duration > 0:
@@ -98,8 +155,59 @@ def record(
     expected = count if count is not None else (None if duration is None else math.ceil(duration * (fps or DEFAULT_FPS)))
     stream = open_source(source, size=shape, fps=fps, realtime=realtime, expected_frames=expected)
     limits = _Limits(frames=count, duration_ns=None if duration is None else round(duration * 1e9))
-    # The inputs first (the source opened, its first pair read, the calibration matched), then the output:
-    # a wrong source is reported as such, not as an existing output; a failure leaves nothing behind.
+    specs = parse_methods(methods or DEFAULT_METHODS) if live else ()
+    if connect is not None:
+        viewer_url(connect)  # a malformed URL is a usage error, before anything is reached
+    # The viewer before the source: reaching or spawning it takes a while, and a paced source's clock
+    # starts when it is opened. Then the inputs (the source opened, its first pair read, the calibration
+    # matched), then the output: a wrong source is reported as such, not as an existing output; a
+    # failure leaves nothing behind.
+    view = LiveView(connect, name=output.stem) if live else None
+    with view or _nothing():  # the detection process started and the viewer reached, or ViewerError
+        if view is not None:
+            typer.echo(f"live view: {view.url}{' (a viewer spawned for it)' if view.spawned else ''}", err=True)
+        tally, ended, shown = _record(
+            output, source=source, stream=stream, calib=calib, calibration=calibration, limits=limits,
+            overwrite=overwrite, image_format=image_format, jpeg_quality=jpeg_quality, view=view,
+            live=(specs, pipeline, live_fast),
+        )
+    if tally is None:
+        return
+    _summary(output, tally, stream.fps, ended, shown=shown)
+    skipped = getattr(stream, "skipped", [])  # pairs a source left out (an image folder's other sizes)
+    for line in skipped:
+        typer.echo(line)
+    if skipped:
+        typer.echo(f"{_plural(len(skipped), 'pair')} skipped: a session holds one image size")
+    if shown is not None and shown.error is not None:
+        if isinstance(ended, SourceError):
+            typer.echo(f"the live view stopped early: {shown.error}", err=True)
+        else:
+            raise shown.error
+    if isinstance(ended, SourceError):
+        raise ended
+
+
+def _refuse_live_options(*, connect: str | None, methods: str | None, pipeline: PipelineOptions, fast: bool) -> None:
+    """The live view's options without --live: a usage error naming the first one given."""
+    defaults = PipelineOptions()
+    given = [("--connect", connect), ("--methods", methods), ("--live-fast", fast or None)] + [
+        (f"--{name.replace('_', '-')}", getattr(pipeline, name))
+        for name in ("matcher", "disparity", "num_disparities", "camera_height_m", "params")
+        if getattr(pipeline, name) != getattr(defaults, name)
+    ]
+    for option, value in given:
+        if value is not None:
+            raise UsageError(option, "to be used with --live", getattr(value, "value", value))
+
+
+def _record(output: Path, *, source: str, stream: StereoSource, calib, calibration: Path | None, limits: _Limits,
+            overwrite: bool, image_format, jpeg_quality: int, view: LiveView | None, live):
+    """Open `stream`, check it and the output, and record (with the live view `view` when given).
+
+    Returns the tally (None when stopped before the first frame), how it
+    ended (see :func:`_run`) and the live view's summary (None without).
+    """
     with stream, _stop_on_signals() as stop, _closing(stream.pairs()) as pairs:
         if calib is not None and calib.calibration.image_shape != stream.image_shape:
             rows, cols = calib.calibration.image_shape
@@ -108,14 +216,24 @@ def record(
                 f"{stream.image_shape[1]}x{stream.image_shape[0]}"
             )
         first = next(pairs, None)
+        first_ns = time.monotonic_ns()
         if first is None:
             raise SourceError(f"{source} delivered no frames")
         if calib is None and stream.calibration is not None:  # the source's own, checked as a file's would be
             check_calibration(stream.calibration, source=f"the calibration of --source {source}")
+        rig = calib.calibration if calib is not None else stream.calibration
+        if view is not None and rig is None:
+            raise NoCalibrationError(
+                f"--live runs the detectors, which need the rig's calibration, and {source} has none; "
+                "pass one with --calibration FILE (an OpenCV YAML file, e.g. from `workbench calibrate`)"
+            )
         if stop.reason is not None:
             typer.echo(f"stopped by {stop.reason} before the first frame: nothing written")
-            return
-        _check_output(output, overwrite=overwrite, inputs=(*_source_files(source), calibration))
+            return None, None, None
+        specs, pipeline, fast = live
+        _check_output(output, overwrite=overwrite, inputs=(*_source_files(source), calibration, pipeline.params))
+        # --params read and checked before anything is written
+        settings = None if view is None else _live_settings(rig, specs, pipeline, fast=fast)
         writer = SessionWriter(
             output,
             info=_session_info(stream),
@@ -125,15 +243,29 @@ def record(
             jpeg_quality=jpeg_quality,
             overwrite=overwrite,
         )
-        tally, ended = _run(itertools.chain([first], pairs), stream, writer, limits, stop)
-    _summary(output, tally, stream.fps, ended)
-    skipped = getattr(stream, "skipped", [])  # pairs a source left out (an image folder's other sizes)
-    for line in skipped:
-        typer.echo(line)
-    if skipped:
-        typer.echo(f"{_plural(len(skipped), 'pair')} skipped: a session holds one image size")
-    if isinstance(ended, SourceError):
-        raise ended
+        stamped = _stamped(first, first_ns, pairs)
+        if view is None:
+            tally, ended = _run(stamped, stream, writer, limits, stop)
+            return tally, ended, None
+        view.begin(settings)
+        tally, ended = _run(stamped, stream, writer, limits, stop, live=view)
+        return tally, ended, view.finish()  # the recording is closed already
+
+
+def _live_settings(rig, specs, options: PipelineOptions, *, fast: bool) -> LiveSettings:
+    """The live view's pipeline on `rig` (a StereoCalibration), built as detect builds it (`fast`: its --fast).
+
+    The detectors' settings (the --params file) are read and checked here.
+    """
+    built, work = options.pipeline(rig, tuple(specs), fast=fast)
+    return LiveSettings(calibration=work, pipeline=built, tracking=options.tracking, temporal=options.smoothing)
+
+
+def _stamped(first, first_ns: int, pairs):
+    """``(pair, monotonic ns when the capture loop got it)``: `first` (got at `first_ns`), then `pairs`."""
+    yield first, first_ns
+    for pair in pairs:
+        yield pair, time.monotonic_ns()
 
 
 @dataclass(frozen=True)
@@ -215,8 +347,10 @@ def _stop_on_signals():
             signal.signal(signum, handler)
 
 
-def _run(pairs, stream: StereoSource, writer: SessionWriter, limits: _Limits, stop: _Stop):
-    """Copy `pairs` of `stream` to `writer` until a limit, the end, a stop request or a disconnect.
+def _run(pairs, stream: StereoSource, writer: SessionWriter, limits: _Limits, stop: _Stop, *,
+         live: LiveView | None = None):
+    """Copy `pairs` (``(pair, received_ns)``, see :func:`_stamped`) of `stream` to `writer` until a limit, the
+    end, a stop request or a disconnect; each pair is offered to `live` too, which never holds the loop up.
 
     Returns the tally and how it ended: None (limit or end of the source), a
     stop reason ("SIGTERM", "Ctrl-C") or the SourceError (a disconnect, a
@@ -225,23 +359,25 @@ def _run(pairs, stream: StereoSource, writer: SessionWriter, limits: _Limits, st
     tally = _RecordCounts()
     ended: str | SourceError | None = None
     console = Console(stderr=True)
-    live = Live(Text(""), console=console, refresh_per_second=4, transient=True) if console.is_terminal else None
+    live_line = Live(Text(""), console=console, refresh_per_second=4, transient=True) if console.is_terminal else None
     next_refresh_s = 0.0
-    with writer, (live or _nothing()):
+    with writer, (live_line or _nothing()):
         try:
-            for pair in pairs:
+            for pair, received_ns in pairs:
                 if stop.reason is not None:
                     break
                 if limits.duration_ns is not None and tally.first_ns is not None:
                     if pair.left_time_ns - tally.first_ns >= limits.duration_ns:
                         break
+                if live is not None:  # first: detection starts while the pair is encoded and written
+                    live.offer(tally.frames, pair, received_ns=received_ns)
                 writer.write_frame(
                     tally.frames, pair.left, pair.right, left_time_ns=pair.left_time_ns,
                     right_time_ns=pair.right_time_ns, source_name=pair.source_name,
                 )
                 _count(tally, pair, stream, writer)
-                if live is not None and time.monotonic() >= next_refresh_s:
-                    live.update(_progress(tally, writer, stream.fps))
+                if live_line is not None and time.monotonic() >= next_refresh_s:
+                    live_line.update(_progress(tally, writer, stream.fps, shown=None if live is None else live.shown))
                     next_refresh_s = time.monotonic() + _REFRESH_S
                 if (limits.frames is not None and tally.frames >= limits.frames) or stop.reason is not None:
                     break
@@ -289,18 +425,19 @@ def _count_drops(tally: _RecordCounts, stream: StereoSource, writer: SessionWrit
         tally.dropped = stream.dropped
 
 
-def _progress(tally: _RecordCounts, writer: SessionWriter, nominal_fps: float) -> Text:
+def _progress(tally: _RecordCounts, writer: SessionWriter, nominal_fps: float, *, shown: int | None = None) -> Text:
     # The writer's count, not the file's size: the file grows only when a chunk closes.
     return Text(
         _live_line(
             frames=tally.frames, measured_fps=tally.rate.fps(), nominal_fps=nominal_fps, dropped=tally.dropped,
-            size_bytes=writer.bytes_written, elapsed_s=time.monotonic() - tally.started_s,
+            size_bytes=writer.bytes_written, elapsed_s=time.monotonic() - tally.started_s, shown=shown,
         )
     )
 
 
 def _live_line(
-    *, frames: int, measured_fps: float | None, nominal_fps: float, dropped: int, size_bytes: int, elapsed_s: float
+    *, frames: int, measured_fps: float | None, nominal_fps: float, dropped: int, size_bytes: int, elapsed_s: float,
+    shown: int | None = None,
 ) -> str:
     """The live progress line of ``record``, e.g. ``12 frames  29.8 fps (nominal 30)  0 dropped  1.2 MB  0.4 s``.
 
@@ -319,10 +456,13 @@ def _live_line(
         Size of the session so far.
     elapsed_s : float
         Seconds since the first frame.
+    shown : int or None
+        With ``--live``: frames shown in the live view so far; None, and left out, without.
     """
     rate = "" if measured_fps is None else f"{measured_fps:.1f} fps (nominal {nominal_fps:g})  "
+    live = "" if shown is None else f"{shown} shown live  "
     return (
-        f"{_plural(frames, 'frame')}  {rate}{dropped} dropped  {_megabytes(size_bytes)}  "
+        f"{_plural(frames, 'frame')}  {rate}{dropped} dropped  {live}{_megabytes(size_bytes)}  "
         f"{max(elapsed_s, 0.0):.1f} s  Ctrl-C stops"
     )
 
@@ -364,11 +504,23 @@ def _source_files(source: str) -> tuple[Path, ...]:
     return tuple(Path(part.strip()) for part in argument.split(",") if part.strip())
 
 
-def _summary(output: Path, tally: _RecordCounts, fps: float, ended) -> None:
+def _summary(output: Path, tally: _RecordCounts, fps: float, ended, *, shown: LiveSummary | None = None) -> None:
     how = "" if ended is None else f" (stopped by {ended})" if isinstance(ended, str) else " (the source stopped)"
     length = format_duration(duration_s(tally.frames, fps))  # as `workbench info` prints it
     size_bytes = output.stat().st_size if output.exists() else 0
     typer.echo(
         f"{output}: {_plural(tally.frames, 'frame')}, {length}, {tally.dropped} dropped, "
-        f"{_megabytes(size_bytes)}{how}"
+        f"{_megabytes(size_bytes)}{how}{'' if shown is None else '; ' + _live_summary(shown)}"
+    )
+    if shown is not None:
+        for stage, n in sorted(shown.warned.items()):
+            typer.echo(f"note: {stage} found nothing usable in {n} live frame(s) (see its warnings in docs/methods/)")
+
+
+def _live_summary(shown: LiveSummary) -> str:
+    """``live view: 38 shown (25.3 %), 112 not shown, latency p50 95 ms, p95 140 ms``."""
+    p50, p95 = shown.latency_ms(50), shown.latency_ms(95)
+    latency = "" if p50 is None else f", latency from capture p50 {p50:.0f} ms, p95 {p95:.0f} ms"
+    return (
+        f"live view: {shown.shown} shown ({100 * shown.shown_share:.1f} %), {shown.not_shown} not shown{latency}"
     )
