@@ -156,20 +156,24 @@ class FuzzyParams:
         check_range("min_valid_weight", self.min_valid_weight, 0.0, 1.0)
         check_range("free_threshold", self.free_threshold, 0.0, 1.0)
         for name in FUZZY_SETS:
-            self._trapezoid(name)  # finite corners, in order
+            self._corners(name)  # finite corners, in order
         if not isinstance(self.roi, RegionOfInterest):
             raise InvalidParameterError("roi", f"one of {[r.value for r in RegionOfInterest]}", self.roi)
         if not isinstance(self.units, PaperUnits):
             raise InvalidParameterError("units", "a PaperUnits instance", self.units)
 
-    def _trapezoid(self, name: str) -> Trapezoid:
-        corners = [getattr(self, f"{name}_g{i}") for i in (1, 2, 3, 4)]
-        fields = ", ".join(f"{name}_g{i}" for i in (1, 2, 3, 4))
+    def _corners(self, name: str) -> tuple[float, float, float, float]:
+        """The checked corners ``(g1, g2, g3, g4)`` of fuzzy set `name`."""
+        corners = tuple(getattr(self, f"{name}_g{i}") for i in (1, 2, 3, 4))
         for i, value in enumerate(corners, 1):
             check_range(f"{name}_g{i}", value, -math.inf, math.inf, low_open=True, high_open=True)
         if not corners[0] <= corners[1] <= corners[2] <= corners[3]:
-            raise InvalidParameterError(fields, f"{name}_g1 <= {name}_g2 <= {name}_g3 <= {name}_g4", tuple(corners))
-        return Trapezoid(*corners)
+            fields = ", ".join(f"{name}_g{i}" for i in (1, 2, 3, 4))
+            raise InvalidParameterError(fields, f"{name}_g1 <= {name}_g2 <= {name}_g3 <= {name}_g4", corners)
+        return corners
+
+    def _trapezoid(self, name: str) -> Trapezoid:
+        return Trapezoid(*self._corners(name))
 
     @property
     def large(self) -> Trapezoid:
@@ -363,7 +367,7 @@ def detect_fuzzy(disparity, *, params: FuzzyParams | None = None) -> FuzzyResult
     return FuzzyResult(
         method="fuzzy",
         certainty=certainty,
-        free=certainty >= params.free_threshold,
+        free=_free(certainty, geometry.roi_row, params.free_threshold),
         roi=geometry.roi_mask(shape),
         fits=fits,
         memberships=memberships,
@@ -562,17 +566,24 @@ def _paper_fits(beta, r2, ok, shape, geometry: _BlockGeometry, units: PaperUnits
 
 
 def _memberships(fits: PlaneFits, params: FuzzyParams) -> Memberships:
-    def mu(fn: Trapezoid, x: np.ndarray) -> np.ndarray:
-        return fn(x).astype(np.float32)
+    """The six memberships, evaluated together as :meth:`Trapezoid.__call__` evaluates each.
 
-    return Memberships(
-        large=mu(params.large, fits.r2),
-        medium=mu(params.medium, fits.r2),
-        smooth=mu(params.smooth, fits.a1),
-        very_smooth=mu(params.very_smooth, fits.a1),
-        small=mu(params.small, fits.a2),
-        very_small=mu(params.very_small, fits.a2),
+    The corners are read straight from the (checked, frozen) settings, and
+    the six sets are one stacked array: the same float64 arithmetic, a
+    handful of NumPy calls instead of one chain per set.
+    """
+    inputs = {"large": fits.r2, "medium": fits.r2, "smooth": fits.a1, "very_smooth": fits.a1,
+              "small": fits.a2, "very_small": fits.a2}
+    x = np.stack([inputs[name] for name in FUZZY_SETS]).astype(np.float64)
+    g1, g2, g3, g4 = (
+        np.array([getattr(params, f"{name}_g{i}") for name in FUZZY_SETS], np.float64)[:, None, None] for i in (1, 2, 3, 4)
     )
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rise = np.where(g2 > g1, (x - g1) / (g2 - g1), (x > g1) * 1.0)
+        fall = np.where(g4 > g3, (g4 - x) / (g4 - g3), (x <= g4) * 1.0)
+    mu = np.clip(np.minimum(rise, fall), 0.0, 1.0)
+    mu = np.where(np.isnan(x), 0.0, mu).astype(np.float32)
+    return Memberships(**dict(zip(FUZZY_SETS, mu)))
 
 
 def _fuzzy_rule(mu: Memberships) -> np.ndarray:
@@ -583,12 +594,21 @@ def _fuzzy_rule(mu: Memberships) -> np.ndarray:
     return (1.0 - (1.0 - rule1) * (1.0 - rule2) * (1.0 - rule3)).astype(np.float32)
 
 
+def _free(certainty: np.ndarray, roi_row: int, threshold: float) -> np.ndarray:
+    """``certainty >= threshold``, computed over the region's rows only (certainty is 0 above) when threshold > 0."""
+    if threshold <= 0:
+        return np.ones(certainty.shape, dtype=bool)
+    free = np.zeros(certainty.shape, dtype=bool)  # the rows above the region are never touched
+    np.greater_equal(certainty[roi_row:], np.float32(threshold), out=free[roi_row:])
+    return free
+
+
 def _expand(block_certainty: np.ndarray, geometry: _BlockGeometry, shape: tuple[int, int]) -> np.ndarray:
     """Block certainties at full resolution; 0 outside the region of interest."""
-    b = geometry.block_px
-    tiles = np.repeat(np.repeat(block_certainty, b, axis=0), b, axis=1)
-    certainty = np.zeros(shape, dtype=np.float32)
-    top = geometry.first_row
-    clipped = tiles[max(0, geometry.roi_row - top):, : shape[1]]
-    certainty[geometry.roi_row:] = clipped[: shape[0] - geometry.roi_row]
+    b, roi_row = geometry.block_px, geometry.roi_row
+    certainty = np.zeros(shape, dtype=np.float32)  # the rows above the region are never touched
+    # each column's block, then each row's block row, gathered straight into the output
+    by_columns = np.repeat(block_certainty, b, axis=1)[:, : shape[1]]
+    block_row = (np.arange(roi_row, shape[0]) - geometry.first_row) // b
+    np.take(by_columns, block_row, axis=0, out=certainty[roi_row:])
     return certainty

@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from freepath._checks import as_disparity, check_disparity, check_int, check_range, warn_no_valid
+from freepath._checks import check_disparity, check_int, check_range, warn_no_valid
 from freepath.errors import InvalidParameterError
 from freepath.result import DetectionResult, Product, ProductKind
 from freepath.roi import RegionOfInterest, first_roi_row
@@ -149,19 +149,21 @@ def detect_linear(disparity, *, params: LinearParams | None = None) -> LinearRes
     group = params.units.length_px(params.group_paper_px, shape[0])
     check_disparity(disparity, min_shape=(1, group))
     top = first_roi_row(shape[0], params.roi)
-    disp = as_disparity(disparity, first_row=top)
-    averaged = _group_average(disp, group)
+    averaged = _group_average(np.asarray(disparity)[top:], group)
     fits = _fit_lines(averaged, shape, group, params)
     group_free = (fits.r2 > params.correlation_threshold) & (fits.gradient < params.gradient_threshold)
     if not np.isfinite(fits.r2).any():
         warn_no_valid("linear")
+    # zeros, written only from the region's first row on: the pages above are never touched
     free = np.zeros(shape, dtype=bool)
     free[top:] = np.repeat(group_free, group)[: shape[1]]
+    certainty = np.zeros(shape, dtype=np.float32)
+    certainty[top:] = free[top:]
     roi = np.zeros(shape, dtype=bool)
     roi[top:] = True
     return LinearResult(
         method="linear",
-        certainty=free.astype(np.float32),
+        certainty=certainty,
         free=free,
         roi=roi,
         fits=fits,
@@ -170,15 +172,28 @@ def detect_linear(disparity, *, params: LinearParams | None = None) -> LinearRes
 
 
 def _group_average(disp: np.ndarray, group: int) -> np.ndarray:
-    """(rows, n_groups) mean of the valid pixels of each row of each group; NaN if none."""
+    """(rows, n_groups) mean of the valid pixels of each row of each group; NaN if none.
+
+    `disp` is the region's rows of the map, any real dtype, taken as float32
+    (a float32 map is not copied); negative and non-finite values are
+    invalid. The groups are summed in float64 by adding the ``group``
+    strided column sets one after the other, without a padded copy of the
+    map (a few float32 values sum exactly in float64, in any order).
+    """
+    disp = disp.astype(np.float32, copy=False)
     n_rows, n_cols = disp.shape
     n_groups = -(-n_cols // group)
-    padded = np.full((n_rows, n_groups * group), np.nan, dtype=np.float32)
-    padded[:, :n_cols] = disp
-    blocks = padded.reshape(n_rows, n_groups, group)
-    valid = np.isfinite(blocks)
-    count = valid.sum(axis=2)
-    total = np.where(valid, blocks, 0.0).sum(axis=2, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        valid = disp >= 0  # NaN: False
+    np.logical_and(valid, disp < np.inf, out=valid)
+    values = np.where(valid, disp, np.float32(0.0))
+    total = np.zeros((n_rows, n_groups))
+    count = np.zeros((n_rows, n_groups), np.int32)
+    for offset in range(group):  # one column of every group at a time, not one pixel
+        columns = slice(offset, n_cols, group)
+        width = len(range(offset, n_cols, group))  # the last group may be short
+        total[:, :width] += values[:, columns]
+        count[:, :width] += valid[:, columns]
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(count > 0, total / count, np.nan)
 

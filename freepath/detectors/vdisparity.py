@@ -690,14 +690,16 @@ def _histogram(disp: np.ndarray, n_bins: int, bins_per_px: int) -> np.ndarray | 
     `disp` is float32 with NaN or +inf = invalid: both fall in the overflow
     column, exactly as NaN alone does after as_disparity (which turns +inf
     into NaN). Negative values (-inf included) must be made NaN first; they
-    are found on the way (:func:`_bins`). Each pixel gets the code ``row *
-    (n_bins + 1) + floor(bins_per_px * d + 0.5)``, the extra column of each
-    row taking the invalid and out-of-range disparities, dropped afterwards.
-    The bin is taken before the row offset is added, so the counts are
-    exact. The codes are counted in blocks of rows, so that the temporaries
-    stay small (full-size ones cost fresh memory pages on every call), by
-    cv2.calcHist on uint16 (:func:`_count_rows`); by np.bincount over the
-    whole map when a single row's codes do not fit in uint16.
+    are found on the way (:func:`_bins`). Each pixel's bin is ``floor(bins_per_px
+    * d + 0.5)``, ``n_bins`` for the invalid and out-of-range disparities, which
+    are not counted. The map is binned in blocks of rows, so that the
+    temporaries stay small (full-size ones cost fresh memory pages on every
+    call). With fewer than 256 bins (the usual case) each block is counted by
+    one two-channel cv2.calcHist on uint8 (row in the block, bin), OpenCV's
+    table-driven 8-bit path (:func:`_count_bins_u8`); otherwise by
+    cv2.calcHist on uint16 codes ``row * (n_bins + 1) + bin``
+    (:func:`_count_rows`), or by np.bincount over the whole map when a single
+    row's codes do not fit in uint16.
     """
     n_rows, n_cols = disp.shape
     stride = n_bins + 1
@@ -705,21 +707,38 @@ def _histogram(disp: np.ndarray, n_bins: int, bins_per_px: int) -> np.ndarray | 
         code = _bins(disp, n_bins, bins_per_px, np.empty(disp.shape, np.float32))
         if code is None:
             return None
-        index = code.astype(np.intp)  # truncation = floor, codes are >= 0
+        index = _codes(code, np.empty(disp.shape, np.intp))
         index += (np.arange(n_rows) * stride)[:, None]
         counts = np.bincount(index.ravel(), minlength=n_rows * stride).astype(np.float32)
         return np.ascontiguousarray(counts.reshape(n_rows, stride)[:, :n_bins])
+    small = stride <= 256
     counts = np.empty((n_rows, n_bins), np.float32)
-    block_rows = max(1, min(_BLOCK_PX // n_cols, _UINT16_CODES // stride))
+    block_rows = max(1, min(_BLOCK_PX // n_cols, 256 if small else _UINT16_CODES // stride))
     code = np.empty((min(block_rows, n_rows), n_cols), np.float32)
-    index = np.empty(code.shape, np.uint16)
+    index = np.empty(code.shape, np.uint8 if small else np.uint16)
+    if small:  # the row channel of the 2-D histogram: each pixel's row in its block
+        rows = np.empty(code.shape, np.uint8)
+        rows[:] = np.arange(len(code), dtype=np.uint8)[:, None]
     for top in range(0, n_rows, block_rows):
         part = disp[top : top + block_rows]
         block = _bins(part, n_bins, bins_per_px, code[: len(part)])
         if block is None:
             return None
-        counts[top : top + len(part)] = _count_rows(block, stride, index[: len(part)])[:, :n_bins]
+        if small:
+            counts[top : top + len(part)] = _count_bins_u8(block, n_bins, rows[: len(part)], index[: len(part)])
+        else:
+            counts[top : top + len(part)] = _count_rows(block, stride, index[: len(part)])[:, :n_bins]
     return counts
+
+
+def _count_bins_u8(code: np.ndarray, n_bins: int, rows: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """(h, n_bins) float32 counts, per row of the (h, W) `code` of :func:`_bins`, of its bins below `n_bins` (< 256).
+
+    `rows` (h, W) uint8 holds each pixel's row; `index` is uint8 scratch.
+    """
+    _codes(code, index)  # bins in [0, n_bins]: uint8
+    h = len(code)
+    return cv2.calcHist([rows, index], [0, 1], None, [h, n_bins], [0, h, 0, n_bins])
 
 
 _UINT16_CODES = 65536
@@ -727,11 +746,12 @@ _BLOCK_PX = 1 << 17  # pixels per block of _histogram: 0.5 MB of float32 codes
 
 
 def _bins(disp: np.ndarray, n_bins: int, bins_per_px: int, out: np.ndarray) -> np.ndarray | None:
-    """``min(bins_per_px d + 0.5, n_bins)`` in `out` (float32; NaN gives n_bins), or None if some d < 0.
+    """``fmin(bins_per_px d, n_bins - 0.5)`` in `out` (float32; NaN gives n_bins - 0.5), or None if some d < 0.
 
-    ``fmin(b d, n_bins - 0.5) + 0.5`` is ``fmin(b d + 0.5, n_bins)`` in
-    float32, and fmin maps NaN to its bound, so that no NaN is left to hide
-    a negative value from the minimum.
+    Adding 0.5 (in float32) and truncating gives the bin ``min(floor(b d +
+    0.5), n_bins)``; the callers add it on the way to their integer codes
+    (:func:`_codes`). fmin maps NaN to its bound, so that no NaN is left to
+    hide a negative value from the minimum.
     """
     if bins_per_px != 1:
         np.multiply(disp, np.float32(bins_per_px), out=out)
@@ -740,19 +760,26 @@ def _bins(disp: np.ndarray, n_bins: int, bins_per_px: int, out: np.ndarray) -> n
         np.fmin(disp, np.float32(n_bins - 0.5), out=out)
     if out.min() < 0:
         return None
-    out += np.float32(0.5)
     return out
 
 
+def _codes(binned: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """The integer bins ``floor(binned + 0.5)`` of :func:`_bins`'s output, written to the integer `out`.
+
+    One pass: the float32 sum is cast (truncated: it is positive) as it is stored.
+    """
+    return np.add(binned, np.float32(0.5), out=out, casting="unsafe")
+
+
 def _count_rows(code: np.ndarray, stride: int, index: np.ndarray) -> np.ndarray:
-    """(h, stride) float32 counts, per row of the (h, W) `code`, of ``floor(code)``; `index` is scratch.
+    """(h, stride) float32 counts, per row of the (h, W) `code` of :func:`_bins`, of its bins; `index` is scratch.
 
     cv2.calcHist gets the codes transposed, so that consecutive increments
     hit different rows' bins: in row order most neighbours share a bin and
     each increment waits for the previous one (two to three times slower).
     """
     n_rows = len(code)
-    np.copyto(index, code, casting="unsafe")  # truncation = floor, codes are >= 0
+    _codes(code, index)
     index += _row_offsets(n_rows, stride)
     size = n_rows * stride
     return cv2.calcHist([cv2.transpose(index)], [0], None, [size], [0, size]).reshape(n_rows, stride)
@@ -911,21 +938,28 @@ def hough_accumulator(edges: np.ndarray, *, rho_step: float = 1.0, theta_step_ra
     n_rho = 2 * half + 1
     theta = -math.pi / 2 + theta_step * np.arange(n_theta)
     y, x = np.nonzero(edges)
-    accumulator = np.zeros(n_theta * n_rho, np.intp)
-    cos, sin = (np.cos(theta) / rho_step).astype(np.float32), (np.sin(theta) / rho_step).astype(np.float32)
+    xs, ys = x.astype(np.float32), y.astype(np.float32)
+    cos, sin = (np.cos(theta) / rho_step).astype(np.float32)[:, None], (np.sin(theta) / rho_step).astype(np.float32)[:, None]
+    accumulator = np.empty((n_theta, n_rho), np.int32)
     # each angle's row of cells, and + 0.5 so that truncating the (positive) sum rounds it
-    offsets = (np.arange(n_theta) * n_rho + half + 0.5).astype(np.float32)
-    for start in range(0, len(x), _VOTE_BLOCK):  # in blocks of points: the (points, n_theta) votes stay small
-        xs = x[start : start + _VOTE_BLOCK, None].astype(np.float32)
-        ys = y[start : start + _VOTE_BLOCK, None].astype(np.float32)
-        cells = xs * cos
-        cells += ys * sin
-        cells += offsets
-        accumulator += np.bincount(cells.astype(np.int32).ravel(), minlength=n_theta * n_rho)
-    return accumulator.astype(np.int32).reshape(n_theta, n_rho), rho_step, theta_step
+    offsets = (np.arange(n_theta) * n_rho + half + 0.5).astype(np.float32)[:, None]
+    # in blocks of angles, so that the (angles, points) votes stay in cache; cv2.calcHist counts
+    # floor(cell - first cell of the block), the truncation of the positive cell, without an integer copy
+    block = max(1, min(n_theta, _VOTES_PER_BLOCK // max(1, len(x))))
+    buffers = np.empty((2, block, len(x)), np.float32)
+    for start in range(0, n_theta, block):
+        k = min(block, n_theta - start)
+        cells, term = buffers[0, :k], buffers[1, :k]
+        np.multiply(cos[start : start + k], xs, out=cells)
+        cells += np.multiply(sin[start : start + k], ys, out=term)
+        cells += offsets[start : start + k]
+        first, size = start * n_rho, k * n_rho
+        votes = cv2.calcHist([cells.reshape(1, -1)], [0], None, [size], [first, first + size])
+        accumulator[start : start + k] = votes.reshape(k, n_rho)
+    return accumulator, rho_step, theta_step
 
 
-_VOTE_BLOCK = 4096  # edge points voting at once
+_VOTES_PER_BLOCK = 1 << 14  # votes cast at once by hough_accumulator
 
 
 def pick_peaks(
@@ -971,14 +1005,34 @@ def pick_peaks(
             break
         r = int(acc[t].argmax())
         peaks.append((t, r, votes))
-        touched = set()
-        for shifted in range(t - theta_radius, t + theta_radius + 1):  # the rows of the neighbourhood
+        _suppress(acc, row_max, t, r, rho_radius, theta_radius)
+    return np.array(peaks, dtype=np.intp).reshape(-1, 3)
+
+
+def _suppress(acc: np.ndarray, row_max: np.ndarray, t: int, r: int, rho_radius: int, theta_radius: int) -> None:
+    """Zero the neighbourhood of peak (t, r) in `acc` and update `row_max` for its rows, in place.
+
+    The rows within the accumulator are one block of cells, zeroed by one
+    slice; rows past either end of theta continue at the other end with rho
+    mirrored (``r -> n_rho - 1 - r``).
+    """
+    n_theta, n_rho = acc.shape
+    lo, hi = t - theta_radius, t + theta_radius + 1
+    if hi - lo > n_theta:  # the neighbourhood wraps onto itself: row by row
+        for shifted in range(lo, hi):
             row, centre = shifted % n_theta, r if 0 <= shifted < n_theta else n_rho - 1 - r
             acc[row, max(0, centre - rho_radius) : centre + rho_radius + 1] = 0
-            touched.add(row)
-        touched = np.fromiter(touched, np.intp)
-        row_max[touched] = acc[touched].max(axis=1)
-    return np.array(peaks, dtype=np.intp).reshape(-1, 3)
+            row_max[row] = acc[row].max()
+        return
+    blocks = [(max(0, lo), min(n_theta, hi), r)]
+    mirrored = n_rho - 1 - r
+    if lo < 0:
+        blocks.append((n_theta + lo, n_theta, mirrored))
+    if hi > n_theta:
+        blocks.append((0, hi - n_theta, mirrored))
+    for first, last, centre in blocks:
+        acc[first:last, max(0, centre - rho_radius) : centre + rho_radius + 1] = 0
+        row_max[first:last] = acc[first:last].max(axis=1)
 
 
 def _peak_lines(peaks: np.ndarray, shape: tuple[int, int], rho_step: float, theta_step: float):
@@ -1027,36 +1081,76 @@ def median_rebinarise(binary: np.ndarray, rho: np.ndarray, theta: np.ndarray, *,
         Where the samples lie (column, row).
     """
     n_rows, n_cols = binary.shape
-    half = math.ceil(math.hypot(n_rows, n_cols)) + 1
-    t = np.arange(-half, half + 1, dtype=np.float64)
+    t = _line_steps(n_rows, n_cols, rho, theta)
     cos, sin = np.cos(theta)[:, None], np.sin(theta)[:, None]
     x = rho[:, None] * cos - t * sin
     y = rho[:, None] * sin + t * cos
-    col, row = np.rint(x).astype(np.intp), np.rint(y).astype(np.intp)
-    inside = (col >= 0) & (col < n_cols) & (row >= 0) & (row < n_rows)
-    samples = np.zeros(x.shape, np.int32)
+    col, row = np.rint(x).astype(np.int32), np.rint(y).astype(np.int32)
+    inside = (col.view(np.uint32) < n_cols) & (row.view(np.uint32) < n_rows)  # negative: huge unsigned
+    # the binary image in a frame of zeros, read at indices clipped to the frame: no bounds tests
+    framed = np.zeros((n_rows + 2, n_cols + 2), np.uint8)
+    framed[1:-1, 1:-1] = binary
+    flat, stride = framed.ravel(), n_cols + 2
+    samples = np.zeros(x.shape, np.uint8)
     for step in (-1.0, 0.0, 1.0):  # one cell either side, across the line (normal (cos, sin))
-        c, r = np.rint(x + step * cos).astype(np.intp), np.rint(y + step * sin).astype(np.intp)
-        ok = (c >= 0) & (c < n_cols) & (r >= 0) & (r < n_rows) & inside
-        samples[ok] |= binary[r[ok], c[ok]]
-    _first_line_draws(samples, row * n_cols + col)
+        c = col if step == 0 else np.rint(x + step * cos).astype(np.int32)
+        r = row if step == 0 else np.rint(y + step * sin).astype(np.int32)
+        index = np.clip(r, -1, n_rows)
+        index += 1
+        index *= stride
+        index += np.clip(c, -1, n_cols)
+        index += 1
+        samples |= flat[index]
+    samples &= inside
+    _first_line_draws(samples, row * n_cols + col, n_rows * n_cols)
     # the median of 0/1 samples is their majority: a running sum
     pad = size // 2
-    running = np.cumsum(np.pad(samples, ((0, 0), (pad + 1, pad))), axis=1)
+    padded = np.zeros((len(samples), samples.shape[1] + size), np.uint8)
+    padded[:, pad + 1 : pad + 1 + samples.shape[1]] = samples
+    running = np.cumsum(padded, axis=1, dtype=np.int32)
     window = running[:, size:] - running[:, :-size]
     on = (2 * window > size) & inside
     return on, x, y
 
 
-def _first_line_draws(samples: np.ndarray, cells: np.ndarray) -> None:
+def _line_steps(n_rows: int, n_cols: int, rho: np.ndarray, theta: np.ndarray) -> np.ndarray:
+    """(n, m) float64 integer steps ``t`` along each line ``(rho cos - t sin, rho sin + t cos)`` that cover its cells.
+
+    Each line's steps start at the last integer before it can enter the image
+    (``x`` in ``[-1, W]`` and ``y`` in ``[-1, H]``, a cell of margin) and run
+    for the longest line's count; steps off the image are sampled too (they
+    read nothing). The same samples as a line's whole length would give.
+    """
+    half = math.ceil(math.hypot(n_rows, n_cols)) + 1
+    if len(rho) == 0:
+        return np.zeros((0, 1))
+    cos, sin = np.cos(theta), np.sin(theta)
+    lo, hi = np.full(len(rho), -float(half)), np.full(len(rho), float(half))
+    for along, across, bound in ((-sin, rho * cos, n_cols), (cos, rho * sin, n_rows)):
+        # along * t + across within [-1, bound]
+        moving = along != 0
+        ends = (np.array([[-1.0], [float(bound)]]) - across[moving]) / along[moving]
+        lo[moving] = np.maximum(lo[moving], ends.min(axis=0))
+        hi[moving] = np.minimum(hi[moving], ends.max(axis=0))
+    lo, hi = np.clip(np.floor(lo) - 1, -half, half), np.clip(np.ceil(hi) + 1, -half, half)
+    count = max(1, int((hi - lo).max()) + 1)
+    return lo[:, None] + np.arange(count, dtype=np.float64)
+
+
+def _first_line_draws(samples: np.ndarray, cells: np.ndarray, n_cells: int) -> None:
     """Clear, in place, the set samples of a cell that an earlier line (row of `samples`) has set too.
 
-    `cells` (n, m) is each sample's flat cell index. np.nonzero runs in row
-    order, so the first occurrence of a cell belongs to the earliest line.
+    `cells` (n, m) is each sample's flat cell index, below `n_cells`; each
+    cell's owner is the smallest line that sets it.
     """
     line, position = np.nonzero(samples)
-    _, first, inverse = np.unique(cells[line, position], return_index=True, return_inverse=True)
-    later = line[first][inverse] != line
+    cell = cells[line, position]
+    # small owners (max_peaks <= 4096 lines), so that the per-cell array stays in cache
+    kind = np.int16 if len(samples) < np.iinfo(np.int16).max else np.intp
+    line = line.astype(kind)
+    owner = np.full(n_cells, len(samples), kind)
+    np.minimum.at(owner, cell, line)
+    later = owner[cell] != line
     samples[line[later], position[later]] = 0
 
 
@@ -1075,7 +1169,9 @@ def line_runs(on: np.ndarray, x: np.ndarray, y: np.ndarray, *, min_length: float
 
 def _runs(on: np.ndarray, max_gap: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(row, first, last) index of each run of True along the rows of the 2-D `on`, across gaps of at most `max_gap`."""
-    edges = np.diff(np.pad(on.view(np.int8), ((0, 0), (1, 1))), axis=1)
+    padded = np.zeros((on.shape[0], on.shape[1] + 2), np.int8)  # a False either side of each row
+    padded[:, 1:-1] = on
+    edges = padded[:, 1:] - padded[:, :-1]
     line, start = np.nonzero(edges == 1)
     stop = np.nonzero(edges == -1)[1] - 1  # the last set sample; runs come in the same (row, start) order
     # a run continues the previous one on its row across a gap of at most max_gap
@@ -1084,6 +1180,15 @@ def _runs(on: np.ndarray, max_gap: float) -> tuple[np.ndarray, np.ndarray, np.nd
     first = np.flatnonzero(~joined)
     last = np.append(first[1:], len(line))[: len(first)] - 1  # none without runs
     return line[first], start[first], stop[last]
+
+
+def _runs_1d(on: np.ndarray, max_gap: float) -> tuple[np.ndarray, np.ndarray]:
+    """(first, last) index of each run of True in the 1-D `on`, across gaps of at most `max_gap` (as :func:`_runs`)."""
+    index = np.flatnonzero(on)
+    if len(index) == 0:
+        return index, index
+    ends = np.flatnonzero(np.diff(index) > max_gap + 1)  # where a run ends before the last one
+    return index[np.concatenate([[0], ends + 1])], index[np.append(ends, len(index) - 1)]
 
 
 _SWAP = [1, 0, 3, 2]  # (row0, col0, row1, col1) <-> (col0, row0, col1, row1)
@@ -1285,8 +1390,9 @@ def _band_cells(weights: _Weights, segments: np.ndarray, band: float, transposed
     if mixed:
         n_across, step_along, step_across = n_across[line], step_along[line], step_across[line]
     nearest = np.minimum(np.maximum(nearest, -span - 1), n_across + span).astype(np.intp)
-    centre_index = (rows + frame) * step_along + (nearest + frame) * step_across
-    index = centre_index + _band_offsets(span, np.intp) * step_across
+    centre_index = ((rows + frame) * step_along + (nearest + frame) * step_across).astype(np.int32)
+    # int32: the framed image has far fewer than 2**31 cells, and the (S, N) indices take half the memory
+    index = centre_index + _band_offsets(span, np.int32) * np.asarray(step_across, np.int32)
     w = np.take(weights.framed.ravel(), index)
     np.multiply(w, inside, out=w)  # counts are >= 0: the same as np.where(inside, w, 0), twice as fast
     return line, first, rows, cols, w, slope, intercept
@@ -1457,8 +1563,8 @@ def _certainty(disp: np.ndarray, profile: np.ndarray | None, top: int, params: V
     if len(defined) == 0:
         return np.zeros(disp.shape, dtype=np.float32), np.zeros(disp.shape, dtype=bool)
     start = top + int(defined[0])
-    certainty, free = np.empty(disp.shape, dtype=np.float32), np.empty(disp.shape, dtype=bool)
-    certainty[:start], free[:start] = 0.0, False
+    # zeros: the rows above start are never written, so that fresh pages of theirs are never touched
+    certainty, free = np.zeros(disp.shape, dtype=np.float32), np.zeros(disp.shape, dtype=bool)
     g = profile[start:, None]
     twice_tol = np.float32(2.0 * params.tolerance_px) + np.float32(2.0 * params.tolerance_rel) * g
     # NaN residuals become 0 through fmax, infinite ones through 1 - inf (or 2 ** -inf)
@@ -1532,7 +1638,15 @@ def find_obstacles(
     distance), section 3.3 step 6 (clustering of obstacle lines), figure 8.
     """
     clusters = _cluster_obstacle_lines(lines, kinds, support, ground_profile, params)
-    found = [o for disp_px, top, bottom in clusters for o in _cluster_obstacles(disparity, free, disp_px, top, bottom, params)]
+    if not clusters:
+        return ()
+    disparity = np.ascontiguousarray(disparity, dtype=np.float32)  # OpenCV reads it; a float32 map is not copied
+    not_free = np.logical_not(free).view(np.uint8)  # 0/1: the pixels that may belong to an obstacle's columns
+    found = [
+        o
+        for disp_px, top, bottom in clusters
+        for o in _cluster_obstacles(disparity, not_free, disp_px, top, bottom, params)
+    ]
     return tuple(sorted(found, key=lambda o: -o.disparity_px))
 
 
@@ -1554,16 +1668,22 @@ def _cluster_obstacle_lines(lines, kinds, support, profile, params: VDisparityPa
         (top[:, None] <= bottom[None, :] + gap) & (top[None, :] <= bottom[:, None] + gap)
     )
     label = _components(linked)
-    rows = np.arange(n_rows)
-    out = []
-    for k in np.unique(label):
-        member = label == k
-        mean_d = float(np.average(d[member], weights=weight[member]))
-        with np.errstate(invalid="ignore"):  # NaN profile rows: no contact
-            contact = rows[np.abs(profile - mean_d) <= params.obstacle_tolerance_px]
-        low = max(bottom[member].max(), contact.max(initial=-1))
-        out.append((mean_d, max(0, math.floor(top[member].min())), min(n_rows - 1, math.ceil(low))))
-    return out
+    groups, label = np.unique(label, return_inverse=True)
+    n = len(groups)
+    mean_d = np.bincount(label, weight * d, n) / np.bincount(label, weight, n)
+    first = np.full(n, np.inf)
+    last = np.full(n, -np.inf)
+    np.minimum.at(first, label, top)
+    np.maximum.at(last, label, bottom)
+    # the last row where the profile is within the tolerance of the cluster's disparity (NaN rows: none)
+    with np.errstate(invalid="ignore"):
+        near = np.abs(profile[None, :] - mean_d[:, None]) <= params.obstacle_tolerance_px
+    contact = np.where(near.any(axis=1), n_rows - 1 - np.argmax(near[:, ::-1], axis=1), -1)
+    low = np.maximum(last, contact)
+    return [
+        (float(m), max(0, math.floor(a)), min(n_rows - 1, math.ceil(b)))
+        for m, a, b in zip(mean_d.tolist(), first.tolist(), low.tolist())
+    ]
 
 
 def _components(linked: np.ndarray) -> np.ndarray:
@@ -1576,27 +1696,33 @@ def _components(linked: np.ndarray) -> np.ndarray:
         reach = wider
 
 
-def _cluster_obstacles(disparity, free, disp_px: float, top: int, bottom: int, params: VDisparityParams) -> list[Obstacle]:
-    """The obstacles of one cluster: its matching columns split into runs, each with its matching rows."""
+def _cluster_obstacles(disparity, not_free, disp_px: float, top: int, bottom: int, params: VDisparityParams) -> list[Obstacle]:
+    """The obstacles of one cluster: its matching columns split into runs, each with its matching rows.
+
+    `disparity` is C-contiguous float32, `not_free` the uint8 0/1 mask of its
+    pixels that are not free. The per-pixel work is OpenCV's (cv2.inRange,
+    cv2.bitwise_and, cv2.reduce, cv2.mean), which reads the band of the
+    cluster's rows once and makes no float temporaries; each run's columns
+    are read once more.
+    """
     n_cols = disparity.shape[1]
-    band = disparity[top : bottom + 1]
-    with np.errstate(invalid="ignore"):
-        match = np.abs(band - np.float32(disp_px)) <= params.obstacle_tolerance_px  # NaN: False
-    # counts, not means: a bool mean converts to float64 first
-    taken = np.count_nonzero(match > free[top : bottom + 1], axis=0)  # matching and not free
-    columns = taken >= params.obstacle_min_fill * len(band)
-    _, first, last = _runs(columns[None, :], params.obstacle_max_gap_frac * n_cols)
+    low, high = disp_px - params.obstacle_tolerance_px, disp_px + params.obstacle_tolerance_px
+    match = cv2.inRange(disparity[top : bottom + 1], low, high)  # 255 where |d - disp_px| <= tol (NaN: 0)
+    taken = cv2.reduce(cv2.bitwise_and(match, not_free[top : bottom + 1]), 0, cv2.REDUCE_SUM, dtype=cv2.CV_32S)[0]
+    columns = taken >= params.obstacle_min_fill * (bottom + 1 - top)  # matching and not free
+    first, last = _runs_1d(columns, params.obstacle_max_gap_frac * n_cols)
     wide = last - first + 1 >= max(1.0, params.obstacle_min_width_frac * n_cols)
     out = []
     for c0, c1 in zip(first[wide].tolist(), last[wide].tolist()):
-        box = match[:, c0 : c1 + 1]
-        rows = np.flatnonzero(np.count_nonzero(box, axis=1) >= params.obstacle_min_fill * (c1 + 1 - c0))
+        box, run = disparity[top : bottom + 1, c0 : c1 + 1], match[:, c0 : c1 + 1]  # strided views: not copied
+        row_counts = cv2.reduce(run, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S)[:, 0]  # free or not
+        rows = np.flatnonzero(row_counts >= 255 * params.obstacle_min_fill * (c1 + 1 - c0))
         if len(rows) == 0:
             continue
         r0, r1 = int(rows[0]), int(rows[-1])
-        inside = box[r0 : r1 + 1]
-        mean_d = float(band[r0 : r1 + 1, c0 : c1 + 1][inside].mean(dtype=np.float64))
-        out.append(_obstacle((c0, top + r0, c1 + 1, top + r1 + 1), mean_d, int(inside.sum()), params))
+        inside = run[r0 : r1 + 1]
+        mean_d = cv2.mean(box[r0 : r1 + 1], mask=inside)[0]
+        out.append(_obstacle((c0, top + r0, c1 + 1, top + r1 + 1), mean_d, cv2.countNonZero(inside), params))
     return out
 
 

@@ -271,3 +271,31 @@ def test_corners_out_of_order_are_refused_by_name():
     with pytest.raises(InvalidParameterError, match="small_g4"):
         FuzzyParams(small_g4=math.inf)
     assert FuzzyParams(**Trapezoid(-9, -8, -7, -6).as_fields("smooth")).smooth == Trapezoid(-9, -8, -7, -6)
+
+
+def test_the_memberships_are_each_set_s_trapezoid():
+    # the six sets are evaluated together; each must be its own trapezoid of its own input
+    from freepath.detectors.fuzzy import PlaneFits, _memberships
+
+    rng = np.random.default_rng(2)
+    values = rng.uniform(-7.0, 2.0, (3, 6, 9)).astype(np.float32)
+    values[:, 0, 0] = np.nan
+    r2 = np.clip(values[0] / 7.0 + 0.8, 0.0, 1.0)
+    fits = PlaneFits(a0=values[0], a1=values[1], a2=values[2] / 4.0, r2=r2, row_edges=np.arange(7), col_edges=np.arange(10))
+    params = FuzzyParams(**Trapezoid(-6.0, -6.0, -1.0, 0.5).as_fields("smooth"))  # a step on one side
+    mu = _memberships(fits, params)
+    source = {"large": fits.r2, "medium": fits.r2, "smooth": fits.a1, "very_smooth": fits.a1,
+              "small": fits.a2, "very_small": fits.a2}
+    for name in FUZZY_SETS:
+        expected = getattr(params, name)(source[name]).astype(np.float32)
+        np.testing.assert_array_equal(getattr(mu, name), expected)
+        assert getattr(mu, name).dtype == np.float32 and getattr(mu, name)[0, 0] == 0.0
+
+
+@pytest.mark.parametrize("threshold", [0.0, 0.5])
+def test_free_is_the_certainty_threshold_inside_and_outside_the_region(threshold):
+    # free is computed over the region's rows only; above them the certainty is 0, free only at threshold 0
+    scene = ground_with_boxes(boxes=())
+    result = detect_fuzzy(scene.disparity, params=FuzzyParams(free_threshold=threshold))
+    np.testing.assert_array_equal(result.free, result.certainty >= threshold)
+    assert not result.roi.all() and result.free[~result.roi].all() == (threshold == 0.0)

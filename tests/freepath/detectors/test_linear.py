@@ -155,3 +155,24 @@ def test_with_a_rig_s_units_its_ground_is_at_minus_one_grey_level_per_paper_row(
     assert result.group_free.all()
     # a column falling at a sixth of the ground's rate is not ground: a_T = -0.2 is a fifth
     assert not detect_linear(ground / 6, params=params).group_free.any()
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64, np.int16])
+def test_group_average_is_each_group_s_mean_of_its_valid_pixels(dtype):
+    from freepath.detectors.linear import _group_average
+
+    rng = np.random.default_rng(5)
+    disp = rng.uniform(-2.0, 60.0, (13, 47))
+    disp[rng.random(disp.shape) < 0.2] = np.nan
+    disp[0, :6] = np.inf
+    disp = np.nan_to_num(disp, nan=-1.0, posinf=-1.0).astype(dtype) if dtype == np.int16 else disp.astype(dtype)
+    got = _group_average(disp, 6)  # 47 columns: the last group has 5
+    assert got.shape == (13, 8)
+    for row in range(13):
+        for k in range(8):
+            values = disp[row, 6 * k : 6 * k + 6].astype(np.float32)  # the detector's working type
+            values = values[np.isfinite(values) & (values >= 0)].astype(np.float64)
+            if len(values):
+                assert got[row, k] == pytest.approx(values.mean(), rel=1e-12)
+            else:
+                assert np.isnan(got[row, k])

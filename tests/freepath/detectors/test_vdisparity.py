@@ -776,3 +776,51 @@ def test_the_houghp_variant_is_vdisparity_with_the_other_line_finder(houghp_regi
         freepath.detect(HOUGHP_NAME, disp, params=VDisparityParams())
     specs = parse_methods(f"vdisparity,{HOUGHP_NAME},{HOUGHP_NAME}:denoise")
     assert [(s.base, s.denoise) for s in specs] == [("vdisparity", False), (HOUGHP_NAME, False), (HOUGHP_NAME, True)]
+
+
+def test_obstacle_edges_on_odd_columns_and_widths_are_exact():
+    disp, _, _ = _scene(240, 400, horizon=60, slope=0.3, boxes=[(51, 111, 200, 60), (201, 263, 200, 60)])
+    result = detect_vdisparity(disp)
+    near = sorted((o for o in result.obstacles if abs(o.disparity_px - 42.0) < 1.0), key=lambda o: o.box_px[0])
+    assert [(o.box_px[0], o.box_px[2]) for o in near] == [(51.0, 111.0), (201.0, 263.0)]
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_runs_of_one_row_are_the_runs_of_a_two_d_row(seed):
+    from freepath.detectors.vdisparity import _runs, _runs_1d
+
+    rng = np.random.default_rng(seed)
+    for _ in range(200):
+        on = rng.random(int(rng.integers(0, 60))) < rng.random()
+        gap = float(rng.integers(0, 6)) + float(rng.choice([0.0, 0.5]))
+        _, first, last = _runs(on[None, :], gap)
+        first_1d, last_1d = _runs_1d(on, gap)
+        np.testing.assert_array_equal(first_1d, first)
+        np.testing.assert_array_equal(last_1d, last)
+
+
+def test_pick_peaks_matches_a_plain_greedy_argmax():
+    # the reference: the largest cell left, its (wrapping, rho-mirrored) neighbourhood zeroed, repeatedly
+    rng = np.random.default_rng(4)
+    for _ in range(50):
+        acc = rng.integers(0, 40, (int(rng.integers(5, 60)), int(rng.integers(5, 80))))
+        threshold, rho_r, theta_r = int(rng.integers(1, 30)), int(rng.integers(0, 4)), int(rng.integers(0, 4))
+        left, expected = np.where(acc >= threshold, acc, 0), []
+        n_theta, n_rho = acc.shape
+        while len(expected) < 64 and left.max() > 0:
+            t, r = np.unravel_index(int(left.argmax()), left.shape)
+            expected.append((t, r, left[t, r]))
+            for shifted in range(t - theta_r, t + theta_r + 1):
+                centre = r if 0 <= shifted < n_theta else n_rho - 1 - r
+                left[shifted % n_theta, max(0, centre - rho_r) : centre + rho_r + 1] = 0
+        peaks = pick_peaks(acc, threshold=threshold, rho_radius=rho_r, theta_radius=theta_r)
+        assert peaks.tolist() == [list(map(int, p)) for p in expected]
+
+
+def test_median_rebinarise_samples_only_where_a_line_crosses_the_image():
+    # the samples cover each line's crossing of the image, whatever the line's angle
+    binary = np.zeros((300, 60), bool)
+    binary[:, 30] = True
+    on, x, y = median_rebinarise(binary, np.array([30.0, 10.0]), np.array([0.0, math.radians(-80.0)]), size=3)
+    assert on.shape[1] < 2 * math.hypot(300, 60)  # not the whole diagonal either side
+    assert on[0].sum() == 300 and np.all(np.rint(x[0][on[0]]) == 30)
