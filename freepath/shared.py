@@ -20,10 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from freepath._checks import as_disparity
+from freepath._checks import as_disparity, check_disparity
 from freepath.errors import InvalidInputError, InvalidParameterError
 
-__all__ = ["CHECKED", "VALID", "Need", "SharedProduct", "SharedProducts", "compute_shared"]
+__all__ = ["CHECKED", "VALID", "Need", "SharedProduct", "SharedProducts", "checked_map", "compute_shared"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -180,3 +180,33 @@ def _valid(disparity: np.ndarray, settings: None) -> np.ndarray:
 CHECKED = SharedProduct("checked", _checked, "(H, W) float32 disparity, px; NaN = invalid (negative, inf, NaN)")
 #: (H, W) bool: finite and non-negative disparity.
 VALID = SharedProduct("valid", _valid, "(H, W) bool: finite, non-negative disparity")
+
+
+#: What a detector that reads the checked map declares.
+NEEDS_CHECKED = (Need(CHECKED),)
+
+
+def checked_map(
+    disparity: object, shared: SharedProducts | None, *, min_shape: tuple[int, int] = (1, 1), first_row: int = 0,
+) -> np.ndarray:
+    """The map as a detector reads it: ``shared``'s :data:`CHECKED` (read-only, not copied) or its own conversion.
+
+    Parameters
+    ----------
+    disparity : (H, W) real ndarray, pixels; NaN = invalid
+    shared : SharedProducts or None
+        The products of this very map (checked with :meth:`SharedProducts.for_map`), holding :data:`CHECKED`.
+    min_shape : (int, int)
+        The smallest map the detector accepts.
+    first_row : int
+        Only the rows from there on (a view of the shared map; a copy of those rows without it).
+
+    Returns
+    -------
+    (H - first_row, W) float32 ndarray, px; NaN = invalid
+        Read-only when shared.
+    """
+    if shared is None:
+        return as_disparity(disparity, min_shape=min_shape, first_row=first_row)
+    check_disparity(disparity, min_shape=min_shape)
+    return shared.for_map(disparity).get(Need(CHECKED))[first_row:]

@@ -22,7 +22,7 @@ import numpy as np
 
 from freepath.errors import InvalidParameterError, UnknownMethodError
 from freepath.result import DetectionResult
-from freepath.shared import Need, SharedProducts
+from freepath.shared import NEEDS_CHECKED, Need, SharedProducts
 
 if TYPE_CHECKING:
     from freepath.rig import Rig
@@ -254,8 +254,8 @@ def _register_builtins() -> None:
     from freepath.detectors import curb, fused, fuzzy, linear, ransac, vdisparity
 
     def drop_image(fn: Callable[..., DetectionResult]) -> Callable[..., DetectionResult]:
-        def run(disparity, *, params, image=None):
-            return fn(disparity, params=params)
+        def run(disparity, *, params, image=None, **shared):
+            return fn(disparity, params=params, **shared)
 
         run.__doc__ = fn.__doc__
         return run
@@ -271,6 +271,7 @@ def _register_builtins() -> None:
             "Ortigosa & Morillas, J. Intell. Robot. Syst. 75(2), 2014",
             for_rig=fuzzy.params_for_rig,
             search_space=fuzzy.SEARCH_SPACE,  # the weighting, the decision and the trapezoids' corners (fuzzy.py)
+            needs=lambda params: NEEDS_CHECKED,  # the checked map, converted once for every detector reading it
         )
     )
     register(
@@ -346,6 +347,7 @@ def _register_builtins() -> None:
             for_rig=fused.params_for_rig,
             search_space=fused.SEARCH_SPACE,  # tolerances, edges, the model's weight and the decision (fused.py)
             track=fused.track_fused,
+            needs=lambda params: NEEDS_CHECKED,
         )
     )
 

@@ -40,7 +40,8 @@ from typing import TYPE_CHECKING, NamedTuple
 import cv2
 import numpy as np
 
-from freepath._checks import as_disparity, check_int, check_range, check_same_shape
+from freepath._checks import check_int, check_range, check_same_shape
+from freepath.shared import SharedProducts, checked_map
 from freepath.detectors import value_grid
 from freepath.detectors.curb import EDGE_LEGEND
 from freepath.detectors.ransac import (
@@ -546,9 +547,11 @@ class FusedResult(DetectionResult):
 # --------------------------------------------------------------- detection
 
 
-def track_fused(disparity, params: FusedParams, image, state: FusedState | None) -> tuple[FusedResult, FusedState]:
+def track_fused(
+    disparity, params: FusedParams, image, state: FusedState | None, *, shared: SharedProducts | None = None,
+) -> tuple[FusedResult, FusedState]:
     """One frame with the plane track and the appearance model carried (the registry's ``track`` hook)."""
-    result = detect_fused(disparity, params=params, image=image, state=state)
+    result = detect_fused(disparity, params=params, image=image, state=state, shared=shared)
     return result, result.state
 
 
@@ -559,6 +562,7 @@ def detect_fused(
     image=None,
     state: FusedState | None = None,
     rng=None,
+    shared: SharedProducts | None = None,
 ) -> FusedResult:
     """Free path from the tracked ground plane, curb edges and an appearance model trained on the geometry.
 
@@ -576,6 +580,9 @@ def detect_fused(
         What the previous frame returned (``result.state``); None starts afresh.
     rng : None, int or numpy.random.Generator
         Source of RANSAC's draws; None = ``params.plane.seed``.
+    shared : freepath.shared.SharedProducts, optional
+        This very map's shared products, holding ``CHECKED`` (the checked
+        map, read, not copied); None: the map is converted here.
 
     Returns
     -------
@@ -634,7 +641,7 @@ def detect_fused(
     params = _DEFAULT_PARAMS if params is None else params
     if not isinstance(params, FusedParams):
         raise InvalidParameterError("params", "a FusedParams or None", type(params).__name__)
-    disp = as_disparity(disparity, min_shape=(8, 8))
+    disp = checked_map(disparity, shared, min_shape=(8, 8))
     colour = None if image is None else _as_colour(image)
     if colour is not None:
         check_same_shape(disp, colour, names=("disparity", "image"))

@@ -10,7 +10,8 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-from freepath._checks import as_disparity, check_disparity, check_range, warn_no_valid
+from freepath._checks import check_disparity, check_range, warn_no_valid
+from freepath.shared import SharedProducts, checked_map
 from freepath.detectors import value_grid
 from freepath.errors import InvalidParameterError
 from freepath.result import DetectionResult, Product, ProductKind
@@ -299,7 +300,7 @@ class FuzzyResult(DetectionResult):
 FIT_RANGES = {"a0": (0.0, 255.0), "a1": (-6.0, 1.0), "a2": (-1.5, 1.5), "r2": (0.0, 1.0)}
 
 
-def detect_fuzzy(disparity, *, params: FuzzyParams | None = None) -> FuzzyResult:
+def detect_fuzzy(disparity, *, params: FuzzyParams | None = None, shared: SharedProducts | None = None) -> FuzzyResult:
     """Certainty of free path from weighted plane fits to disparity blocks.
 
     Parameters
@@ -309,6 +310,9 @@ def detect_fuzzy(disparity, *, params: FuzzyParams | None = None) -> FuzzyResult
         non-finite values count as invalid and take no part in the fits.
     params : FuzzyParams, optional
         Settings; the paper's defaults when omitted.
+    shared : freepath.shared.SharedProducts, optional
+        This very map's shared products, holding ``CHECKED`` (the checked
+        map, read, not copied); None: the map is converted here.
 
     Returns
     -------
@@ -357,7 +361,7 @@ def detect_fuzzy(disparity, *, params: FuzzyParams | None = None) -> FuzzyResult
     # The paper processes the region's rows only: windows reaching above it are cut there, as at the
     # image's border, and the rows above are neither read nor copied.
     top = geometry.roi_row
-    disp = as_disparity(disparity, first_row=top)
+    disp = checked_map(disparity, shared, first_row=top)
     fits = _fit_planes(disp, geometry, params, top)
     memberships = _memberships(fits, params)
     block_certainty = _fuzzy_rule(memberships)

@@ -108,7 +108,7 @@ def test_the_registry_hands_the_products_only_to_a_method_that_declares_needs(re
     without = freepath.detect("reader", disparity)
     assert reader.handed == [shared, None]
     np.testing.assert_array_equal(with_shared.free, without.free)
-    freepath.detect("fuzzy", np.full((40, 60), 3.0, np.float32), shared=compute_shared(np.ones((2, 2)), []))  # ignored
+    freepath.detect("linear", np.full((40, 60), 3.0, np.float32), shared=compute_shared(np.ones((2, 2)), []))  # ignored
     with pytest.raises(InvalidInputError, match="another array"):
         freepath.detect("reader", disparity.copy(), shared=shared)
 
@@ -151,3 +151,38 @@ def test_the_pipeline_computes_each_need_once_per_frame_for_all_its_methods(read
         assert handed[0].for_map(products.disparity) and handed[1] is not handed[0]
     finally:
         registry.unregister("reader2")
+
+
+# -- the built-in detectors ------------------------------------------------------------------------
+
+
+def _scene_map(seed: int, nan_share: float) -> tuple[np.ndarray, np.ndarray]:
+    """A rendered synthetic frame's disparity (96 x 140) with `nan_share` of its pixels made invalid, and its image."""
+    from freepath import synthetic
+
+    frame = synthetic.render(synthetic.default_world(), synthetic.Rig(shape=(96, 140)))
+    disparity = frame.disparity.astype(np.float32)
+    rng = np.random.default_rng(seed)
+    disparity[rng.random(disparity.shape) < nan_share] = np.nan
+    disparity[rng.random(disparity.shape) < 0.01] = -1.0  # negative: invalid too
+    return disparity, frame.left
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 2**16), nan_share=st.sampled_from([0.0, 0.1, 0.5]))
+def test_every_builtin_that_declares_needs_gives_the_same_result_with_the_shared_products(seed, nan_share):
+    import warnings
+
+    disparity, image = _scene_map(seed, nan_share)
+    declaring = [m for m in freepath.method_names() if registry.get_method(m).needs is not None]
+    assert {"fuzzy", "fused"} <= set(declaring)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", freepath.FreepathWarning)
+        for name in declaring:
+            method = registry.get_method(name)
+            params = method.params_type()
+            shared = compute_shared(disparity, method.needs_for(params))
+            alone = freepath.detect(name, disparity, params=params, image=image)
+            with_shared = freepath.detect(name, disparity, params=params, image=image, shared=shared)
+            np.testing.assert_array_equal(alone.certainty, with_shared.certainty, err_msg=name)
+            np.testing.assert_array_equal(alone.free, with_shared.free, err_msg=name)
