@@ -20,6 +20,7 @@ paper; no conversion to grey levels (:mod:`.units`) is involved.
 from __future__ import annotations
 
 import enum
+import functools
 import math
 import warnings
 from dataclasses import dataclass, field
@@ -28,7 +29,15 @@ from typing import TYPE_CHECKING, NamedTuple
 import cv2
 import numpy as np
 
-from freepath._checks import as_disparity, as_image, as_real_array, check_int, check_range, check_same_shape
+from freepath._checks import (
+    as_disparity,
+    as_image,
+    as_real_array,
+    check_disparity,
+    check_int,
+    check_range,
+    check_same_shape,
+)
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
 from freepath.result import DetectionResult, Product, ProductClass, ProductKind
 from freepath.roi import RegionOfInterest, first_roi_row, roi_mask
@@ -847,10 +856,11 @@ _REFIT_CANDIDATES = 5  # best-supported hypotheses tried in turn
 
 def _refit(plane: Plane, points: np.ndarray, params: RansacParams) -> PlaneFit | None:
     """Least squares on the inliers of `plane`, then once more on the refit's; None when degenerate."""
+    columns = np.ascontiguousarray(points.T, dtype=np.float64)  # once, for the three inlier tests and the two fits
     refit = None
     for _ in range(2):
-        inliers = _inliers(plane, points, params.inlier_tolerance_px)
-        result = _least_squares(points[inliers]) if np.count_nonzero(inliers) >= 3 else None
+        inliers = _inliers(plane, columns, params.inlier_tolerance_px)
+        result = _fit_columns(np.compress(inliers, columns, axis=1)) if np.count_nonzero(inliers) >= 3 else None
         if result is None:
             break
         refit = result
@@ -858,7 +868,7 @@ def _refit(plane: Plane, points: np.ndarray, params: RansacParams) -> PlaneFit |
     if refit is None:
         return None
     plane, covariance, sigma = refit
-    inliers = _inliers(plane, points, params.inlier_tolerance_px)
+    inliers = _inliers(plane, columns, params.inlier_tolerance_px)
     return PlaneFit(plane, covariance, sigma, int(np.count_nonzero(inliers)), points, inliers, True)
 
 
@@ -874,17 +884,22 @@ def _sample_points(disp: np.ndarray, params: RansacParams, rng: np.random.Genera
     region = disp[first:last].ravel()
     wanted = params.refit_points
     index = rng.integers(0, region.size, size=2 * wanted)
-    index = index[np.isfinite(region[index])]
+    index = index[_valid(region[index])]
     if len(index) < wanted // 2:
-        listed = np.flatnonzero(np.isfinite(region))
+        listed = np.flatnonzero(_valid(region))
         index = listed[rng.integers(0, len(listed), size=wanted)] if len(listed) > wanted else rng.permutation(listed)
     index = index[:wanted]
     points = np.empty((len(index), 3), dtype=np.float32)
-    rows, cols = np.divmod(index, n_cols)
+    rows = index // n_cols  # np.divmod is four times slower
     points[:, 0] = rows + first
-    points[:, 1] = cols
+    points[:, 1] = index - rows * n_cols
     points[:, 2] = region[index]
     return points
+
+
+def _valid(values: np.ndarray) -> np.ndarray:
+    """Finite and not negative (NaN compares False)."""
+    return (values >= 0) & (values < np.inf)
 
 
 def _hypotheses(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -914,52 +929,70 @@ def _support(hypotheses: np.ndarray, points: np.ndarray, tolerance: float) -> np
     """(K,) number of `points` within `tolerance` of each hypothesis: one (K, 4) x (4, M) product.
 
     Coordinates are centred on the points' mean so that float32 keeps the
-    residuals exact to well below a pixel.
+    residuals exact to well below a pixel; the counts are taken by OpenCV
+    (``|r| <= tolerance`` as 0 / 255, summed along each row).
     """
-    centre = points.mean(axis=0, dtype=np.float64)
+    x = np.empty((4, len(points)), dtype=np.float32)
+    x[0] = points[:, 1]
+    x[1] = points[:, 0]
+    x[2] = 1.0
+    x[3] = points[:, 2]
+    centre = x.mean(axis=1, dtype=np.float64)  # (col, row, 1, d); contiguous rows, fast
+    for k in (0, 1, 3):
+        x[k] = x[k] - centre[k]  # in float64, then rounded
     h = np.empty((len(hypotheses), 4), dtype=np.float32)
     h[:, 0] = hypotheses[:, 0]
     h[:, 1] = hypotheses[:, 1]
-    h[:, 2] = hypotheses[:, 2] + hypotheses[:, 0] * centre[1] + hypotheses[:, 1] * centre[0] - centre[2]
+    h[:, 2] = hypotheses[:, 2] + hypotheses[:, 0] * centre[0] + hypotheses[:, 1] * centre[1] - centre[3]
     h[:, 3] = -1.0
-    x = np.empty((4, len(points)), dtype=np.float32)
-    x[0] = points[:, 1] - centre[1]
-    x[1] = points[:, 0] - centre[0]
-    x[2] = 1.0
-    x[3] = points[:, 2] - centre[2]
     residual = cv2.gemm(h, x, 1.0, None, 0.0)  # cv2.gemm: no BLAS threading overhead on this thin product
-    return np.count_nonzero(np.abs(residual) <= tolerance, axis=1)
+    close = cv2.compare(cv2.absdiff(residual, 0.0), tolerance, cv2.CMP_LE)
+    return cv2.reduce(close, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S)[:, 0] // 255
 
 
-def _inliers(plane: Plane, points: np.ndarray, tolerance: float) -> np.ndarray:
-    residual = points[:, 2] - plane(points[:, 0], points[:, 1])
-    return np.abs(residual) <= tolerance
+def _inliers(plane: Plane, columns: np.ndarray, tolerance: float) -> np.ndarray:
+    """(n,) bool: the points of `columns` ((3, n) float64 rows, cols, d) within `tolerance` of `plane`."""
+    residual = columns[1] * plane.a
+    residual += columns[0] * plane.b
+    residual += plane.c
+    residual -= columns[2]
+    return np.abs(residual, out=residual) <= tolerance
 
 
 def _least_squares(points: np.ndarray) -> tuple[Plane, np.ndarray, float] | None:
-    """Least-squares plane, covariance of (a, b, c) and residual std; None when degenerate.
+    """Least-squares plane of (n, 3) points (row, col, d), covariance of (a, b, c) and residual std; None when degenerate.
 
     Solved in coordinates centred on the points' mean, then moved to the
-    origin: ``c = c' - a col_mean - b row_mean``, ``Cov = J Cov' J^T``.
+    origin: ``c = d_mean - a col_mean - b row_mean``, ``Cov = J Cov' J^T``
+    (:func:`_fit_columns`).
     """
-    p = points.astype(np.float64)
-    mean = p.mean(axis=0)
-    row, col, d = (p - mean).T
-    # Element-wise sums, not dot products: BLAS threading makes those slow on a loaded machine.
-    s_cc, s_cr, s_rr = np.sum(col * col), np.sum(col * row), np.sum(row * row)
-    normal = np.array([[s_cc, s_cr, 0.0], [s_cr, s_rr, 0.0], [0.0, 0.0, float(len(p))]])
-    rhs = np.array([np.sum(col * d), np.sum(row * d), 0.0])
-    det = normal[0, 0] * normal[1, 1] - normal[0, 1] ** 2
-    if not det > 1e-9 * max(normal[0, 0] * normal[1, 1], 1e-12):
+    return _fit_columns(np.ascontiguousarray(np.asarray(points).T, dtype=np.float64))
+
+
+def _fit_columns(columns: np.ndarray) -> tuple[Plane, np.ndarray, float] | None:
+    """:func:`_least_squares` of the points as (3, n) float64 rows (row, col, d).
+
+    Each coordinate contiguous: NumPy's reductions over an (n, 3) array's
+    rows are ten times slower. The centred sums of products come from one
+    ``cv2.mulTransposed`` (no BLAS threading, slow on a loaded machine),
+    the residual sum of squares from them too: ``S_dd - a S_cd - b S_rd``
+    at the solution.
+    """
+    n = columns.shape[1]
+    mean = columns.mean(axis=1)
+    sums = cv2.mulTransposed(columns - mean[:, None], False)  # centred (row, col, d) x (row, col, d)
+    s_rr, s_cr, s_cc = sums[0, 0], sums[0, 1], sums[1, 1]
+    s_rd, s_cd, s_dd = sums[0, 2], sums[1, 2], sums[2, 2]
+    det = s_cc * s_rr - s_cr**2
+    if not det > 1e-9 * max(s_cc * s_rr, 1e-12):
         return None
-    inverse = np.linalg.inv(normal)
-    a, b, c_centred = inverse @ rhs
-    residual = d - a * col - b * row - c_centred
-    dof = max(1, len(p) - 3)
-    sigma = math.sqrt(float(np.sum(residual * residual)) / dof)
+    a = (s_rr * s_cd - s_cr * s_rd) / det
+    b = (s_cc * s_rd - s_cr * s_cd) / det
+    sigma = math.sqrt(max(s_dd - a * s_cd - b * s_rd, 0.0) / max(1, n - 3))
+    inverse = np.array([[s_rr / det, -s_cr / det, 0.0], [-s_cr / det, s_cc / det, 0.0], [0.0, 0.0, 1.0 / n]])
     jacobian = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [-mean[1], -mean[0], 1.0]])
     covariance = jacobian @ (sigma**2 * inverse) @ jacobian.T
-    c = c_centred + mean[2] - a * mean[1] - b * mean[0]
+    c = mean[2] - a * mean[1] - b * mean[0]
     return Plane(float(a), float(b), float(c)), covariance, sigma
 
 
@@ -1186,7 +1219,9 @@ def _update_tracks(tracks: FeatureTracks, features: EdgeFeatures, n_rows: int, p
     misses = np.where(seen, 0, tracks.misses + 1)
     confirmed = hits >= params.min_hits
     alive = seen | (confirmed & (misses < params.max_misses))
-    new = np.setdiff1d(np.arange(len(z)), measurement[seen])
+    unused = np.ones(len(z), dtype=bool)
+    unused[measurement[seen]] = False
+    new = np.flatnonzero(unused)  # in increasing order, as setdiff1d gives them
     first = _feature_noise(z[new], n_rows, params.position_sigma_frac, params.disparity_sigma_frac)
     ids = np.arange(tracks.next_id, tracks.next_id + len(new))
     return FeatureTracks(
@@ -1310,8 +1345,13 @@ def detect_ransac(
     its foot, with ``1 - prod(1 - p_i)`` over the edge's pixels
     (``p_detection_edge``). ``Φ`` is evaluated with the logistic
     approximation of Bowling et al. (2009), absolute error below 1.5e-4.
-    ``1 / σ``, ``p_det`` and the edge's probability, smooth in (row, col),
-    are exact on a grid of nodes and bilinear in between.
+    ``1 / σ``, smooth in (row, col), is exact on a grid of nodes (every
+    8th row and 16th column) and bilinear in between; ``p_det`` and the
+    edge's probability depend on (row, col) through ``g`` and ``σ`` only
+    and are exact on nodes evenly spaced in ``g`` and in the column,
+    bilinear in between. Invalid pixels (NaN, negative or infinite
+    disparities) are carried as NaN through the arithmetic, never listed
+    or masked, so that the cost does not depend on how many there are.
 
     The obstacle mask's side edges are the features tracked across frames
     (:func:`edge_features`, :func:`update_tracks`, section 4.2); they are
@@ -1323,7 +1363,7 @@ def detect_ransac(
     Sighted People", sections 2 to 5.
     """
     params = _check_params(params)
-    disp = as_disparity(disparity, min_shape=(2, 2))
+    disp = _as_map(disparity)
     grey = None
     if image is not None and params.pairing is not None:  # only the pairing reads it
         grey = as_image(image)
@@ -1369,6 +1409,17 @@ def detect_ransac(
     )
 
 
+def _as_map(disparity) -> np.ndarray:
+    """The checked disparity as C-contiguous float32, uncopied when it is one; invalid values are left as they are.
+
+    NaN, negative and infinite values are invalid: the sampling tests the
+    pixels it draws (:func:`_sample_points`) and the departure turns them
+    into NaN (:func:`_classify`), so that nothing costs more with more
+    invalid pixels.
+    """
+    return np.ascontiguousarray(check_disparity(disparity, min_shape=(2, 2)), dtype=np.float32)
+
+
 def _empty_result(disp: np.ndarray, params: RansacParams, fit: PlaneFit) -> RansacResult:
     """Nothing free: the fit has already warned."""
     nan_map = np.full(disp.shape, np.nan, dtype=np.float32)
@@ -1400,25 +1451,29 @@ class _Maps(NamedTuple):
 def _classify(disp: np.ndarray, plane: Plane, covariance: np.ndarray, fit: PlaneFit, params: RansacParams) -> _Maps:
     """Departure everywhere; obstacles, probabilities and certainty from the first row that can be ground.
 
-    Masks are applied by multiplication and table look-ups: NumPy's masked
-    copies are several times slower than a full pass. The maps are carved
-    from one block (:func:`_carve`).
+    `disp` is float32 and C-contiguous; NaN, negative and infinite values
+    are invalid and leave NaN in the departure (``r + 0 sqrt(d)``: one
+    arithmetic pass, whatever the share of invalid pixels). Invalid pixels
+    are then carried as NaN through the probabilities, never listed or
+    masked; the maps are carved from one block (:func:`_carve`).
     """
     n_rows, n_cols = disp.shape
     shape = (n_rows, n_cols)
-    departure, certainty, p_detection, p_false_alarm, p_edge, free, obstacle = _carve(
-        [(shape, np.float32)] * 5 + [(shape, bool)] * 2
+    departure, certainty, p_detection, p_false_alarm, p_edge, free, obstacle, transposed = _carve(
+        [(shape, np.float32)] * 5 + [(shape, bool)] * 2 + [((n_rows * n_cols,), np.float32)]
     )
     ground_row = np.float32(plane.b) * np.arange(n_rows, dtype=np.float32)[:, None] + np.float32(plane.c)
     ground_col = np.float32(plane.a) * np.arange(n_cols, dtype=np.float32)[None, :]
     np.subtract(disp, ground_col, out=departure)
     departure -= ground_row
+    cv2.scaleAdd(cv2.sqrt(disp, dst=certainty), 0.0, departure, dst=departure)  # NaN where d < 0 or d = inf
     top = max(first_roi_row(n_rows, params.roi), _horizon_top(plane, n_rows, n_cols))
     maps = _Maps(departure, certainty, free, obstacle, p_detection, p_false_alarm, p_edge)
     for array, value in zip(maps[1:], (0.0, False, False, np.nan, np.nan, np.nan)):
         array[:top] = value
     if top < n_rows:
-        _classify_rows(maps, plane, covariance, fit, params, top)
+        scratch = transposed[: n_cols * (n_rows - top)].reshape(n_cols, n_rows - top)
+        _classify_rows(maps, plane, covariance, fit, params, top, scratch)
     return maps
 
 
@@ -1438,42 +1493,40 @@ def _carve(specs: list[tuple[tuple[int, ...], type]]) -> list[np.ndarray]:
 _HUGE_BLOCK_BYTES = 1 << 22  # NumPy's threshold for huge pages
 
 
-class _Scratch(NamedTuple):
-    """Work maps of the classified rows: views of output maps not yet written (no fresh memory)."""
-
-    a: np.ndarray
-    b: np.ndarray
-    flagged: np.ndarray
-    raw: np.ndarray
-
-
-def _classify_rows(maps: _Maps, plane: Plane, covariance, fit: PlaneFit, params: RansacParams, top: int) -> None:
+def _classify_rows(maps: _Maps, plane: Plane, covariance, fit: PlaneFit, params: RansacParams, top: int, scratch: np.ndarray) -> None:
     """Fill the maps' rows from `top` on.
 
-    The work maps borrow the rows of outputs written later: `certainty`
-    (|r|, then 1 - P), `p_false_alarm` (1 / σ), `p_detection` (the flag
-    probability, then |r| again) and `free` (the raw obstacle mask).
+    Work maps borrow the rows of outputs written later: `p_false_alarm`
+    holds ``1 / σ``, `certainty` the Φ argument and then ``1 - P``,
+    `p_detection` the flag probability P, `p_detection_edge` the second
+    argument of the two-sided test, `free` the raw obstacle mask;
+    `scratch` ((W, H - top) float32) serves :func:`_spread_ground`. P is
+    NaN exactly on invalid pixels, P_FA also where ``g <= 0`` (the
+    horizon's band), and the certainty is zeroed where P_FA is NaN: the
+    invalid pixels are never listed, so that nothing costs more with more
+    of them.
     """
     dep = maps.departure[top:]
-    work = _Scratch(a=maps.certainty[top:], b=maps.p_false_alarm[top:], flagged=maps.p_detection[top:], raw=maps.free[top:])
     sigma_d = fit.residual_std_px if params.disparity_sigma_px is None else params.disparity_sigma_px
     if not math.isfinite(sigma_d):  # a track without this frame's fit: the paper's assumption
         sigma_d = 1.0
     grid = _SigmaGrid(plane, covariance, sigma_d, params.coordinate_sigma_px, maps.departure.shape, top)
-    kept = np.isfinite(dep)
     band, below = _below_horizon(plane, maps.departure.shape, top)
-    kept[band] &= below
-    inv_sigma = grid.spread(grid.nodes, grid.row_step, grid.col_step, out=work.b)
-    flagged = _flag_probability(dep, inv_sigma, params.threshold_px, params.obstacle_test, work)
-    p_fa = _exclude_single_pixels(flagged, out=maps.p_false_alarm[top:], scratch=work.a)
+    inv_sigma = grid.spread(grid.nodes, grid.row_step, grid.col_step, out=maps.p_false_alarm[top:])
+    work = (maps.certainty[top:], maps.p_detection_edge[top:])
+    flagged = _flag_probability(dep, inv_sigma, params.threshold_px, params.obstacle_test, out=maps.p_detection[top:], work=work)
+    p_fa = _exclude_single_pixels(flagged, out=maps.p_false_alarm[top:], scratch=maps.certainty[top:])
+    p_fa[band] += _nan_unless(below)  # not classified where g <= 0 (a neighbour still, as in the crisp test)
     certainty = np.subtract(np.float32(1.0), p_fa, out=maps.certainty[top:])
-    certainty *= kept
-    p_fa += _nan_unless(kept, out=work.flagged)
-    obstacle = _obstacles(dep, params.threshold_px, params.obstacle_test, out=maps.obstacle[top:], scratch=work)
-    np.greater(kept, obstacle, out=maps.free[top:])  # kept and not an obstacle
-    p_det = _detection_probability(plane, grid, params, out=maps.p_detection[top:])
+    cv2.patchNaNs(certainty, 0.0)
+    obstacle = _obstacles(dep, params.threshold_px, params.obstacle_test, out=maps.obstacle[top:], raw=maps.free[top:], work=work[1])
+    free = np.isfinite(p_fa, out=maps.free[top:])  # classified
+    np.greater(free, obstacle, out=free)  # and not an obstacle
+    nodes = _ground_nodes(plane, grid, params, margin=_DETECTION_MARGIN)
+    p_det = _detection_probability(nodes, grid, params, out=maps.p_detection[top:], scratch=scratch)
     p_det[band] += _nan_unless(below)
-    p_edge = _edge_detection_probability(plane, grid, params, out=maps.p_detection_edge[top:])
+    nodes = _ground_nodes(plane, grid, params, margin=_EDGE_MARGIN)
+    p_edge = _edge_detection_probability(plane, nodes, grid, params, out=maps.p_detection_edge[top:], scratch=scratch)
     p_edge[band] += _nan_unless(below)
 
 
@@ -1547,6 +1600,14 @@ class _SigmaGrid:
         variance = (cov[1, 1] * r + 2 * cov[1, 2]) * r + cov[2, 2] + self._base + (cov[0, 0] * c + 2 * cov[0, 2] + 2 * cov[0, 1] * r) * c
         return 1.0 / np.sqrt(np.maximum(variance, max(self._base, 1e-12)))  # x^T Σ x >= 0, whatever the rounding
 
+    @functools.cached_property
+    def gradient(self) -> tuple[float, float]:
+        """Bounds of ``|d(1/σ)/d col|`` and ``|d(1/σ)/d row|`` from the nodes' differences (per px)."""
+        nodes = self.nodes
+        per_col = float(np.abs(np.diff(nodes, axis=1)).max()) / self.col_step if nodes.shape[1] > 1 else 0.0
+        per_row = float(np.abs(np.diff(nodes, axis=0)).max()) / self.row_step if nodes.shape[0] > 1 else 0.0
+        return per_col, per_row
+
     def spread(self, nodes: np.ndarray, row_step: int, col_step: int, *, out: np.ndarray | None = None) -> np.ndarray:
         """(H - top, W) float32 bilinear interpolation of values at nodes of that spacing, into `out` when given."""
         warp = np.float32([[1.0 / col_step, 0.0, 0.0], [0.0, 1.0 / row_step, 0.0]])
@@ -1556,27 +1617,123 @@ class _SigmaGrid:
         return cv2.warpAffine(src, warp, size, dst=out, flags=flags, borderMode=cv2.BORDER_REPLICATE)
 
 
-def _detection_probability(plane: Plane, grid: _SigmaGrid, params: RansacParams, *, out: np.ndarray) -> np.ndarray:
-    """``p_det = Φ((g s / (1 - s) - t) / σ)`` (eq. 2, 3): exact on nodes, bilinear between.
+class _GroundNodes(NamedTuple):
+    """Nodes evenly spaced in the plane's disparity ``g`` and in the column, (n_cols, n_g) float64 each.
 
-    The nodes' spacing keeps the change of the argument between two nodes
-    under 0.026, so that interpolation errs by less than ``0.026^2 / 8
-    max|Φ''|``, 2e-5.
+    `warp` (2 x 3) takes a column node's (node index, row - top) to its
+    coordinates (g index, column index) in the nodes; `col_step` is the
+    spacing of the column nodes (every row is one) that
+    :func:`_spread_ground` takes to the map. Without `warp` the nodes are
+    those column nodes themselves, (H - top, n) on every row.
     """
-    ratio = params.obstacle_height_m / params.camera_height_m
-    scale = 2.0 * ratio / (1.0 - ratio) * grid.high  # 2: margin for the change of σ along a row
-    row_step, col_step = (_node_step(_DETECTION_ARGUMENT_STEP / (abs(v) * scale + 1e-12)) for v in (plane.b, plane.a))
-    rows, cols = grid.node_rows(row_step), grid.node_cols(col_step)
-    ground = plane.a * cols[None, :] + plane.b * rows[:, None] + plane.c
-    z = (ground * (ratio / (1.0 - ratio)) - params.threshold_px) * grid.at(rows, cols)
-    return grid.spread(normal_cdf(z.astype(np.float32)), row_step, col_step, out=out)
+
+    ground: np.ndarray
+    rows: np.ndarray
+    cols: np.ndarray
+    warp: np.ndarray | None
+    col_step: int
 
 
 _DETECTION_ARGUMENT_STEP = 0.026
+_DETECTION_MARGIN = 1.5  # on the argument's change between nodes along g, for the change of σ along g
+_EDGE_MARGIN = 3.0  # the edge's product changes faster with g than its top's Φ
+_MAX_GROUND_NODES = 4096
+_MAX_COL_STEP = 32  # px; the curvature of 1 / σ along a row, which the spacing rule does not see
 
 
-def _edge_detection_probability(plane: Plane, grid: _SigmaGrid, params: RansacParams, *, out: np.ndarray) -> np.ndarray:
-    """Detection of an obstacle's vertical edge from its foot (section 3): exact on nodes, bilinear between.
+def _ground_nodes(plane: Plane, grid: _SigmaGrid, params: RansacParams, *, margin: float) -> _GroundNodes:
+    """Nodes for ``p_detection`` and ``p_detection_edge``, which depend on (row, col) through ``g`` and ``σ`` only.
+
+    Along ``g`` the nodes are spaced so that the detection's argument ``(g
+    s / (1 - s) - t) / σ`` changes by at most ``0.026 / margin`` between
+    two of them (1.5 for ``p_detection``, 3 for the edge, whose product
+    changes faster with ``g`` than its top's Φ); along a line of constant
+    ``g`` only ``σ`` changes, and the columns are spaced so that the
+    argument changes by at most 0.026 there (with the bound of ``d(1/σ)``
+    of :attr:`_SigmaGrid.gradient`), two columns at least. The values
+    reach the map in two bilinear steps: onto every row at columns
+    `col_step` apart (a power of 2 up to 32 over which ``g`` changes the
+    argument by at most ``0.026 / margin``), then across the columns
+    (:func:`_spread_ground`). Where the classified rows are fewer than the
+    nodes along ``g`` (a small ``b``, few rows, or a small ``|a|``: the
+    columns on every row would be fewer than the nodes), the nodes are
+    those column nodes on every row instead (spaced as the columns of
+    constant ``g`` need too), exact down the rows.
+    """
+    n_rows, n_cols = grid.shape
+    a, b, c = plane
+    ratio = params.obstacle_height_m / params.camera_height_m
+    ratio = ratio / (1.0 - ratio)  # the detection's; the edge's top departs by g s, less
+    argument_per_g = margin * ratio * grid.high
+    col_step = _node_step(_DETECTION_ARGUMENT_STEP / (abs(a) * argument_per_g + 1e-12), min(n_cols - 1, _MAX_COL_STEP))
+    span = col_step * -(-(n_cols - 1) // col_step)  # the last column node, at or beyond the map's
+    corners = [a * col + b * row + c for col in (0.0, span) for row in (grid.top, grid.top + n_rows - 1.0)]
+    low = max(min(corners), 0.0)
+    high = max(max(corners), low)
+    n_ground = min(max(math.ceil((high - low) * argument_per_g / _DETECTION_ARGUMENT_STEP) + 1, 2), _MAX_GROUND_NODES)
+    per_col, per_row = grid.gradient
+    reach = max(abs(low * ratio - params.threshold_px), abs(high * ratio - params.threshold_px))
+    change = reach * (per_col + abs(a / b) * per_row) * span  # of the argument along a line of constant g
+    n_node_cols = min(max(math.ceil(change / _DETECTION_ARGUMENT_STEP) + 1, 2), n_cols)
+    sigma_step = span / (n_node_cols - 1)
+    rows_step = _node_step(sigma_step, col_step)
+    n_row_cols = -(-(n_cols - 1) // rows_step) + 1
+    if n_rows * n_row_cols < (n_ground + 2) * (n_node_cols + 2):  # fewer nodes on every row: exact down the rows
+        rows, cols = np.broadcast_arrays(
+            grid.top + np.arange(n_rows, dtype=np.float64)[:, None], rows_step * np.arange(n_row_cols, dtype=np.float64)[None, :]
+        )
+        return _GroundNodes(a * cols + b * rows + c, rows, cols, None, rows_step)
+    # One more node beyond each end, so that every point falls inside the nodes (the border extrapolates by rounding).
+    g_step = (high - low) / (n_ground - 1) if high - low > 1e-9 else 1.0
+    ground = low + g_step * np.arange(-1.0, n_ground + 1.0)[None, :]
+    cols = sigma_step * np.arange(-1.0, n_node_cols + 1.0)[:, None]
+    ground, cols = np.broadcast_arrays(ground, cols)
+    rows = (ground - c - a * cols) / b
+    warp = np.array(
+        [[a * col_step / g_step, b / g_step, (c + b * grid.top - low) / g_step + 1.0], [col_step / sigma_step, 0.0, 1.0]]
+    )
+    return _GroundNodes(ground, rows, cols, warp, col_step)
+
+
+def _spread_ground(values: np.ndarray, nodes: _GroundNodes, grid: _SigmaGrid, *, out: np.ndarray, scratch: np.ndarray) -> np.ndarray:
+    """(H - top, W) float32 bilinear interpolation of values at :func:`_ground_nodes`, into `out`.
+
+    ``cv2.warpAffine`` is ten times faster when each source coordinate
+    follows one image axis, and five times faster again when it only
+    blends whole rows: the oblique step is taken on the small grid of
+    column nodes, transposed (a row per column node), the blend between
+    column nodes on the transposed map (`scratch`, (W, H - top) float32),
+    which ``cv2.transpose`` then writes into `out`.
+    """
+    n_rows, n_cols = grid.shape
+    n_node_cols = -(-(n_cols - 1) // nodes.col_step) + 1
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    if nodes.warp is None:  # on every row already
+        columns = np.ascontiguousarray(values.T, dtype=np.float32)
+    else:
+        oblique = nodes.warp[:, [1, 0, 2]]  # (row - top, column node) -> node coordinates
+        src = np.ascontiguousarray(values, dtype=np.float32)
+        columns = cv2.warpAffine(src, oblique, (n_rows, n_node_cols), flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    blend = np.float32([[1.0, 0.0, 0.0], [0.0, 1.0 / nodes.col_step, 0.0]])
+    cv2.warpAffine(columns, blend, (n_rows, n_cols), dst=scratch, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+    return cv2.transpose(scratch, out)
+
+
+def _detection_probability(nodes: _GroundNodes, grid: _SigmaGrid, params: RansacParams, *, out: np.ndarray, scratch: np.ndarray) -> np.ndarray:
+    """``p_det = Φ((g s / (1 - s) - t) / σ)`` (eq. 2, 3): exact on the nodes (:func:`_ground_nodes`), bilinear between.
+
+    The argument changes by less than 0.026 between two nodes, so that each
+    interpolation errs by less than ``0.026^2 / 8 max|Φ''|``, 2e-5.
+    """
+    ratio = params.obstacle_height_m / params.camera_height_m
+    z = (nodes.ground * (ratio / (1.0 - ratio)) - params.threshold_px) * grid.inverse(nodes.rows, nodes.cols)
+    return _spread_ground(normal_cdf(z.astype(np.float32)), nodes, grid, out=out, scratch=scratch)
+
+
+def _edge_detection_probability(
+    plane: Plane, nodes: _GroundNodes, grid: _SigmaGrid, params: RansacParams, *, out: np.ndarray, scratch: np.ndarray
+) -> np.ndarray:
+    """Detection of an obstacle's vertical edge from its foot (section 3): exact on the nodes, bilinear between.
 
     An obstacle of relative height ``s`` with its foot at ground disparity
     ``g0`` keeps that disparity up its face, while the ground behind it
@@ -1586,31 +1743,90 @@ def _edge_detection_probability(plane: Plane, grid: _SigmaGrid, params: RansacPa
     ``1 - prod_k (1 - p_k)^{w_k}``, ``k = 1 .. ceil(m)``, the top pixel
     weighted by the fraction ``w`` of it that the face covers (1 for the
     others), so that the probability grows continuously with ``g0``; pixels
-    above the first row do not count. ``σ`` is the top's, whose term
-    dominates (σ changes by a few percent over a whole map). Where the top's
-    argument is beyond +-5 the result is 1 or 0 (to 1e-5) without the
-    product. The top's argument changes by ``b s / σ`` per row: the nodes'
-    spacing keeps that under 0.026 between nodes (twice over, for the change
-    of σ), as for ``p_detection`` (measured against the exact product with
-    ``math.erf``: within 2.5e-4, Φ's own error included).
+    above the first row do not count (at the node's row). ``σ`` is the
+    top's, whose term dominates (σ changes by a few percent over a whole
+    map). The nodes are :func:`_ground_nodes`': every column of nodes has
+    the same ``g0``, so the products are computed once per ``g0`` at a few
+    levels of ``1 / σ`` (0.5 % apart, :func:`_edge_log_products`) and each
+    node takes them linearly between levels; the rows where a face reaches
+    above the first row are computed per pixel (:func:`_edge_rows_cut`). Measured
+    against the exact product with ``math.erf`` on a KITTI and a synthetic
+    frame: within 7e-4, Φ's own error included (as the (row, col) nodes
+    before them).
     """
     ratio = params.obstacle_height_m / params.camera_height_m
-    scale = 2.0 * ratio * grid.high
-    row_step, col_step = (_node_step(_DETECTION_ARGUMENT_STEP / (abs(v) * scale + 1e-12)) for v in (plane.b, plane.a))
-    rows, cols = grid.node_rows(row_step), grid.node_cols(col_step)
-    rows, cols = np.broadcast_arrays(rows[:, None], cols[None, :])
-    top = np.maximum(plane.a * cols + plane.b * rows + plane.c, 0.0) * ratio  # the top's departure g0 s
+    t = params.threshold_px
+    if nodes.warp is None:  # nodes on every row: each its own g0, its pixel rows whole
+        top = np.maximum(nodes.ground, 0.0) * ratio
+        height = top / plane.b
+        inv_sigma = grid.inverse(np.maximum(nodes.rows - height, 0.0), nodes.cols)
+        values = _edge_product(top.ravel(), height.ravel(), nodes.rows.ravel(), inv_sigma.ravel(), plane.b, t)
+        return _spread_ground(values.reshape(top.shape), nodes, grid, out=out, scratch=scratch)
+    top = np.maximum(nodes.ground[0], 0.0) * ratio  # the top's departure g0 s, (n_g,): g is the same down the node columns
     height = top / plane.b  # m, rows (b > 0 by the prior)
-    inv_sigma = grid.inverse(np.maximum(rows - height, 0.0), cols)
-    z_top = (top - params.threshold_px) * inv_sigma
-    nodes = (z_top >= _EDGE_SATURATED).astype(np.float64)
-    unsure = np.abs(z_top) < _EDGE_SATURATED
-    if unsure.any():
-        nodes[unsure] = _edge_product(top[unsure], height[unsure], rows[unsure], inv_sigma[unsure], plane.b, params.threshold_px)
-    return grid.spread(nodes, row_step, col_step, out=out)
+    inv_sigma = grid.inverse(np.maximum(nodes.rows - height, 0.0), nodes.cols)
+    low, high = float(inv_sigma.min()), float(inv_sigma.max())
+    spread = math.log(high / low)
+    n_levels = 1 if not spread > 0 else min(256, math.ceil(spread / _EDGE_SIGMA_STEP) + 1)
+    levels = -np.expm1(_edge_log_products(top, height, np.linspace(low, high, n_levels), plane.b, t))  # (n_levels, n_g)
+    if n_levels == 1:
+        values = np.broadcast_to(levels, inv_sigma.shape)
+    else:
+        position = (inv_sigma - low) * ((n_levels - 1) / (high - low))
+        level = np.minimum(position.astype(np.intp), n_levels - 2)
+        index = level * levels.shape[1] + np.arange(levels.shape[1])
+        flat = levels.ravel()
+        below = flat.take(index)
+        values = flat.take(index + levels.shape[1])  # the next level
+        values -= below
+        values *= position - level
+        values += below
+    _spread_ground(values, nodes, grid, out=out, scratch=scratch)
+    _edge_rows_cut(plane, grid, ratio, t, out=out)
+    return out
 
 
-_EDGE_SATURATED = 5.0  # |Φ argument| of the top beyond which the edge probability is 0 or 1
+def _edge_rows_cut(plane: Plane, grid: _SigmaGrid, ratio: float, threshold: float, *, out: np.ndarray) -> None:
+    """Overwrite the first rows of `out`, those where some edge's face reaches above the first row, exactly.
+
+    There the product loses the pixels above the map, a step at each whole
+    row that interpolation would blur; with the horizon on the map there
+    are none. The rows form a band from `top`: ``r < floor(m) + 1`` with ``m
+    = g s / b`` growing by ``s < 1`` per row.
+    """
+    n_rows, n_cols = grid.shape
+    rows = grid.top + np.arange(n_rows, dtype=np.float64)
+    highest = max(plane.a * (n_cols - 1.0), 0.0) + plane.b * rows + plane.c  # the largest g of each row
+    cut = rows < np.floor(np.maximum(highest, 0.0) * ratio / plane.b) + 1
+    n_cut = int(np.argmin(cut)) if not cut.all() else n_rows
+    if n_cut == 0:
+        return
+    r, c = np.broadcast_arrays(rows[:n_cut, None], np.arange(n_cols, dtype=np.float64)[None, :])
+    top = np.maximum(plane.a * c + plane.b * r + plane.c, 0.0) * ratio
+    height = top / plane.b
+    inv_sigma = grid.inverse(np.maximum(r - height, 0.0), c)
+    values = _edge_product(top.ravel(), height.ravel(), r.ravel(), inv_sigma.ravel(), plane.b, threshold)
+    out[:n_cut] = values.reshape(n_cut, n_cols)
+
+
+def _edge_log_products(top: np.ndarray, height: np.ndarray, levels: np.ndarray, b: float, threshold: float) -> np.ndarray:
+    """(n_levels, n) float64 ``log prod_k (1 - p_k)^{w_k}`` of whole edges (on the map) for (n,) tops, at levels of ``1 / σ``.
+
+    The whole pixels' cumulative sums ``F(n)`` at each level (as in
+    :func:`_edge_product`), and the partial top pixel's ``w log(1 -
+    Φ((g0 s - t) / σ))``.
+    """
+    whole = np.floor(height).astype(np.intp)
+    k = np.arange(1, int(whole.max()) + 1)
+    z = ((b * k[None, :] - threshold) * levels[:, None]).astype(np.float32)
+    sums = np.zeros((len(levels), len(k) + 1))
+    sums[:, 1:] = np.cumsum(_log_missed(z), axis=1)
+    total = sums[:, whole]
+    top_z = ((top - threshold)[None, :] * levels[:, None]).astype(np.float32)
+    total += (height - whole) * _log_missed(top_z)
+    return total
+
+
 _EDGE_SIGMA_STEP = 0.005  # relative spacing of the levels of 1 / σ the edge's sums are tabulated at
 
 
@@ -1621,7 +1837,8 @@ def _edge_product(top, height, foot_row, inv_sigma, b: float, threshold: float) 
     edge: their sums ``F(n) = sum_{k <= n} log(1 - Φ((b k - t) / σ))`` are
     tabulated once per frame for a few levels of ``1 / σ`` (0.5 % apart,
     linear between them) and looked up; the partial top pixel adds ``w
-    log(1 - Φ((g0 s - t) / σ))``. Pixels above the first row are left out.
+    log(1 - Φ((g0 s - t) / σ))``. Pixels above the first row are left out
+    (`foot_row` whole).
     """
     whole = np.minimum(np.floor(height), foot_row).astype(np.intp)  # whole pixels on the map
     low, high = float(inv_sigma.min()), float(inv_sigma.max())
@@ -1631,11 +1848,21 @@ def _edge_product(top, height, foot_row, inv_sigma, b: float, threshold: float) 
     z = ((b * k[None, :] - threshold) * np.linspace(low, high, n_levels)[:, None]).astype(np.float32)
     table = np.zeros((n_levels, len(k) + 1))
     table[:, 1:] = np.cumsum(_log_missed(z), axis=1)
-    position = np.zeros(len(whole)) if n_levels == 1 else (inv_sigma - low) / (high - low) * (n_levels - 1)
-    level = np.minimum(position.astype(np.intp), max(n_levels - 2, 0))
-    blend = position - level
-    total = (1.0 - blend) * table[level, whole] + blend * table[np.minimum(level + 1, n_levels - 1), whole]
-    fraction = (height - np.floor(height)) * (foot_row - np.floor(height) >= 1)  # the top pixel, if on the map
+    if n_levels == 1:
+        total = table[0, whole]
+    else:
+        position = (inv_sigma - low) * ((n_levels - 1) / (high - low))
+        level = np.minimum(position.astype(np.intp), n_levels - 2)
+        blend = position - level
+        flat = table.ravel()
+        index = level * table.shape[1] + whole
+        below = flat.take(index)
+        total = flat.take(index + table.shape[1])  # the next level
+        total -= below
+        total *= blend
+        total += below
+    fraction = height - np.floor(height)
+    fraction *= foot_row - np.floor(height) >= 1  # the top pixel, if on the map
     total += fraction * _log_missed(((top - threshold) * inv_sigma).astype(np.float32))
     return -np.expm1(total)
 
@@ -1646,62 +1873,86 @@ def _log_missed(z: np.ndarray) -> np.ndarray:
     return np.log(np.maximum(missed, np.float32(1e-30))).astype(np.float64)
 
 
-def _node_step(limit: float) -> int:
-    """The largest power of 2 up to 32 that is at most `limit` (1 at least)."""
-    return 1 << int(np.clip(math.floor(math.log2(max(limit, 1.0))), 0, 5))
+def _node_step(limit: float, most: int) -> int:
+    """The largest power of 2 that is at most `limit` and `most` (1 at least)."""
+    step = 1
+    while step * 2 <= min(limit, most):
+        step *= 2
+    return step
+
+
+_PHI_CLIP = 9.0  # Φ(9) is 1 in float32, and exp's argument stays within +-66
+
+
+def _phi_of(z: np.ndarray, *, out: np.ndarray) -> np.ndarray:
+    """:func:`normal_cdf` of 2-D float32 `z` into `out` (not `z`), `z` clipped to +-9 in place; NaN gives a finite value.
+
+    ``cv2.min`` and ``cv2.max`` clip ten times faster than NumPy's NaN-aware
+    ``clip`` and leave no NaN: ``cv2.exp`` is ten times slower on NaN, and
+    on results that overflow or are subnormal, so its cost would grow with
+    the share of invalid pixels. The caller restores the NaN.
+    """
+    cv2.min(z, _PHI_CLIP, dst=z)
+    cv2.max(z, -_PHI_CLIP, dst=z)
+    y = cv2.multiply(z, z, dst=out, scale=float(_CDF_CUBIC))
+    y += _CDF_LINEAR
+    y *= z
+    cv2.exp(y, y)
+    y += np.float32(1.0)
+    return cv2.divide(1.0, y, dst=y)
 
 
 def _flag_probability(
-    departure: np.ndarray, inv_sigma: np.ndarray, threshold: float, test: ObstacleTest, work: _Scratch
+    departure: np.ndarray, inv_sigma: np.ndarray, threshold: float, test: ObstacleTest, *,
+    out: np.ndarray, work: tuple[np.ndarray, np.ndarray],
 ) -> np.ndarray:
-    """Probability that the pixel is reported an obstacle, ``Δ ~ N(r, σ²)``; 0 where r is NaN.
+    """Probability that the pixel is reported an obstacle, ``Δ ~ N(r, σ²)``, into `out`; NaN where r is NaN.
 
-    ``ABOVE``: ``P(Δ > t) = 1 - Φ((t - r)/σ)`` (the paper's integral from
-    the threshold to infinity); ``ABOVE_OR_BELOW``: ``P(|Δ| > t) = 2 -
-    Φ((t - |r|)/σ) - Φ((t + |r|)/σ)``. Into ``work.flagged``; ``work.a`` is
-    overwritten.
+    ``ABOVE``: ``P(Δ > t) = Φ((r - t)/σ)`` (the paper's integral from the
+    threshold to infinity); ``ABOVE_OR_BELOW``: ``P(|Δ| > t) = Φ((|r| -
+    t)/σ) + Φ(-(|r| + t)/σ)``. The NaN of r come back as ``P + 0 r``
+    (:func:`_phi_of` drops them). Both `work` maps are overwritten.
     """
     t = np.float32(threshold)
-    if test is ObstacleTest.ABOVE:
-        near = np.subtract(t, departure, out=work.flagged)
-        near *= inv_sigma
-        normal_cdf(near, out=near)
-        flagged = np.subtract(np.float32(1.0), near, out=near)
-        return np.fmax(flagged, np.float32(0.0), out=flagged)  # fmax turns NaN (invalid: never reported) into 0
-    magnitude = np.abs(departure, out=work.a)
-    near = np.subtract(t, magnitude, out=work.flagged)
-    near *= inv_sigma
-    normal_cdf(near, out=near)
-    far = np.add(magnitude, t, out=magnitude)
-    far *= inv_sigma
-    normal_cdf(far, out=far)
-    near += far
-    flagged = np.subtract(np.float32(2.0), near, out=near)
-    return np.fmax(flagged, np.float32(0.0), out=flagged)
+    z = work[0]
+    magnitude = departure if test is ObstacleTest.ABOVE else np.abs(departure, out=work[1])
+    np.subtract(magnitude, t, out=z)
+    z *= inv_sigma
+    flagged = _phi_of(z, out=out)
+    if test is not ObstacleTest.ABOVE:
+        far = np.add(magnitude, t, out=work[1])
+        far *= inv_sigma
+        np.negative(far, out=far)
+        flagged += _phi_of(far, out=z)
+    return cv2.scaleAdd(departure, 0.0, flagged, dst=flagged)
 
 
 def _exclude_single_pixels(flagged: np.ndarray, *, out: np.ndarray, scratch: np.ndarray) -> np.ndarray:
     """``P_i - (1 - P_{i-1}) P_i (1 - P_{i+1})`` down each column into `out`; outside the map counts as 0.
 
-    `scratch` (float32, the shape of `flagged`) is overwritten.
+    A NaN P (not classified) counts as 0 for its neighbours and stays NaN
+    itself. `scratch` (float32, the shape of `flagged`) is overwritten.
     """
     clear = np.subtract(np.float32(1.0), flagged, out=scratch)
-    out[0] = 1.0
-    out[1:] = clear[:-1]
-    out[:-1] *= clear[1:]
-    np.subtract(np.float32(1.0), out, out=out)
-    out *= flagged
-    return out
+    cv2.patchNaNs(clear, 1.0)
+    if len(flagged) == 1:
+        out[:] = 1.0
+    else:
+        np.multiply(clear[:-2], clear[2:], out=out[1:-1])
+        out[0] = clear[1]
+        out[-1] = clear[-2]
+    out *= flagged  # P_i (1 - P_{i-1}) (1 - P_{i+1})
+    return np.subtract(flagged, out, out=out)
 
 
-def _obstacles(departure: np.ndarray, threshold: float, test: ObstacleTest, *, out: np.ndarray, scratch: _Scratch) -> np.ndarray:
+def _obstacles(departure: np.ndarray, threshold: float, test: ObstacleTest, *, out: np.ndarray, raw: np.ndarray, work: np.ndarray) -> np.ndarray:
     """``r > t`` (``|r| > t`` for ``ABOVE_OR_BELOW``) with single pixels along the column discarded, into `out`.
 
-    The crisp counterpart of P_FA. ``scratch.flagged`` and ``scratch.raw``
-    are overwritten.
+    The crisp counterpart of P_FA. `raw` (bool) and `work` (float32) are
+    overwritten.
     """
-    departs = departure if test is ObstacleTest.ABOVE else np.abs(departure, out=scratch.flagged)
-    raw = np.greater(departs, np.float32(threshold), out=scratch.raw)  # NaN compares False
+    departs = departure if test is ObstacleTest.ABOVE else np.abs(departure, out=work)
+    raw = np.greater(departs, np.float32(threshold), out=raw)  # NaN compares False
     out[0] = False
     out[1:] = raw[:-1]
     out[:-1] |= raw[1:]
@@ -1807,42 +2058,45 @@ def _edge_strings(
     """Connected strings of the obstacle mask's left and right boundary pixels, longest first.
 
     Strings shorter than `min_rows` rows of `reference_rows`-row images are
-    dropped; the `max_edges` longest are kept.
+    dropped; the `max_edges` longest are kept (left sides before right ones
+    among equal lengths, then in the order of their first pixel). Both
+    sides are labelled in one image, left boundary | an empty column |
+    right boundary, so that one ``cv2.connectedComponents`` serves both.
     """
     n_rows, n_cols = obstacle.shape
     scale = reference_rows / n_rows
     inside = np.zeros((n_rows, n_cols + 2), dtype=bool)
     inside[:, 1:-1] = obstacle
-    strings = []
-    for side, boundary in ((-1, inside[:, 1:-1] & ~inside[:, :-2]), (1, inside[:, 1:-1] & ~inside[:, 2:])):
-        boundary = boundary.view(np.uint8)
-        points = cv2.findNonZero(boundary)  # (col, row) pairs, row by row; 6 times faster than np.nonzero here
-        if points is None or points.size == 0:
-            continue
-        points = points.reshape(-1, 2)
-        # Without stats: connectedComponentsWithStats is 10 times slower on these sparse masks.
-        count, labels = cv2.connectedComponents(boundary, connectivity=8)
-        cols, rows = points[:, 0], points[:, 1]
-        label = labels[rows, cols]
-        top = np.full(count, n_rows, dtype=np.int64)
-        np.minimum.at(top, label, rows)
-        bottom = np.full(count, -1, dtype=np.int64)
-        np.maximum.at(bottom, label, rows)
-        keep = np.flatnonzero((bottom[1:] - top[1:] + 1) * scale >= min_rows) + 1
-        if len(keep) == 0:
-            continue
-        weight = np.bincount(label, minlength=count).astype(np.float64)
-        mean_col = np.bincount(label, cols, minlength=count) / np.maximum(weight, 1)
-        mean_disp = np.bincount(label, np.nan_to_num(disp[rows, cols]), minlength=count) / np.maximum(weight, 1)
-        grey_l, grey_r = _side_intensities(grey, rows, cols, label, count, weight, side_offset_px)
-        strings.append(
-            np.stack([np.full(len(keep), side), mean_col[keep], top[keep], bottom[keep], mean_disp[keep], grey_l[keep], grey_r[keep]], 1)
-        )
-    if not strings:
+    both = np.zeros((n_rows, 2 * n_cols + 1), dtype=np.uint8)
+    np.greater(inside[:, 1:-1], inside[:, :-2], out=both[:, :n_cols].view(bool))  # inside, its left neighbour not
+    np.greater(inside[:, 1:-1], inside[:, 2:], out=both[:, n_cols + 1 :].view(bool))
+    points = cv2.findNonZero(both)  # (col, row) pairs, row by row; 6 times faster than np.nonzero here
+    if points is None or points.size == 0:
         return _Edges(*(np.zeros(0) for _ in range(7)))
-    table = np.concatenate(strings)
-    order = np.argsort(-(table[:, 3] - table[:, 2]), kind="stable")[:max_edges]
-    return _Edges(*table[order].T)
+    points = points.reshape(-1, 2)
+    # Without stats: connectedComponentsWithStats is 10 times slower on these sparse masks.
+    count, labels = cv2.connectedComponents(both, connectivity=8)
+    cols, rows = points[:, 0], points[:, 1]
+    label = labels[rows, cols]
+    right = cols > n_cols
+    cols = cols - right * (n_cols + 1)  # the map's column
+    top = np.full(count, n_rows, dtype=np.int64)
+    np.minimum.at(top, label, rows)
+    bottom = np.full(count, -1, dtype=np.int64)
+    np.maximum.at(bottom, label, rows)
+    keep = np.flatnonzero((bottom[1:] - top[1:] + 1) * scale >= min_rows) + 1
+    if len(keep) == 0:
+        return _Edges(*(np.zeros(0) for _ in range(7)))
+    side = np.zeros(count)
+    side[label] = np.where(right, 1.0, -1.0)
+    weight = np.maximum(np.bincount(label, minlength=count), 1).astype(np.float64)
+    mean_col = np.bincount(label, cols, minlength=count) / weight
+    values = disp[rows, cols]
+    values[~_valid(values)] = 0.0  # a few boundary pixels; the map may hold negative or infinite invalid values
+    mean_disp = np.bincount(label, values, minlength=count) / weight
+    grey_l, grey_r = _side_intensities(grey, rows, cols, label, count, weight, side_offset_px)
+    order = keep[np.lexsort((keep, side[keep], top[keep] - bottom[keep]))][:max_edges]
+    return _Edges(side[order], mean_col[order], top[order], bottom[order], mean_disp[order], grey_l[order], grey_r[order])
 
 
 def _side_intensities(grey, rows, cols, label, count, weight, offset):

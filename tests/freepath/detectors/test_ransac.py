@@ -442,6 +442,32 @@ def test_the_edge_probability_map_follows_its_pixels():
     assert checked > 100
 
 
+def test_the_edge_probability_leaves_out_the_pixels_above_the_first_row():
+    # The horizon above the map (a camera pitched down): near the first row the obstacles' faces leave the map.
+    rows, cols = np.mgrid[0:120, 0:260].astype(np.float64)
+    truth = 0.3 * rows + 0.04 * cols + 5.0
+    disparity = (truth + np.random.default_rng(4).normal(0.0, 0.3, truth.shape)).astype(np.float32)
+    params = RansacParams(disparity_sigma_px=0.5, threshold_px=1.0, obstacle_height_m=0.2)
+    result = detect_ransac(disparity, params=params)
+    (a, b, c), cov = result.plane, result.state.covariance
+    s = 0.2 / 1.5
+    cut = 0
+    for row in range(12):
+        for col in (0, 77, 259):
+            foot = a * col + b * row + c
+            height = foot * s / b
+            ks = [k for k in range(1, math.ceil(height) + 1) if row - k >= 0]  # pixels on the map only
+            cut += len(ks) < math.ceil(height)
+            x = np.array([col, row - height, 1.0])  # the top's sigma, as the model takes it
+            sigma = math.sqrt(0.25 + x @ cov @ x + a * a + b * b)
+            p = [1.0 - _phi((1.0 - min(b * k, foot * s)) / sigma) for k in ks]
+            w = [min(1.0, height - (k - 1)) for k in ks]
+            expected = 1.0 - np.prod([(1.0 - pk) ** wk for pk, wk in zip(p, w)])
+            # Phi's approximation compounds over the face's pixels; blurring the cut rows errs by 0.1 or more.
+            assert result.p_detection_edge[row, col] == pytest.approx(expected, abs=2e-3), (row, col)
+    assert cut >= 6  # the premise: faces do leave the map
+
+
 # -------------------------------------------------------------------- objects
 
 
@@ -757,6 +783,47 @@ def test_all_invalid_gives_nothing_free_with_a_warning():
         result = detect_ransac(np.full((50, 70), np.nan, np.float32))
     assert not result.free.any() and not result.fit.found
     assert result.objects is None
+
+
+@pytest.mark.parametrize("test", list(ObstacleTest))
+def test_negative_and_infinite_disparities_are_invalid_as_nan_is(test):
+    # The detector reads the map uncopied: negative and infinite values must give what NaN gives, pixel for pixel.
+    scene = ground_with_boxes(shape=(130, 210), horizon_row=30.0, noise_px=0.3, rng=2)
+    rng = np.random.default_rng(6)
+    marked = scene.disparity.copy()
+    picks = rng.random(marked.shape)
+    marked[picks < 0.05] = -1.0
+    marked[(picks >= 0.05) & (picks < 0.08)] = np.inf
+    marked[(picks >= 0.08) & (picks < 0.1)] = -np.inf
+    with_nan = np.where(picks < 0.1, np.nan, scene.disparity).astype(np.float32)
+    params = RansacParams(obstacle_test=test)
+    a, b = detect_ransac(marked, params=params), detect_ransac(with_nan, params=params)
+    assert tuple(a.plane) == tuple(b.plane)
+    for name in ("certainty", "free", "departure", "p_detection", "p_detection_edge", "p_false_alarm"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert np.isnan(a.departure[picks < 0.1]).all() and not a.free[picks < 0.1].any()
+    np.testing.assert_array_equal(a.features.col, b.features.col)
+    # An integer map with -1 for invalid is read the same way.
+    invalid = (picks < 0.1) | ~np.isfinite(scene.disparity)
+    as_int = np.where(invalid, -1, np.round(np.nan_to_num(scene.disparity) * 16)).astype(np.int16)
+    as_float = np.where(invalid, np.nan, as_int).astype(np.float32)
+    np.testing.assert_array_equal(detect_ransac(as_int, params=params).free, detect_ransac(as_float, params=params).free)
+
+
+def test_the_least_squares_plane_is_numpy_s():
+    from freepath.detectors.ransac import _least_squares
+
+    rng = np.random.default_rng(11)
+    rows, cols = rng.uniform(100, 375, 3000), rng.uniform(0, 1242, 3000)
+    d = 0.33 * rows + 0.008 * cols - 66.0 + rng.normal(0.0, 0.5, rows.size)
+    points = np.stack([rows, cols, d], axis=1).astype(np.float32)
+    plane, covariance, sigma = _least_squares(points)
+    x = np.stack([cols, rows, np.ones_like(rows)], axis=1).astype(np.float32).astype(np.float64)
+    coefficients, residual, *_ = np.linalg.lstsq(x, points[:, 2].astype(np.float64), rcond=None)
+    np.testing.assert_allclose(tuple(plane), coefficients, rtol=1e-9, atol=1e-9)
+    assert sigma == pytest.approx(math.sqrt(residual[0] / (rows.size - 3)), rel=1e-9)
+    np.testing.assert_allclose(covariance, sigma**2 * np.linalg.inv(x.T @ x), rtol=1e-6)
+    assert _least_squares(np.zeros((5, 3), np.float32)) is None  # all in one point: degenerate
 
 
 # ----------------------------------------------------------------- invariants
