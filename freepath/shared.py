@@ -15,7 +15,7 @@ into one would change what the next detector sees, so it cannot.
 from __future__ import annotations
 
 from collections.abc import Callable, Hashable, Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -26,7 +26,7 @@ from freepath.errors import InvalidInputError, InvalidParameterError
 __all__ = ["CHECKED", "VALID", "Need", "SharedProduct", "SharedProducts", "checked_map", "compute_shared"]
 
 
-@dataclass(frozen=True, eq=False)
+@dataclass(frozen=True)
 class SharedProduct:
     """A computation on one disparity map that more than one detector may need.
 
@@ -41,11 +41,14 @@ class SharedProduct:
         must be deterministic: the same map and settings give the same value.
     summary : str
         One line on what it holds (shape, dtype, unit).
+
+    Products are equal by name (a copy sent to another process is the same
+    product), so names must not be reused for different computations.
     """
 
     name: str
-    compute: Callable[[np.ndarray, Any], Any]
-    summary: str
+    compute: Callable[[np.ndarray, Any], Any] = field(compare=False)
+    summary: str = field(compare=False)
 
     def __repr__(self) -> str:
         return f"SharedProduct({self.name!r})"

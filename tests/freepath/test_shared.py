@@ -56,6 +56,15 @@ def test_an_undeclared_need_names_the_declared_ones():
         shared.get(Need(CHECKED))
 
 
+def test_a_need_sent_to_another_process_is_the_same_need():
+    import pickle
+
+    shared = compute_shared(np.ones((2, 3), np.float32), [Need(VALID), Need(CHECKED)])
+    copies = pickle.loads(pickle.dumps((Need(VALID), Need(CHECKED))))
+    assert copies == (Need(VALID), Need(CHECKED))
+    assert all(copy in shared for copy in copies)
+
+
 def test_settings_must_be_hashable():
     with pytest.raises(InvalidParameterError, match="hashable"):
         Need(VALID, settings=[1, 2])
