@@ -173,3 +173,40 @@ def test_detect_overlapped_writes_what_serial_writes(session, tmp_path):
     a, b = _contents(serial), _contents(overlapped)
     assert len(a) > 7 * 8 and a.keys() == b.keys()
     assert [k for k in a if a[k] != b[k]] == []
+
+
+def test_ctrl_c_during_an_overlapped_detect_keeps_the_existing_output_and_leaves_nothing(tmp_path):
+    """A real SIGINT to the command while its stage threads run: exit 130, one message, the old output as it was."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    session = write_walk(tmp_path / "long.mcap", n_frames=40, shape=(240, 330))
+    folder = tmp_path / "out"
+    folder.mkdir()
+    out = folder / "walk.rrd"
+    out.write_bytes(b"the reviewed recording")
+    script = "import sys; from workbench.cli import main; sys.argv[0] = 'workbench'; main()"
+    process = subprocess.Popen(
+        [sys.executable, "-c", script, "detect", str(session), "-o", str(out), "--overwrite",
+         "--methods", "fuzzy,linear,vdisparity,ransac"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+    )
+    try:
+        for _ in range(1200):  # up to about 60 s for the run to start writing its temporary file
+            if process.poll() is not None or len(list(folder.iterdir())) > 1:
+                break
+            time.sleep(0.05)
+        assert process.poll() is None, "the run ended before it could be interrupted"
+        time.sleep(0.5)  # frames in flight in every stage
+        os.kill(process.pid, signal.SIGINT)
+        stdout, stderr = process.communicate(timeout=60)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait(timeout=30)
+    assert process.returncode == 130, stdout + stderr
+    assert "interrupted" in stdout + stderr and "Traceback" not in stdout + stderr
+    assert out.read_bytes() == b"the reviewed recording"
+    assert [p.name for p in folder.iterdir()] == ["walk.rrd"]
