@@ -59,6 +59,7 @@ __all__ = [
     "rectification_maps",
     "rectify",
     "reduce_pair",
+    "reduced_shape",
     "upsample_disparity",
 ]
 
@@ -921,6 +922,17 @@ def _check_resizable(name: str, image: object) -> np.ndarray:
     return array
 
 
+def reduced_shape(image_shape: tuple[int, int], *, rows: int) -> tuple[int, int]:
+    """``(rows, cols)`` of an `image_shape` pair reduced by :func:`reduce_pair` to `rows` rows; never enlarged.
+
+    The aspect is kept: ``cols = max(1, round(W * rows / H))``.
+    """
+    height, width = (int(v) for v in image_shape)
+    if rows >= height:
+        return (height, width)
+    return (int(rows), max(1, round(width * rows / height)))
+
+
 def reduce_pair(left: np.ndarray, right: np.ndarray, *, rows: int) -> tuple[np.ndarray, np.ndarray, float]:
     """Shrink a rectified pair to `rows` rows, keeping its aspect, by pixel-area averaging.
 
@@ -962,7 +974,7 @@ def reduce_pair(left: np.ndarray, right: np.ndarray, *, rows: int) -> tuple[np.n
     if rows >= height:
         return left_img, right_img, 1.0
     scale = rows / height
-    size = (max(1, round(width * scale)), int(rows))
+    size = reduced_shape((height, width), rows=rows)[::-1]
     shrink = lambda image: cv2.resize(image, size, interpolation=cv2.INTER_AREA).reshape(  # noqa: E731
         (size[1], size[0], *image.shape[2:])
     )

@@ -17,7 +17,7 @@ import numpy as np
 
 import freepath
 from freepath.rig import RigParams
-from freepath.stereo import RectificationMaps, StereoCalibration, StereoParams, rectify
+from freepath.stereo import RectificationMaps, StereoCalibration, StereoParams, rectify, reduce_pair
 from freepath.tracking import Tracker
 from workbench.errors import WorkbenchError
 from workbench.store.session import StereoFrame
@@ -87,8 +87,8 @@ class Pipeline:
     params : RigParams
         For the rig at the working size (:func:`working_calibration`).
     work_shape : (int, int) or None
-        ``(rows, cols)`` the rectified pair is reduced to (area averaging)
-        before the disparity: every later stage, and what is logged, is at
+        ``(rows, cols)`` the rectified pair is reduced to
+        (:func:`freepath.stereo.reduce_pair`, of :func:`~freepath.stereo.reduced_shape`) before the disparity: every later stage, and what is logged, is at
         that size (``--fast``). None: the rectified size.
 
     Notes
@@ -128,9 +128,8 @@ class Pipeline:
         timings: dict[str, float] = {}
         lap = _Laps(timings)
         left, right = rectify(self.maps, frame.left, frame.right)
-        if self.work_shape is not None and self.work_shape != left.shape[:2]:
-            size = (self.work_shape[1], self.work_shape[0])
-            left, right = (cv2.resize(image, size, interpolation=cv2.INTER_AREA) for image in (left, right))
+        if self.work_shape is not None:
+            left, right, _ = reduce_pair(left, right, rows=self.work_shape[0])
         left_grey, right_grey = grey_image(left), grey_image(right)
         lap(STAGE_RECTIFY)
         disparity = freepath.compute_disparity(left_grey, right_grey, params=self.stereo)
@@ -260,14 +259,6 @@ def grey_image(image: np.ndarray) -> np.ndarray:
 # --------------------------------------------------------------------------
 # The working size
 # --------------------------------------------------------------------------
-
-
-def working_shape(image_shape: tuple[int, int], *, rows: int) -> tuple[int, int]:
-    """``(rows, cols)`` of an `image_shape` pair reduced to `rows` rows, the aspect kept; never enlarged."""
-    full_rows, full_cols = image_shape
-    if full_rows <= rows:
-        return (full_rows, full_cols)
-    return (rows, max(1, round(full_cols * rows / full_rows)))
 
 
 def working_calibration(calib: StereoCalibration, shape: tuple[int, int]) -> StereoCalibration:

@@ -7,13 +7,14 @@ from hypothesis import given, settings, strategies as st
 
 from freepath import synthetic
 from tests.workbench.commands.test_detect import rig_calibration
-from workbench.pipeline import working_calibration, working_shape
+from freepath.stereo import reduced_shape
+from workbench.pipeline import working_calibration
 
 
 def test_working_shape_keeps_the_aspect_and_never_enlarges():
-    assert working_shape((480, 640), rows=240) == (240, 320)
-    assert working_shape((375, 1242), rows=240) == (240, 795)
-    assert working_shape((200, 300), rows=240) == (200, 300)
+    assert reduced_shape((480, 640), rows=240) == (240, 320)
+    assert reduced_shape((375, 1242), rows=240) == (240, 795)
+    assert reduced_shape((200, 300), rows=240) == (200, 300)
 
 
 def test_the_same_size_is_the_same_calibration():
@@ -28,7 +29,7 @@ def test_the_same_size_is_the_same_calibration():
 )
 def test_a_point_projects_where_the_reduction_moves_it_and_its_depth_is_kept(x, y, z, rows):
     calib = rig_calibration(synthetic.Rig(shape=(480, 690)))
-    shape = working_shape(calib.image_shape, rows=rows)
+    shape = reduced_shape(calib.image_shape, rows=rows)
     small = working_calibration(calib, shape)
     sx, sy = shape[1] / 690, shape[0] / 480
     point = np.array([x, y, z, 1.0])
@@ -43,3 +44,13 @@ def test_a_point_projects_where_the_reduction_moves_it_and_its_depth_is_kept(x, 
     back = small.Q @ np.array([reduced[0], reduced[1], disparity_small, 1.0])
     np.testing.assert_allclose(back[:3] / back[3], point[:3], rtol=1e-9, atol=1e-9)
     assert small.image_shape == shape
+
+
+@settings(max_examples=30, deadline=None)
+@given(rows=st.integers(20, 400), cols=st.integers(20, 700), wanted=st.integers(8, 300))
+def test_the_reduced_pair_has_the_shape_the_working_rig_is_scaled_for(rows, cols, wanted):
+    from freepath.stereo import reduce_pair
+
+    image = np.zeros((rows, cols), np.uint8)
+    small, _, _ = reduce_pair(image, image, rows=wanted)
+    assert small.shape == reduced_shape((rows, cols), rows=wanted)

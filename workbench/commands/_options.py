@@ -29,12 +29,12 @@ from freepath import get_method, method_names
 from freepath.errors import InvalidParameterError
 from freepath.rig import RigParams, calibration_rig_params
 from freepath.stereo import (
-    DisparitySetting, Matcher, StereoCalibration, StereoParams, StereoPreset, preset_params, rectification_maps,
+    DisparitySetting, Matcher, StereoCalibration, StereoParams, StereoPreset, preset_params, rectification_maps, reduced_shape,
 )
 from freepath.temporal import TemporalParams
 
 from workbench.errors import UsageError
-from workbench.pipeline import DENOISE_SUFFIX, EmptySessionError, MethodSpec, Pipeline, working_calibration, working_shape
+from workbench.pipeline import DENOISE_SUFFIX, EmptySessionError, MethodSpec, Pipeline, working_calibration
 from workbench.store.limits import check_pixels
 from workbench.store.params_file import load_params
 
@@ -334,7 +334,7 @@ class PipelineOptions:
             StereoPreset.FAST, image_rows=calib.image_shape[0], num_disparities=self.num_disparities,
             setting=self.disparity, matcher=self.matcher,
         )
-        shape = working_shape(calib.image_shape, rows=rows)
+        shape = reduced_shape(calib.image_shape, rows=rows)
         work = working_calibration(calib, shape)
         params = self.rig_params(work, num_disparities=stereo.num_disparities)
         return Pipeline(maps=maps, stereo=stereo, methods=methods, params=params, work_shape=shape), work
