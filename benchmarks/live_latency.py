@@ -47,9 +47,7 @@ from __future__ import annotations
 import argparse
 import collections
 import re
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -62,6 +60,7 @@ sys.path.insert(0, str(REPO))
 import numpy as np  # noqa: E402
 
 from freepath.stereo import plain_sgbm_disparity  # noqa: E402
+from tests.rerun_server import GrpcServer  # noqa: E402
 from workbench.capture import sources  # noqa: E402
 from workbench.commands import record as record_module  # noqa: E402
 from workbench.viz import live  # noqa: E402
@@ -85,42 +84,8 @@ _SUMMARY = re.compile(
 )
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
-class Server:
-    """``rerun --serve-grpc`` on 127.0.0.1, saving what it receives."""
-
-    def __init__(self, saved: Path) -> None:
-        import rerun_cli
-
-        self.port, self.saved = _free_port(), saved
-        self.url = f"rerun+http://127.0.0.1:{self.port}/proxy"
-        binary = Path(rerun_cli.__file__).parent / "rerun"
-        self.process = subprocess.Popen(
-            [str(binary), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(self.port), "--save", str(saved)],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )
-        for _ in range(200):
-            try:
-                socket.create_connection(("127.0.0.1", self.port), timeout=1.0).close()
-                return
-            except OSError:
-                time.sleep(0.1)
-        self.stop()
-        raise SystemExit("rerun --serve-grpc did not listen within 20 s")
-
-    def stop(self) -> None:
-        if self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(timeout=20)
+class Server(GrpcServer):
+    """``rerun --serve-grpc`` on 127.0.0.1, saving what it receives (:class:`tests.rerun_server.GrpcServer`)."""
 
     def frames_received(self) -> tuple[int, float | None]:
         """Stop the server; the distinct frames of the left image it saved, and the median over them of the

@@ -29,6 +29,7 @@ from typer.testing import CliRunner
 import freepath
 from freepath import synthetic
 from freepath.detectors import get_method
+from tests.rerun_server import GrpcServer, ServerError, free_port, rerun_binary
 from tests.workbench.capture.test_sources import avi_packets, write_mjpg
 from workbench import cli
 from workbench.capture.sources import rig_calibration, synthetic_walk
@@ -66,57 +67,17 @@ def _clean_failure(result, code: int, *words: str) -> None:
     assert "Traceback" not in result.output
 
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 # --------------------------------------------------------------------------- a real Rerun server
 
 
-def _rerun_binary() -> Path:
-    try:
-        import rerun_cli
-    except ImportError:
-        pytest.skip("no rerun_cli (the rerun-sdk's CLI)")
-    binary = Path(rerun_cli.__file__).parent / "rerun"
-    if not binary.is_file():
-        pytest.skip(f"no rerun binary at {binary}")
-    return binary
-
-
-class Server:
-    """``rerun --serve-grpc`` on 127.0.0.1, saving what it receives; :meth:`received` stops it and reads that."""
+class Server(GrpcServer):
+    """The test's server (:class:`tests.rerun_server.GrpcServer`); :meth:`received` stops it and reads what it saved."""
 
     def __init__(self, folder: Path) -> None:
-        self.port = _free_port()
-        self.url = f"rerun+http://127.0.0.1:{self.port}/proxy"
-        self.saved = folder / "received.rrd"
-        self.process = subprocess.Popen(
-            [str(_rerun_binary()), "--serve-grpc", "--bind", "127.0.0.1", "--port", str(self.port),
-             "--save", str(self.saved)],
-            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )
-        for _ in range(200):  # up to about 20 s for it to listen
-            if self.process.poll() is not None:
-                pytest.fail(f"rerun --serve-grpc exited with {self.process.returncode}")
-            try:
-                socket.create_connection(("127.0.0.1", self.port), timeout=1.0).close()
-                return
-            except OSError:
-                time.sleep(0.1)
-        self.stop()
-        pytest.fail("rerun --serve-grpc did not listen within 20 s")
-
-    def stop(self) -> None:
-        if self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(timeout=20)
+        try:
+            super().__init__(folder / "received.rrd")
+        except ServerError as error:
+            pytest.fail(str(error))
 
     def received(self) -> tuple[dict[str, set[int]], int]:
         """Stop the server; the frame indices it received per entity, and the blueprints it got."""
@@ -285,14 +246,14 @@ def test_a_viewer_lost_during_the_recording_stops_the_live_view_only(tmp_path, s
 
 def test_an_unreachable_viewer_is_one_message_and_nothing_is_recorded(tmp_path):
     out = tmp_path / "never.mcap"
-    url = f"rerun+http://127.0.0.1:{_free_port()}/proxy"  # nothing listens there
+    url = f"rerun+http://127.0.0.1:{free_port()}/proxy"  # nothing listens there
     result = run("-o", out, "--source", "synthetic", "--size", SIZE, "--count", 3, "--live", "--connect", url)
     _clean_failure(result, 4, "cannot reach the Rerun viewer", url, "--connect")
     assert not out.exists() and not Path(str(out) + PARTIAL_SUFFIX).exists()
 
 
 def test_a_viewer_that_cannot_be_spawned_is_one_message(tmp_path, monkeypatch):
-    monkeypatch.setattr(live_module, "DEFAULT_VIEWER_PORT", _free_port())  # not a viewer someone has open
+    monkeypatch.setattr(live_module, "DEFAULT_VIEWER_PORT", free_port())  # not a viewer someone has open
     out = tmp_path / "never.mcap"
     monkeypatch.setenv("PATH", str(tmp_path))  # no rerun
     result = run("-o", out, "--source", "synthetic", "--size", SIZE, "--count", 3, "--live")
@@ -310,7 +271,7 @@ def test_a_viewer_that_cannot_be_spawned_is_one_message(tmp_path, monkeypatch):
 
 def test_without_connect_a_viewer_is_spawned_on_127_0_0_1_and_streamed_to(tmp_path, monkeypatch):
     """`rerun` on PATH is a stand-in that runs the real server headless where the viewer would listen."""
-    port = _free_port()
+    port = free_port()
     monkeypatch.setattr(live_module, "DEFAULT_VIEWER_PORT", port)
     monkeypatch.setenv("DISPLAY", ":0")  # the stand-in needs none
     saved, pid = tmp_path / "spawned.rrd", tmp_path / "spawned.pid"
@@ -319,7 +280,7 @@ def test_without_connect_a_viewer_is_spawned_on_127_0_0_1_and_streamed_to(tmp_pa
     # the arguments the viewer was spawned with are kept; then the server, on the port and address it was given
     stand_in.write_text(
         f'#!/bin/sh\necho "$@" > {tmp_path / "args"}\necho $$ > {pid}\n'
-        f'exec {_rerun_binary()} --serve-grpc --port "$2" --bind "$4" --save {saved}\n'
+        f'exec {rerun_binary()} --serve-grpc --port "$2" --bind "$4" --save {saved}\n'
     )
     stand_in.chmod(0o755)
     monkeypatch.setenv("PATH", f"{stand_in.parent}:{Path(sys.executable).parent}")
