@@ -282,7 +282,8 @@ def _confusion_counts(decision: np.ndarray, labels: np.ndarray) -> tuple[int, in
 def _squared_error(values: np.ndarray, labels: np.ndarray) -> float:
     labelled = labels != IGNORE
     error = values[labelled] - labels[labelled].astype(np.float64)
-    return float(np.dot(error, error))
+    # numpy's pairwise sum, not BLAS's dot: its order, and so the last bits, must not depend on the thread count
+    return float(np.sum(np.square(error)))
 
 
 def _ratio(numerator: float, denominator: int) -> float:

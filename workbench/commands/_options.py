@@ -9,7 +9,9 @@
   ``--num-disparities``, ``--camera-height-m``, ``--params``, and ``--tracking``, ``--temporal`` where
   frames carry state),
   declared on a command by :func:`pipeline_options` and handed to it as one :class:`PipelineOptions`;
-* ``--size``.
+* ``--size``;
+* ``--workers N`` and ``--scheduler ADDRESS`` (or ``DASK_SCHEDULER_ADDRESS``): where the chunks run
+  (:func:`engine_choice`, for compare, tune and detect).
 """
 
 from __future__ import annotations
@@ -215,6 +217,34 @@ FAST_OPTION = typer.Option(
          "rig scaled); the detectors run, and everything is logged, at that size. Quality beside the default in "
          "docs/benchmarks.md. A --params file's pixel values are taken at that size.",
 )
+WORKERS_OPTION = typer.Option(
+    None, "--workers", min=1,
+    help="Run on a Dask cluster of N single-threaded worker processes started on this machine (127.0.0.1); "
+         "default: serial in this process. See docs/scaling.md.",
+)
+SCHEDULER_OPTION = typer.Option(
+    None, "--scheduler",
+    help="Run on the existing Dask cluster whose scheduler is at ADDRESS, e.g. tcp://10.0.0.5:8786 (default: "
+         "$DASK_SCHEDULER_ADDRESS when --workers is not given). Sessions, annotations and outputs must then be paths "
+         "every worker sees, or URLs such as s3://bucket/walk.mcap.",
+)
+
+
+def engine_choice(workers: int | None, scheduler: str | None):
+    """``--workers``/``--scheduler`` as a :class:`workbench.engine.EngineChoice`.
+
+    Without either, the scheduler of ``DASK_SCHEDULER_ADDRESS`` if set (Dask's own variable), else serial;
+    ``--workers`` wins over the variable, both flags at once are refused.
+    """
+    import os
+
+    from workbench.engine import SCHEDULER_ENV, EngineChoice
+
+    if scheduler is None and workers is None:
+        scheduler = os.environ.get(SCHEDULER_ENV) or None
+    return EngineChoice(workers=workers, scheduler=scheduler)
+
+
 CAMERA_HEIGHT_OPTION = typer.Option(
     1.5, "--camera-height-m", help="Height of the cameras above the ground, m (the v-disparity ground slope)."
 )

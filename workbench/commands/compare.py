@@ -15,14 +15,12 @@ written by the parent alone. See docs/compare.md.
 
 from __future__ import annotations
 
-import collections
-import concurrent.futures
 import contextlib
 import csv
+import functools
 import io
 import json
 import math
-import multiprocessing
 import time
 import warnings
 from collections.abc import Iterator, Sequence
@@ -59,10 +57,11 @@ from freepath.tracking import Tracker
 from freepath.rig import RigParams, calibration_rig_params
 from workbench.errors import UsageError
 from workbench.commands._options import (
-    FrameSelection, PipelineOptions, frames_option, methods_option, parse_frames, parse_methods, pipeline_options,
-    session_frame_indices,
+    SCHEDULER_OPTION, WORKERS_OPTION, FrameSelection, PipelineOptions, engine_choice, frames_option, methods_option,
+    parse_frames, parse_methods, pipeline_options, session_frame_indices,
 )
 from workbench.store.params_file import ParamsFile, read_params_file
+from workbench.engine import Chunk, Engine, chunk_size, cut_chunks, open_engine, png_array, png_bytes
 from workbench.viz.rerun_log import CompareLog, FreeClass, check_recording_path, jpeg_bytes, recording_file
 from workbench.store.session import SessionReader
 
@@ -70,7 +69,7 @@ METRIC_KEYS = metrics.METRIC_KEYS
 LOWER_IS_BETTER = frozenset({"mse", "fpr", "fnr"})
 #: The rows of each metric in the tables: the per-frame mean, min and max, and the pooled value.
 SUMMARY_STATS = ("mean", "min", "max", "pooled")
-#: Frames per task sent to a worker process.
+#: Most frames per chunk of work (fewer when there are few frames for the workers).
 CHUNK_FRAMES = 4
 
 
@@ -131,7 +130,7 @@ class _Task:
 
 @dataclass(frozen=True, eq=False)
 class FrameOutcome:
-    """What a worker returns for one frame (small: uint8 masks and numbers).
+    """What a worker returns for one frame: numbers and compressed images, a few tens of kB.
 
     Attributes
     ----------
@@ -139,12 +138,14 @@ class FrameOutcome:
         Position of the session on the command line.
     frame : int
         Frame index in the session.
-    labels : (H, W) uint8 ndarray
-        The ground truth.
+    shape : (int, int)
+        ``(rows, cols)`` of the frame.
+    labels_png : bytes
+        The ground truth (:func:`workbench.engine.png_bytes`).
     left_jpeg : bytes
         The rectified left image.
-    free_classes : dict of str to (H, W) uint8 ndarray
-        Per method label, :class:`~workbench.viz.rerun_log.FreeClass` ids.
+    free_classes_png : dict of str to bytes
+        Per method label, the (H, W) uint8 :class:`~workbench.viz.rerun_log.FreeClass` ids as PNG.
     histograms : dict of str to (2, 256) int64 ndarray
         Per method label, the frame's pixels labelled free (row 0) and not
         free (row 1) in each certainty bin of the KITTI curve; summed over
@@ -154,11 +155,26 @@ class FrameOutcome:
 
     session_position: int
     frame: int
-    labels: np.ndarray
+    shape: tuple[int, int]
+    labels_png: bytes
     left_jpeg: bytes
-    free_classes: dict[str, np.ndarray]
+    free_classes_png: dict[str, bytes]
     histograms: dict[str, np.ndarray]
     metrics: dict[str, metrics.FrameMetrics]
+
+    @property
+    def labels(self) -> np.ndarray:
+        return png_array(self.labels_png, shape=self.shape)
+
+    @property
+    def free_classes(self) -> dict[str, np.ndarray]:
+        return {label: png_array(data, shape=self.shape) for label, data in self.free_classes_png.items()}
+
+    @property
+    def nbytes(self) -> int:
+        """The bytes that travel (images, histograms; the metrics' few numbers not counted)."""
+        return (len(self.labels_png) + len(self.left_jpeg) + sum(map(len, self.free_classes_png.values()))
+                + sum(h.nbytes for h in self.histograms.values()))
 
 
 # --------------------------------------------------------------------------
@@ -175,7 +191,8 @@ def compare(
     annotations: Path = typer.Option(Path("annotations"), "--annotations", help="Root of the annotation store."),
     json_path: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON (docs/compare.md)."),
     csv_path: Path | None = typer.Option(None, "--csv", help="Write one row per frame and method as CSV."),
-    workers: int = typer.Option(1, "--workers", min=1, help="Processes that score frames in parallel."),
+    workers: int | None = WORKERS_OPTION,
+    scheduler: str | None = SCHEDULER_OPTION,
     include_proposals: bool = typer.Option(
         False, "--include-proposals", help="Also score frames whose mask is only a detector's proposal."
     ),
@@ -207,14 +224,19 @@ def compare(
         json_path = check_output(json_path, overwrite=overwrite, option="--json", suffixes=(".json",), inputs=inputs)
     if csv_path is not None:
         csv_path = check_output(csv_path, overwrite=overwrite, option="--csv", suffixes=(".csv",), inputs=inputs)
-    tasks = _chunks(planned, workers=workers, keep_runs=settings.carries_state)
-    total = sum(len(task.frames) for task in tasks)
+    choice = engine_choice(workers, scheduler)
+    total = sum(len(task.frames) for task in planned)
     began = time.perf_counter()
-    with recording_file(output, overwrite=overwrite, name="compare") as rec:
-        log = CompareLog(rec, methods=[s.label for s in specs], metrics=METRIC_KEYS)
-        results = _collect(_outcomes(tasks, settings, workers=workers), stems, specs, log, total=total)
-        log.log_summary(results.means(), report_markdown=report_markdown(results, settings, sessions))
-    document = results.to_json()
+    with open_engine(choice, echo=lambda text: typer.echo(text, err=True)) as engine:
+        chunks = _chunks(planned, settings, workers=engine.workers)
+        with recording_file(output, overwrite=overwrite, name="compare") as rec:
+            log = CompareLog(rec, methods=[s.label for s in specs], metrics=METRIC_KEYS)
+            with _progress(total) as advance:
+                outcomes = _outcomes(engine, chunks, settings, on_done=lambda chunk: advance(len(chunk.frames)))
+                results = _collect(outcomes, stems, specs, log)
+            log.log_summary(results.means(), report_markdown=report_markdown(results, settings, sessions))
+        run = {**engine.record.to_json(), "wall_time_s": round(time.perf_counter() - began, 3)}
+    document = {**results.to_json(), "run": run}
     if json_path is not None:
         write_atomic(json_path, (json.dumps(document, indent=1, allow_nan=False) + "\n").encode("utf-8"))
     if csv_path is not None:
@@ -223,6 +245,7 @@ def compare(
     seconds = time.perf_counter() - began
     typer.echo(
         f"wrote {output}: {total} frame(s) of {len(stems)} session(s), {len(specs)} method(s), {seconds:.1f} s"
+        + ("" if run["engine"] == "serial" else f" on {run['workers']} Dask worker(s)")
         + "".join(f"; {p}" for p in (json_path, csv_path) if p is not None)
     )
 
@@ -278,106 +301,99 @@ def _plan(
     return tasks, stems
 
 
-def _chunks(sessions: list[_Task], *, workers: int, keep_runs: bool = False) -> list[_Task]:
-    """Each session's frames cut in chunks of at most CHUNK_FRAMES, smaller when there are few frames
-    so that every worker gets some (two chunks per worker at least).
+def _chunks(sessions: list[_Task], settings: Settings, *, workers: int) -> list[Chunk]:
+    """Each session's frames cut in chunks of consecutive frames (:func:`workbench.engine.cut_chunks`).
 
-    With `keep_runs` (results carried from frame to frame) the chunks are instead the runs of
-    consecutive frame indices, never cut: a run is scored in order by one worker, so that the
-    numbers do not depend on the number of workers.
+    At most CHUNK_FRAMES frames each, fewer when there are few frames so that every worker gets
+    some. A chunk carries its frames' ground truth as PNG bytes, read here through the store's checks,
+    so that a worker needs only the session. Runs are numbered over all sessions: what carries
+    over from frame to frame is handed along a run's chunks (:meth:`workbench.engine.Engine.map`).
     """
-    if keep_runs:
-        return [
-            _Task(task.session_path, task.session_position, run)
-            for task in sessions
-            for run in _consecutive_runs(task.frames)
-        ]
     total = sum(len(task.frames) for task in sessions)
-    size = max(1, min(CHUNK_FRAMES, total // (2 * workers)))
-    return [
-        _Task(task.session_path, task.session_position, task.frames[i : i + size])
-        for task in sessions
-        for i in range(0, len(task.frames), size)
-    ]
+    size = chunk_size(total, workers, most=CHUNK_FRAMES)
+    chunks: list[Chunk] = []
+    for task in sessions:
+        store = AnnotationStore.for_session(settings.annotations_root, task.session_path)
+        truth = functools.partial(_truth_pngs, store)
+        run_start = chunks[-1].run + 1 if chunks else 0
+        chunks += cut_chunks(task.session_path, task.session_position, task.frames, size=size, run_start=run_start,
+                             payload=truth)
+    return chunks
 
 
-def _consecutive_runs(frames: tuple[int, ...]) -> list[tuple[int, ...]]:
-    """``(0, 1, 2, 5, 6, 9)`` -> ``[(0, 1, 2), (5, 6), (9,)]`` (the indices in increasing order)."""
-    ordered = np.asarray(sorted(frames), dtype=np.int64)
-    cuts = np.flatnonzero(np.diff(ordered) != 1) + 1
-    return [tuple(int(i) for i in run) for run in np.split(ordered, cuts) if len(run)]
+def _truth_pngs(store: AnnotationStore, frames: tuple[int, ...]) -> dict[int, bytes]:
+    return {index: png_bytes(store.read_mask(index)) for index in frames}
 
 
 # --------------------------------------------------------------------------
-# Scoring frames (in the worker processes, or in this one)
+# Scoring frames (on the workers, or in this process)
 # --------------------------------------------------------------------------
 
 
-def _score_chunk(task: _Task, settings: Settings) -> list[FrameOutcome]:
-    """Score a chunk of frames of one session; runs in a worker process."""
-    reader = SessionReader(task.session_path)
-    calibration = None if settings.calibration_path is None else Path(settings.calibration_path)
-    calib = session_calibration(reader, calibration)
-    params = settings.rig_params(calib)
-    pipeline = Pipeline(maps=rectification_maps(calib), stereo=settings.stereo, methods=settings.specs, params=params)
-    store = AnnotationStore.for_session(settings.annotations_root, task.session_path)
-    wanted = set(task.frames)
-    tracker = Tracker(tracking=settings.tracking, temporal=settings.temporal)
-    outcomes = []
-    for frame in reader.frames(start=min(task.frames), stop=max(task.frames) + 1):
-        if frame.index in wanted:  # the pipeline tells the tracker: frames skipped in between end the tracks
-            outcomes.append(_score_frame(pipeline, frame, store.read_mask(frame.index), task, tracker))
-    return outcomes
+def _outcomes(engine: Engine, chunks: list[Chunk], settings: Settings, *, on_done) -> Iterator[FrameOutcome]:
+    """Every frame's outcome, in chunk order, from `engine`."""
+    prepare = functools.partial(_prepare_chunk, settings)
+    finish = functools.partial(_finish_chunk, settings)
+    for outcomes in engine.map(chunks, prepare, finish, chained=settings.carries_state, on_done=on_done,
+                               size_of=lambda items: sum(o.nbytes for o in items)):
+        yield from outcomes
 
 
-def _score_frame(pipeline: Pipeline, frame, labels: np.ndarray, task: _Task, tracker: Tracker) -> FrameOutcome:
+_PIPELINES: dict[tuple[str, int], Pipeline] = {}  # per worker process: each session's pipeline built once
+
+
+def _pipeline(settings: Settings, session: str) -> Pipeline:
+    key = (session, hash(repr(settings)))
+    if key not in _PIPELINES:
+        reader = SessionReader(session)
+        calibration = None if settings.calibration_path is None else Path(settings.calibration_path)
+        calib = session_calibration(reader, calibration)
+        _PIPELINES.clear()  # one session at a time is enough: chunks of a session come together
+        _PIPELINES[key] = Pipeline(maps=rectification_maps(calib), stereo=settings.stereo, methods=settings.specs,
+                                   params=settings.rig_params(calib))
+    return _PIPELINES[key]
+
+
+def _prepare_chunk(settings: Settings, chunk: Chunk) -> list:
+    """The chunk's frames read (only theirs: an indexed read) and prepared up to the detectors."""
+    pipeline = _pipeline(settings, chunk.session)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FreepathWarning)
+        prepared = [pipeline.prepare(frame) for frame in SessionReader(chunk.session).frames(indices=chunk.frames)]
+    found = [p.frame.index for p in prepared]
+    if found != list(chunk.frames):
+        missing = sorted(set(chunk.frames) - set(found))
+        raise MissingFrameError(f"frame {missing[0]} cannot be read from {chunk.session}")
+    return prepared
+
+
+def _finish_chunk(settings: Settings, chunk: Chunk, prepared: list, tracker: Tracker | None):
+    """The detectors and the scores of a prepared chunk; `tracker` is what the run carried so far."""
+    pipeline = _pipeline(settings, chunk.session)
+    if tracker is None:
+        tracker = Tracker(tracking=settings.tracking, temporal=settings.temporal)
+    outcomes = [_score_frame(pipeline, frame, chunk, tracker) for frame in prepared]
+    return outcomes, tracker
+
+
+def _score_frame(pipeline: Pipeline, prepared, chunk: Chunk, tracker: Tracker) -> FrameOutcome:
+    labels_png = chunk.payload[prepared.frame.index]
+    labels = png_array(labels_png, shape=prepared.kept.shape)
     with warnings.catch_warnings():
         # a detector that finds nothing, a frame without labelled pixels: their NaNs are the answer
         warnings.simplefilter("ignore", FreepathWarning)
-        products = pipeline.process(frame, tracker=tracker)  # each spec on its disparity, raw or denoised
+        products = pipeline.detect(prepared, tracker=tracker)  # each spec on its disparity, raw or denoised
         free_classes, histograms, scores = {}, {}, {}
         for spec, result in zip(pipeline.methods, products.results):
             free = result.free & result.roi  # outside its roi a method says nothing is free
             scores[spec.label] = metrics.frame_metrics(result.certainty, labels, free=free)
-            free_classes[spec.label] = np.where(result.roi, free.view(np.uint8), np.uint8(FreeClass.OUTSIDE_ROI))
+            free_classes[spec.label] = png_bytes(
+                np.where(result.roi, free.view(np.uint8), np.uint8(FreeClass.OUTSIDE_ROI)))
             histograms[spec.label] = frame_histograms(result.certainty, labels)
     return FrameOutcome(
-        session_position=task.session_position, frame=frame.index, labels=labels,
-        left_jpeg=jpeg_bytes(products.left), free_classes=free_classes, histograms=histograms, metrics=scores,
+        session_position=chunk.session_position, frame=prepared.frame.index, shape=labels.shape, labels_png=labels_png,
+        left_jpeg=jpeg_bytes(products.left), free_classes_png=free_classes, histograms=histograms, metrics=scores,
     )
-
-
-def _start_worker() -> None:
-    # one OpenCV thread per worker process: the processes are the parallelism
-    import cv2
-
-    cv2.setNumThreads(1)
-
-
-def _outcomes(tasks: list[_Task], settings: Settings, *, workers: int) -> Iterator[FrameOutcome]:
-    """Every frame's outcome, in task order, from this process or from `workers` processes."""
-    if workers == 1 or len(tasks) <= 1:
-        for task in tasks:
-            yield from _score_chunk(task, settings)
-        return
-    # spawn, not fork: forking a process whose Rerun (and rich) threads run can deadlock the child.
-    # A bounded window of tasks in flight keeps the memory of finished-but-unread chunks small.
-    context = multiprocessing.get_context("spawn")
-    with concurrent.futures.ProcessPoolExecutor(
-        max_workers=workers, mp_context=context, initializer=_start_worker
-    ) as pool:
-        pending: collections.deque = collections.deque()
-        queue = iter(tasks)
-        for task in queue:
-            pending.append(pool.submit(_score_chunk, task, settings))
-            if len(pending) >= 2 * workers:
-                break
-        while pending:
-            outcomes = pending.popleft().result()
-            task = next(queue, None)
-            if task is not None:
-                pending.append(pool.submit(_score_chunk, task, settings))
-            yield from outcomes
 
 
 # --------------------------------------------------------------------------
@@ -451,25 +467,21 @@ def _nulls(value):
     return value
 
 
-def _collect(
-    outcomes: Iterator[FrameOutcome], stems: list[str], specs: tuple[MethodSpec, ...], log: CompareLog, *, total: int
-) -> Results:
+def _collect(outcomes: Iterator[FrameOutcome], stems: list[str], specs: tuple[MethodSpec, ...], log: CompareLog) -> Results:
     """Log each outcome as it arrives and keep only its numbers (and the curves' histograms)."""
     labels = [s.label for s in specs]
     histograms = {label: np.zeros((2, metrics.KITTI_N_THRESHOLDS), dtype=np.int64) for label in labels}
     rows = []
-    with _progress(total) as advance:
-        for position, outcome in enumerate(outcomes):
-            stem = stems[outcome.session_position]
-            for label in labels:
-                histograms[label] += outcome.histograms[label]
-            log.log_frame(
-                position, session=stem, frame=outcome.frame, left_jpeg=outcome.left_jpeg, labels=outcome.labels,
-                free_classes=outcome.free_classes,
-                values={label: outcome.metrics[label].as_dict() for label in labels},
-            )
-            rows.append((stem, outcome.frame, outcome.metrics))
-            advance()
+    for position, outcome in enumerate(outcomes):
+        stem = stems[outcome.session_position]
+        for label in labels:
+            histograms[label] += outcome.histograms[label]
+        log.log_frame(
+            position, session=stem, frame=outcome.frame, left_jpeg=outcome.left_jpeg, labels=outcome.labels,
+            free_classes=outcome.free_classes,
+            values={label: outcome.metrics[label].as_dict() for label in labels},
+        )
+        rows.append((stem, outcome.frame, outcome.metrics))
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FreepathWarning)  # no free pixel at all: MaxF and AP are NaN, shown as such
         curves = {label: pooled_curve(counts) for label, counts in histograms.items()}
@@ -478,12 +490,12 @@ def _collect(
 
 @contextlib.contextmanager
 def _progress(total: int) -> Iterator:
-    """A rich progress bar on stderr, silent when stderr is not a terminal; yields `advance()`."""
+    """A rich progress bar on stderr, silent when stderr is not a terminal; yields `advance(frames)`, fed as chunks finish."""
     console = Console(stderr=True)
     columns = (TextColumn("comparing"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*columns, console=console, disable=not console.is_terminal, transient=True) as progress:
         task = progress.add_task("frames", total=total)
-        yield lambda: progress.advance(task)
+        yield lambda frames: progress.advance(task, frames)
 
 
 # --------------------------------------------------------------------------

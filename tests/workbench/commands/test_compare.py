@@ -21,7 +21,7 @@ from tests.workbench.commands.test_detect import rig_calibration
 from workbench import cli
 from workbench.viz import entities as ent
 from workbench.store.annotations import AnnotationStore, FrameStatus
-from workbench.commands.compare import CSV_FIELDS, SUMMARY_STATS, _Task, _chunks
+from workbench.commands.compare import CSV_FIELDS, SUMMARY_STATS
 from freepath.rig import calibration_rig_params
 from workbench.viz.rerun_log import ErrorClass
 from workbench.store.session import SessionInfo, SessionReader, SessionWriter
@@ -68,10 +68,11 @@ def serial(world):
     """A serial and a two-worker run of four methods, shared by the tests that read them."""
     folder, _ = world
     out = {}
-    for workers in (1, 2):
+    for workers in (1, 2):  # 1: serial in this process; 2: a local Dask cluster of two worker processes
+        engine = () if workers == 1 else ("--workers", workers)
         result = run(folder / "walk.mcap", "--annotations", folder / "ann", "--methods", "fuzzy,linear,vdisparity,fuzzy:denoise",
                      "-o", folder / f"w{workers}.rrd", "--json", folder / f"w{workers}.json", "--csv", folder / f"w{workers}.csv",
-                     "--workers", workers, *COMMON)
+                     *engine, *COMMON)
         assert result.exit_code == 0, result.output
         out[workers] = result
     return folder
@@ -137,16 +138,12 @@ def test_metrics_equal_a_direct_count_on_the_same_disparity(world, serial):
 
 
 def test_two_workers_give_the_same_json_as_one(serial):
-    assert (serial / "w1.json").read_text() == (serial / "w2.json").read_text()
-    assert (serial / "w1.csv").read_text() == (serial / "w2.csv").read_text()
-
-
-def test_frames_are_cut_in_ordered_chunks_for_the_workers():
-    sessions = [_Task("a.mcap", 0, (0, 1, 2)), _Task("b.mcap", 1, tuple(range(20)))]
-    chunks = _chunks(sessions, workers=2)
-    assert all(len(c.frames) <= 4 for c in chunks) and len(chunks) >= 4
-    assert [(c.session_position, f) for c in chunks for f in c.frames] == [(0, 0), (0, 1), (0, 2)] + [(1, i) for i in range(20)]
-    assert len(_chunks(sessions[:1], workers=2)) == 3  # the three frames of the serial/parallel test: one per chunk
+    documents = [json.loads((serial / f"w{n}.json").read_text()) for n in (1, 2)]
+    runs = [document.pop("run") for document in documents]
+    assert json.dumps(documents[0]) == json.dumps(documents[1])  # every metric, to the last bit
+    assert (serial / "w1.csv").read_bytes() == (serial / "w2.csv").read_bytes()
+    assert [(r["engine"], r["workers"]) for r in runs] == [("serial", 1), ("local", 2)]
+    assert runs[1]["chunks"] >= 2 and runs[1]["bytes_to_client"] > 0 and all(r["wall_time_s"] > 0 for r in runs)
 
 
 def test_csv_has_a_row_per_frame_and_method(serial):
@@ -374,12 +371,14 @@ def test_ransac_and_curb_are_compared_tracked_in_order_whatever_the_workers(worl
 
     folder, labels = world
     documents = {}
-    for workers in (1, 2):
+    for workers in (1, 2):  # serial, and two Dask workers: the chunks of the run hand the track along
+        engine = () if workers == 1 else ("--workers", workers)
         result = run(folder / "walk.mcap", "--annotations", folder / "ann", "--methods", "ransac,curb",
-                     "-o", tmp_path / f"s{workers}.rrd", "--json", tmp_path / f"s{workers}.json",
-                     "--workers", workers, *COMMON)
+                     "-o", tmp_path / f"s{workers}.rrd", "--json", tmp_path / f"s{workers}.json", *engine, *COMMON)
         assert result.exit_code == 0, result.output
-        documents[workers] = (tmp_path / f"s{workers}.json").read_text()
+        document = json.loads((tmp_path / f"s{workers}.json").read_text())
+        document.pop("run")
+        documents[workers] = json.dumps(document)
     assert documents[1] == documents[2]
     per_frame = json.loads(documents[1])["methods"]["ransac"]["per_frame"]
     # the direct tracked chain over the session's consecutive frames
@@ -394,12 +393,6 @@ def test_ransac_and_curb_are_compared_tracked_in_order_whatever_the_workers(worl
         state = detected.state
         free = detected.free & detected.roi
         assert (scored["tp"], scored["fp"]) == (int(np.sum(free & (truth == 1))), int(np.sum(free & (truth == 0))))
-
-
-def test_with_state_carried_the_chunks_are_the_runs_of_consecutive_frames():
-    sessions = [_Task("a.mcap", 0, (0, 1, 2, 3, 4, 5, 6, 9, 10)), _Task("b.mcap", 1, (4,))]
-    chunks = _chunks(sessions, workers=2, keep_runs=True)
-    assert [(c.session_position, c.frames) for c in chunks] == [(0, (0, 1, 2, 3, 4, 5, 6)), (0, (9, 10)), (1, (4,))]
 
 
 def test_temporal_smoothing_changes_the_scores_and_is_reported(world, tmp_path):
