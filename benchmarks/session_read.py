@@ -24,7 +24,7 @@ before (the same chunks, the same frames).
 * **Compare's reading pattern**: sessions of several lengths, each read as
   compare's work units read it (4 frames each, a new reader per unit),
   indexed against scanned: time per frame.
-* **``workbench compare``** (``--methods vdisparity --workers 1``) at the
+* **``workbench compare``** (``--methods vdisparity``, serial) at the
   ``--compare-lengths`` on ``--compare-size`` sessions whose every frame has
   the world's exact free-path mask as ground truth: time per frame, on the
   complete file (index) and on the copy without summary (the old scan).
@@ -223,7 +223,7 @@ def ground_truth(root: Path, session: Path, masks: list[np.ndarray], n_frames: i
 
 def compare_command(folder: Path, lengths: list[int], shape: tuple[int, int], distinct: int, repeats: int) -> None:
     """``workbench compare`` at several lengths, on the complete files and their copies without summary, interleaved."""
-    common = ("--methods", "vdisparity", "--workers", "1", "--camera-height-m", "1.5", "--num-disparities", "64")
+    common = ("--methods", "vdisparity", "--camera-height-m", "1.5", "--num-disparities", "64")
     runs = {}
     for n in lengths:
         session = folder / f"compare-{n}" / "walk.mcap"
@@ -243,7 +243,7 @@ def compare_command(folder: Path, lengths: list[int], shape: tuple[int, int], di
         for key, args in runs.items():
             spent[key].append(invoke(*args))
     seconds = {key: min(values) for key, values in spent.items()}
-    print(f"\n`workbench compare --methods vdisparity --workers 1`, {shape[1]}x{shape[0]}, every frame annotated "
+    print(f"\n`workbench compare --methods vdisparity`, {shape[1]}x{shape[0]}, every frame annotated "
           f"(best of {repeats}, interleaved)")
     print_lengths(lengths, seconds, digits=1)
 
