@@ -1,21 +1,17 @@
-"""``workbench compare``: time against detect plus metrics, growth with frames, speed-up of workers.
+"""``workbench compare``: time against detect plus metrics, growth with frames (serial; the cluster: cluster_scaling.py).
 
 Run:  python benchmarks/compare_speed.py [--kitti ../shared/data/kitti_road_train] [--repeats 2]
 
 On the KITTI road training frames (imported once into a temporary folder),
 the three detectors, each command run in-process (best of ``--repeats``):
 
-* compare vs detect + metrics: ``workbench compare --workers 1`` on the 28
+* compare vs detect + metrics: ``workbench compare`` (serial) on the 28
   frames against ``workbench detect`` on the same frames (which logs more per
   frame than compare: both images, disparity, certainties, fits) plus
   :func:`freepath.metrics.frame_metrics` and a :class:`CurveAccumulator`
   on the same detections. Target: compare <= detect + metrics.
 * growth: compare on the first N and on all 2N frames (a store holding only
   the first N frames' ground truth). Target: linear (ratio ~2).
-* workers: ``--workers 2`` against ``--workers 1`` on 2N frames. Target >= 1.7x
-  on 2 cores. The serial run already uses OpenCV's threads in the matcher
-  (each worker process runs OpenCV on one thread), so the speed-up is also
-  given against a serial run with OpenCV on one thread.
 """
 
 from __future__ import annotations
@@ -31,8 +27,6 @@ from typer.testing import CliRunner
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-
-import cv2  # noqa: E402
 
 import freepath  # noqa: E402
 from freepath import metrics  # noqa: E402
@@ -105,23 +99,15 @@ def main() -> None:
         n_all = len(store.frames())
         half_store(store, tmp / "half", n_all // 2)
         compare = ("compare", str(session), *HEIGHT, "-o", str(tmp / "c.rrd"))
-        serial = best(args.repeats, *compare, "--annotations", str(ann), "--workers", "1")
-        half = best(args.repeats, *compare, "--annotations", str(tmp / "half"), "--workers", "1")
-        parallel = best(args.repeats, *compare, "--annotations", str(ann), "--workers", "2")
+        serial = best(args.repeats, *compare, "--annotations", str(ann))
+        half = best(args.repeats, *compare, "--annotations", str(tmp / "half"))
         detect = best(args.repeats, "detect", str(session), *HEIGHT, "-o", str(tmp / "d.rrd"))
-        threads = cv2.getNumThreads()
-        cv2.setNumThreads(1)  # the serial run as one worker process runs it: OpenCV on one thread
-        single = best(args.repeats, *compare, "--annotations", str(ann), "--workers", "1")
-        cv2.setNumThreads(threads)
         scoring = metrics_seconds(session, store)
     print(f"KITTI road training frames: {n_all} frames of 1242x375, fuzzy, linear, vdisparity, SGBM 128 disparities")
-    print(f"compare --workers 1     : {serial:6.2f} s ({1e3 * serial / n_all:.0f} ms/frame)")
+    print(f"compare (serial)        : {serial:6.2f} s ({1e3 * serial / n_all:.0f} ms/frame)")
     print(f"detect + metrics        : {detect:6.2f} s + {scoring:.2f} s = {detect + scoring:.2f} s; "
           f"compare / (detect + metrics) = {serial / (detect + scoring):.2f} (target <= 1)")
     print(f"growth: {n_all // 2} frames {half:.2f} s, {n_all} frames {serial:.2f} s, ratio {serial / half:.2f} (linear: 2)")
-    print(f"compare --workers 2     : {parallel:6.2f} s, speed-up {serial / parallel:.2f}x (target >= 1.7x) "
-          f"over --workers 1 with OpenCV's {threads} threads")
-    print(f"compare --workers 1, OpenCV on 1 thread: {single:.2f} s; --workers 2 speed-up over it {single / parallel:.2f}x")
 
 
 if __name__ == "__main__":

@@ -215,6 +215,7 @@ class RunRecord:
     scheduler: str | None
     chunks: int = 0
     bytes_to_client: int = 0
+    start_s: float = 0.0  # starting or reaching the cluster
     wall_time_s: float = 0.0
 
     def to_json(self) -> dict:
@@ -314,6 +315,7 @@ def open_engine(choice: EngineChoice, *, echo: Callable[[str], None] | None = No
     """
     import cv2  # noqa: F401 - loads OpenCV's BLAS, so that it is held below
 
+    began = time.perf_counter()
     hold_blas_threads()  # the client computes too (a serial run): the same numbers as the workers'
     if choice.kind is EngineKind.SERIAL:
         return Engine(EngineKind.SERIAL)
@@ -323,6 +325,7 @@ def open_engine(choice: EngineChoice, *, echo: Callable[[str], None] | None = No
         _prepare_workers(client)
         engine = Engine(choice.kind, client=client, cluster=cluster,
                         address=choice.scheduler if cluster is None else cluster.scheduler_address)
+        engine.record.start_s = round(time.perf_counter() - began, 3)
     except BaseException:
         client.close()
         if cluster is not None:
