@@ -887,7 +887,12 @@ class _Transaction:
 
 def _session_id_of(session_path: str | os.PathLike[str]) -> str | None:
     """The session's identity, or None where the file is not there to ask (a store made ahead of its session)."""
-    if not Path(session_path).is_file():
+    from workbench.store import locations
+
+    if locations.is_url(session_path):
+        if not locations.exists(session_path):  # an object store: one request
+            return None
+    elif not Path(session_path).is_file():
         return None
     from workbench.store.session import SessionFormatError, SessionReader  # the session files know their identity
 

@@ -36,6 +36,7 @@ from mcap.stream_reader import breakup_chunk
 from freepath.errors import InvalidParameterError
 from freepath.stereo import StereoCalibration
 
+from workbench.store import locations
 from workbench.store.calibration_file import CalibrationMismatchError, calibration_from_yaml, read_calibration
 from workbench.store.session.records import (
     _CONTENT_ID_PREFIX, _FOOTER_LENGTH, _MAGIC, _NOT_A_SESSION, CALIBRATION_ATTACHMENT, LEFT_IMAGE_TOPIC,
@@ -281,12 +282,17 @@ class SessionReader:
 
     Parameters
     ----------
-    path : path-like
-        The session file (also a ``.partial`` file of an unfinished recording).
+    path : path-like or str
+        The session file (also a ``.partial`` file of an unfinished recording),
+        or its fsspec URL (``s3://bucket/walk.mcap``, :mod:`workbench.store.locations`):
+        then every read is a ranged read, and a complete file's reads fetch
+        only its footer, summary, chunk indexes and the chunks of the frames
+        asked for.
 
     Attributes
     ----------
-    path : Path
+    path : Path or str
+        A local file's Path; a URL's string.
     info : SessionInfo or None
         From the ``session`` metadata; for a file cut short before it, from
         ``session_start``, whose ``frame_count`` is 0 (use :attr:`frame_count`).
@@ -303,6 +309,8 @@ class SessionReader:
     ------
     FileNotFoundError
         `path` does not exist.
+    workbench.store.locations.LocationError
+        `path` is a URL whose store cannot be reached, or refuses the credentials.
     NotASessionError
         An empty, non-MCAP or garbage file, or an MCAP file without both
         stereo image topics.
@@ -313,7 +321,7 @@ class SessionReader:
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
-        self.path = Path(path)
+        self.path = locations.as_location(path)  # a Path for a local file, as callers expect
         self._count: int | None = None
         self._recovered: int | None = None
         self._session_id: str | None = None
@@ -321,8 +329,9 @@ class SessionReader:
         self._times: dict[int, FrameTime] | None = None
         self._chunk_list: list[_IndexedChunk] | None = None
         self._section_list: list[tuple[int, int, int | None]] | None = None
-        with open(self.path, "rb") as file:
-            size = os.fstat(file.fileno()).st_size
+        with locations.open_input(self.path) as file:
+            size = file.seek(0, io.SEEK_END)  # a URL's file knows its size: no request
+            file.seek(0)
             if size == 0:
                 raise NotASessionError(self.path, f"the file is empty; {_NOT_A_SESSION}")
             if file.read(len(_MAGIC)) != _MAGIC:
@@ -334,6 +343,10 @@ class SessionReader:
         self._check_topics()
         self.info = self._read_info()
         self.calibration, self.calibration_rms_px = self._read_calibration()
+
+    def _open(self, *, buffering: int = -1):
+        """The file again, for one read (a URL's size is known: no request to look it up)."""
+        return locations.open_input(self.path, buffering=buffering, size=self._size)
 
     def _check_topics(self) -> None:
         topics = set(self._summary.channels.values())
@@ -515,7 +528,7 @@ class SessionReader:
         """``(topic, frame index, log time)`` of every image of a complete file, in file order."""
         channels = self._image_channels()
         sections = self._sections()
-        with open(self.path, "rb", buffering=0) as file:
+        with self._open(buffering=0) as file:
             for chunk in chunks:
                 if chunk.span == _NO_FRAMES:
                     continue
@@ -685,7 +698,7 @@ class SessionReader:
             if self.complete:
                 channels = self._image_channels()
                 at = {start: i for i, (start, _, kind) in enumerate(self._sections()) if kind == Opcode.CHUNK}
-                with open(self.path, "rb", buffering=0) as file:
+                with self._open(buffering=0) as file:
                     for index in sorted(self._summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
                         section = at.pop(index.chunk_start_offset, None)  # once per chunk
                         if section is not None:
@@ -757,7 +770,7 @@ class SessionReader:
         """
         topics = dict(self._summary.channels)
         wanted = lambda opcode: opcode in (Opcode.METADATA, Opcode.CHUNK)  # noqa: E731 - indexes are skipped
-        with open(self.path, "rb") as file:
+        with self._open() as file:
             for start, end, expected in sections:
                 indexed = expected == Opcode.CHUNK
                 chunk_read = False
