@@ -31,6 +31,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
+import functools
 import logging
 import os
 import time
@@ -303,6 +304,56 @@ class Engine:
             yield result
 
 
+    def keep(self, chunks: Sequence[Chunk], prepare: Callable[[Chunk], Any], *,
+             on_done: Callable[[Chunk], None] | None = None) -> list:
+        """``prepare(chunk)`` of every chunk, in chunk order, kept where it was computed.
+
+        Serial: the results themselves. On a cluster: a future of each, held on its worker, every one
+        finished (or :class:`ChunkFailedError`, the others cancelled). Use :meth:`each` to run a function
+        beside each part; the parts stay on the workers (e.g. tune's prepared frames).
+        """
+        if self._client is None:
+            return list(self.map(chunks, prepare, _as_is, chained=False, on_done=on_done))
+        from distributed import as_completed
+
+        client = self._client
+        self.record.chunks += len(chunks)
+        futures = [client.submit(_kept, chunk, prepare, key=_task_key("kept", chunk), pure=False) for chunk in chunks]
+        of = dict(zip((f.key for f in futures), chunks))
+        try:
+            for future in as_completed(futures, loop=client.loop):
+                _raise_if_failed(future, of[future.key])
+                if on_done is not None:
+                    on_done(of[future.key])
+        except BaseException:
+            client.cancel(futures, force=True)
+            raise
+        return futures
+
+    def each(self, chunks: Sequence[Chunk], parts: Sequence, function: Callable, *args) -> list:
+        """``function(chunk, part, *args)`` of every chunk and its part from :meth:`keep`, results in chunk order.
+
+        On a cluster each runs where its part is held, and only the results travel; an error raises
+        :class:`ChunkFailedError` naming the chunk, the others cancelled.
+        """
+        if self._client is None:
+            return [run_chunk(chunk, functools.partial(_beside, function, part, args), _as_is, None)[0]
+                    for chunk, part in zip(chunks, parts)]
+        from distributed import as_completed
+
+        client = self._client
+        futures = [client.submit(_on_part, function, chunk, part, args, key=_task_key("each", chunk), pure=False)
+                   for chunk, part in zip(chunks, parts)]
+        of = dict(zip((f.key for f in futures), chunks))
+        try:
+            for future in as_completed(futures, loop=client.loop):
+                _raise_if_failed(future, of[future.key])
+            return client.gather(futures)
+        except BaseException:
+            client.cancel(futures, force=True)
+            raise
+
+
 def open_engine(choice: EngineChoice, *, echo: Callable[[str], None] | None = None) -> Engine:
     """The engine `choice` asks for, started or connected; `echo` is told the dashboard's link.
 
@@ -359,14 +410,26 @@ def _local_cluster(workers: int):
     """A LocalCluster of `workers` single-threaded processes on 127.0.0.1, and its client."""
     from distributed import Client, LocalCluster
 
+    import dask
+
+    # Dask starts workers with MALLOC_TRIM_THRESHOLD_=65536, which turns off glibc's adaptive mmap threshold:
+    # every large NumPy temporary is then mapped and unmapped afresh, and the detectors ran 2-5x slower there.
+    environ = {key: value for key, value in dask.config.get("distributed.nanny.pre-spawn-environ", {}).items()
+               if key != "MALLOC_TRIM_THRESHOLD_"}
     try:
-        cluster = LocalCluster(
-            n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-            dashboard_address="127.0.0.1:0", silence_logs=logging.ERROR, worker_dashboard_address=None,
-        )
+        with dask.config.set({"distributed.nanny.pre-spawn-environ": environ, **_WORKER_CONFIG}):
+            cluster = LocalCluster(
+                n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
+                dashboard_address="127.0.0.1:0", silence_logs=logging.CRITICAL, worker_dashboard_address=None,
+            )
     except Exception as error:  # noqa: BLE001 - whatever stops the processes, said in one line
         raise EngineError(f"--workers {workers}: the local Dask cluster did not start ({_short_problem(error)})") from None
     return Client(cluster, set_as_default=False), cluster
+
+
+#: The workers' statistical profiler samples every thread's stack each 10 ms, under the GIL: off (the
+#: dashboard's other pages stay).
+_WORKER_CONFIG = {"distributed.worker.profile.enabled": False}
 
 
 class _OneOpenCVThread:
@@ -379,6 +442,29 @@ class _OneOpenCVThread:
 
         cv2.setNumThreads(1)
         hold_blas_threads()
+        _large_allocations_kept()
+
+
+def _large_allocations_kept() -> None:
+    """On a worker started with MALLOC_TRIM_THRESHOLD_ set (Dask's nanny sets 65536), keep large blocks.
+
+    Setting that variable turns off glibc's adaptive thresholds, so each large NumPy temporary is
+    mapped and unmapped anew (2-5x slower detectors); the values below are glibc's own adaptive
+    ceilings (32 MiB mmap threshold, twice that for trimming). glibc on Linux only; elsewhere nothing.
+    """
+    import ctypes
+    import ctypes.util
+
+    if "MALLOC_TRIM_THRESHOLD_" not in os.environ:
+        return
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    m_trim_threshold, m_mmap_threshold = -1, -3
+    mallopt(m_mmap_threshold, 32 * 1024 * 1024)
+    mallopt(m_trim_threshold, 64 * 1024 * 1024)
 
 
 def hold_blas_threads() -> int:
@@ -538,6 +624,26 @@ def _submit(client, chunk: Chunk, prepare, finish, *, chained: bool, states: dic
                          key=f"finish-{name}-{_token()}", pure=False)
     states[chunk.run] = client.submit(_second, pair, key=f"state-{name}-{_token()}", pure=False)
     return client.submit(_first, pair, key=f"result-{name}-{_token()}", pure=False)
+
+
+def _as_is(chunk: Chunk, prepared, state):
+    return prepared, None
+
+
+def _kept(chunk: Chunk, prepare):
+    return run_chunk(chunk, prepare, _as_is, None)[0]
+
+
+def _beside(function: Callable, part, args: tuple, chunk: Chunk):
+    return function(chunk, part, *args)
+
+
+def _on_part(function: Callable, chunk: Chunk, part, args: tuple):
+    return run_chunk(chunk, functools.partial(_beside, function, part, args), _as_is, None)[0]
+
+
+def _task_key(prefix: str, chunk: Chunk) -> str:
+    return f"{prefix}-{chunk.session_position}-{chunk.frames[0]}-{chunk.frames[-1]}-{_token()}"
 
 
 def _token() -> str:

@@ -31,7 +31,12 @@ automatically, over the search space each detector was registered with
   whose gain does not hold keeps its starting settings there).
 
 Each frame is scored on its own (no plane tracking, no temporal
-smoothing): the training frames are not consecutive. See docs/tune.md.
+smoothing): the training frames are not consecutive. With ``--workers`` or
+``--scheduler`` (:mod:`workbench.engine`) each chunk of annotated frames is
+computed on a Dask worker and stays there (:class:`FrameSet`); all the values
+of a field's grid are scored at once where the frames are, and only per-frame
+scores come back, reduced in frame order here: the parameter file is byte for
+byte a serial run's. See docs/tune.md.
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
+import functools
 import json
 import math
 import sys
@@ -62,15 +68,19 @@ from freepath.stereo import StereoParams, rectification_maps
 
 from workbench.store.files import check_output, write_atomic
 from workbench.store.annotations import AnnotationStore
-from workbench.scoring import TRUTH_STATUSES, NoAnnotationsError, no_ground_truth_message
+from workbench.scoring import (
+    TRUTH_STATUSES, MissingFrameError, NoAnnotationsError, frame_histograms, no_ground_truth_message, pooled_curve,
+)
 from freepath.detectors import value_grid
 from freepath.rig import RigParams
 from workbench.pipeline import DENOISE_SUFFIX, MethodSpec, Pipeline, denoised_disparity, grey_image
 from workbench.store.session import session_calibration
 from workbench.errors import UsageError, WorkbenchError
 from workbench.commands._options import (
-    PipelineOptions, frames_option, methods_option, parse_frames, parse_methods, pipeline_options, session_frame_indices,
+    SCHEDULER_OPTION, WORKERS_OPTION, PipelineOptions, engine_choice, frames_option, methods_option, parse_frames,
+    parse_methods, pipeline_options, session_frame_indices,
 )
+from workbench.engine import Chunk, Engine, chunk_size, cut_chunks, open_engine, png_array, png_bytes
 from workbench.store.params_file import ParamsFile, write_params_file
 from workbench.store.session import SessionReader
 
@@ -211,9 +221,8 @@ def score(
     the detector sees each frame's denoised disparity (``NAME:denoise``). Returns NaN when no
     frame has a value (e.g. no labelled pixel).
     """
-    scores = [metrics.frame_metrics(result.certainty, frame.labels, free=result.free & result.roi)
-              for frame, result in _detections(name, settings, frames, denoise=denoise)]
-    return objective_value(scores, objective)
+    rows = trial_scores(Trial(name, settings, denoise=denoise), frames)
+    return objective_value([row.scores for row in rows], objective)
 
 
 @dataclass(frozen=True)
@@ -240,20 +249,72 @@ class Assessment:
         """The four figures, NaN as None (JSON has no NaN)."""
         return {k: (v if math.isfinite(v) else None) for k, v in dataclasses.asdict(self).items()}
 
+    @classmethod
+    def of(cls, rows: Sequence[FrameScore], objective: Objective) -> Assessment:
+        """The figures of per-frame scores taken with ``curve`` (:class:`Trial`), reduced in frame order."""
+        histograms = np.zeros((2, metrics.KITTI_N_THRESHOLDS), dtype=np.int64)
+        for row in rows:
+            histograms += row.histograms  # integer counts: the pooled curve of any split of the frames
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FreepathWarning)  # no pixel labelled free: MaxF NaN, shown as such
+            max_f = pooled_curve(histograms).max_f
+        mean = metrics.summarize([row.scores for row in rows]).mean
+        return cls(objective=mean[objective.value], max_f=float(max_f), iou=mean["iou"], fpr=mean["fpr"])
+
 
 def assess(
     name: str, settings: object, frames: Sequence[TuningFrame], objective: Objective, *, denoise: bool = False
 ) -> Assessment:
     """The objective (as :func:`score`), MaxF, mean IoU and mean FPR of `settings` on `frames`."""
-    scores, curve = [], metrics.CurveAccumulator()
-    for frame, result in _detections(name, settings, frames, denoise=denoise):
-        scores.append(metrics.frame_metrics(result.certainty, frame.labels, free=result.free & result.roi))
-        curve.add(result.certainty, frame.labels)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FreepathWarning)  # no pixel labelled free: MaxF NaN, shown as such
-        max_f = curve.result().max_f
-    mean = metrics.summarize(scores).mean
-    return Assessment(objective=mean[objective.value], max_f=float(max_f), iou=mean["iou"], fpr=mean["fpr"])
+    return Assessment.of(trial_scores(Trial(name, settings, denoise=denoise, curve=True), frames), objective)
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One setting of a detector to score on frames: what a worker is sent, a few hundred bytes.
+
+    Attributes
+    ----------
+    name : str
+        A registered detector.
+    settings : frozen dataclass
+        Its settings.
+    denoise : bool
+        On each frame's denoised disparity (``NAME:denoise``).
+    curve : bool
+        Also each frame's histograms of the KITTI curve (MaxF, :class:`Assessment`).
+    """
+
+    name: str
+    settings: object
+    denoise: bool = False
+    curve: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class FrameScore:
+    """One frame's scores under one :class:`Trial`; small, so that it travels from a worker.
+
+    Attributes
+    ----------
+    scores : FrameMetrics
+        :func:`freepath.metrics.frame_metrics` of the decision ``free & roi``.
+    histograms : (2, 256) int64 ndarray or None
+        With ``curve``: the labelled-free (row 0) and not-free (row 1) pixels in each certainty bin
+        (:func:`workbench.scoring.frame_histograms`); else None.
+    """
+
+    scores: metrics.FrameMetrics
+    histograms: np.ndarray | None = None
+
+
+def trial_scores(trial: Trial, frames: Sequence[TuningFrame]) -> list[FrameScore]:
+    """`trial` scored on each of `frames`, in order, as ``workbench compare`` scores a frame."""
+    rows = []
+    for frame, result in _detections(trial.name, trial.settings, frames, denoise=trial.denoise):
+        scores = metrics.frame_metrics(result.certainty, frame.labels, free=result.free & result.roi)
+        rows.append(FrameScore(scores, frame_histograms(result.certainty, frame.labels) if trial.curve else None))
+    return rows
 
 
 def _detections(name: str, settings: object, frames: Sequence[TuningFrame], *, denoise: bool):
@@ -263,6 +324,187 @@ def _detections(name: str, settings: object, frames: Sequence[TuningFrame], *, d
         for frame in frames:
             disparity = frame.denoised if denoise else frame.disparity
             yield frame, freepath.detect(name, disparity, params=settings, image=frame.grey)
+
+
+# --------------------------------------------------------------------------
+# Where the frames live: in this process, or kept on the Dask workers
+# --------------------------------------------------------------------------
+
+
+#: Most annotated frames per chunk (fewer when there are few frames for the workers).
+CHUNK_FRAMES = 4
+
+
+class FrameSet:
+    """The annotated frames of a tuning run, in chunks, wherever they were computed.
+
+    In this process (a serial run, or frames given as a list: :meth:`in_memory`), each chunk's
+    :class:`TuningFrame` list is held here. On a Dask cluster (:meth:`load`), each chunk's list
+    stays on the worker that computed it, a future per chunk (their disparities are the bulk of
+    the data); only :class:`FrameScore` lists come back, and a worker lost has its chunks
+    recomputed from their task. :meth:`scores` gives the same numbers either way, in frame order.
+    """
+
+    def __init__(self, chunks: Sequence[Chunk], parts: Sequence, *, engine: Engine | None = None,
+                 wanted: frozenset[int] | None = None) -> None:
+        # what travels with each scoring task: the chunk without its ground truth (the part holds it)
+        self._chunks = tuple(dataclasses.replace(c, payload=None) for c in chunks)
+        self._parts = tuple(parts)
+        self._engine = engine
+        self._wanted = wanted
+
+    @classmethod
+    def in_memory(cls, frames: Sequence[TuningFrame]) -> FrameSet:
+        """`frames`, in their order, held in this process."""
+        frames = list(frames)
+        chunks = [Chunk("frames in memory", 0, tuple(f.index for f in frames))] if frames else []
+        return cls(chunks, [frames] if frames else [])
+
+    @classmethod
+    def load(cls, engine: Engine, chunks: Sequence[Chunk], loading: Loading, *,
+             on_done: Callable[[Chunk], None] | None = None) -> FrameSet:
+        """Each chunk's :func:`load_chunk` on `engine`, kept where it was computed; `on_done` told of each chunk.
+
+        Raises
+        ------
+        ChunkFailedError
+            A chunk could not be loaded; it is named (session and frames), and nothing more is computed.
+        """
+        return cls(chunks, engine.keep(chunks, functools.partial(load_chunk, loading), on_done=on_done),
+                   engine=engine)
+
+    @property
+    def indices(self) -> tuple[int, ...]:
+        """The frame indices of the set, in order."""
+        return tuple(i for chunk in self._chunks for i in chunk.frames if self._wanted is None or i in self._wanted)
+
+    def __len__(self) -> int:
+        return len(self.indices)
+
+    def subset(self, indices: Sequence[int]) -> FrameSet:
+        """The frames of the set whose index is in `indices` (their data not copied, nor moved)."""
+        wanted = frozenset(int(i) for i in indices)
+        return FrameSet(self._chunks, self._parts, engine=self._engine,
+                        wanted=wanted if self._wanted is None else wanted & self._wanted)
+
+    def scores(self, trials: Sequence[Trial]) -> list[list[FrameScore]]:
+        """Per trial, the :class:`FrameScore` of every frame of the set in frame order.
+
+        Every chunk scores all `trials` in one task, on the worker that holds its frames: the trials
+        are independent, so that they run in parallel over the chunks.
+        """
+        trials = tuple(trials)
+        picked = [(c, p) for c, p in zip(self._chunks, self._parts)
+                  if self._wanted is None or not self._wanted.isdisjoint(c.frames)]
+        if not picked:
+            return [[] for _ in trials]
+        chunks, parts = zip(*picked)
+        if self._engine is None:  # frames given in memory: scored here, as score() and assess() do
+            per_chunk = [_chunk_scores(chunk, part, trials, self._wanted) for chunk, part in picked]
+        else:
+            per_chunk = self._engine.each(chunks, parts, _chunk_scores, trials, self._wanted)
+        return [[row for rows in per_chunk for row in rows[t]] for t in range(len(trials))]
+
+    def objectives(self, name: str, settings: Sequence[object], objective: Objective, *,
+                   denoise: bool = False) -> list[float]:
+        """:func:`score` of each of `settings` on the set, all at once."""
+        per_trial = self.scores([Trial(name, s, denoise=denoise) for s in settings])
+        return [objective_value([row.scores for row in rows], objective) for rows in per_trial]
+
+    def assessments(self, name: str, settings: Sequence[object], objective: Objective, *,
+                    denoise: bool = False) -> list[Assessment]:
+        """:func:`assess` of each of `settings` on the set, all at once."""
+        per_trial = self.scores([Trial(name, s, denoise=denoise, curve=True) for s in settings])
+        return [Assessment.of(rows, objective) for rows in per_trial]
+
+
+def _chunk_scores(chunk: Chunk, frames: Sequence[TuningFrame], trials: Sequence[Trial],
+                  wanted: frozenset[int] | None) -> list[list[FrameScore]]:
+    """Per trial, its scores of the chunk's `frames` whose index is `wanted` (all with None), in order."""
+    picked = [f for f in frames if wanted is None or f.index in wanted]
+    return [trial_scores(trial, picked) for trial in trials]
+
+
+@dataclass(frozen=True)
+class Loading:
+    """How the annotated frames of a session are computed, the same way on any worker.
+
+    Attributes
+    ----------
+    stereo : StereoParams
+        The disparity stage.
+    rig : RigParams
+        The detectors' settings of the session's rig (the denoising's among them).
+    calibration_path : str or None
+        ``--calibration``; None: the session's own.
+    denoise : bool
+        Also each frame's denoised disparity (a ``NAME:denoise`` method is tuned).
+    """
+
+    stereo: StereoParams
+    rig: RigParams
+    calibration_path: str | None = None
+    denoise: bool = False
+
+
+_PIPELINES: dict[tuple[str, str], Pipeline] = {}  # per process: the session's pipeline built once
+
+
+def _loading_pipeline(loading: Loading, session: str) -> Pipeline:
+    key = (session, repr(loading))
+    if key not in _PIPELINES:
+        path = None if loading.calibration_path is None else Path(loading.calibration_path)
+        calib = session_calibration(SessionReader(session), path)
+        _PIPELINES.clear()  # one session at a time: its chunks come together
+        _PIPELINES[key] = Pipeline(maps=rectification_maps(calib), stereo=loading.stereo, methods=(),
+                                   params=loading.rig)
+    return _PIPELINES[key]
+
+
+def load_chunk(loading: Loading, chunk: Chunk) -> list[TuningFrame]:
+    """The chunk's frames read (only theirs), their disparity computed, their ground truth from the payload.
+
+    Parameters
+    ----------
+    loading : Loading
+    chunk : Chunk
+        Its payload maps each frame index to ``(shape, PNG bytes)`` of its labels (:func:`_truth_pngs`).
+
+    Returns
+    -------
+    list of TuningFrame
+        In frame order.
+
+    Raises
+    ------
+    UsageError
+        A mask is not of the frame's size.
+    MissingFrameError
+        A frame of the chunk cannot be read from the session.
+    """
+    pipeline = _loading_pipeline(loading, chunk.session)
+    frames = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FreepathWarning)
+        for frame in SessionReader(chunk.session).frames(indices=chunk.frames):
+            products = pipeline.process(frame)
+            shape, png = chunk.payload[frame.index]
+            if shape != products.disparity.shape:
+                raise UsageError("--annotations", f"masks of the session's frame size {products.disparity.shape}", shape)
+            denoised = denoised_disparity(products.disparity, products.kept) if loading.denoise else None
+            frames.append(TuningFrame(frame.index, products.disparity, grey_image(products.left),
+                                      png_array(png, shape=shape), denoised))
+    found = [f.index for f in frames]
+    if found != list(chunk.frames):
+        missing = sorted(set(chunk.frames) - set(found))
+        raise MissingFrameError(f"frame {missing[0]} cannot be read from {chunk.session}")
+    return frames
+
+
+def _truth_pngs(store: AnnotationStore, frames: tuple[int, ...]) -> dict[int, tuple[tuple[int, int], bytes]]:
+    """Each frame's labels, read through the store's checks, as ``(shape, PNG bytes)`` (a chunk's payload)."""
+    masks = {index: store.read_mask(index) for index in frames}
+    return {index: (mask.shape, png_bytes(mask)) for index, mask in masks.items()}
 
 
 # --------------------------------------------------------------------------
@@ -395,10 +637,11 @@ def coordinate_descent(
     widen_steps: int = WIDEN_STEPS,
     on_round: Callable[[RoundReport], None] | None = None,
     on_candidate: Callable[[], None] | None = None,
+    evaluate_many: Callable[[Sequence[object]], Sequence[float]] | None = None,
 ) -> tuple[object, float, int, int]:
     """``(best settings, best objective, rounds run, evaluations)`` of :func:`descend` (same parameters)."""
     done = descend(start, space, evaluate, minimise=minimise, max_rounds=max_rounds, widen_steps=widen_steps,
-                   on_round=on_round, on_candidate=on_candidate)
+                   on_round=on_round, on_candidate=on_candidate, evaluate_many=evaluate_many)
     return done.best, done.objective, done.rounds, done.evaluations
 
 
@@ -412,6 +655,7 @@ def descend(
     widen_steps: int = WIDEN_STEPS,
     on_round: Callable[[RoundReport], None] | None = None,
     on_candidate: Callable[[], None] | None = None,
+    evaluate_many: Callable[[Sequence[object]], Sequence[float]] | None = None,
 ) -> Descent:
     """Tune `start`'s fields in `space` one at a time over their grids, round after round, widening grids at their edges.
 
@@ -434,6 +678,12 @@ def descend(
         Called once per grid value of every round, scored or skipped (the current value, a value the
         settings refuse), and once per value added by widening, so that a progress bar over
         ``rounds x sum(grid sizes)`` moves evenly.
+    evaluate_many : callable, optional
+        Several settings -> their objectives, in order (e.g. scored in parallel on a cluster). Given,
+        each field's grid is scored at once (every candidate differs from the current best in that
+        field alone, so that none depends on another's outcome), then the best is picked in grid
+        order by the same rule: the same result, rounds and evaluations as with `evaluate` alone,
+        which still scores the start and each widening step.
 
     Returns
     -------
@@ -476,19 +726,25 @@ def descend(
         widened: dict[str, tuple[object, object]] = {}
         for tunable in space:
             field = tunable.field
-            for value in grids[field]:
-                if on_candidate is not None:
-                    on_candidate()
-                if value == getattr(best, field):
-                    continue
-                try:
-                    candidate = dataclasses.replace(best, **{field: value})
-                except (InvalidParameterError, InvalidInputError):
-                    continue
-                candidate_cost = cost(candidate)
-                evaluations += 1
-                if candidate_cost < best_cost:
-                    best, best_cost, improved = candidate, candidate_cost, True
+            if evaluate_many is not None:  # the whole grid scored at once, then walked as below
+                best, best_cost, tried, better = _grid_at_once(best, best_cost, field, grids[field], sign=sign,
+                                                               evaluate_many=evaluate_many, on_candidate=on_candidate)
+                evaluations += tried
+                improved = improved or better
+            else:
+                for value in grids[field]:
+                    if on_candidate is not None:
+                        on_candidate()
+                    if value == getattr(best, field):
+                        continue
+                    try:
+                        candidate = dataclasses.replace(best, **{field: value})
+                    except (InvalidParameterError, InvalidInputError):
+                        continue
+                    candidate_cost = cost(candidate)
+                    evaluations += 1
+                    if candidate_cost < best_cost:
+                        best, best_cost, improved = candidate, candidate_cost, True
             if kinds[field] is not None and widen_steps > 0:
                 field_cost = best_cost
                 wider, best, best_cost, tried = _widen(best, best_cost, field, kinds[field], grids[field], steps,
@@ -509,6 +765,41 @@ def descend(
             break
     edges = _grid_edges(best, space, kinds, grids, steps)
     return Descent(best, objective(best_cost), rounds, evaluations, edges)
+
+
+def _grid_at_once(best, best_cost: float, field: str, grid: Sequence[object], *, sign: float,
+                  evaluate_many: Callable[[Sequence[object]], Sequence[float]],
+                  on_candidate: Callable[[], None] | None):
+    """One field's grid scored in one call, then walked in order as :func:`descend`'s loop walks it.
+
+    Returns ``(best, best_cost, evaluations, improved)``. The walk counts what the loop would score:
+    after the best has moved, the field's starting value is scored again there (its settings are
+    the ones the field started from: their cost is known, not asked again).
+    """
+    start, start_cost = best, best_cost
+    candidates = {}
+    for position, value in enumerate(grid):
+        if value != getattr(start, field):
+            with contextlib.suppress(InvalidParameterError, InvalidInputError):
+                candidates[position] = dataclasses.replace(start, **{field: value})
+    values = list(evaluate_many(list(candidates.values()))) if candidates else []
+    costs = {p: (sign * v if math.isfinite(v) else math.inf) for p, v in zip(candidates, values)}
+    evaluations, improved = 0, False
+    for position, value in enumerate(grid):
+        if on_candidate is not None:
+            on_candidate()
+        if value == getattr(best, field):
+            continue
+        if position in costs:
+            candidate, candidate_cost = candidates[position], costs[position]
+        elif value == getattr(start, field):
+            candidate, candidate_cost = start, start_cost
+        else:
+            continue  # refused by the settings
+        evaluations += 1
+        if candidate_cost < best_cost:
+            best, best_cost, improved = candidate, candidate_cost, True
+    return best, best_cost, evaluations, improved
 
 
 def _widen(best, best_cost: float, field: str, kind: type, grid: list, steps: dict, *, widen_steps: int,
@@ -688,8 +979,8 @@ class MethodTuning:
 def tune_method(
     name: str,
     start: object,
-    train: Sequence[TuningFrame],
-    held: Sequence[TuningFrame],
+    train: Sequence[TuningFrame] | FrameSet,
+    held: Sequence[TuningFrame] | FrameSet,
     *,
     objective: Objective,
     max_rounds: int,
@@ -700,23 +991,28 @@ def tune_method(
 ) -> MethodTuning:
     """Coordinate descent of method `name` from `start` on `train`, assessed on `train` and `held` before and after.
 
-    `widen_steps`, `on_round` and `on_candidate` are passed to :func:`descend` (a line per round, a progress bar);
-    with `denoise` the detector runs on the denoised disparity.
+    `train` and `held` are frames in memory or :class:`FrameSet` s (e.g. kept on a cluster's workers):
+    each field's grid is scored at once over them (``evaluate_many`` of :func:`descend`), the same
+    numbers and the same outcome either way. `widen_steps`, `on_round` and `on_candidate` are passed
+    to :func:`descend` (a line per round, a progress bar); with `denoise` the detector runs on the
+    denoised disparity.
     """
+    train = train if isinstance(train, FrameSet) else FrameSet.in_memory(train)
+    held = held if isinstance(held, FrameSet) else FrameSet.in_memory(held)
+
+    def evaluate_many(settings: Sequence[object]) -> list[float]:
+        return train.objectives(name, settings, objective, denoise=denoise)
+
     done = descend(
-        start, search_space(name), lambda settings: score(name, settings, train, objective, denoise=denoise),
+        start, search_space(name), lambda settings: evaluate_many([settings])[0],
         minimise=objective.minimise, max_rounds=max_rounds, widen_steps=widen_steps,
-        on_round=on_round, on_candidate=on_candidate,
+        on_round=on_round, on_candidate=on_candidate, evaluate_many=evaluate_many,
     )
-    figures = {
-        (frames_name, which): assess(name, settings, frames, objective, denoise=denoise)
-        for frames_name, frames in (("train", train), ("held", held))
-        for which, settings in (("start", start), ("tuned", done.best))
-    }
+    train_start, train_tuned = train.assessments(name, (start, done.best), objective, denoise=denoise)
+    held_start, held_tuned = held.assessments(name, (start, done.best), objective, denoise=denoise)
     return MethodTuning(
         method=name, before=start, after=done.best, objective=objective,
-        train_start=figures["train", "start"], train_tuned=figures["train", "tuned"],
-        held_start=figures["held", "start"], held_tuned=figures["held", "tuned"],
+        train_start=train_start, train_tuned=train_tuned, held_start=held_start, held_tuned=held_tuned,
         rounds=done.rounds, evaluations=done.evaluations, denoise=denoise, edges=done.edges,
     )
 
@@ -765,6 +1061,8 @@ def tune(
     report: Path | None = typer.Option(
         None, "--report", help="Also write the tuning record (.json): figures, verdicts, widened grids, what was written."
     ),
+    workers: int | None = WORKERS_OPTION,
+    scheduler: str | None = SCHEDULER_OPTION,
     pipeline: PipelineOptions = PipelineOptions(),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace OUTPUT (and --report's file) if it exists."),
 ) -> None:
@@ -783,7 +1081,9 @@ def tune(
     what it changed; a progress bar on stderr (in a terminal) counts the
     detector runs.
     --params FILE is the settings to start from (default: the rig's);
-    NAME:denoise tunes NAME on the denoised disparity. See docs/tune.md.
+    NAME:denoise tunes NAME on the denoised disparity. --workers N or
+    --scheduler ADDRESS run the frames and the trials on a Dask cluster, with
+    the same outcome as a serial run. See docs/tune.md.
     """
     specs = _tunable_methods(methods)
     selection = None if frames is None else parse_frames(frames)
@@ -795,6 +1095,7 @@ def tune(
         raise UsageError("--report", "a file name ending in .json, e.g. params/walk-tuning.json", str(report))
     if report is not None and report.resolve() == output.resolve():
         raise UsageError("--report", "a file other than -o/--output's", str(report))
+    choice = engine_choice(workers, scheduler)
     start = pipeline.params
     reader = SessionReader(session)
     calib = session_calibration(reader, pipeline.calibration)
@@ -808,6 +1109,9 @@ def tune(
         indices = [index for index in indices if index in chosen]
         if not indices:
             raise NoAnnotationsError(f"--frames {selection.text} picks no frame of {session} with ground truth in {store.folder}")
+    missing = sorted(set(indices) - set(session_frame_indices(reader)))
+    if missing:
+        raise NoAnnotationsError(f"{store.folder} has ground truth of frame {missing[0]}, which {reader.path} does not have")
     train_indices, held_indices = split_frames(indices, holdout=holdout, seed=seed)
     # the inputs checked first, then the output: never one of them (e.g. --params FILE -o FILE
     # --overwrite) nor a file of an annotation store; a missing folder is made
@@ -815,17 +1119,20 @@ def tune(
     if report is not None:
         check_output(report, overwrite=overwrite, option="--report", suffixes=(".json",),
                      inputs=(session, *pipeline.inputs))
+    loading = Loading(pipeline.stereo, rig, None if pipeline.calibration is None else str(pipeline.calibration),
+                      denoise=any(s.denoise for s in specs))
     began = time.perf_counter()
-    with _progress() as bar:
-        frames = _load_frames(reader, store, calib, rig, indices, pipeline.stereo, bar=bar,
-                              denoise=any(s.denoise for s in specs))
-        train = [frames[i] for i in train_indices]
-        held = [frames[i] for i in held_indices]
-        outcomes = [
-            _tune_with_progress(s.base, rig.for_method(s.base), train, held, objective=objective,
-                                max_rounds=max_rounds, widen_steps=widen_steps, bar=bar, denoise=s.denoise)
-            for s in specs
-        ]
+    with open_engine(choice, echo=lambda text: typer.echo(text, err=True)) as engine:
+        chunks = _chunks(session, store, (train_indices, held_indices), workers=engine.workers)
+        with _progress() as bar:
+            frames = _load_frames(engine, chunks, loading, bar=bar)
+            train, held = frames.subset(train_indices), frames.subset(held_indices)
+            outcomes = [
+                _tune_with_progress(s.base, rig.for_method(s.base), train, held, objective=objective,
+                                    max_rounds=max_rounds, widen_steps=widen_steps, bar=bar, denoise=s.denoise)
+                for s in specs
+            ]
+        run = {**engine.record.to_json(), "wall_time_s": round(time.perf_counter() - began, 3)}
     written = {o.method: o.holds or not require_held_gain for o in outcomes}
     tuned = ParamsFile(methods=_overrides(outcomes, start, written), source=str(output))
     write_params_file(output, tuned, overwrite=overwrite)
@@ -838,11 +1145,13 @@ def tune(
         )
     if report is not None:
         _write_report(report, outcomes, written, objective=objective, train=train_indices, held=held_indices,
-                      widen_steps=widen_steps, output=output)
+                      widen_steps=widen_steps, output=output, run=run)
     tuned_labels = [o.label for o in outcomes if written[o.method]]
     typer.echo(
         f"wrote {output}: {', '.join(tuned_labels) or 'no method'} tuned on {len(train)} frame(s), {len(held)} held apart, "
-        f"{time.perf_counter() - began:.1f} s; use it with `--params {output}`"
+        f"{time.perf_counter() - began:.1f} s"
+        + ("" if run["engine"] == "serial" else f" on {run['workers']} Dask worker(s)")
+        + f"; use it with `--params {output}`"
         + (f"; the tuning record in {report}" if report is not None else "")
     )
 
@@ -864,33 +1173,31 @@ def _tunable_methods(text: str) -> tuple[MethodSpec, ...]:
     return specs
 
 
-def _load_frames(
-    reader, store, calib, rig: RigParams, indices, stereo: StereoParams, *, bar: _Bar | None = None,
-    denoise: bool = False,
-) -> dict[int, TuningFrame]:
-    """Each annotated frame's disparity (computed once; with `denoise` also denoised), grey image and labels;
-    `bar` counts the frames."""
-    pipeline = Pipeline(maps=rectification_maps(calib), stereo=stereo, methods=(), params=rig)
-    wanted, frames = set(indices), {}
-    task = None if bar is None else bar.progress.add_task("disparity of the annotated frames", total=len(wanted))
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", FreepathWarning)
-        for frame in reader.frames(start=min(indices), stop=max(indices) + 1):
-            if frame.index not in wanted:
-                continue
-            products = pipeline.process(frame)
-            labels = store.read_mask(frame.index)
-            if labels.shape != products.disparity.shape:
-                raise UsageError("--annotations", f"masks of the session's frame size {products.disparity.shape}", labels.shape)
-            denoised = denoised_disparity(products.disparity, products.kept) if denoise else None
-            frames[frame.index] = TuningFrame(frame.index, products.disparity, grey_image(products.left), labels, denoised)
-            if bar is not None:
-                bar.progress.advance(task)
+def _chunks(session: Path, store: AnnotationStore, groups: Sequence[Sequence[int]], *, workers: int) -> list[Chunk]:
+    """The frames of each group (the training frames, the held-apart ones) cut in chunks apart.
+
+    Nothing is carried from frame to frame here, so a chunk may hold any frames; keeping the groups
+    apart spreads each group over the workers, as every trial scores one group. A chunk carries its
+    frames' ground truth (:func:`_truth_pngs`), read here through the store's checks.
+    """
+    truth = functools.partial(_truth_pngs, store)
+    chunks: list[Chunk] = []
+    for frames in groups:
+        size = chunk_size(len(frames), workers, most=CHUNK_FRAMES)
+        chunks += cut_chunks(str(session), 0, frames, size=size, run_start=chunks[-1].run + 1 if chunks else 0,
+                             payload=truth)
+    return chunks
+
+
+def _load_frames(engine: Engine, chunks: Sequence[Chunk], loading: Loading, *, bar: _Bar | None = None) -> FrameSet:
+    """Each annotated frame's disparity (computed once; with ``loading.denoise`` also denoised), grey image and
+    labels, kept where `engine` computed them (:meth:`FrameSet.load`); `bar` counts the frames."""
+    total = sum(len(chunk.frames) for chunk in chunks)
+    task = None if bar is None else bar.progress.add_task("disparity of the annotated frames", total=total)
+    on_done = None if bar is None else (lambda chunk: bar.progress.advance(task, len(chunk.frames)))
+    frames = FrameSet.load(engine, chunks, loading, on_done=on_done)
     if bar is not None:
         bar.progress.remove_task(task)
-    missing = sorted(wanted - set(frames))
-    if missing:
-        raise NoAnnotationsError(f"{store.folder} has ground truth of frame {missing[0]}, which {reader.path} does not have")
     return frames
 
 
@@ -920,7 +1227,7 @@ def _progress() -> Iterator[_Bar]:
 
 
 def _tune_with_progress(
-    name: str, start: object, train: Sequence[TuningFrame], held: Sequence[TuningFrame], *,
+    name: str, start: object, train: Sequence[TuningFrame] | FrameSet, held: Sequence[TuningFrame] | FrameSet, *,
     objective: Objective, max_rounds: int, bar: _Bar, widen_steps: int = WIDEN_STEPS, denoise: bool = False,
 ) -> MethodTuning:
     """:func:`tune_method` with a progress bar over its detector runs and a line per round.
@@ -1006,9 +1313,10 @@ def _print_report(outcomes: Sequence[MethodTuning], objective: Objective, train,
 
 def _write_report(
     path: Path, outcomes: Sequence[MethodTuning], written: dict[str, bool], *, objective: Objective,
-    train: Sequence[int], held: Sequence[int], widen_steps: int, output: Path,
+    train: Sequence[int], held: Sequence[int], widen_steps: int, output: Path, run: dict | None = None,
 ) -> None:
-    """``--report``: the tuning record as JSON (NaN as null), written atomically."""
+    """``--report``: the tuning record as JSON (NaN as null), written atomically; `run` is the run's own facts
+    (engine, workers, wall time: :class:`workbench.engine.RunRecord`), a record apart from the figures."""
 
     def values(settings: object, method: str) -> dict[str, object]:
         return {t.field: _json_value(getattr(settings, t.field)) for t in search_space(method)}
@@ -1028,6 +1336,8 @@ def _write_report(
             for o in outcomes
         },
     }
+    if run is not None:
+        document["run"] = run
     write_atomic(path, (json.dumps(document, indent=1, allow_nan=False) + "\n").encode("utf-8"))
 
 

@@ -479,3 +479,63 @@ def test_an_existing_report_is_kept_without_overwrite(walk, tmp_path):
                  "--report", tmp_path / "r.json")
     assert_refused(result, 4, "exists", "--overwrite")
     assert (tmp_path / "r.json").read_text() == "mine" and not (tmp_path / "p.json").exists()
+
+
+# -- a field's grid scored at once (evaluate_many: the trials of a cluster) ---------------------
+
+
+def descents(start, space, evaluate, **options):
+    """descend one value at a time and with evaluate_many: each Descent, its round reports and ticks, and
+    the batches evaluate_many was given."""
+    outcomes, batches = [], []
+
+    def evaluate_many(settings):
+        batches.append(list(settings))
+        return [evaluate(s) for s in settings]
+
+    for many in (None, evaluate_many):
+        reports, ticks = [], []
+        done = descend(start, space, evaluate, on_round=reports.append, on_candidate=lambda: ticks.append(1),
+                       evaluate_many=many, **options)
+        outcomes.append((done, reports, len(ticks)))
+    return outcomes, batches
+
+
+@pytest.mark.parametrize(("start", "target", "widen_steps"), [
+    (Bounded(), (1.6, 2), 10), (Bounded(), (1.6, 2), 0), (Bounded(x_max=1.3), (3.0, 7), 10), (Bounded(), (-2.0, 7), 10),
+    (Bounded(x=0.75, y=8), (0.3, 6), 10),
+])
+def test_a_grid_scored_at_once_gives_the_same_descent_rounds_and_evaluations(start, target, widen_steps):
+    (one, many), batches = descents(start, SPACE, bowl(*target), minimise=True, max_rounds=10, widen_steps=widen_steps)
+    assert many == one  # best, objective, rounds, evaluations, edges; every round's report; the ticks
+    # a batch is one field's grid, less the current value and the values the settings refuse
+    for batch in batches:  # the candidates of one field: they differ in that field alone, each value once
+        varying = [f for f in ("x", "y", "z") if len({getattr(s, f) for s in batch}) > 1]
+        assert len(varying) <= 1 and len({getattr(s, f) for s in batch for f in varying}) == len(batch) * bool(varying)
+    assert len(batches[0]) == len(SPACE[0].grid(float)) - 1  # x's whole grid but the current value, at once
+
+
+def test_a_grid_scored_at_once_keeps_ties_and_nan_as_the_one_at_a_time_descent():
+    @dataclasses.dataclass(frozen=True)
+    class Settings:
+        x: float = 0.5
+
+    space = (Tunable("x", 0.0, 1.0, 0.25),)
+    for evaluate in (lambda s: 1.0, lambda s: 1.0 if s.x == 0.5 else math.nan, lambda s: -abs(s.x - 0.25)):
+        for minimise in (True, False):
+            (one, many), _ = descents(Settings(), space, evaluate, minimise=minimise, max_rounds=5)
+            assert many[0] == one[0] and many[1:] == one[1:]
+
+
+def test_tuning_frames_held_in_a_frame_set_scores_as_the_frames_do(near):
+    from workbench.commands.tune import FrameSet, assess
+
+    frames = FrameSet.in_memory(near)
+    settings = [NearParams(2.5), NearParams(5.0), NearParams(10.0)]
+    assert frames.objectives("tune_near", settings, Objective.PACC) == \
+        [score("tune_near", s, near, Objective.PACC) for s in settings]
+    assert frames.subset([1]).objectives("tune_near", settings, Objective.MSE) == \
+        [score("tune_near", s, near[1:], Objective.MSE) for s in settings]
+    assert frames.assessments("tune_near", settings, Objective.PACC) == \
+        [assess("tune_near", s, near, Objective.PACC) for s in settings]
+    assert len(frames) == 2 and frames.subset([1]).indices == (1,) and frames.subset([7]).scores([]) == []
