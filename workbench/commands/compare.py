@@ -21,6 +21,8 @@ import functools
 import io
 import json
 import math
+import shutil
+import tempfile
 import time
 import warnings
 from collections.abc import Iterator, Sequence
@@ -40,7 +42,6 @@ from freepath.stereo import DisparitySetting, Matcher, StereoParams, rectificati
 from freepath.temporal import TemporalParams
 
 from workbench.store import files as _files
-from workbench.store.files import check_output, write_atomic
 from workbench.store.annotations import AnnotationStore, FrameStatus
 from workbench.pipeline import EmptySessionError, MethodSpec, Pipeline
 from workbench.store.session import session_calibration
@@ -62,7 +63,9 @@ from workbench.commands._options import (
 )
 from workbench.store.params_file import ParamsFile, read_params_file
 from workbench.engine import Chunk, Engine, chunk_size, cut_chunks, open_engine, png_array, png_bytes
-from workbench.viz.rerun_log import CompareLog, FreeClass, check_recording_path, jpeg_bytes, recording_file
+from workbench.store import locations
+from workbench.store.annotations import session_stem
+from workbench.viz.rerun_log import CompareLog, FreeClass, check_recording_location, jpeg_bytes, recording_location
 from workbench.store.session import SessionReader
 
 METRIC_KEYS = metrics.METRIC_KEYS
@@ -184,13 +187,15 @@ class FrameOutcome:
 
 @pipeline_options(carried=True)
 def compare(
-    sessions: list[Path] = typer.Argument(..., help="Sessions to score (.mcap), e.g. recordings/kitti.mcap."),
-    output: Path = typer.Option(..., "-o", "--output", help="Rerun report to write, e.g. reports/kitti.rrd."),
+    sessions: list[str] = typer.Argument(
+        ..., help="Sessions to score (.mcap), e.g. recordings/kitti.mcap or s3://bucket/kitti.mcap."),
+    output: str = typer.Option(..., "-o", "--output", help="Rerun report to write, e.g. reports/kitti.rrd (or a URL)."),
     methods: str = methods_option("Methods to score"),
     frames: str | None = frames_option("Frame indices of each session to score", default="every frame with ground truth"),
-    annotations: Path = typer.Option(Path("annotations"), "--annotations", help="Root of the annotation store."),
-    json_path: Path | None = typer.Option(None, "--json", help="Write the metrics as JSON (docs/compare.md)."),
-    csv_path: Path | None = typer.Option(None, "--csv", help="Write one row per frame and method as CSV."),
+    annotations: str = typer.Option(
+        "annotations", "--annotations", help="Root of the annotation store (a folder, or a URL read as a copy)."),
+    json_path: str | None = typer.Option(None, "--json", help="Write the metrics as JSON (docs/compare.md)."),
+    csv_path: str | None = typer.Option(None, "--csv", help="Write one row per frame and method as CSV."),
     workers: int | None = WORKERS_OPTION,
     scheduler: str | None = SCHEDULER_OPTION,
     include_proposals: bool = typer.Option(
@@ -205,8 +210,30 @@ def compare(
     ANNOTATIONS/<session stem>/ is scored over its labelled pixels. Open the
     report with `rerun OUTPUT.rrd`. See docs/compare.md.
     """
+    sessions = [locations.as_location(session) for session in sessions]
     specs = parse_methods(methods)
     selection = None if frames is None else parse_frames(frames)
+    with contextlib.ExitStack() as copies:
+        root = _annotation_root(annotations, sessions, copies)
+        _compare(sessions, output, specs, selection, root, json_path, csv_path, workers, scheduler,
+                 include_proposals, pipeline, overwrite, shown_root=annotations)
+
+
+def _annotation_root(annotations: str, sessions, copies: contextlib.ExitStack) -> Path:
+    """``--annotations`` as a local folder: itself, or for a URL a read-only local copy of each session's store."""
+    if not locations.is_url(annotations):
+        return Path(annotations)
+    root = Path(copies.enter_context(tempfile.TemporaryDirectory(prefix="workbench-annotations-")))
+    for session in sessions:
+        stem = session_stem(session)
+        copy = copies.enter_context(locations.local_snapshot(locations.join(annotations, stem)))
+        if copy.is_dir():
+            shutil.copytree(copy, root / stem)
+    return root
+
+
+def _compare(sessions, output, specs, selection, annotations: Path, json_path, csv_path, workers, scheduler,
+             include_proposals: bool, pipeline: PipelineOptions, overwrite: bool, *, shown_root: str) -> None:
     settings = Settings(
         specs=specs, matcher=pipeline.matcher, num_disparities=pipeline.num_disparities,
         disparity=pipeline.disparity, camera_height_m=pipeline.camera_height_m,
@@ -219,28 +246,30 @@ def compare(
     # The inputs checked first (above, cheap), then every output, before any frame is scored: none may be
     # an input or lie in an annotation store, even with --overwrite; a missing folder of any output is made.
     inputs = (*sessions, *pipeline.inputs)
-    output = check_recording_path(output, overwrite=overwrite, inputs=inputs)
+    output = check_recording_location(output, overwrite=overwrite, inputs=inputs)
     if json_path is not None:
-        json_path = check_output(json_path, overwrite=overwrite, option="--json", suffixes=(".json",), inputs=inputs)
+        json_path = locations.check_output_location(json_path, overwrite=overwrite, option="--json",
+                                                    suffixes=(".json",), inputs=inputs)
     if csv_path is not None:
-        csv_path = check_output(csv_path, overwrite=overwrite, option="--csv", suffixes=(".csv",), inputs=inputs)
+        csv_path = locations.check_output_location(csv_path, overwrite=overwrite, option="--csv",
+                                                   suffixes=(".csv",), inputs=inputs)
     choice = engine_choice(workers, scheduler)
     total = sum(len(task.frames) for task in planned)
     began = time.perf_counter()
     with open_engine(choice, echo=lambda text: typer.echo(text, err=True)) as engine:
         chunks = _chunks(planned, settings, workers=engine.workers)
-        with recording_file(output, overwrite=overwrite, name="compare") as rec:
+        with recording_location(output, overwrite=overwrite, name="compare") as rec:
             log = CompareLog(rec, methods=[s.label for s in specs], metrics=METRIC_KEYS)
             with _progress(total) as advance:
                 outcomes = _outcomes(engine, chunks, settings, on_done=lambda chunk: advance(len(chunk.frames)))
                 results = _collect(outcomes, stems, specs, log)
-            log.log_summary(results.means(), report_markdown=report_markdown(results, settings, sessions))
+            log.log_summary(results.means(), report_markdown=report_markdown(results, settings, sessions, annotations=shown_root))
         run = {**engine.record.to_json(), "wall_time_s": round(time.perf_counter() - began, 3)}
     document = {**results.to_json(), "run": run}
     if json_path is not None:
-        write_atomic(json_path, (json.dumps(document, indent=1, allow_nan=False) + "\n").encode("utf-8"))
+        locations.write_bytes(json_path, (json.dumps(document, indent=1, allow_nan=False) + "\n").encode("utf-8"))
     if csv_path is not None:
-        write_atomic(csv_path, _csv_text(document).encode("utf-8"))
+        locations.write_bytes(csv_path, _csv_text(document).encode("utf-8"))
     _print_tables(results)
     seconds = time.perf_counter() - began
     typer.echo(
@@ -546,8 +575,11 @@ def _print_tables(results: Results) -> None:
         console.print(table)
 
 
-def report_markdown(results: Results, settings: Settings, sessions: Sequence[Path]) -> str:
-    """The report's TextDocument: the tables (best of each row in bold) and every parameter used."""
+def report_markdown(results: Results, settings: Settings, sessions: Sequence[Path], *, annotations: str | None = None) -> str:
+    """The report's TextDocument: the tables (best of each row in bold) and every parameter used.
+
+    `annotations` is ``--annotations`` as given (default: the settings' root, which for a URL is a local copy).
+    """
     lines = ["# workbench compare", ""]
     blocks = [(f"All {len(results.rows)} frames", results.per_method(), results.curves)]
     blocks += [(f"Session `{stem}`", results.per_method(stem), None) for stem in results.stems] if len(results.stems) > 1 else []
@@ -564,7 +596,7 @@ def report_markdown(results: Results, settings: Settings, sessions: Sequence[Pat
     lines += [
         "## Parameters", "",
         "- sessions: " + ", ".join(f"`{p}`" for p in sessions),
-        f"- annotations: `{settings.annotations_root}`", f"- methods: {specs}",
+        f"- annotations: `{annotations or settings.annotations_root}`", f"- methods: {specs}",
         f"- matcher: {settings.matcher.value}, {settings.num_disparities} disparities; disparity "
         + ("raw: the matcher alone, no filter (the papers' noisy maps)" if settings.disparity is DisparitySetting.RAW
            else "filtered: left-right check, hole filling, 5x5 median"),

@@ -56,6 +56,7 @@ from freepath.proposal import Proposal, SeedLabel
 from freepath.result import OVERLAY_KINDS, DetectionResult, Product, ProductClass, ProductKind
 from freepath.stereo import RectificationMaps, StereoCalibration, rectify
 
+from workbench.store import locations
 from workbench.viz import entities as ent
 from workbench.store.files import OutputExistsError, check_output
 from workbench.errors import UsageError, WorkbenchError
@@ -177,6 +178,36 @@ def check_recording_path(
         return check_output(path, overwrite=overwrite, option=option, suffixes=(".rrd",), inputs=inputs)
     except OutputExistsError:
         raise RecordingExistsError(path, option=option) from None
+
+
+@contextlib.contextmanager
+def recording_location(
+    location, *, overwrite: bool = False, name: str | None = None
+) -> Iterator[rr.RecordingStream]:
+    """:func:`recording_file` at a local path, or at an fsspec URL (``s3://bucket/report.rrd``).
+
+    A URL's recording is written to a local temporary file and put in one request when the block ends
+    normally (an object store has no rename; one PUT appears whole or not at all); on an exception
+    nothing is put. `location` is checked first (:func:`check_recording_location`).
+    """
+    if not locations.is_url(location):
+        with recording_file(location, overwrite=overwrite, name=name) as rec:
+            yield rec
+        return
+    location = check_recording_location(location, overwrite=overwrite)
+    with tempfile.TemporaryDirectory(prefix="workbench-rrd-") as folder:
+        local = Path(folder) / locations.name(location)
+        with recording_file(local, overwrite=True, name=name) as rec:
+            yield rec
+        locations.upload_file(local, location)
+
+
+def check_recording_location(location, *, overwrite: bool, option: str = "-o/--output", inputs=()):
+    """:func:`check_recording_path` for a local path; the same checks by :mod:`workbench.store.locations` for a URL."""
+    if not locations.is_url(location):
+        return check_recording_path(location, overwrite=overwrite, option=option, inputs=inputs)
+    return locations.check_output_location(location, overwrite=overwrite, option=option, suffixes=(".rrd",),
+                                           inputs=inputs)
 
 
 @contextlib.contextmanager

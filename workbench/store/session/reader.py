@@ -322,6 +322,7 @@ class SessionReader:
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = locations.as_location(path)  # a Path for a local file, as callers expect
+        self._remote = locations.is_url(self.path)
         self._count: int | None = None
         self._recovered: int | None = None
         self._session_id: str | None = None
@@ -532,7 +533,8 @@ class SessionReader:
             for chunk in chunks:
                 if chunk.span == _NO_FRAMES:
                     continue
-                found = _chunk_messages(file, chunk.index, channels)
+                # over a URL a header peek is a request of its own (one per image): the chunk read whole is cheaper
+                found = None if self._remote else _chunk_messages(file, chunk.index, channels)
                 if found is not None:
                     yield from found
                     continue
