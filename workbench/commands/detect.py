@@ -39,7 +39,8 @@ from workbench.pipeline import STAGES as PIPELINE_STAGES
 from workbench.pipeline import EmptySessionError, Pipeline, stream
 from workbench.store.session import session_calibration
 from workbench.viz.entities import entity_name
-from workbench.viz.rerun_log import DetectLog, check_recording_path, recording_file
+from workbench.store import locations
+from workbench.viz.rerun_log import DetectLog, check_recording_location, recording_location
 from workbench.store.session import SessionReader, StereoFrame
 
 STAGE_READ = "read"  # reading and decoding the pair from the session
@@ -57,8 +58,9 @@ CHUNK_FRAMES = 8
 
 @pipeline_options(carried=True)
 def detect(
-    sessions: list[Path] = typer.Argument(..., help="Sessions to process (.mcap), e.g. recordings/walk.mcap."),
-    output: Path = typer.Option(
+    sessions: list[str] = typer.Argument(
+        ..., help="Sessions to process (.mcap), e.g. recordings/walk.mcap or s3://bucket/walk.mcap."),
+    output: str = typer.Option(
         ..., "-o", "--output",
         help="Rerun recording to write, e.g. recordings/walk.rrd; with several sessions a folder (DIR/), one "
              "STEM.rrd per session.",
@@ -91,6 +93,8 @@ def detect(
     to the folder -o DIR/, DIR/STEM.rrd each; --workers N or --scheduler
     ADDRESS process them on a Dask cluster (docs/scaling.md).
     """
+    sessions = [locations.as_location(session) for session in sessions]
+    output = locations.as_location(output)
     specs = parse_methods(methods)
     selection = None if frames is None else parse_frames(frames)
     jobs = [_Job.plan(session, pipeline, selection) for session in sessions]
@@ -126,22 +130,25 @@ class _Job:
         return self.indices if self.indices is not None else session_frame_indices(self.reader)
 
 
-def _output_paths(sessions: list[Path], output: Path, *, overwrite: bool, inputs) -> list[Path]:
-    """Each session's recording: -o itself for one session (unless a folder), else -o DIR/STEM.rrd."""
+def _output_paths(sessions: list, output, *, overwrite: bool, inputs) -> list:
+    """Each session's recording: -o itself for one session (unless a folder), else -o DIR/STEM.rrd (paths or URLs)."""
     # a folder: several sessions, a name without a suffix (DIR/), or an existing folder not named like a
     # recording (folder.rrd is refused)
-    as_folder = len(sessions) > 1 or output.suffix == "" or (output.is_dir() and output.suffix.lower() != ".rrd")
+    suffix = Path(locations.name(output)).suffix.lower()
+    is_dir = not locations.is_url(output) and Path(output).is_dir()
+    as_folder = len(sessions) > 1 or suffix == "" or (is_dir and suffix != ".rrd")
     if not as_folder:
-        return [check_recording_path(output, overwrite=overwrite, inputs=inputs)]
-    if output.suffix.lower() == ".rrd" and not output.is_dir():
+        return [check_recording_location(output, overwrite=overwrite, inputs=inputs)]
+    if suffix == ".rrd" and not is_dir:
         raise UsageError("-o/--output", f"a folder for the {len(sessions)} sessions' recordings (e.g. reports/), "
                          "each written as STEM.rrd", str(output))
-    stems = [Path(s).stem for s in sessions]
+    stems = [locations.stem(s) for s in sessions]
     twice = sorted({stem for stem in stems if stems.count(stem) > 1})
     if twice:
         raise UsageError("SESSIONS", "sessions with different file names (each gets DIR/STEM.rrd)",
-                         ", ".join(str(s) for s in sessions if Path(s).stem in twice))
-    return [check_recording_path(output / f"{stem}.rrd", overwrite=overwrite, inputs=inputs) for stem in stems]
+                         ", ".join(str(s) for s in sessions if locations.stem(s) in twice))
+    return [check_recording_location(locations.join(output, f"{stem}.rrd"), overwrite=overwrite, inputs=inputs)
+            for stem in stems]
 
 
 def _detect_here(job: _Job, output: Path, specs, pipeline: PipelineOptions, *, fast: bool, overlap: bool,
@@ -150,7 +157,7 @@ def _detect_here(job: _Job, output: Path, specs, pipeline: PipelineOptions, *, f
     per_frame, work_calib = pipeline.pipeline(job.calib, specs, fast=fast)
     labels = tuple(s.label for s in specs)
     began = time.perf_counter()
-    with recording_file(output, overwrite=overwrite, name=Path(job.session).stem) as rec:
+    with recording_location(output, overwrite=overwrite, name=locations.stem(job.session)) as rec:
         log = _detect_log(rec, labels, work_calib, per_frame)
         tracker = Tracker(tracking=pipeline.tracking, temporal=pipeline.smoothing)
         if job.indices is None:
@@ -331,8 +338,8 @@ class _SessionLogs:
         job = self.jobs[position]
         self.per_frame, work_calib = self.pipeline.pipeline(job.calib, self.specs, fast=self.fast)
         self.stack = contextlib.ExitStack()
-        rec = self.stack.enter_context(recording_file(self.paths[position], overwrite=self.overwrite,
-                                                      name=Path(job.session).stem))
+        rec = self.stack.enter_context(recording_location(self.paths[position], overwrite=self.overwrite,
+                                                          name=locations.stem(job.session)))
         self.log_ = _detect_log(rec, self.labels, work_calib, self.per_frame)
         self.current, self.count, self.first, self.last, self.warned = position, 0, None, None, Counter()
         self.began = time.perf_counter()

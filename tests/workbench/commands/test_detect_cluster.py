@@ -6,9 +6,11 @@ import pytest
 from typer.testing import CliRunner
 
 from tests.dask_cluster import DaskCluster
+from tests.s3_server import s3_env, s3_server  # noqa: F401 - fixtures
 from tests.workbench.commands.test_detect import write_walk
 from tests.workbench.test_pipeline_stream import _contents
 from workbench import cli
+from workbench.store import locations
 
 runner = CliRunner()
 METHODS = "fuzzy,vdisparity,ransac"  # ransac tracks its plane: the chunks of a session hand the track along
@@ -49,3 +51,17 @@ def test_several_sessions_need_a_folder_and_different_names(sessions, tmp_path):
     result = detect(sessions[0], copy, "-o", tmp_path / "out")
     assert result.exit_code == 2 and "different file names" in result.output
     assert sorted(p.name for p in tmp_path.iterdir()) == ["other"]
+
+
+def test_s3_sessions_write_their_recordings_to_an_s3_folder(sessions, s3_env, tmp_path):
+    server = s3_env
+    bucket = server.make_bucket("walks")
+    for path in sessions:
+        locations.upload_file(path, f"{bucket}/in/{path.name}")
+    result = detect(f"{bucket}/in/a.mcap", f"{bucket}/in/b.mcap", "-o", f"{bucket}/out", "--methods", "vdisparity")
+    assert result.exit_code == 0, result.output
+    assert {"out/a.rrd", "out/b.rrd"} <= set(server.keys("walks"))
+    local = detect(sessions[0], "-o", tmp_path / "a.rrd", "--methods", "vdisparity")
+    assert local.exit_code == 0, local.output
+    (tmp_path / "remote.rrd").write_bytes(server.get("walks", "out/a.rrd"))
+    assert _contents(tmp_path / "remote.rrd") == _contents(tmp_path / "a.rrd")
