@@ -34,12 +34,17 @@ from workbench.store.annotations import AnnotationStore, FrameStatus  # noqa: E4
 from workbench.store.session import SessionInfo, SessionWriter  # noqa: E402
 from tests.workbench.commands.test_detect import rig_calibration  # noqa: E402
 
-CONFIGS = {"serial": (), "workers 1": ("--workers", "1"), "workers 2": ("--workers", "2")}
+CONFIGS = {"serial": (), "serial, OpenCV 1 thread": (), "workers 1": ("--workers", "1"), "workers 2": ("--workers", "2")}
+#: OpenCV reads it as it loads: the serial run with the one thread each worker has
+ENVIRONMENTS = {"serial, OpenCV 1 thread": {"OPENCV_FOR_THREADS_NUM": "1"}}
 START_NS = 1_700_000_000_000_000_000
 
 
-def workbench(*args: str) -> None:
-    done = subprocess.run([sys.executable, "-m", "workbench.cli", *args], capture_output=True, text=True)
+def workbench(*args: str, env: dict[str, str] | None = None) -> None:
+    import os
+
+    done = subprocess.run([sys.executable, "-m", "workbench.cli", *args], capture_output=True, text=True,
+                          env={**os.environ, **(env or {})})
     if done.returncode != 0:
         raise SystemExit(f"workbench {' '.join(args)} failed:\n{done.stdout}\n{done.stderr}")
 
@@ -64,9 +69,9 @@ def measure(session: Path, root: Path, extra: tuple[str, ...], folder: Path, rep
     outputs = {}
     for _ in range(repeats):
         for name, flags in CONFIGS.items():
-            out = folder / f"{session.stem}-{name.replace(' ', '')}"
+            out = folder / f"{session.stem}-{name.replace(' ', '').replace(',', '')}"
             workbench("compare", str(session), "--annotations", str(root), *extra, *flags, "-o", f"{out}.rrd",
-                      "--json", f"{out}.json", "--csv", f"{out}.csv", "--overwrite")
+                      "--json", f"{out}.json", "--csv", f"{out}.csv", "--overwrite", env=ENVIRONMENTS.get(name))
             document = json.loads(Path(f"{out}.json").read_text())
             runs[name].append(document.pop("run"))
             outputs[name] = (json.dumps(document), Path(f"{out}.csv").read_bytes())
@@ -89,11 +94,47 @@ def report(title: str, result: dict) -> None:
         r = result[name]
         print(f"| {name} | {r['wall_s']:.2f} | {r['start_s']:.2f} | {r['after_start_s']:.2f} | {r['chunks']} | "
               f"{r['bytes_per_frame'] / 1e3:.1f} |")
-    one, two, serial = result["workers 1"], result["workers 2"], result["serial"]
+    one, two = result["workers 1"], result["workers 2"]
     print(f"- 2 workers over 1: x{one['wall_s'] / two['wall_s']:.2f} wall, x{one['after_start_s'] / two['after_start_s']:.2f} "
           "after start (target >= x1.7)")
-    print(f"- 1 worker over serial: {100 * (one['wall_s'] / serial['wall_s'] - 1):+.1f} % wall, "
-          f"{100 * (one['after_start_s'] / serial['after_start_s'] - 1):+.1f} % after start (target <= +10 %)")
+    for name in ("serial", "serial, OpenCV 1 thread"):
+        serial = result[name]
+        print(f"- 1 worker over {name}: {100 * (one['wall_s'] / serial['wall_s'] - 1):+.1f} % wall, "
+              f"{100 * (one['after_start_s'] / serial['after_start_s'] - 1):+.1f} % after start (target <= +10 %)")
+
+
+def client_cost(session: Path, root: Path, height_m: float, folder: Path) -> tuple[float, float]:
+    """(client ms per frame, worker ms per frame) of compare, serial, in this process, one after the other.
+
+    The client's share is what stays on the client whatever the cluster: decoding what came back and
+    logging it to the report (:func:`workbench.commands.compare._collect`); the worker's share is the
+    chunks' own work (reading, matching, the detectors, the scores).
+    """
+    import functools
+    import time
+
+    from workbench.commands import compare as command
+    from workbench.commands._options import parse_methods
+    from workbench.engine import run_chunk
+    from workbench.scoring import TRUTH_STATUSES
+    from workbench.viz.rerun_log import CompareLog, recording_file
+    from freepath.stereo import Matcher
+
+    settings = command.Settings(specs=parse_methods("fuzzy,linear,vdisparity"), matcher=Matcher.SGBM,
+                                num_disparities=64, camera_height_m=height_m, calibration_path=None,
+                                annotations_root=str(root))
+    planned, stems = command._plan([session], settings, TRUTH_STATUSES)
+    chunks = command._chunks(planned, settings, workers=1)
+    began = time.perf_counter()
+    outcomes = [o for c in chunks for o in run_chunk(c, functools.partial(command._prepare_chunk, settings),
+                                                     functools.partial(command._finish_chunk, settings), None)[0]]
+    worker_s = time.perf_counter() - began
+    with recording_file(folder / "client.rrd", overwrite=True) as rec:
+        log = CompareLog(rec, methods=[s.label for s in settings.specs], metrics=command.METRIC_KEYS)
+        began = time.perf_counter()
+        command._collect(iter(outcomes), stems, settings.specs, log)
+        client_s = time.perf_counter() - began
+    return 1e3 * client_s / len(outcomes), 1e3 * worker_s / len(outcomes)
 
 
 def main() -> None:
@@ -112,8 +153,13 @@ def main() -> None:
         else:
             print(f"KITTI skipped: {args.kitti} is absent")
         walk, root = synthetic_session(folder, args.frames)
-        height = ("--camera-height-m", str(synthetic.Rig(shape=(480, 640)).height_m))
+        height_m = synthetic.Rig(shape=(480, 640)).height_m
+        height = ("--camera-height-m", str(height_m))
         report("synthetic walk, 640x480", measure(walk, root, ("--num-disparities", "64", *height), folder, args.repeats))
+        client_ms, worker_ms = client_cost(walk, root, height_m, folder)
+        print(f"\ncompare, synthetic walk, serial in this process: {worker_ms:.0f} ms of chunk work per frame, "
+              f"{client_ms:.1f} ms of client work (decoding and logging the report) per frame: the client saturates "
+              f"at about {worker_ms / client_ms:.0f} workers")
 
 
 if __name__ == "__main__":

@@ -45,6 +45,8 @@ from workbench.errors import UsageError, WorkbenchError
 CONNECT_TIMEOUT_S = 10.0
 #: Chunks in flight per worker: enough to keep every worker busy while the client reduces, little memory.
 IN_FLIGHT_PER_WORKER = 3
+#: Chunks per worker at least, where the frames allow: the last chunks then leave no worker idle for long.
+CHUNKS_PER_WORKER = 4
 #: The environment variable Dask's own tools read for the scheduler's address.
 SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
 
@@ -170,13 +172,13 @@ def cut_chunks(
 
 
 def chunk_size(total_frames: int, workers: int, *, most: int) -> int:
-    """Frames per chunk: at most `most`, fewer when there are few frames, so that every worker gets some.
+    """Frames per chunk: at most `most`, fewer when there are few frames, so that the workers share them evenly.
 
-    ``max(1, min(most, total_frames // (IN_FLIGHT_PER_WORKER * workers)))``; a serial run takes `most`.
+    ``max(1, min(most, total_frames // (CHUNKS_PER_WORKER * workers)))``; in this process `most`.
     """
     if workers <= 1:
         return most
-    return max(1, min(most, total_frames // (IN_FLIGHT_PER_WORKER * workers)))
+    return max(1, min(most, total_frames // (CHUNKS_PER_WORKER * workers)))
 
 
 # --------------------------------------------------------------------------
