@@ -40,13 +40,14 @@ ENVIRONMENTS = {"serial, OpenCV 1 thread": {"OPENCV_FOR_THREADS_NUM": "1"}}
 START_NS = 1_700_000_000_000_000_000
 
 
-def workbench(*args: str, env: dict[str, str] | None = None) -> None:
+def workbench(*args: str, env: dict[str, str] | None = None) -> str:
     import os
 
     done = subprocess.run([sys.executable, "-m", "workbench.cli", *args], capture_output=True, text=True,
                           env={**os.environ, **(env or {})})
     if done.returncode != 0:
         raise SystemExit(f"workbench {' '.join(args)} failed:\n{done.stdout}\n{done.stderr}")
+    return done.stdout
 
 
 def synthetic_session(folder: Path, n_frames: int) -> tuple[Path, Path]:
@@ -156,6 +157,9 @@ def main() -> None:
         height_m = synthetic.Rig(shape=(480, 640)).height_m
         height = ("--camera-height-m", str(height_m))
         report("synthetic walk, 640x480", measure(walk, root, ("--num-disparities", "64", *height), folder, args.repeats))
+        said = workbench("detect", str(walk), "-o", str(folder / "detect"), "--workers", "2", "--num-disparities", "64",
+                         *height, "--overwrite")
+        print("\ndetect, synthetic walk, --workers 2: " + [line for line in said.splitlines() if "MB per frame" in line][0])
         client_ms, worker_ms = client_cost(walk, root, height_m, folder)
         print(f"\ncompare, synthetic walk, serial in this process: {worker_ms:.0f} ms of chunk work per frame, "
               f"{client_ms:.1f} ms of client work (decoding and logging the report) per frame: the client saturates "

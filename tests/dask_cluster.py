@@ -9,22 +9,16 @@ from __future__ import annotations
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import time
 from pathlib import Path
 
 import pytest
+from tests.ports import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 START_TIMEOUT_S = 60.0  # the bound of every wait below
 _POLL_S = 0.2
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 def _dask_command() -> list[str]:

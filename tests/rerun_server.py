@@ -6,16 +6,11 @@ import socket
 import subprocess
 import time
 from pathlib import Path
+from tests.ports import free_port
 
 
 class ServerError(RuntimeError):
     """The server could not be started (no ``rerun`` binary, it exited, or it did not listen)."""
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def rerun_binary() -> Path:

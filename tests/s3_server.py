@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import importlib.util
 import os
-import socket
 import subprocess
 import sys
 import time
@@ -22,6 +21,7 @@ import urllib.error
 import urllib.request
 
 import pytest
+from tests.ports import free_port
 
 #: Credentials moto accepts (any); the region s3fs and botocore need to sign.
 CREDENTIALS = {
@@ -35,12 +35,6 @@ _FOREIGN = ("AWS_PROFILE", "AWS_SESSION_TOKEN", "AWS_SECURITY_TOKEN", "AWS_ENDPO
 
 class ServerError(RuntimeError):
     """The server could not be started (moto is not installed, it exited, or it did not answer in time)."""
-
-
-def free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
 
 
 def moto_available() -> bool:
