@@ -5,6 +5,9 @@ Shared by ``workbench compare`` and ``workbench tune``, so that a frame is score
 
 from __future__ import annotations
 
+import contextlib
+import shutil
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -12,7 +15,8 @@ import numpy as np
 
 from freepath import metrics
 from workbench.errors import WorkbenchError
-from workbench.store.annotations import INDEX_NAME, AnnotationStore, FrameStatus
+from workbench.store import locations
+from workbench.store.annotations import INDEX_NAME, AnnotationStore, FrameStatus, session_stem
 
 
 #: Annotation statuses that count as ground truth (``proposed`` only with --include-proposals).
@@ -124,6 +128,24 @@ def find_annotation_roots(
                 shown = resolved
             found.append((shown, count))
     return found
+
+
+def annotation_root(annotations: str | Path, sessions: Sequence, copies: contextlib.ExitStack) -> Path:
+    """``--annotations`` as a local folder: itself, or for a URL a read-only local copy of each session's store.
+
+    The copies (``index.sqlite3`` and the masks of ``ROOT/<stem>/``, bounded by
+    :func:`workbench.store.locations.local_snapshot`) live until `copies` closes; SQLite cannot work on an
+    object store, and the ground truth is only read here.
+    """
+    if not locations.is_url(annotations):
+        return Path(annotations)
+    root = Path(copies.enter_context(tempfile.TemporaryDirectory(prefix="workbench-annotations-")))
+    for session in sessions:
+        stem = session_stem(session)
+        copy = copies.enter_context(locations.local_snapshot(locations.join(annotations, stem)))
+        if copy.is_dir() and not (root / stem).exists():
+            shutil.copytree(copy, root / stem)
+    return root
 
 
 class GroundTruthShapeError(WorkbenchError):

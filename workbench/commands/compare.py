@@ -21,8 +21,6 @@ import functools
 import io
 import json
 import math
-import shutil
-import tempfile
 import time
 import warnings
 from collections.abc import Iterator, Sequence
@@ -50,6 +48,7 @@ from workbench.scoring import (
     GroundTruthShapeError,
     MissingFrameError,
     NoAnnotationsError,
+    annotation_root,
     frame_histograms,
     no_ground_truth_message,
     pooled_curve,
@@ -64,7 +63,6 @@ from workbench.commands._options import (
 from workbench.store.params_file import ParamsFile, read_params_file
 from workbench.engine import Chunk, Engine, chunk_size, cut_chunks, open_engine, png_array, png_bytes
 from workbench.store import locations
-from workbench.store.annotations import session_stem
 from workbench.viz.rerun_log import CompareLog, FreeClass, check_recording_location, jpeg_bytes, recording_location
 from workbench.store.session import SessionReader
 
@@ -214,22 +212,9 @@ def compare(
     specs = parse_methods(methods)
     selection = None if frames is None else parse_frames(frames)
     with contextlib.ExitStack() as copies:
-        root = _annotation_root(annotations, sessions, copies)
+        root = annotation_root(annotations, sessions, copies)
         _compare(sessions, output, specs, selection, root, json_path, csv_path, workers, scheduler,
                  include_proposals, pipeline, overwrite, shown_root=annotations)
-
-
-def _annotation_root(annotations: str, sessions, copies: contextlib.ExitStack) -> Path:
-    """``--annotations`` as a local folder: itself, or for a URL a read-only local copy of each session's store."""
-    if not locations.is_url(annotations):
-        return Path(annotations)
-    root = Path(copies.enter_context(tempfile.TemporaryDirectory(prefix="workbench-annotations-")))
-    for session in sessions:
-        stem = session_stem(session)
-        copy = copies.enter_context(locations.local_snapshot(locations.join(annotations, stem)))
-        if copy.is_dir():
-            shutil.copytree(copy, root / stem)
-    return root
 
 
 def _compare(sessions, output, specs, selection, annotations: Path, json_path, csv_path, workers, scheduler,

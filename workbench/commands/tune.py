@@ -66,10 +66,11 @@ from freepath import metrics
 from freepath.errors import FreepathWarning, InvalidInputError, InvalidParameterError
 from freepath.stereo import StereoParams, rectification_maps
 
-from workbench.store.files import check_output, write_atomic
+from workbench.store import locations
 from workbench.store.annotations import AnnotationStore
 from workbench.scoring import (
-    TRUTH_STATUSES, MissingFrameError, NoAnnotationsError, frame_histograms, no_ground_truth_message, pooled_curve,
+    TRUTH_STATUSES, MissingFrameError, NoAnnotationsError, annotation_root, frame_histograms, no_ground_truth_message,
+    pooled_curve,
 )
 from freepath.detectors import value_grid
 from freepath.rig import RigParams
@@ -1035,13 +1036,16 @@ def _field_kind(settings_type: type, field: str) -> type | None:
 
 @pipeline_options()
 def tune(
-    session: Path = typer.Argument(..., help="Session with ground truth (.mcap), e.g. recordings/walk.mcap."),
-    output: Path = typer.Option(..., "-o", "--output", help="Parameter file to write (.json), e.g. params/walk.json."),
+    session: str = typer.Argument(
+        ..., help="Session with ground truth (.mcap), e.g. recordings/walk.mcap or s3://bucket/walk.mcap."),
+    output: str = typer.Option(
+        ..., "-o", "--output", help="Parameter file to write (.json), e.g. params/walk.json (or a URL)."),
     methods: str = methods_option(
         f"Detectors to tune, each once (those with a search space: {', '.join(tunable_methods())})", default=None
     ),
     frames: str | None = frames_option("Frame indices whose ground truth tuning uses", default="every frame with ground truth"),
-    annotations: Path = typer.Option(Path("annotations"), "--annotations", help="Root of the annotation store."),
+    annotations: str = typer.Option(
+        "annotations", "--annotations", help="Root of the annotation store (a folder, or a URL read as a copy)."),
     objective: Objective = typer.Option(
         Objective.MSE, "--objective", case_sensitive=False, help="Minimise mean MSE or maximise mean PACC."
     ),
@@ -1058,7 +1062,7 @@ def tune(
         help="Write a method's tuned settings only when its gain holds on the held-apart frames (better there and on "
         "training); otherwise it keeps its starting settings in OUTPUT.",
     ),
-    report: Path | None = typer.Option(
+    report: str | None = typer.Option(
         None, "--report", help="Also write the tuning record (.json): figures, verdicts, widened grids, what was written."
     ),
     workers: int | None = WORKERS_OPTION,
@@ -1085,75 +1089,85 @@ def tune(
     --scheduler ADDRESS run the frames and the trials on a Dask cluster, with
     the same outcome as a serial run. See docs/tune.md.
     """
+    session, output = locations.as_location(session), locations.as_location(output)
+    report = None if report is None else locations.as_location(report)
     specs = _tunable_methods(methods)
     selection = None if frames is None else parse_frames(frames)
     if not (math.isfinite(holdout) and 0.0 < holdout < 1.0):
         raise UsageError("--holdout", "a share of the frames in (0, 1), e.g. 0.3", holdout)
-    if output.suffix.lower() != ".json":
+    if not locations.name(output).lower().endswith(".json"):
         raise UsageError("-o/--output", "a parameter file name ending in .json, e.g. params/walk.json", str(output))
-    if report is not None and report.suffix.lower() != ".json":
+    if report is not None and not locations.name(report).lower().endswith(".json"):
         raise UsageError("--report", "a file name ending in .json, e.g. params/walk-tuning.json", str(report))
-    if report is not None and report.resolve() == output.resolve():
+    if report is not None and _same_location(report, output):
         raise UsageError("--report", "a file other than -o/--output's", str(report))
     choice = engine_choice(workers, scheduler)
     start = pipeline.params
     reader = SessionReader(session)
     calib = session_calibration(reader, pipeline.calibration)
     rig = pipeline.rig_params(calib)
-    store = AnnotationStore.for_session(annotations, session)
-    indices = [record.index for record in store.frames() if record.status in TRUTH_STATUSES]
-    if not indices:
-        raise NoAnnotationsError(no_ground_truth_message(session, store, TRUTH_STATUSES))
-    if selection is not None:
-        chosen = set(selection.resolve(session_frame_indices(reader)))
-        indices = [index for index in indices if index in chosen]
+    with contextlib.ExitStack() as copies:  # a URL root's copy of the store lives as long as the run
+        store = AnnotationStore.for_session(annotation_root(annotations, [session], copies), session)
+        indices = [record.index for record in store.frames() if record.status in TRUTH_STATUSES]
         if not indices:
-            raise NoAnnotationsError(f"--frames {selection.text} picks no frame of {session} with ground truth in {store.folder}")
-    missing = sorted(set(indices) - set(session_frame_indices(reader)))
-    if missing:
-        raise NoAnnotationsError(f"{store.folder} has ground truth of frame {missing[0]}, which {reader.path} does not have")
-    train_indices, held_indices = split_frames(indices, holdout=holdout, seed=seed)
-    # the inputs checked first, then the output: never one of them (e.g. --params FILE -o FILE
-    # --overwrite) nor a file of an annotation store; a missing folder is made
-    check_output(output, overwrite=overwrite, suffixes=(".json",), inputs=(session, *pipeline.inputs))
-    if report is not None:
-        check_output(report, overwrite=overwrite, option="--report", suffixes=(".json",),
-                     inputs=(session, *pipeline.inputs))
-    loading = Loading(pipeline.stereo, rig, None if pipeline.calibration is None else str(pipeline.calibration),
-                      denoise=any(s.denoise for s in specs))
-    began = time.perf_counter()
-    with open_engine(choice, echo=lambda text: typer.echo(text, err=True)) as engine:
-        chunks = _chunks(session, store, (train_indices, held_indices), workers=engine.workers)
-        with _progress() as bar:
-            frames = _load_frames(engine, chunks, loading, bar=bar)
-            train, held = frames.subset(train_indices), frames.subset(held_indices)
-            outcomes = [
-                _tune_with_progress(s.base, rig.for_method(s.base), train, held, objective=objective,
-                                    max_rounds=max_rounds, widen_steps=widen_steps, bar=bar, denoise=s.denoise)
-                for s in specs
-            ]
-        run = {**engine.record.to_json(), "wall_time_s": round(time.perf_counter() - began, 3)}
-    written = {o.method: o.holds or not require_held_gain for o in outcomes}
-    tuned = ParamsFile(methods=_overrides(outcomes, start, written), source=str(output))
-    write_params_file(output, tuned, overwrite=overwrite)
-    _print_report(outcomes, objective, train_indices, held_indices)
-    kept = [o.label for o in outcomes if not written[o.method]]
-    if kept:
+            raise NoAnnotationsError(no_ground_truth_message(session, store, TRUTH_STATUSES))
+        if selection is not None:
+            chosen = set(selection.resolve(session_frame_indices(reader)))
+            indices = [index for index in indices if index in chosen]
+            if not indices:
+                raise NoAnnotationsError(f"--frames {selection.text} picks no frame of {session} with ground truth in {store.folder}")
+        missing = sorted(set(indices) - set(session_frame_indices(reader)))
+        if missing:
+            raise NoAnnotationsError(f"{store.folder} has ground truth of frame {missing[0]}, which {reader.path} does not have")
+        train_indices, held_indices = split_frames(indices, holdout=holdout, seed=seed)
+        # the inputs checked first, then the output: never one of them (e.g. --params FILE -o FILE
+        # --overwrite) nor a file of an annotation store; a missing folder is made
+        locations.check_output_location(output, overwrite=overwrite, suffixes=(".json",),
+                                        inputs=(session, *pipeline.inputs))
+        if report is not None:
+            locations.check_output_location(report, overwrite=overwrite, option="--report", suffixes=(".json",),
+                                            inputs=(session, *pipeline.inputs))
+        loading = Loading(pipeline.stereo, rig, None if pipeline.calibration is None else str(pipeline.calibration),
+                          denoise=any(s.denoise for s in specs))
+        began = time.perf_counter()
+        with open_engine(choice, echo=lambda text: typer.echo(text, err=True)) as engine:
+            chunks = _chunks(session, store, (train_indices, held_indices), workers=engine.workers)
+            with _progress() as bar:
+                frames = _load_frames(engine, chunks, loading, bar=bar)
+                train, held = frames.subset(train_indices), frames.subset(held_indices)
+                outcomes = [
+                    _tune_with_progress(s.base, rig.for_method(s.base), train, held, objective=objective,
+                                        max_rounds=max_rounds, widen_steps=widen_steps, bar=bar, denoise=s.denoise)
+                    for s in specs
+                ]
+            run = {**engine.record.to_json(), "wall_time_s": round(time.perf_counter() - began, 3)}
+        written = {o.method: o.holds or not require_held_gain for o in outcomes}
+        tuned = ParamsFile(methods=_overrides(outcomes, start, written), source=str(output))
+        write_params_file(output, tuned, overwrite=overwrite)
+        _print_report(outcomes, objective, train_indices, held_indices)
+        kept = [o.label for o in outcomes if not written[o.method]]
+        if kept:
+            typer.echo(
+                f"--require-held-gain: {', '.join(kept)} kept {'its' if len(kept) == 1 else 'their'} starting settings in "
+                f"{output} (the gain does not hold on the held-apart frames)"
+            )
+        if report is not None:
+            _write_report(report, outcomes, written, objective=objective, train=train_indices, held=held_indices,
+                          widen_steps=widen_steps, output=output, run=run)
+        tuned_labels = [o.label for o in outcomes if written[o.method]]
         typer.echo(
-            f"--require-held-gain: {', '.join(kept)} kept {'its' if len(kept) == 1 else 'their'} starting settings in "
-            f"{output} (the gain does not hold on the held-apart frames)"
+            f"wrote {output}: {', '.join(tuned_labels) or 'no method'} tuned on {len(train)} frame(s), {len(held)} held apart, "
+            f"{time.perf_counter() - began:.1f} s"
+            + ("" if run["engine"] == "serial" else f" on {run['workers']} Dask worker(s)")
+            + f"; use it with `--params {output}`"
+            + (f"; the tuning record in {report}" if report is not None else "")
         )
-    if report is not None:
-        _write_report(report, outcomes, written, objective=objective, train=train_indices, held=held_indices,
-                      widen_steps=widen_steps, output=output, run=run)
-    tuned_labels = [o.label for o in outcomes if written[o.method]]
-    typer.echo(
-        f"wrote {output}: {', '.join(tuned_labels) or 'no method'} tuned on {len(train)} frame(s), {len(held)} held apart, "
-        f"{time.perf_counter() - began:.1f} s"
-        + ("" if run["engine"] == "serial" else f" on {run['workers']} Dask worker(s)")
-        + f"; use it with `--params {output}`"
-        + (f"; the tuning record in {report}" if report is not None else "")
-    )
+
+
+def _same_location(a, b) -> bool:
+    if locations.is_url(a) or locations.is_url(b):
+        return str(a) == str(b)
+    return Path(a).resolve() == Path(b).resolve()
 
 
 def _tunable_methods(text: str) -> tuple[MethodSpec, ...]:
@@ -1338,7 +1352,7 @@ def _write_report(
     }
     if run is not None:
         document["run"] = run
-    write_atomic(path, (json.dumps(document, indent=1, allow_nan=False) + "\n").encode("utf-8"))
+    locations.write_bytes(path, (json.dumps(document, indent=1, allow_nan=False) + "\n").encode("utf-8"))
 
 
 def _json_value(value: object) -> object:

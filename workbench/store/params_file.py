@@ -34,7 +34,7 @@ from pathlib import Path
 from freepath.detectors import get_method, method_names
 from freepath.errors import InvalidParameterError
 
-from workbench.store.files import JsonInputError, parse_json, write_atomic
+from workbench.store.files import JsonInputError, parse_json
 from workbench.errors import WorkbenchError
 
 if typing.TYPE_CHECKING:
@@ -169,13 +169,15 @@ def parse_params(document: object, *, source: str) -> ParamsFile:
     return ParamsFile(methods=out, source=source)
 
 
-def write_params_file(path: str | os.PathLike, params: ParamsFile, *, overwrite: bool = False) -> Path:
-    """Write `params` atomically as JSON; refuse an existing file unless `overwrite`."""
-    path = Path(path)
-    if path.exists() and not overwrite:
+def write_params_file(path: str | os.PathLike, params: ParamsFile, *, overwrite: bool = False):
+    """Write `params` atomically as JSON (a URL: one PUT); refuse an existing file unless `overwrite`."""
+    from workbench.store import locations
+
+    path = locations.as_location(path)
+    if locations.exists(path) and not overwrite:
         raise ParamsFileExistsError(path)
     text = json.dumps(params.to_json(), indent=1, allow_nan=False) + "\n"
-    write_atomic(path, text.encode("utf-8"))
+    locations.write_bytes(path, text.encode("utf-8"))
     return path
 
 

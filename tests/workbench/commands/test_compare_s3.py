@@ -90,3 +90,25 @@ def test_a_missing_s3_input_is_one_message(s3_env, tmp_path, where):
     assert result.exit_code != 0 and "Traceback" not in result.output
     assert ("gone.mcap" in result.output) if where == "session" else ("no ground truth" in result.output)
     assert not (tmp_path / "x.rrd").exists()
+
+
+def test_tune_reads_s3_inputs_and_writes_s3_outputs_as_a_local_run(s3_env, tmp_path):
+    server = s3_env
+    write_session(tmp_path / "walk.mcap", tmp_path / "ann", n_frames=4, rng=9)
+    common = ("--methods", "linear", "--max-rounds", 1, "--widen-steps", 0, *COMMON)
+    local = runner.invoke(cli.app, ["tune", str(tmp_path / "walk.mcap"), "--annotations", str(tmp_path / "ann"),
+                                    "-o", str(tmp_path / "p.json"), "--report", str(tmp_path / "r.json"),
+                                    *map(str, common)])
+    assert local.exit_code == 0, local.output
+    bucket = server.make_bucket("walks")
+    upload_tree(server, "walks", tmp_path, "data")
+    remote = runner.invoke(cli.app, ["tune", f"{bucket}/data/walk.mcap", "--annotations", f"{bucket}/data/ann",
+                                     "-o", f"{bucket}/out/p.json", "--report", f"{bucket}/out/r.json",
+                                     *map(str, common)])
+    assert remote.exit_code == 0, remote.output
+    tuned = json.loads(server.get("walks", "out/p.json"))
+    expected = json.loads((tmp_path / "p.json").read_text())
+    assert tuned["methods"] == expected["methods"]  # the source names differ: the paths written
+    record = json.loads(server.get("walks", "out/r.json"))
+    assert record["methods"] == json.loads((tmp_path / "r.json").read_text())["methods"]
+    assert record["params_file"] == f"{bucket}/out/p.json"
