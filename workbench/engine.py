@@ -663,6 +663,45 @@ def _raise_if_failed(future, chunk: Chunk) -> None:
 
 
 # --------------------------------------------------------------------------
+# What a worker process keeps between chunks
+# --------------------------------------------------------------------------
+
+#: Entries a process keeps (:func:`worker_cached`): the chunks of a session come together, so a few suffice.
+WORKER_CACHE_ENTRIES = 2
+_WORKER_CACHE: dict = {}
+
+
+def worker_cached(key: tuple, build: Callable[[], Any], *, source=None) -> Any:
+    """``build()`` once per `key` in this process, kept for the chunks that follow (the last few keys).
+
+    A worker's chunks of one session share its reader (whose chunk index is then read once, which over
+    a URL saves two requests per MCAP chunk and chunk of work) and its pipeline (the rectification maps).
+    `key` must name everything `build` depends on, e.g. ``("compare", session, repr(settings))``; the
+    identity of the file `source` (size and modification time; a URL's size) joins it, so that a session
+    rewritten under the same name is read afresh.
+    """
+    if source is not None:
+        key = (*key, _identity(source))
+    if key not in _WORKER_CACHE:
+        while len(_WORKER_CACHE) >= WORKER_CACHE_ENTRIES:
+            _WORKER_CACHE.pop(next(iter(_WORKER_CACHE)))
+        _WORKER_CACHE[key] = build()
+    return _WORKER_CACHE[key]
+
+
+def _identity(source) -> tuple:
+    from workbench.store import locations
+
+    if locations.is_url(source):
+        return (locations.input_size(source),)
+    try:
+        stat = os.stat(source)
+    except OSError:
+        return ()
+    return stat.st_size, stat.st_mtime_ns, stat.st_ino
+
+
+# --------------------------------------------------------------------------
 # What travels: masks as PNG bytes
 # --------------------------------------------------------------------------
 

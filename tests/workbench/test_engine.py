@@ -111,3 +111,21 @@ def test_blas_is_held_to_one_thread_where_openblas_is_loaded():
 
     held = engine.hold_blas_threads()
     assert held >= 1 or not engine._loaded_libraries("openblas")
+
+
+def test_what_a_process_keeps_is_rebuilt_when_its_file_is_rewritten(tmp_path):
+    path = tmp_path / "walk.mcap"
+    path.write_bytes(b"first")
+    built = []
+
+    def build():
+        built.append(path.read_bytes())
+        return built[-1]
+
+    assert engine.worker_cached(("test", str(path)), build, source=path) == b"first"
+    assert engine.worker_cached(("test", str(path)), build, source=path) == b"first" and len(built) == 1
+    path.write_bytes(b"second, longer")
+    assert engine.worker_cached(("test", str(path)), build, source=path) == b"second, longer" and len(built) == 2
+    for i in range(engine.WORKER_CACHE_ENTRIES + 1):  # bounded: the oldest keys go
+        engine.worker_cached(("other", i), lambda: i)
+    assert len(engine._WORKER_CACHE) == engine.WORKER_CACHE_ENTRIES

@@ -61,7 +61,7 @@ from workbench.commands._options import (
     parse_frames, parse_methods, pipeline_options, session_frame_indices,
 )
 from workbench.store.params_file import ParamsFile, read_params_file
-from workbench.engine import Chunk, Engine, chunk_size, cut_chunks, open_engine, png_array, png_bytes
+from workbench.engine import Chunk, Engine, chunk_size, cut_chunks, open_engine, png_array, png_bytes, worker_cached
 from workbench.store import locations
 from workbench.viz.rerun_log import CompareLog, FreeClass, check_recording_location, jpeg_bytes, recording_location
 from workbench.store.session import SessionReader
@@ -353,27 +353,25 @@ def _outcomes(engine: Engine, chunks: list[Chunk], settings: Settings, *, on_don
         yield from outcomes
 
 
-_PIPELINES: dict[tuple[str, int], Pipeline] = {}  # per worker process: each session's pipeline built once
+def _session_pipeline(settings: Settings, session: str) -> tuple[SessionReader, Pipeline]:
+    """The session's reader and pipeline, built once per worker process (:func:`workbench.engine.worker_cached`)."""
 
-
-def _pipeline(settings: Settings, session: str) -> Pipeline:
-    key = (session, hash(repr(settings)))
-    if key not in _PIPELINES:
+    def build() -> tuple[SessionReader, Pipeline]:
         reader = SessionReader(session)
         calibration = None if settings.calibration_path is None else Path(settings.calibration_path)
         calib = session_calibration(reader, calibration)
-        _PIPELINES.clear()  # one session at a time is enough: chunks of a session come together
-        _PIPELINES[key] = Pipeline(maps=rectification_maps(calib), stereo=settings.stereo, methods=settings.specs,
-                                   params=settings.rig_params(calib))
-    return _PIPELINES[key]
+        return reader, Pipeline(maps=rectification_maps(calib), stereo=settings.stereo, methods=settings.specs,
+                                params=settings.rig_params(calib))
+
+    return worker_cached(("compare", session, repr(settings)), build, source=session)
 
 
 def _prepare_chunk(settings: Settings, chunk: Chunk) -> list:
     """The chunk's frames read (only theirs: an indexed read) and prepared up to the detectors."""
-    pipeline = _pipeline(settings, chunk.session)
+    reader, pipeline = _session_pipeline(settings, chunk.session)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FreepathWarning)
-        prepared = [pipeline.prepare(frame) for frame in SessionReader(chunk.session).frames(indices=chunk.frames)]
+        prepared = [pipeline.prepare(frame) for frame in reader.frames(indices=chunk.frames)]
     found = [p.frame.index for p in prepared]
     if found != list(chunk.frames):
         missing = sorted(set(chunk.frames) - set(found))
@@ -383,7 +381,7 @@ def _prepare_chunk(settings: Settings, chunk: Chunk) -> list:
 
 def _finish_chunk(settings: Settings, chunk: Chunk, prepared: list, tracker: Tracker | None):
     """The detectors and the scores of a prepared chunk; `tracker` is what the run carried so far."""
-    pipeline = _pipeline(settings, chunk.session)
+    pipeline = _session_pipeline(settings, chunk.session)[1]
     if tracker is None:
         tracker = Tracker(tracking=settings.tracking, temporal=settings.temporal)
     outcomes = [_score_frame(pipeline, frame, chunk, tracker) for frame in prepared]

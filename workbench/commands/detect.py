@@ -30,7 +30,7 @@ from workbench.commands._options import (
     FAST_OPTION, SCHEDULER_OPTION, WORKERS_OPTION, PipelineOptions, engine_choice, frames_option, methods_option,
     parse_frames, parse_methods, pipeline_options, session_frame_indices,
 )
-from workbench.engine import Chunk, EngineKind, chunk_size, cut_chunks, open_engine
+from workbench.engine import Chunk, EngineKind, chunk_size, cut_chunks, open_engine, worker_cached
 from workbench.errors import UsageError
 from workbench.pipeline import FrameProducts, MethodSpec
 from workbench.commands._progress import progress_bar
@@ -354,27 +354,25 @@ class _SessionLogs:
         self.current = None
 
 
-_PIPELINES: dict = {}  # per worker process: the last session's pipeline, built once
+def _session_pipeline(settings: _Settings, session: str) -> tuple[SessionReader, Pipeline]:
+    """The session's reader and pipeline, built once per worker process (:func:`workbench.engine.worker_cached`)."""
 
-
-def _worker_pipeline(settings: _Settings, session: str) -> Pipeline:
-    key = (session, repr(settings))
-    if key not in _PIPELINES:
+    def build() -> tuple[SessionReader, Pipeline]:
         reader = SessionReader(session)
         calib = session_calibration(reader, settings.pipeline.calibration)
-        _PIPELINES.clear()
-        _PIPELINES[key] = settings.pipeline.pipeline(calib, settings.specs, fast=settings.fast)[0]
-    return _PIPELINES[key]
+        return reader, settings.pipeline.pipeline(calib, settings.specs, fast=settings.fast)[0]
+
+    return worker_cached(("detect", session, repr(settings)), build, source=session)
 
 
 def _prepare_chunk(settings: _Settings, chunk: Chunk) -> list:
     """The chunk's frames read (an indexed read of theirs alone) and prepared up to the detectors."""
-    pipeline = _worker_pipeline(settings, chunk.session)
+    reader, pipeline = _session_pipeline(settings, chunk.session)
     prepared = []
     began = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", FreepathWarning)
-        for frame in SessionReader(chunk.session).frames(indices=chunk.frames):
+        for frame in reader.frames(indices=chunk.frames):
             read_ms = (time.perf_counter() - began) * 1e3
             prepared.append((pipeline.prepare(frame), read_ms, _stages(caught)))
             began = time.perf_counter()
@@ -385,7 +383,7 @@ def _prepare_chunk(settings: _Settings, chunk: Chunk) -> list:
 
 def _finish_chunk(settings: _Settings, chunk: Chunk, prepared: list, tracker: Tracker | None):
     """The detectors on a prepared chunk, `tracker` being what its run carried so far."""
-    pipeline = _worker_pipeline(settings, chunk.session)
+    pipeline = _session_pipeline(settings, chunk.session)[1]
     if tracker is None:
         tracker = Tracker(tracking=settings.pipeline.tracking, temporal=settings.pipeline.smoothing)
     out = []

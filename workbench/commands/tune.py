@@ -81,7 +81,7 @@ from workbench.commands._options import (
     SCHEDULER_OPTION, WORKERS_OPTION, PipelineOptions, engine_choice, frames_option, methods_option, parse_frames,
     parse_methods, pipeline_options, session_frame_indices,
 )
-from workbench.engine import Chunk, Engine, chunk_size, cut_chunks, open_engine, png_array, png_bytes
+from workbench.engine import Chunk, Engine, chunk_size, cut_chunks, open_engine, png_array, png_bytes, worker_cached
 from workbench.store.params_file import ParamsFile, write_params_file
 from workbench.store.session import SessionReader
 
@@ -448,18 +448,16 @@ class Loading:
     denoise: bool = False
 
 
-_PIPELINES: dict[tuple[str, str], Pipeline] = {}  # per process: the session's pipeline built once
+def _loading_pipeline(loading: Loading, session: str) -> tuple[SessionReader, Pipeline]:
+    """The session's reader and pipeline, built once per process (:func:`workbench.engine.worker_cached`)."""
 
-
-def _loading_pipeline(loading: Loading, session: str) -> Pipeline:
-    key = (session, repr(loading))
-    if key not in _PIPELINES:
+    def build() -> tuple[SessionReader, Pipeline]:
+        reader = SessionReader(session)
         path = None if loading.calibration_path is None else Path(loading.calibration_path)
-        calib = session_calibration(SessionReader(session), path)
-        _PIPELINES.clear()  # one session at a time: its chunks come together
-        _PIPELINES[key] = Pipeline(maps=rectification_maps(calib), stereo=loading.stereo, methods=(),
-                                   params=loading.rig)
-    return _PIPELINES[key]
+        calib = session_calibration(reader, path)
+        return reader, Pipeline(maps=rectification_maps(calib), stereo=loading.stereo, methods=(), params=loading.rig)
+
+    return worker_cached(("tune", session, repr(loading)), build, source=session)
 
 
 def load_chunk(loading: Loading, chunk: Chunk) -> list[TuningFrame]:
@@ -483,11 +481,11 @@ def load_chunk(loading: Loading, chunk: Chunk) -> list[TuningFrame]:
     MissingFrameError
         A frame of the chunk cannot be read from the session.
     """
-    pipeline = _loading_pipeline(loading, chunk.session)
+    reader, pipeline = _loading_pipeline(loading, chunk.session)
     frames = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FreepathWarning)
-        for frame in SessionReader(chunk.session).frames(indices=chunk.frames):
+        for frame in reader.frames(indices=chunk.frames):
             products = pipeline.process(frame)
             shape, png = chunk.payload[frame.index]
             if shape != products.disparity.shape:
