@@ -6,7 +6,7 @@ import socket
 import subprocess
 import time
 from pathlib import Path
-from tests.ports import free_port
+from tests.ports import free_port, stop
 
 
 class ServerError(RuntimeError):
@@ -50,10 +50,4 @@ class GrpcServer:
         raise ServerError(f"rerun --serve-grpc did not listen within {self.LISTEN_TIMEOUT_S:g} s")
 
     def stop(self) -> None:
-        if self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(timeout=20)
+        stop(self.process)

@@ -21,7 +21,7 @@ import urllib.error
 import urllib.request
 
 import pytest
-from tests.ports import free_port
+from tests.ports import free_port, stop
 
 #: Credentials moto accepts (any); the region s3fs and botocore need to sign.
 CREDENTIALS = {
@@ -110,13 +110,7 @@ class S3Server:
         self._api("POST", "/moto-api/reset")
 
     def stop(self) -> None:
-        if self.process.poll() is None:
-            self.process.terminate()
-            try:
-                self.process.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait(timeout=20)
+        stop(self.process)
 
     def __enter__(self) -> S3Server:
         return self

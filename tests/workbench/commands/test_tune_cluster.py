@@ -8,32 +8,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
 
 from freepath import synthetic
-from tests.workbench.commands.test_compare import COMMON, SHAPE, START_NS, write_session
+from tests.workbench.commands.test_compare import COMMON, SHAPE, START_NS
 from tests.workbench.commands.test_detect import rig_calibration
-from workbench import cli
+from tests.workbench.commands.test_tune import N_FRAMES, POOR, run, walk  # noqa: F401 - walk: the fixture
 from workbench.store.annotations import AnnotationStore, FrameStatus
 from workbench.store.session import EncodedImage, ImageFormat, SessionInfo, SessionWriter
 
-runner = CliRunner()
-N_FRAMES = 6
-#: A poor start for the synthetic rig, so that the descent moves; ransac and linear on the denoised disparity.
-POOR = {"ransac": {"threshold_px": 5.0}}
 METHODS = "ransac,linear:denoise"
 
 
-def run(*args: object):
-    return runner.invoke(cli.app, ["tune", *map(str, args)])
-
-
-@pytest.fixture(scope="module")
-def walk(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("tune_cluster")
-    write_session(folder / "walk.mcap", folder / "ann", n_frames=N_FRAMES)
-    (folder / "poor.json").write_text(json.dumps({"version": 1, "methods": POOR}))
-    return folder
 
 
 def tune_on(folder: Path, name: str, *engine: object):
