@@ -305,7 +305,6 @@ class Engine:
                 self.record.bytes_to_client += size_of(result)
             yield result
 
-
     def keep(self, chunks: Sequence[Chunk], prepare: Callable[[Chunk], Any], *,
              on_done: Callable[[Chunk], None] | None = None) -> list:
         """``prepare(chunk)`` of every chunk, in chunk order, kept where it was computed.
@@ -316,20 +315,10 @@ class Engine:
         """
         if self._client is None:
             return list(self.map(chunks, prepare, _as_is, chained=False, on_done=on_done))
-        from distributed import as_completed
-
-        client = self._client
         self.record.chunks += len(chunks)
-        futures = [client.submit(_kept, chunk, prepare, key=_task_key("kept", chunk), pure=False) for chunk in chunks]
-        of = dict(zip((f.key for f in futures), chunks))
-        try:
-            for future in as_completed(futures, loop=client.loop):
-                _raise_if_failed(future, of[future.key])
-                if on_done is not None:
-                    on_done(of[future.key])
-        except BaseException:
-            client.cancel(futures, force=True)
-            raise
+        futures = [self._client.submit(_kept, chunk, prepare, key=_task_key("kept", chunk), pure=False)
+                   for chunk in chunks]
+        _await_all(self._client, futures, chunks, on_done=on_done)
         return futures
 
     def each(self, chunks: Sequence[Chunk], parts: Sequence, function: Callable, *args) -> list:
@@ -341,19 +330,10 @@ class Engine:
         if self._client is None:
             return [run_chunk(chunk, functools.partial(_beside, function, part, args), _as_is, None)[0]
                     for chunk, part in zip(chunks, parts)]
-        from distributed import as_completed
-
-        client = self._client
-        futures = [client.submit(_on_part, function, chunk, part, args, key=_task_key("each", chunk), pure=False)
+        futures = [self._client.submit(_on_part, function, chunk, part, args, key=_task_key("each", chunk), pure=False)
                    for chunk, part in zip(chunks, parts)]
-        of = dict(zip((f.key for f in futures), chunks))
-        try:
-            for future in as_completed(futures, loop=client.loop):
-                _raise_if_failed(future, of[future.key])
-            return client.gather(futures)
-        except BaseException:
-            client.cancel(futures, force=True)
-            raise
+        _await_all(self._client, futures, chunks)
+        return self._client.gather(futures)
 
 
 def open_engine(choice: EngineChoice, *, echo: Callable[[str], None] | None = None) -> Engine:
@@ -618,14 +598,13 @@ def _on_cluster(client, chunks, prepare, finish, *, chained: bool, on_done, wind
 
 
 def _submit(client, chunk: Chunk, prepare, finish, *, chained: bool, states: dict):
-    name = f"{chunk.session_position}-{chunk.frames[0]}-{chunk.frames[-1]}"
     if not chained:
-        return client.submit(_whole, chunk, prepare, finish, key=f"chunk-{name}-{_token()}", pure=False)
-    prepared = client.submit(_prepare, chunk, prepare, key=f"prepare-{name}-{_token()}", pure=False)
-    pair = client.submit(_finish, chunk, prepared, states.get(chunk.run), finish,
-                         key=f"finish-{name}-{_token()}", pure=False)
-    states[chunk.run] = client.submit(_second, pair, key=f"state-{name}-{_token()}", pure=False)
-    return client.submit(_first, pair, key=f"result-{name}-{_token()}", pure=False)
+        return client.submit(_whole, chunk, prepare, finish, key=_task_key("chunk", chunk), pure=False)
+    prepared = client.submit(_prepare, chunk, prepare, key=_task_key("prepare", chunk), pure=False)
+    pair = client.submit(_finish, chunk, prepared, states.get(chunk.run), finish, key=_task_key("finish", chunk),
+                         pure=False)
+    states[chunk.run] = client.submit(_second, pair, key=_task_key("state", chunk), pure=False)
+    return client.submit(_first, pair, key=_task_key("result", chunk), pure=False)
 
 
 def _as_is(chunk: Chunk, prepared, state):
@@ -650,6 +629,24 @@ def _task_key(prefix: str, chunk: Chunk) -> str:
 
 def _token() -> str:
     return os.urandom(6).hex()
+
+
+def _await_all(client, futures: list, chunks: Sequence[Chunk], *, on_done=None) -> None:
+    """Wait for every future (one per chunk, in order), telling `on_done` of each as it finishes.
+
+    The first failure raises :class:`ChunkFailedError` naming its chunk, and the others are cancelled.
+    """
+    from distributed import as_completed
+
+    of = dict(zip((f.key for f in futures), chunks))
+    try:
+        for future in as_completed(futures, loop=client.loop):
+            _raise_if_failed(future, of[future.key])
+            if on_done is not None:
+                on_done(of[future.key])
+    except BaseException:
+        client.cancel(futures, force=True)
+        raise
 
 
 def _raise_if_failed(future, chunk: Chunk) -> None:

@@ -224,6 +224,17 @@ def run_detector(
     return tracker.detect(label or name, name, disparity, params=settings, image=image, shared=shared)
 
 
+def carries_state(methods, *, tracking: bool, temporal) -> bool:
+    """Whether a frame's results depend on the previous frames: `temporal` smoothing, or a stateful detector
+    (a registered ``track`` hook, ransac's Kalman plane) among `methods` (MethodSpecs or names) with `tracking`.
+
+    Such a run's frames go through one :class:`~freepath.tracking.Tracker` in order (the engine hands it
+    along a run's chunks).
+    """
+    return temporal is not None or (
+        tracking and any(freepath.get_method(MethodSpec.of(m).base).track is not None for m in methods))
+
+
 def shared_needs(methods, params: RigParams) -> dict[bool, tuple[freepath.Need, ...]]:
     """The shared products `methods` (MethodSpecs or names) declare with `params`, per map (False raw, True denoised).
 

@@ -148,6 +148,15 @@ def annotation_root(annotations: str | Path, sessions: Sequence, copies: context
     return root
 
 
+def truth_pngs(store: AnnotationStore, frames: Sequence[int]) -> dict[int, tuple[tuple[int, int], bytes]]:
+    """Each frame's labels, read through the store's checks, as ``((rows, cols), PNG bytes)``: a chunk's payload
+    (:func:`workbench.engine.png_bytes`), so that a worker needs only the session."""
+    from workbench.engine import png_bytes
+
+    masks = {index: store.read_mask(index) for index in frames}
+    return {index: (mask.shape, png_bytes(mask)) for index, mask in masks.items()}
+
+
 class GroundTruthShapeError(WorkbenchError):
     """A ground-truth mask is not the size of the session's frames."""
 

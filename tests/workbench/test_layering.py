@@ -1,4 +1,4 @@
-"""workbench's layers: imports go down only (commands -> annotating -> pipeline, scoring, engine, exchange, viz, capture -> store -> freepath).
+"""workbench's layers: imports go down only (commands -> annotating -> scoring, exchange, viz, capture -> pipeline, engine -> store -> freepath).
 
 Each module's imports of workbench modules are read from its source. A
 module may import a module of a lower layer, or one of its own package
@@ -23,7 +23,7 @@ RANKS = {
     "workbench.commands": 6,
     "workbench.annotating": 5,
     "workbench.scoring": 4,
-    "workbench.engine": 4,  # where the chunks run: this process or a Dask cluster
+    "workbench.engine": 3,  # where the chunks run (this process or a Dask cluster): under scoring, which sends its chunks ground truth
     "workbench.exchange": 4,
     "workbench.viz": 4,
     "workbench.capture": 4,

@@ -41,7 +41,7 @@ from freepath.temporal import TemporalParams
 
 from workbench.store import files as _files
 from workbench.store.annotations import AnnotationStore, FrameStatus
-from workbench.pipeline import EmptySessionError, MethodSpec, Pipeline
+from workbench.pipeline import EmptySessionError, MethodSpec, Pipeline, carries_state
 from workbench.store.session import session_calibration
 from workbench.scoring import (
     TRUTH_STATUSES,
@@ -50,6 +50,7 @@ from workbench.scoring import (
     NoAnnotationsError,
     annotation_root,
     frame_histograms,
+    truth_pngs,
     no_ground_truth_message,
     pooled_curve,
 )
@@ -114,10 +115,8 @@ class Settings:
 
     @property
     def carries_state(self) -> bool:
-        """Whether a frame's result depends on the previous frames (a stateful detector tracked, temporal smoothing)."""
-        return self.temporal is not None or (
-            self.tracking and any(freepath.get_method(s.base).track is not None for s in self.specs)
-        )
+        """Whether a frame's result depends on the previous frames (:func:`workbench.pipeline.carries_state`)."""
+        return carries_state(self.specs, tracking=self.tracking, temporal=self.temporal)
 
 
 @dataclass(frozen=True)
@@ -328,15 +327,11 @@ def _chunks(sessions: list[_Task], settings: Settings, *, workers: int) -> list[
     chunks: list[Chunk] = []
     for task in sessions:
         store = AnnotationStore.for_session(settings.annotations_root, task.session_path)
-        truth = functools.partial(_truth_pngs, store)
+        truth = functools.partial(truth_pngs, store)
         run_start = chunks[-1].run + 1 if chunks else 0
         chunks += cut_chunks(task.session_path, task.session_position, task.frames, size=size, run_start=run_start,
                              payload=truth)
     return chunks
-
-
-def _truth_pngs(store: AnnotationStore, frames: tuple[int, ...]) -> dict[int, bytes]:
-    return {index: png_bytes(store.read_mask(index)) for index in frames}
 
 
 # --------------------------------------------------------------------------
@@ -389,7 +384,7 @@ def _finish_chunk(settings: Settings, chunk: Chunk, prepared: list, tracker: Tra
 
 
 def _score_frame(pipeline: Pipeline, prepared, chunk: Chunk, tracker: Tracker) -> FrameOutcome:
-    labels_png = chunk.payload[prepared.frame.index]
+    labels_png = chunk.payload[prepared.frame.index][1]
     labels = png_array(labels_png, shape=prepared.kept.shape)
     with warnings.catch_warnings():
         # a detector that finds nothing, a frame without labelled pixels: their NaNs are the answer

@@ -32,7 +32,7 @@ from workbench.commands._options import (
 )
 from workbench.engine import Chunk, EngineKind, chunk_size, cut_chunks, open_engine, worker_cached
 from workbench.errors import UsageError
-from workbench.pipeline import FrameProducts, MethodSpec
+from workbench.pipeline import FrameProducts, MethodSpec, carries_state
 from workbench.commands._progress import progress_bar
 from freepath.tracking import Tracker
 from workbench.pipeline import STAGES as PIPELINE_STAGES
@@ -258,12 +258,8 @@ class _Settings:
 
     @property
     def carries_state(self) -> bool:
-        """A frame's result depends on the previous frames (a stateful detector tracked, temporal smoothing)."""
-        import freepath
-
-        return self.pipeline.smoothing is not None or (
-            self.pipeline.tracking and any(freepath.get_method(s.base).track is not None for s in self.specs)
-        )
+        """A frame's result depends on the previous frames (:func:`workbench.pipeline.carries_state`)."""
+        return carries_state(self.specs, tracking=self.pipeline.tracking, temporal=self.pipeline.smoothing)
 
 
 @dataclass(frozen=True, eq=False)

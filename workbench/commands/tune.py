@@ -70,7 +70,7 @@ from workbench.store import locations
 from workbench.store.annotations import AnnotationStore
 from workbench.scoring import (
     TRUTH_STATUSES, MissingFrameError, NoAnnotationsError, annotation_root, frame_histograms, no_ground_truth_message,
-    pooled_curve,
+    pooled_curve, truth_pngs,
 )
 from freepath.detectors import value_grid
 from freepath.rig import RigParams
@@ -81,7 +81,7 @@ from workbench.commands._options import (
     SCHEDULER_OPTION, WORKERS_OPTION, PipelineOptions, engine_choice, frames_option, methods_option, parse_frames,
     parse_methods, pipeline_options, session_frame_indices,
 )
-from workbench.engine import Chunk, Engine, chunk_size, cut_chunks, open_engine, png_array, png_bytes, worker_cached
+from workbench.engine import Chunk, Engine, chunk_size, cut_chunks, open_engine, png_array, worker_cached
 from workbench.store.params_file import ParamsFile, write_params_file
 from workbench.store.session import SessionReader
 
@@ -467,7 +467,7 @@ def load_chunk(loading: Loading, chunk: Chunk) -> list[TuningFrame]:
     ----------
     loading : Loading
     chunk : Chunk
-        Its payload maps each frame index to ``(shape, PNG bytes)`` of its labels (:func:`_truth_pngs`).
+        Its payload maps each frame index to ``(shape, PNG bytes)`` of its labels (:func:`workbench.scoring.truth_pngs`).
 
     Returns
     -------
@@ -498,12 +498,6 @@ def load_chunk(loading: Loading, chunk: Chunk) -> list[TuningFrame]:
         missing = sorted(set(chunk.frames) - set(found))
         raise MissingFrameError(f"frame {missing[0]} cannot be read from {chunk.session}")
     return frames
-
-
-def _truth_pngs(store: AnnotationStore, frames: tuple[int, ...]) -> dict[int, tuple[tuple[int, int], bytes]]:
-    """Each frame's labels, read through the store's checks, as ``(shape, PNG bytes)`` (a chunk's payload)."""
-    masks = {index: store.read_mask(index) for index in frames}
-    return {index: (mask.shape, png_bytes(mask)) for index, mask in masks.items()}
 
 
 # --------------------------------------------------------------------------
@@ -1190,9 +1184,9 @@ def _chunks(session: Path, store: AnnotationStore, groups: Sequence[Sequence[int
 
     Nothing is carried from frame to frame here, so a chunk may hold any frames; keeping the groups
     apart spreads each group over the workers, as every trial scores one group. A chunk carries its
-    frames' ground truth (:func:`_truth_pngs`), read here through the store's checks.
+    frames' ground truth (:func:`workbench.scoring.truth_pngs`), read here through the store's checks.
     """
-    truth = functools.partial(_truth_pngs, store)
+    truth = functools.partial(truth_pngs, store)
     chunks: list[Chunk] = []
     for frames in groups:
         size = chunk_size(len(frames), workers, most=CHUNK_FRAMES)

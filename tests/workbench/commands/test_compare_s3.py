@@ -67,15 +67,24 @@ def test_s3_sessions_annotations_and_outputs_on_a_cluster_equal_a_local_serial_r
     assert server.get("walks", "out/m.csv") == (tmp_path / "local.csv").read_bytes()
 
 
-def test_an_s3_output_that_is_an_input_is_refused(s3_env, tmp_path):
+@pytest.mark.parametrize("where", ["inside the store", "the session itself"])
+def test_an_s3_output_that_is_an_input_is_refused(s3_env, tmp_path, where):
     server = s3_env
     write_session(tmp_path / "a.mcap", tmp_path / "ann", n_frames=2, rng=7)
     bucket = server.make_bucket("walks")
     upload_tree(server, "walks", tmp_path, "data")
+    before = {key: server.get("walks", key) for key in server.keys("walks")}
+    option, output, word = {
+        "inside the store": ("-o", f"{bucket}/data/ann/a/report.rrd", "annotation store"),
+        # refused already by its name (an equal input of the same suffix: test_locations.py)
+        "the session itself": ("--json", f"{bucket}/data/a.mcap", "ending in .json"),
+    }[where]
+    extra = () if option == "-o" else ("-o", tmp_path / "r.rrd")
     result = compare(f"{bucket}/data/a.mcap", "--annotations", f"{bucket}/data/ann", *METHODS,
-                     "-o", f"{bucket}/data/ann/a/report.rrd", "--overwrite", *COMMON)
-    assert result.exit_code == 4 and "annotation store" in result.output
-    assert not any(key.endswith("report.rrd") for key in server.keys("walks"))
+                     option, output, *extra, "--overwrite", *COMMON)
+    assert result.exit_code != 0 and word in result.output and "Traceback" not in result.output
+    assert {key: server.get("walks", key) for key in server.keys("walks")} == before  # nothing written or replaced
+    assert not (tmp_path / "r.rrd").exists()
 
 
 @pytest.mark.parametrize("where", ["session", "annotations"])
