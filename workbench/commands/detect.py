@@ -314,7 +314,7 @@ class _SessionLogs:
         self.pipeline, self.fast, self.overwrite, self.files = pipeline, fast, overwrite, files
         self.current: int | None = None
         self.log_: DetectLog | None = None
-        self.began = time.perf_counter()
+        self.began = time.perf_counter()  # a session's time: from the run's start to its recording written
 
     def log(self, position: int, items: list[_Detected]) -> None:
         if position != self.current:
@@ -338,7 +338,6 @@ class _SessionLogs:
                                                           name=locations.stem(job.session)))
         self.log_ = _detect_log(rec, self.labels, work_calib, self.per_frame)
         self.current, self.count, self.first, self.last, self.warned = position, 0, None, None, Counter()
-        self.began = time.perf_counter()
         self.files.push(self.stack.__exit__)  # an error later: the recording is not finished, its partial file removed
 
     def finish(self) -> None:
